@@ -1,0 +1,90 @@
+"""Writing a correction's outputs: panel files, metrics JSON, side-by-side figure, text table."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .images import save_png16
+
+__all__ = ["write_correction", "save_retina_figure", "summary_rows", "json_safe"]
+
+_RETINA_TITLES = {
+    "ideal": "ideal retina",
+    "defect_free": "defect-free panel",
+    "defective": "defective, uncorrected",
+    "corrected": "corrected",
+}
+
+
+def json_safe(value):
+    """Replace non-finite floats (PSNR of identical images is inf) by None for strict JSON."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def save_retina_figure(result, path, *, title: str | None = None) -> None:
+    """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.2), constrained_layout=True)
+    against = result.metrics["against_panel"]
+    for ax, key in zip(axes, _RETINA_TITLES):
+        ax.imshow(np.clip(result.retina[key], 0, 1))
+        label = _RETINA_TITLES[key]
+        if key in against:
+            label += f"\n{against[key]['psnr_db']:.2f} dB vs defect-free"
+        ax.set_title(label, fontsize=10)
+        ax.axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_correction(result, out_dir, *, title: str | None = None) -> dict:
+    """Write corrected.png (16-bit RGB), corrected.npy, metrics.json and retina.png to ``out_dir``.
+
+    Returns the paths written, by role.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "corrected_png": out / "corrected.png",
+        "corrected_npy": out / "corrected.npy",
+        "metrics": out / "metrics.json",
+        "retina_png": out / "retina.png",
+    }
+    save_png16(paths["corrected_png"], result.corrected_panel)
+    np.save(paths["corrected_npy"], result.corrected_panel.astype(np.float32))
+    paths["metrics"].write_text(json.dumps(json_safe(result.metrics), indent=2) + "\n")
+    save_retina_figure(result, paths["retina_png"], title=title)
+    return paths
+
+
+def summary_rows(metrics: dict) -> list[tuple[str, str, str]]:
+    """(image, PSNR vs defect-free panel, PSNR vs ideal) rows for the demo's table."""
+    panel, ideal = metrics["against_panel"], metrics["against_ideal"]
+
+    def fmt(entry):
+        return "-" if entry is None else f"{entry['psnr_db']:.2f} dB / {entry['ssim']:.4f}"
+
+    return [
+        ("defect-free panel", "(reference)", fmt(ideal["defect_free"])),
+        ("defective, uncorrected", fmt(panel["defective"]), fmt(ideal["defective"])),
+        ("corrected", fmt(panel["corrected"]), fmt(ideal["corrected"])),
+        ("conventional magnifier HMD", fmt(metrics["magnifier"]), "-"),
+    ]
