@@ -1,0 +1,48 @@
+"""Shared fixtures. The projection cache goes to a per-session temporary directory."""
+
+import os
+
+import numpy as np
+import pytest
+
+from defectfix.optics import DisplayGeometry
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _isolated_cache(tmp_path_factory):
+    old = os.environ.get("DEFECTFIX_CACHE_DIR")
+    os.environ["DEFECTFIX_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("DEFECTFIX_CACHE_DIR", None)
+    else:
+        os.environ["DEFECTFIX_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="session")
+def prototype():
+    return DisplayGeometry.prototype()
+
+
+@pytest.fixture(scope="session")
+def small_geometry():
+    """The prototype's optics on a coarse 160 x 90 panel (12 px per elemental image): fast."""
+    return DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90, name="small")
+
+
+@pytest.fixture(scope="session")
+def prototype_projection(prototype):
+    from defectfix.projection import build_projection
+
+    return build_projection(prototype)
+
+
+def smooth_view(height=288, width=512):
+    """A smooth, band-limited colour test image (sums of low-frequency cosines)."""
+    v, u = np.meshgrid(np.linspace(0, 1, height), np.linspace(0, 1, width), indexing="ij")
+    channels = [
+        0.5 + 0.3 * np.cos(2 * np.pi * (1.5 * u + 0.5 * v)),
+        0.5 + 0.3 * np.sin(2 * np.pi * (0.7 * u - 1.2 * v) + 0.4),
+        0.5 + 0.2 * np.cos(2 * np.pi * 2.0 * u) * np.cos(2 * np.pi * 1.0 * v),
+    ]
+    return np.stack(channels, axis=-1).astype(np.float32)
