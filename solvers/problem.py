@@ -1,0 +1,269 @@
+"""The bounded, partly fixed linear least-squares problem of eq. S.4.
+
+``argmin_m ||P m - r||^2  s.t.  D m = d,  lower <= m <= upper``, with all channels solved at once:
+``m`` is (N, C), ``r`` is (M, C), and ``D m = d`` is given as a mask and values of shape (N, C).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ProblemError
+from .operators import aslinearoperator
+from .projection import projection_box
+
+__all__ = ["Problem"]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+def _as_columns(a, rows: int, name: str, expect: str) -> np.ndarray:
+    """Reshape 1-D (rows,) to (rows, 1); check 2-D arrays have ``rows`` rows."""
+    a = np.asarray(a)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or a.shape[0] != rows:
+        raise ProblemError(f"{name} must have shape {expect}, got {np.shape(a)}")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """Eq. S.4: ``argmin ||P m - r||^2`` such that ``D m = d`` and ``lower <= m <= upper``.
+
+    Parameters
+    ----------
+    matrix : scipy sparse array/matrix, ndarray or operator, shape (M, N)
+        ``P`` (eq. S.3); wrapped once by :func:`~solvers.aslinearoperator` (float32/float64
+        inputs keep their dtype). Pass the same :class:`~solvers.SparseOperator` to several
+        problems to share it and the solvers' cached weights.
+    target : ndarray, shape (M, C) or (M,)
+        ``r``, the target retinal image; 1-D means C = 1.
+    fixed_mask : ndarray of bool, shape (N, C) or (N,), optional
+        Rows of ``D``: True where the entry is fixed (a defective sub-pixel). None: nothing fixed.
+    fixed_values : ndarray, shape (N, C) or (N,), optional
+        ``d``, read only where ``fixed_mask`` is True (other entries are stored as 0).
+        None: zeros.
+    lower, upper : float or ndarray broadcastable to (N, C), optional
+        Bounds (default 0 and 1). A 1-D array of length N means per-pixel bounds when C = 1.
+
+    Attributes
+    ----------
+    operator : LinearOperator
+        The wrapped ``P``, built once.
+    n_channels : int
+        C.
+    free_mask : ndarray of bool, shape (N, C)
+        ``~fixed_mask``.
+
+    Raises
+    ------
+    ProblemError
+        If shapes disagree (the message names the shapes received), the target is not finite,
+        a bound is not finite-or-infinite real, ``lower > upper`` somewhere, or a fixed value lies
+        outside the bounds.
+
+    Notes
+    -----
+    Arrays are copied and stored read-only (float64 for target, values and array bounds).
+    ``D`` of the seed is the L x N selection matrix of the fixed entries; a mask is the same
+    information per channel.
+
+    Examples
+    --------
+    >>> import scipy.sparse as sp
+    >>> p = Problem(sp.eye_array(4, format="csr"), np.full((4, 3), 0.5),
+    ...             np.zeros((4, 3), bool), np.zeros((4, 3)))
+    >>> p.n_channels, p.operator.shape
+    (3, (4, 4))
+    """
+
+    matrix: object
+    target: np.ndarray
+    fixed_mask: np.ndarray | None = None
+    fixed_values: np.ndarray | None = None
+    lower: float | np.ndarray = 0.0
+    upper: float | np.ndarray = 1.0
+    operator: object = field(init=False, repr=False)
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        op = aslinearoperator(self.matrix)
+        set_(self, "operator", op)
+        m, n = (int(s) for s in op.shape)
+
+        target = _as_columns(self.target, m, "target",
+                             f"({m}, C) or ({m},) for P of shape {(m, n)}")
+        if not np.issubdtype(target.dtype, np.number):
+            raise ProblemError(f"target must be numeric, got dtype {target.dtype}")
+        target = np.array(target, dtype=np.float64)
+        if not np.all(np.isfinite(target)):
+            raise ProblemError("target contains NaN or infinite values")
+        c = target.shape[1]
+        expect = f"({n}, {c})" + (f" or ({n},)" if c == 1 else "")
+        where = f" for P of shape {(m, n)} and target of shape {target.shape}"
+
+        if self.fixed_mask is None:
+            mask = np.zeros((n, c), dtype=bool)
+        else:
+            mask = _as_columns(self.fixed_mask, n, "fixed_mask", expect + where)
+            if mask.shape[1] != c:
+                raise ProblemError(f"fixed_mask must have shape {expect}{where}, got {mask.shape}")
+            if mask.dtype != np.bool_:
+                if not np.all((mask == 0) | (mask == 1)):
+                    raise ProblemError("fixed_mask must be boolean (or 0/1)")
+            mask = np.array(mask, dtype=bool)
+
+        if self.fixed_values is None:
+            if mask.any():
+                raise ProblemError("fixed_values is required when fixed_mask marks fixed entries")
+            values = np.zeros((n, c))
+        else:
+            values = _as_columns(self.fixed_values, n, "fixed_values", expect + where)
+            if values.shape[1] != c:
+                raise ProblemError(
+                    f"fixed_values must have shape {expect}{where}, got {values.shape}"
+                )
+            values = np.where(mask, np.asarray(values, dtype=np.float64), 0.0)
+
+        lower = self._bound(self.lower, "lower", n, c)
+        upper = self._bound(self.upper, "upper", n, c)
+        if np.any(np.asarray(lower) > np.asarray(upper)):
+            raise ProblemError("lower must not exceed upper anywhere")
+        lo_b = np.broadcast_to(lower, (n, c))
+        hi_b = np.broadcast_to(upper, (n, c))
+        bad = mask & ~((values >= lo_b) & (values <= hi_b))
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ProblemError(
+                f"{int(bad.sum())} fixed value(s) lie outside the bounds, e.g. fixed_values{idx} "
+                f"= {float(values[idx])!r} is not in [{float(lo_b[idx])!r}, {float(hi_b[idx])!r}]"
+            )
+
+        set_(self, "target", _readonly(target))
+        set_(self, "fixed_mask", _readonly(mask))
+        set_(self, "fixed_values", _readonly(values))
+        set_(self, "lower", lower)
+        set_(self, "upper", upper)
+        set_(self, "_free_mask", _readonly(~mask))
+
+    @staticmethod
+    def _bound(b, name: str, n: int, c: int):
+        arr = np.asarray(b)
+        if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+            raise ProblemError(f"{name} must be a number or an array, got dtype {arr.dtype}")
+        if np.any(np.isnan(arr)):
+            raise ProblemError(f"{name} contains NaN")
+        if arr.ndim == 0:
+            return float(arr)
+        if arr.ndim == 1 and c == 1 and arr.shape[0] == n:
+            arr = arr[:, None]
+        try:
+            np.broadcast_shapes(arr.shape, (n, c))
+        except ValueError:
+            raise ProblemError(
+                f"{name} must be a scalar or an array broadcastable to ({n}, {c}), got shape "
+                f"{arr.shape}"
+            ) from None
+        if arr.ndim > 2:
+            raise ProblemError(f"{name} must have at most 2 dimensions, got shape {arr.shape}")
+        return _readonly(np.array(arr, dtype=np.float64))
+
+    def __repr__(self) -> str:
+        def b(v):
+            return repr(v) if np.ndim(v) == 0 else f"array{np.shape(v)}"
+        return (f"Problem(shape={self.shape}, n_channels={self.n_channels}, "
+                f"fixed={int(self.fixed_mask.sum())}, lower={b(self.lower)}, "
+                f"upper={b(self.upper)})")
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(M, N) of ``P``."""
+        return tuple(int(s) for s in self.operator.shape)
+
+    @property
+    def n_channels(self) -> int:
+        """Number of channels C."""
+        return int(self.target.shape[1])
+
+    @property
+    def x_shape(self) -> tuple[int, int]:
+        """Shape (N, C) of an iterate."""
+        return (self.shape[1], self.n_channels)
+
+    @property
+    def free_mask(self) -> np.ndarray:
+        """ndarray of bool, shape (N, C): True where the entry may change."""
+        return self._free_mask
+
+    @property
+    def bounds(self) -> tuple:
+        """``(lower, upper)`` as accepted by :func:`~solvers.projection_box`."""
+        return (self.lower, self.upper)
+
+    # ------------------------------------------------------------------ evaluation
+
+    def _check_x(self, x) -> np.ndarray:
+        x = np.asarray(x)
+        n, c = self.x_shape
+        if x.ndim == 1 and c == 1:
+            x = x[:, None]
+        if x.shape != (n, c):
+            raise ProblemError(f"x must have shape {(n, c)}, got {np.shape(x)}")
+        return x
+
+    def residual(self, x) -> np.ndarray:
+        """``P x - r`` in float64.
+
+        Parameters
+        ----------
+        x : ndarray, shape (N, C)
+
+        Returns
+        -------
+        ndarray, shape (M, C), float64
+        """
+        x = self._check_x(x)
+        px = np.asarray(self.operator.matvec(x), dtype=np.float64)
+        return px - self.target
+
+    def objective(self, x) -> float:
+        """``0.5 * ||P x - r||_F^2``, accumulated in float64.
+
+        The factor 0.5 makes :meth:`gradient` exactly ``P^T (P x - r)``; eq. S.4's objective is
+        twice this value (same minimiser).
+        """
+        res = self.residual(x)
+        return 0.5 * float(np.sum(res * res))
+
+    def gradient(self, x) -> np.ndarray:
+        """Gradient of :meth:`objective`, ``P^T (P x - r)``, shape (N, C), float64."""
+        res = self.residual(x)
+        return np.asarray(self.operator.rmatvec(res), dtype=np.float64)
+
+    def kkt_residual(self, x) -> float:
+        """Projected-gradient residual, the stopping measure common to all solvers.
+
+        ``max |projection_box(x - g, (lower, upper)) - x|`` over the FREE entries, with
+        ``g = P^T (P x - r)``. Zero exactly at a solution of eq. S.4 (for feasible ``x``); fixed
+        entries are excluded since their gradient need not vanish. Returns 0.0 when nothing is
+        free. Computed in float64.
+
+        References
+        ----------
+        jaxopt ``_get_error`` of projected gradient.
+        """
+        x = self._check_x(x).astype(np.float64)
+        g = self.gradient(x)
+        step = projection_box(x - g, self.bounds) - x
+        free = self._free_mask
+        if not free.any():
+            return 0.0
+        return float(np.max(np.abs(step[free])))

@@ -1,0 +1,127 @@
+"""Solver registry and the functional entry point :func:`solve`.
+
+A factory is any callable taking hyperparameters as keyword arguments and returning a solver
+object with ``run(problem, x0=None, callback=None) -> SolverResult`` (a solver class itself is
+such a factory). Other modules (projected gradient, L-BFGS-B, plug-ins) call :func:`register`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from .errors import OptionError, ProblemError
+from .result import SolverResult
+
+__all__ = ["register", "unregister", "available", "get", "solve"]
+
+_REGISTRY: dict[str, Callable[..., Any]] = {}
+
+
+def _key(name) -> str:
+    if not isinstance(name, str) or not name.strip():
+        raise ProblemError(f"a solver name must be a non-empty string, got {name!r}")
+    return name.strip().lower()
+
+
+def register(name: str, factory: Callable[..., Any], *, overwrite: bool = False) -> None:
+    """Register ``factory`` under ``name`` (case-insensitive).
+
+    Parameters
+    ----------
+    name : str
+    factory : callable
+        ``factory(**hyperparameters)`` returns a solver with a ``run`` method.
+    overwrite : bool, optional
+        Replace an existing entry instead of raising.
+
+    Raises
+    ------
+    ProblemError
+        If ``name`` is taken (and ``overwrite`` is False) or ``factory`` is not callable.
+    """
+    key = _key(name)
+    if not callable(factory):
+        raise ProblemError(f"the factory for solver {key!r} must be callable, got {factory!r}")
+    if key in _REGISTRY and not overwrite and _REGISTRY[key] is not factory:
+        raise ProblemError(f"solver {key!r} is already registered; pass overwrite=True")
+    _REGISTRY[key] = factory
+
+
+def unregister(name: str) -> None:
+    """Remove ``name`` from the registry (no error if absent)."""
+    _REGISTRY.pop(_key(name), None)
+
+
+def available() -> list[str]:
+    """Sorted names of the registered solvers."""
+    return sorted(_REGISTRY)
+
+
+def get(name: str) -> Callable[..., Any]:
+    """The factory registered under ``name``.
+
+    Raises
+    ------
+    ProblemError
+        If ``name`` is unknown; the message lists the available names.
+    """
+    key = _key(name)
+    try:
+        return _REGISTRY[key]
+    except KeyError:
+        raise ProblemError(
+            f"unknown solver {name!r}; available: {', '.join(available()) or '(none)'}"
+        ) from None
+
+
+def solve(problem, method: str = "sart", x0=None, max_iter: int | None = None,
+          tol: float | None = None, callback=None, **options) -> SolverResult:
+    """Solve ``problem`` with the solver registered as ``method``.
+
+    A thin layer: ``get(method)(**options, max_iter=max_iter, tol=tol).run(problem, x0,
+    callback)``, leaving out ``max_iter`` / ``tol`` when None (the solver's defaults apply).
+
+    Parameters
+    ----------
+    problem : Problem
+    method : str, optional
+        A name from :func:`available` (default 'sart').
+    x0 : ndarray, shape (N, C), optional
+        Start; pass a previous ``result.x`` to warm start.
+    max_iter : int, optional
+    tol : float, optional
+    callback : callable, optional
+        See the solver's ``run``.
+    **options
+        Further hyperparameters of the solver (for SART: ``relaxation``, ``dtype``,
+        ``weights``, ``record_objective``, ``record_kkt``).
+
+    Returns
+    -------
+    SolverResult
+
+    Raises
+    ------
+    ProblemError
+        Unknown ``method`` (the message lists the available names).
+    OptionError
+        A hyperparameter the solver does not accept or rejects.
+
+    Examples
+    --------
+    >>> import numpy as np, scipy.sparse as sp
+    >>> from solvers import Problem
+    >>> problem = Problem(sp.eye_array(3, format="csr"), np.full((3, 1), 0.25), None, None)
+    >>> float(solve(problem, max_iter=5).x[0, 0])
+    0.25
+    """
+    factory = get(method)
+    if max_iter is not None:
+        options["max_iter"] = max_iter
+    if tol is not None:
+        options["tol"] = tol
+    try:
+        solver = factory(**options)
+    except TypeError as exc:
+        raise OptionError(f"invalid options for solver {_key(method)!r}: {exc}") from exc
+    return solver.run(problem, x0=x0, callback=callback)
