@@ -88,9 +88,9 @@ def _print_metrics(result, title: str):
         table.add_row(*row)
     out.print(table)
     s, p = result.metrics["solver"], result.metrics["projection"]
+    built = "cached" if p["from_cache"] else f"built in {p['build_seconds']:.2f} s"
     out.print(
-        f"P: {p['rows']} x {p['columns']}, {p['nnz']} nonzeros"
-        f" ({'cached' if p['from_cache'] else f'built in {p['build_seconds']:.2f} s'});"
+        f"P: {p['rows']} x {p['columns']}, {p['nnz']} nonzeros ({built});"
         f" {s['method']}: {s['iterations']} iterations in {s['seconds']:.2f} s"
         f" ({1000 * s['seconds'] / max(1, s['iterations']):.1f} ms each), KKT residual {s['kkt_residual']:.2e}"
     )

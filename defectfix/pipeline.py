@@ -17,7 +17,7 @@ from .projection import Projection, build_projection, ideal_retina
 from .resample import resample_view
 from .texture import as_image
 
-__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "TARGETS"]
+__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "TARGETS"]
 
 TARGETS = ("panel", "ideal")
 
@@ -37,7 +37,7 @@ class CorrectionResult:
     retina : dict of ndarray (M_y, M_x, 3)
         'ideal', 'defect_free', 'defective', 'corrected' retinal images.
     metrics : dict
-        PSNR / SSIM of each retinal image against both targets, the conventional-magnifier
+        PSNR / SSIM of each retinal image against both targets (over :func:`lit_region`), the conventional-magnifier
         baseline, the solver's iterations, time and KKT residual, and the defect counts.
     solver_result : solvers.SolverResult
     projection : Projection
@@ -64,6 +64,21 @@ def magnifier_view(view, defects: DefectMap) -> tuple[np.ndarray, np.ndarray]:
     clean = resize(as_image(view, name="view"), (defects.height, defects.width, 3),
                    anti_aliasing=True).astype(np.float32)
     return clean, np.where(defects.fixed_mask, defects.fixed_values, clean).astype(np.float32)
+
+
+def lit_region(projection: Projection, *, threshold: float = 0.99) -> tuple[slice, slice]:
+    """Bounding box of the retinal samples whose whole pupil sees the display (row sum >= threshold).
+
+    Near the border of the field part of the pupil looks past the display, so those samples are
+    dimmer whatever the panel shows; metrics against the ideal retina would measure that
+    vignetting rather than the defects, so every metric is taken over this box.
+    """
+    sums = np.asarray(projection.matrix.sum(axis=1)).reshape(projection.retina_shape)
+    lit = sums >= threshold
+    if not lit.any():
+        return slice(None), slice(None)
+    rows, cols = np.nonzero(lit.any(axis=1))[0], np.nonzero(lit.any(axis=0))[0]
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
 
 def _check_fits(defects: DefectMap, geometry: DisplayGeometry):
@@ -149,7 +164,7 @@ def correct_panel(
 
     start = time.perf_counter()
     problem = solvers.Problem(
-        projection.matrix,
+        projection.operator,
         goal.reshape(-1, 3),
         mask.reshape(H * W, 3),
         values.reshape(H * W, 3),
@@ -162,10 +177,13 @@ def correct_panel(
     retina["corrected"] = projection.retina_image(corrected)
 
     magnifier_clean, magnifier_defective = magnifier_view(view, defects)
+    box = lit_region(projection)
+    crop = {k: image[box] for k, image in retina.items()}
     metrics = {
         "target": target,
-        "against_panel": {k: compare(retina["defect_free"], retina[k]) for k in ("defective", "corrected")},
-        "against_ideal": {k: compare(retina["ideal"], retina[k]) for k in ("defect_free", "defective", "corrected")},
+        "region": {"rows": [box[0].start, box[0].stop], "columns": [box[1].start, box[1].stop]},
+        "against_panel": {k: compare(crop["defect_free"], crop[k]) for k in ("defective", "corrected")},
+        "against_ideal": {k: compare(crop["ideal"], crop[k]) for k in ("defect_free", "defective", "corrected")},
         "magnifier": compare(magnifier_clean, magnifier_defective),
         "solver": {
             "method": solver,

@@ -15,6 +15,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,14 @@ class Projection:
     panel_shape: tuple
     build_seconds: float = 0.0
     from_cache: bool = False
+
+    @cached_property
+    def operator(self):
+        """P wrapped once as a ``solvers.SparseOperator`` so its transpose and SART weights are
+        computed once and reused by every solve on this projection."""
+        import solvers
+
+        return solvers.SparseOperator(self.matrix)
 
     @property
     def retina_shape(self) -> tuple:
