@@ -223,6 +223,19 @@ def correct(
     _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
 
 
+def _register_command_modules() -> None:
+    import importlib
+    import pkgutil
+
+    from . import commands
+
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
+        importlib.import_module(f"{commands.__name__}.{info.name}").register(app)
+
+
+_register_command_modules()
+
+
 def main() -> None:
     """Console entry point: runs the app and turns bad input into one line and exit code 2."""
     import solvers

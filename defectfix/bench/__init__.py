@@ -1,0 +1,16 @@
+"""Benchmarks behind ``defectfix bench NAME`` (the scripts in ``benchmarks/`` call these).
+
+Every module here defines ``register(bench_app: typer.Typer) -> None`` adding one command, and
+writes its CSV + Markdown (+ PNG) under ``benchmarks/results/`` by default. Use
+:func:`results_dir` for the default location.
+"""
+
+from pathlib import Path
+
+__all__ = ["results_dir"]
+
+
+def results_dir() -> Path:
+    """``benchmarks/results`` of the source checkout when run from one, else ``./benchmark-results``."""
+    checkout = Path(__file__).resolve().parents[2] / "benchmarks"
+    return checkout / "results" if checkout.is_dir() else Path.cwd() / "benchmark-results"
