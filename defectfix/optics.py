@@ -149,7 +149,10 @@ class DisplayGeometry:
             raise GeometryError(f"cannot read geometry file {path}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise GeometryError(f"geometry file {path} is not valid TOML: {exc}") from None
-        return cls.from_dict(data.get("geometry", data))
+        try:
+            return cls.from_dict(data.get("geometry", data))
+        except GeometryError as exc:
+            raise GeometryError(f"geometry file {path}: {exc}") from None
 
     def to_file(self, path) -> None:
         """Write a TOML file with a ``[geometry]`` table."""

@@ -1,0 +1,5 @@
+"""``python -m defectfix`` runs the CLI."""
+
+from .cli import main
+
+main()

@@ -1,0 +1,109 @@
+"""The CLI end to end, as a user runs it: real subprocesses, real files."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from defectfix.defects import DefectMap
+from defectfix.images import read_png16, save_png16
+from defectfix.optics import DisplayGeometry
+
+from conftest import smooth_view
+
+
+def run(*args, cwd=None, check=True):
+    proc = subprocess.run([sys.executable, "-m", "defectfix", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=300, env={**os.environ, "COLUMNS": "200"})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
+    return proc
+
+
+def test_console_script_is_installed():
+    script = shutil.which("defectfix")
+    assert script, "the defectfix console script is not on PATH (pip install -e .)"
+    proc = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "demo" in proc.stdout
+
+
+def test_geometry_json_reports_published_comparison():
+    data = json.loads(run("geometry", "--json").stdout)
+    assert data["published_perceived_resolution"] == [146, 78]
+    res = data["derived"]["perceived_resolution"]
+    deviation = data["perceived_resolution_deviation_percent"]
+    assert deviation[0] == pytest.approx(100 * (res[0] - 146) / 146)
+    assert data["derived"]["field_of_view_deg"][0] == pytest.approx(29.4, abs=0.1)
+
+
+def test_geometry_table_and_file(tmp_path):
+    path = tmp_path / "g.toml"
+    DisplayGeometry.prototype().replace(microlens_gap_mm=3.25).to_file(path)
+    text = run("geometry", "--geometry", path).stdout
+    assert "published perceived resolution" in text and "deviation" in text
+
+
+@pytest.mark.parametrize("suffix", ["json", "csv", "png"])
+def test_simulate_then_classify(tmp_path, suffix):
+    path = tmp_path / f"map.{suffix}"
+    run("defects", "simulate", "--class", "III", "--width", 1280, "--height", 720, "--seed", 4, "--out", path)
+    result = json.loads(run("defects", "classify", path, "--json").stdout)
+    assert result["iso_class"] == "III"
+    assert DefectMap.read(path) == DefectMap.simulate(1280, 720, iso_class="III", seed=4)
+
+
+def test_correct_writes_outputs(tmp_path):
+    geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90)
+    geometry.to_file(tmp_path / "small.toml")
+    save_png16(tmp_path / "view.png", smooth_view())
+    DefectMap.simulate(160, 90, density_multiplier=100, seed=1).write(tmp_path / "map.json")
+    out = tmp_path / "out"
+    run("correct", "--image", tmp_path / "view.png", "--defects", tmp_path / "map.json",
+        "--geometry", tmp_path / "small.toml", "--iterations", 10, "--out", out)
+    corrected = np.load(out / "corrected.npy")
+    assert corrected.shape == (90, 160, 3) and corrected.dtype == np.float32
+    # 16-bit PNG holds the same panel to 1/65535.
+    assert np.abs(read_png16(out / "corrected.png") - corrected).max() <= 1 / 65535 + 1e-7
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["solver"]["iterations"] == 10
+    assert metrics["against_panel"]["corrected"]["psnr_db"] > metrics["against_panel"]["defective"]["psnr_db"]
+    assert (out / "retina.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["defects", "classify", "missing.json"], "missing.json"),
+        (["defects", "simulate", "--out", "x.json"], "exactly one of"),
+        (["correct", "--image", "nope.png", "--defects", "m.json", "--out", "o"], "nope.png"),
+        (["geometry", "--geometry", "bad.toml"], "bad.toml"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, args, message):
+    (tmp_path / "bad.toml").write_text("[geometry]\nmicrolens_gap_mm = 5.0\n")
+    proc = run(*args, cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("defectfix: error:") and message in lines[0]
+
+
+def test_unknown_solver_is_rejected(tmp_path):
+    save_png16(tmp_path / "view.png", smooth_view(90, 160))
+    DefectMap(1280, 720, ()).write(tmp_path / "map.json")
+    proc = run("correct", "--image", tmp_path / "view.png", "--defects", tmp_path / "map.json",
+               "--solver", "magic", "--out", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "available: " in proc.stderr and "sart" in proc.stderr
+
+
+def test_demo_runs_with_no_arguments_and_writes_results(tmp_path):
+    proc = run("demo", cwd=tmp_path)
+    out = tmp_path / "defectfix-demo"
+    for name in ("corrected.png", "corrected.npy", "metrics.json", "retina.png"):
+        assert (out / name).exists(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["against_panel"]["corrected"]["psnr_db"] > metrics["against_panel"]["defective"]["psnr_db"] + 3
+    assert "conventional magnifier" in proc.stdout and "corrected" in proc.stdout

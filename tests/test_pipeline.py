@@ -1,0 +1,81 @@
+"""correct_panel end to end on a small geometry, checked against independent references."""
+
+import math
+
+import numpy as np
+import pytest
+
+from defectfix.defects import Defect, DefectMap
+from defectfix.errors import DefectfixError, DefectMapError
+from defectfix.pipeline import correct_panel, lit_region, magnifier_view
+from defectfix.projection import build_projection
+
+from conftest import smooth_view
+
+
+@pytest.fixture(scope="module")
+def small_case(small_geometry):
+    projection = build_projection(small_geometry, retina_shape=(60, 100))
+    defects = DefectMap.simulate(160, 90, density_multiplier=100, seed=3)
+    return small_geometry, projection, defects
+
+
+def test_correction_improves_the_retinal_image_and_keeps_defects_fixed(small_case):
+    geometry, projection, defects = small_case
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=60)
+    against = result.metrics["against_panel"]
+    assert against["corrected"]["psnr_db"] > against["defective"]["psnr_db"] + 3.0
+    mask = defects.fixed_mask
+    assert np.array_equal(result.corrected_panel[mask], defects.fixed_values[mask])
+    assert result.corrected_panel.min() >= 0 and result.corrected_panel.max() <= 1
+    assert result.corrected_panel.dtype == np.float32 and result.corrected_panel.shape == (90, 160, 3)
+    # The four retinal images are P applied to the three panels (and the ideal view).
+    P = projection.matrix
+    for key, panel in [("defect_free", result.panel), ("defective", result.defective_panel),
+                       ("corrected", result.corrected_panel)]:
+        expected = (P @ panel.reshape(-1, 3).astype(np.float64)).reshape(60, 100, 3)
+        assert np.allclose(result.retina[key], expected, atol=1e-5)
+    assert result.metrics["solver"]["iterations"] <= 60
+    assert result.metrics["defects"]["iso_class"] == "worse than IV"
+
+
+def test_ideal_target_is_accepted_and_reported(small_case):
+    geometry, projection, defects = small_case
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=5,
+                           target="ideal")
+    assert result.metrics["target"] == "ideal"
+    with pytest.raises(DefectfixError, match="target must be one of"):
+        correct_panel(smooth_view(), defects, geometry, projection=projection, target="retina")
+
+
+def test_defect_free_panel_needs_no_correction(small_case):
+    geometry, projection, _ = small_case
+    clean = DefectMap(160, 90, ())
+    result = correct_panel(smooth_view(), clean, geometry, projection=projection, iterations=3)
+    assert np.allclose(result.corrected_panel, result.panel, atol=1e-6)
+
+
+def test_wrong_panel_size_is_rejected(small_case):
+    geometry, projection, _ = small_case
+    with pytest.raises(DefectMapError, match="160 x 90"):
+        correct_panel(smooth_view(), DefectMap(1280, 720, ()), geometry, projection=projection)
+
+
+def test_magnifier_baseline_psnr_is_the_mse_of_the_defects():
+    """Independent: a magnifier shows the defective panel itself, so its MSE is the stuck values'."""
+    view = np.full((90, 160, 3), 0.25, dtype=np.float32)
+    defects = DefectMap(160, 90, (Defect.hot(3, 4), Defect.dead(10, 20), Defect.stuck(5, 5, 1, 1)))
+    clean, defective = magnifier_view(view, defects)
+    assert np.allclose(clean, 0.25)
+    mse = (3 * 0.75 ** 2 + 3 * 0.25 ** 2 + 0.75 ** 2) / (90 * 160 * 3)
+    from defectfix.metrics import psnr
+
+    assert psnr(clean, defective) == pytest.approx(10 * math.log10(1 / mse), rel=1e-4)
+
+
+def test_lit_region_covers_only_fully_seen_samples(small_case):
+    _, projection, _ = small_case
+    rows, cols = lit_region(projection)
+    sums = np.asarray(projection.matrix.sum(axis=1)).reshape(projection.retina_shape)
+    assert sums[rows, cols].mean() > 0.99
+    assert 0 < (rows.stop - rows.start) < 60 and 0 < (cols.stop - cols.start) < 100
