@@ -124,7 +124,8 @@ def correct_panel(
         Solver stopping rule (maximum iterations, relative change).
     target : {'panel', 'ideal'}
         'panel' = P m0, what a defect-free panel shows the eye; 'ideal' = the view sampled on
-        the focus plane (eq. S.4's r).
+        the virtual screen along each retinal direction (eq. S.4's r; sharp whatever the
+        accommodation, see :func:`defectfix.projection.ideal_retina`).
     antialias : bool
         Prefilter the view (eq. S.2) before resampling.
     solver_options : dict, optional
