@@ -54,18 +54,24 @@ def _load_geometry(path: Optional[Path]):
     return DisplayGeometry.from_file(path) if path else DisplayGeometry.prototype()
 
 
-def _run_correction(view, defects, geometry, *, solver, iterations, target):
-    """Build P with a progress bar, then solve with one; returns the CorrectionResult."""
+def _run_correction(view, defects, geometry, *, solver, iterations, target, pupils="center",
+                    localize_radius_ei=None):
+    """Build P (stacked over ``pupils``) with a progress bar, then solve with one."""
+    from .eyebox import parse_pupils
     from .pipeline import correct_panel
-    from .projection import build_projection
+    from .projection import build_eyebox_projection, build_projection
 
+    offsets = parse_pupils(pupils, geometry)
     with _progress() as progress:
-        task = progress.add_task("projection P (ray trace)", total=None)
+        task = progress.add_task(f"projection P (ray trace, {len(offsets)} pupil(s))", total=None)
 
         def on_rows(done, total):
             progress.update(task, completed=done, total=total)
 
-        projection = build_projection(geometry, progress=on_rows)
+        if len(offsets) == 1:
+            projection = build_projection(geometry, pupil_offset_mm=tuple(offsets[0]), progress=on_rows)
+        else:
+            projection = build_eyebox_projection(geometry, pupils=offsets, progress=on_rows)
         progress.update(task, visible=False)
         solve_task = progress.add_task(f"{solver} iterations", total=iterations)
 
@@ -74,7 +80,8 @@ def _run_correction(view, defects, geometry, *, solver, iterations, target):
             return False
 
         return correct_panel(view, defects, geometry, projection=projection, solver=solver,
-                             iterations=iterations, target=target, callback=on_iteration)
+                             iterations=iterations, target=target, callback=on_iteration,
+                             localize_radius_ei=localize_radius_ei)
 
 
 def _print_metrics(result, title: str):
@@ -87,6 +94,10 @@ def _print_metrics(result, title: str):
     for row in summary_rows(result.metrics):
         table.add_row(*row)
     out.print(table)
+    if "pupils" in result.metrics:
+        m = result.metrics
+        out.print(f"{len(m['pupils'])} pupils: worst-pupil PSNR vs defect-free {m['worst_pupil_psnr_db_defective']:.2f} dB "
+                  f"uncorrected, {m['worst_pupil_psnr_db_corrected']:.2f} dB corrected (table: centre pupil)")
     s, p = result.metrics["solver"], result.metrics["projection"]
     built = "cached" if p["from_cache"] else f"built in {p['build_seconds']:.2f} s"
     out.print(
@@ -204,6 +215,10 @@ def correct(
     solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
     iterations: int = typer.Option(30, min=1),
     target: Target = typer.Option(Target.panel),
+    pupils: str = typer.Option("center", help="Pupil positions solved for: 'center', 'grid:5x5' "
+                               "(eye-box robust) or offsets 'x,y;x,y' in mm."),
+    localize_radius: Optional[float] = typer.Option(None, help="Localized correction: only pixels within "
+                                                    "this many elemental images of a defect change."),
     out_dir: Path = typer.Option(..., "--out", help="Output directory."),
 ):
     """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
@@ -218,7 +233,8 @@ def correct(
     geom = _load_geometry(geometry_file)
     view = load_image(image)
     defects = DefectMap.read(defects_file, width=geom.display_width_px, height=geom.display_height_px)
-    result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target.value)
+    result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target.value,
+                             pupils=pupils, localize_radius_ei=localize_radius)
     write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}")
     _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
 

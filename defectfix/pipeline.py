@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 import solvers
 
@@ -13,11 +14,11 @@ from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
 from .metrics import compare
 from .optics import DisplayGeometry
-from .projection import Projection, build_projection, ideal_retina
+from .projection import EyeboxProjection, Projection, build_projection, ideal_retina
 from .resample import resample_view
 from .texture import as_image
 
-__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "TARGETS"]
+__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "localized_pixels", "TARGETS"]
 
 TARGETS = ("panel", "ideal")
 
@@ -90,12 +91,78 @@ def _check_fits(defects: DefectMap, geometry: DisplayGeometry):
         )
 
 
+def localized_pixels(defects: DefectMap, geometry: DisplayGeometry, radius_ei: float) -> np.ndarray:
+    """Pixels within ``radius_ei`` elemental-image pitches of a defect, bool (H, W).
+
+    The seed's suggestion (Appendix E) for corrections that stay near the defects: a pixel is a
+    variable when its distance (in mm on the panel) to the nearest defective pixel is at most
+    ``radius_ei * Delta w_s``.
+    """
+    from scipy import ndimage
+
+    if not radius_ei >= 0:
+        raise DefectfixError(f"localize radius must be >= 0 elemental images, got {radius_ei}")
+    defective = defects.fixed_mask.any(axis=2)
+    if not defective.any():
+        return defective
+    px, py = geometry.pixel_pitch_mm
+    distance = ndimage.distance_transform_edt(~defective, sampling=(py, px))
+    return distance <= radius_ei * geometry.elemental_image_pitch_mm
+
+
+def _pupil_blocks(projection) -> list:
+    """The per-pupil projections of a single or stacked P (unscaled)."""
+    if isinstance(projection, EyeboxProjection):
+        return [projection.block(k) for k in range(projection.n_pupils)]
+    return [projection]
+
+
+def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol, callback, options):
+    """Solve eq. S.4; with ``free`` (H, W) only those pixels are variables (the rest keep x0)."""
+    H, W = mask.shape[:2]
+    x0 = x0.reshape(H * W, 3)
+    if free is None:
+        operator, columns = projection.operator, None
+        problem = solvers.Problem(operator, goal, mask.reshape(H * W, 3), values.reshape(H * W, 3))
+    else:
+        columns = np.flatnonzero(free)
+        matrix = projection.matrix
+        fixed_part = x0.copy()
+        fixed_part[columns] = 0.0
+        operator = sp.csr_array(matrix[:, columns])
+        problem = solvers.Problem(operator, goal - matrix @ fixed_part, mask.reshape(H * W, 3)[columns],
+                                  values.reshape(H * W, 3)[columns])
+    result = solvers.solve(problem, method=solver, x0=x0 if columns is None else x0[columns],
+                           max_iter=iterations, tol=tol, callback=callback, **options)
+    x = np.asarray(result.x, dtype=np.float32)
+    if columns is not None:
+        full = x0.copy()
+        full[columns] = x
+        x = full
+    return result, x.reshape(H, W, 3)
+
+
+def _pupil_metrics(view, geometry, projection: Projection, panels: dict) -> dict:
+    """Retinal images of the panels for one pupil and their metrics over the lit region."""
+    retina = {"ideal": ideal_retina(view, geometry, projection.sampling)}
+    retina.update({k: projection.retina_image(p) for k, p in panels.items()})
+    box = lit_region(projection)
+    crop = {k: image[box] for k, image in retina.items()}
+    return {
+        "pupil_offset_mm": list(projection.sampling.pupil_offset_mm),
+        "region": {"rows": [box[0].start, box[0].stop], "columns": [box[1].start, box[1].stop]},
+        "against_panel": {k: compare(crop["defect_free"], crop[k]) for k in ("defective", "corrected")},
+        "against_ideal": {k: compare(crop["ideal"], crop[k]) for k in ("defect_free", "defective", "corrected")},
+        "retina": retina,
+    }
+
+
 def correct_panel(
     view,
     defects: DefectMap,
     geometry: DisplayGeometry | None = None,
     *,
-    projection: Projection | None = None,
+    projection: Projection | EyeboxProjection | None = None,
     solver: str = "sart",
     iterations: int = 30,
     tol: float = 1e-5,
@@ -104,8 +171,9 @@ def correct_panel(
     solver_options: dict | None = None,
     callback=None,
     projection_options: dict | None = None,
+    localize_radius_ei: float | None = None,
 ) -> CorrectionResult:
-    """Correct one panel's defects for one pupil (eq. S.4).
+    """Correct one panel's defects (eq. S.4) for one pupil or a whole eye box.
 
     Parameters
     ----------
@@ -115,9 +183,10 @@ def correct_panel(
         Must match the geometry's panel size.
     geometry : DisplayGeometry, optional
         Default the prototype.
-    projection : Projection, optional
+    projection : Projection or EyeboxProjection, optional
         A prebuilt P (reuse it across panels that share a geometry); built (or loaded from the
-        cache) with ``projection_options`` otherwise.
+        cache) with ``projection_options`` otherwise. An :class:`EyeboxProjection` (P stacked
+        over pupil positions) makes the correction eye-box robust: one panel for every pupil.
     solver : str
         A name from ``solvers.available()``.
     iterations, tol : int, float
@@ -132,6 +201,9 @@ def correct_panel(
         Extra hyperparameters for the solver (e.g. ``relaxation``).
     callback : callable, optional
         Passed to the solver (called after every iteration).
+    localize_radius_ei : float, optional
+        Localized correction: only pixels within this many elemental-image pitches of a defect
+        may change (the others keep m0 and leave the problem, so the solve is smaller).
 
     Returns
     -------
@@ -151,40 +223,37 @@ def correct_panel(
     if projection is None:
         projection = build_projection(geometry, **(projection_options or {}))
     timings["projection"] = time.perf_counter() - start
+    blocks = _pupil_blocks(projection)
 
     H, W = panel.shape[:2]
     mask = defects.fixed_mask
     values = defects.fixed_values
     defective = np.where(mask, values, panel).astype(np.float32)
-    retina = {
-        "ideal": ideal_retina(view, geometry, projection.sampling),
-        "defect_free": projection.retina_image(panel),
-        "defective": projection.retina_image(defective),
-    }
-    goal = retina["defect_free"] if target == "panel" else retina["ideal"]
+    if target == "panel":
+        goal = projection.matrix @ panel.reshape(H * W, 3)
+    else:
+        ideals = [ideal_retina(view, geometry, block.sampling) for block in blocks]
+        goal = projection.stack(ideals) if len(blocks) > 1 else ideals[0].reshape(-1, 3)
 
     start = time.perf_counter()
-    problem = solvers.Problem(
-        projection.operator,
-        goal.reshape(-1, 3),
-        mask.reshape(H * W, 3),
-        values.reshape(H * W, 3),
-    )
-    result = solvers.solve(problem, method=solver, x0=defective.reshape(H * W, 3),
-                           max_iter=iterations, tol=tol, callback=callback,
-                           **(solver_options or {}))
+    free = None
+    if localize_radius_ei is not None:
+        free = localized_pixels(defects, geometry, localize_radius_ei)
+    result, corrected = _solve(projection, goal, mask, values, defective, free, solver=solver,
+                               iterations=iterations, tol=tol, callback=callback,
+                               options=solver_options or {})
     timings["solve"] = time.perf_counter() - start
-    corrected = np.asarray(result.x, dtype=np.float32).reshape(H, W, 3)
-    retina["corrected"] = projection.retina_image(corrected)
 
+    panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
+    per_pupil = [_pupil_metrics(view, geometry, block, panels) for block in blocks]
+    centre = int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))
+    retina = per_pupil[centre].pop("retina")
+    for entry in per_pupil:
+        entry.pop("retina", None)
     magnifier_clean, magnifier_defective = magnifier_view(view, defects)
-    box = lit_region(projection)
-    crop = {k: image[box] for k, image in retina.items()}
     metrics = {
         "target": target,
-        "region": {"rows": [box[0].start, box[0].stop], "columns": [box[1].start, box[1].stop]},
-        "against_panel": {k: compare(crop["defect_free"], crop[k]) for k in ("defective", "corrected")},
-        "against_ideal": {k: compare(crop["ideal"], crop[k]) for k in ("defect_free", "defective", "corrected")},
+        **{k: per_pupil[centre][k] for k in ("region", "against_panel", "against_ideal")},
         "magnifier": compare(magnifier_clean, magnifier_defective),
         "solver": {
             "method": solver,
@@ -193,15 +262,21 @@ def correct_panel(
             "seconds": timings["solve"],
             "kkt_residual": float(result.kkt_residual),
             "objective": float(result.objective),
+            "free_pixels": int(H * W if free is None else free.sum()),
         },
         "projection": {
             "rows": int(projection.matrix.shape[0]),
             "columns": int(projection.matrix.shape[1]),
             "nnz": int(projection.matrix.nnz),
             "retina_shape": list(projection.retina_shape),
+            "pupils": len(blocks),
             "build_seconds": projection.build_seconds,
             "from_cache": projection.from_cache,
         },
         "defects": {**defects.counts(), "iso_class": defects.classify().iso_class},
     }
+    if len(blocks) > 1:
+        metrics["pupils"] = per_pupil
+        for key in ("defective", "corrected"):
+            metrics[f"worst_pupil_psnr_db_{key}"] = min(p["against_panel"][key]["psnr_db"] for p in per_pupil)
     return CorrectionResult(corrected, panel, defective, retina, metrics, result, projection, timings)

@@ -72,6 +72,12 @@ def test_correct_writes_outputs(tmp_path):
     assert metrics["solver"]["iterations"] == 10
     assert metrics["against_panel"]["corrected"]["psnr_db"] > metrics["against_panel"]["defective"]["psnr_db"]
     assert (out / "retina.png").stat().st_size > 1000
+    # eye-box robust over a 2 x 2 pupil grid, and localized
+    run("correct", "--image", tmp_path / "view.png", "--defects", tmp_path / "map.json",
+        "--geometry", tmp_path / "small.toml", "--iterations", 5, "--pupils", "grid:2x2",
+        "--localize-radius", 2, "--out", tmp_path / "robust")
+    metrics = json.loads((tmp_path / "robust" / "metrics.json").read_text())
+    assert metrics["projection"]["pupils"] == 4 and len(metrics["pupils"]) == 4
 
 
 @pytest.mark.parametrize(
