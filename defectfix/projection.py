@@ -5,6 +5,13 @@ focuses on at distance d_a) and each of S stratified samples u over the pupil di
 u -> q is traced to the lens plane, refracted by the thin lens of the cell it crosses
 (slope' = slope - (x - x_lens) / f), continued d_l to the display, and 1/S is added to
 P[m, pixel]. Rays that leave the display are lost, so row sums lie in [0, 1].
+
+The builder has no loop per ray: for an unrotated lens grid the trace separates into x and y
+(two small tables of landing columns and rows, combined by one integer add per ray); a rotated
+grid traces every ray. Rays are then grouped per retinal sample by a row-wise sort, chunks of
+``_RAYS_PER_CHUNK`` rays run on all cores, and the pieces are copied into the CSR arrays as they
+are freed, so memory is the result plus a few chunks. :func:`build_eyebox_projection` stacks P
+over a grid of pupil positions.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import logging
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
@@ -28,7 +36,10 @@ from .texture import as_image, sample_bilinear, screen_to_uv
 __all__ = [
     "RetinalSampling",
     "Projection",
+    "EyeboxProjection",
     "build_projection",
+    "build_eyebox_projection",
+    "eyebox_pupil_grid",
     "ideal_retina",
     "pupil_samples_unit_disk",
     "default_cache_dir",
@@ -36,8 +47,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "projection-v1"
-_RAYS_PER_CHUNK = 2_000_000
+_CACHE_VERSION = "projection-v2"
+# Rays per work item of the trace: small enough that a chunk's buffers stay in cache.
+_RAYS_PER_CHUNK = 1 << 17
 
 
 @dataclass(frozen=True)
@@ -122,11 +134,15 @@ class Projection:
 
     @cached_property
     def operator(self):
-        """P wrapped once as a ``solvers.SparseOperator`` so its transpose and SART weights are
-        computed once and reused by every solve on this projection."""
-        import solvers
+        """P wrapped once for the solvers, so its transpose, column compaction and SART weights
+        are computed once and reused by every solve on this projection.
 
-        return solvers.SparseOperator(self.matrix)
+        The threaded torch kernel (:class:`solvers.kernels.TorchCSROperator`) when torch is
+        installed, else ``solvers.SparseOperator`` (scipy; logged once).
+        """
+        from solvers.kernels import fast_operator
+
+        return fast_operator(self.matrix)
 
     @property
     def retina_shape(self) -> tuple:
@@ -195,40 +211,158 @@ def _cache_path(cache_dir: Path, geometry: DisplayGeometry, sampling: RetinalSam
     return Path(cache_dir) / f"P-{hashlib.sha256(text.encode()).hexdigest()[:24]}.npz"
 
 
-def _trace_chunk(geometry, q, u, focus, rows_offset):
-    """Trace every ray u -> q of a chunk; returns (retinal row, pixel) of rays that land."""
+def _pupil_points_mm(sampling: RetinalSampling) -> np.ndarray:
+    """The S ray origins u on the pupil disk (mm), shape (S, 2)."""
+    return np.asarray(sampling.pupil_offset_mm) + 0.5 * sampling.pupil_diameter_mm * pupil_samples_unit_disk(
+        sampling.pupil_samples
+    )
+
+
+def _display_points(geometry: DisplayGeometry, q: np.ndarray, u: np.ndarray, focus: float) -> np.ndarray:
+    """Where each ray u -> q lands on the display plane (mm), shape (R, S, 2) for q (R, 2), u (S, 2).
+
+    The ray leaves pupil point u towards the focus point q at z = d_a, crosses the lens plane at
+    x_lens, is refracted by the lens whose cell it crosses (slope' = slope - (x_lens - c) / f) and
+    continues d_l to the display.
+    """
     d_e, d_l, f = geometry.eye_relief_mm, geometry.microlens_gap_mm, geometry.microlens_focal_length_mm
-    slope = (q[:, None, :] - u[None, :, :]) / focus  # (R, S, 2)
+    slope = (q[:, None, :] - u[None, :, :]) / focus
     x_lens = u[None, :, :] + slope * d_e
     centre = geometry.lens_center(geometry.lens_index(x_lens, plane="lens"))
-    x_display = x_lens + (slope - (x_lens - centre) / f) * d_l
-    row, col = geometry.pixel_index(x_display)
-    hit = row >= 0
-    retinal = np.broadcast_to(np.arange(q.shape[0])[:, None] + rows_offset, hit.shape)
-    return retinal[hit], row[hit] * geometry.display_width_px + col[hit]
+    return x_lens + (slope - (x_lens - centre) / f) * d_l
+
+
+def _key_dtype(geometry: DisplayGeometry):
+    """Integer type of the pixel keys and the 'lost' marker of each axis (their sum stays < 0)."""
+    if geometry.display_width_px * geometry.display_height_px < 1 << 29:
+        return np.int32, -(1 << 29)
+    return np.int64, -(1 << 61)
+
+
+def _row_runs(keys: np.ndarray, S: int):
+    """CSR pieces of a block of rays: ``keys`` (R, S) holds each ray's pixel, negative if lost.
+
+    Sorts every row in place, so equal pixels form runs; a run of length k becomes one entry
+    k / S. Returns (entries per row (R,), pixel indices, values float32), indices sorted per row.
+    """
+    keys.sort(axis=1)
+    start = np.empty(keys.shape, dtype=bool)
+    start[:, 0] = True
+    np.not_equal(keys[:, 1:], keys[:, :-1], out=start[:, 1:])
+    start &= keys >= 0
+    first = np.flatnonzero(start)
+    row = first // S
+    # A run ends where the next one starts or at the end of its row, whichever comes first
+    # (lost rays sort to the front of a row, so they never sit inside a run).
+    end = np.empty_like(first)
+    end[:-1] = first[1:]
+    end[-1:] = keys.size
+    np.minimum(end, (row + 1) * S, out=end)
+    values = ((end - first) * (1.0 / S)).astype(np.float32)
+    return np.bincount(row, minlength=keys.shape[0]), keys.ravel()[first], values
+
+
+def _axis_keys(geometry: DisplayGeometry, sampling: RetinalSampling, u: np.ndarray):
+    """Per-axis landing keys of an unrotated lens grid: columns (M_x, S) and row offsets (M_y, S).
+
+    Without rotation every step of the trace acts on x and y separately, so the column a ray
+    lands in depends only on the retinal column and u_x, and the row only on the retinal row and
+    u_y: two small tables replace the trace of all M x S rays. The arithmetic is the one of
+    :func:`_display_points` term for term, so the result is bit-identical to the full trace.
+    """
+    dtype, lost = _key_dtype(geometry)
+    focus = sampling.focus_distance_mm
+    q = np.asarray(sampling.pupil_offset_mm) + focus * sampling.directions_tan()  # as focus_points_mm
+    x_cols = _display_points(geometry, q[0], u, focus)  # (M_x, S, 2): only x is used
+    x_rows = _display_points(geometry, q[:, 0], u, focus)  # (M_y, S, 2): only y is used
+    # pixel_index on points whose other coordinate is the display centre: each axis alone.
+    x_cols[..., 1] = 0.0
+    x_rows[..., 0] = 0.0
+    col = geometry.pixel_index(x_cols)[1]
+    row = geometry.pixel_index(x_rows)[0]
+    col_keys = np.where(col >= 0, col, lost).astype(dtype)
+    row_keys = np.where(row >= 0, row * geometry.display_width_px, lost).astype(dtype)
+    return col_keys, row_keys
+
+
+def _workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _concatenate(pieces: list, dtype) -> np.ndarray:
+    """Concatenate and release ``pieces`` one by one, so the peak stays near one copy (the output
+    is allocated lazily by the OS and each piece is freed once copied)."""
+    out = np.empty(sum(p.size for p in pieces), dtype=dtype)
+    at = 0
+    pieces.reverse()
+    while pieces:
+        piece = pieces.pop()
+        out[at:at + piece.size] = piece
+        at += piece.size
+    return out
+
+
+def _assemble(blocks: list, shape) -> sp.csr_array:
+    """One CSR array from per-chunk (entries per row, indices, values), in row order."""
+    counts = [b[0] for b in blocks]
+    indices = [b[1] for b in blocks]
+    values = [b[2] for b in blocks]
+    blocks.clear()
+    nnz = sum(i.size for i in indices)
+    index_dtype = np.int32 if max(nnz, shape[1]) < np.iinfo(np.int32).max else np.int64
+    indptr = np.zeros(shape[0] + 1, dtype=index_dtype)
+    indptr[1:] = np.cumsum(np.concatenate(counts))
+    matrix = sp.csr_array(
+        (_concatenate(values, np.float32), _concatenate(indices, index_dtype), indptr),
+        shape=shape, copy=False,
+    )
+    matrix.has_sorted_indices = True
+    matrix.has_canonical_format = True
+    return matrix
 
 
 def _trace(geometry: DisplayGeometry, sampling: RetinalSampling, progress) -> sp.csr_array:
-    q = sampling.focus_points_mm()
-    u = np.asarray(sampling.pupil_offset_mm) + 0.5 * sampling.pupil_diameter_mm * pupil_samples_unit_disk(
-        sampling.pupil_samples
-    )
+    """P for one pupil, traced in chunks of about ``_RAYS_PER_CHUNK`` rays on all cores.
+
+    Memory: the chunks in flight (a few MB each) plus the result, so any size fits that the
+    result fits. An unrotated lens grid uses the separable per-axis tables of :func:`_axis_keys`;
+    a rotated one traces every ray with :func:`_display_points`.
+    """
+    u = _pupil_points_mm(sampling)
     S = u.shape[0]
-    M, N = q.shape[0], geometry.display_width_px * geometry.display_height_px
-    rows_per_chunk = max(1, _RAYS_PER_CHUNK // S)
+    rows, cols = sampling.shape
+    M, N = rows * cols, geometry.display_width_px * geometry.display_height_px
+    if geometry.microlens_rotation_rad == 0.0:
+        col_keys, row_keys = _axis_keys(geometry, sampling, u)
+        step = max(1, _RAYS_PER_CHUNK // (S * cols))  # whole retinal rows per chunk
+
+        def chunk(start):
+            keys = row_keys[start:start + step, None, :] + col_keys[None, :, :]
+            return _row_runs(keys.reshape(-1, S), S)
+
+        starts, total, per = range(0, rows, step), rows, cols
+    else:
+        dtype, _ = _key_dtype(geometry)
+        q = sampling.focus_points_mm()
+        step = max(1, _RAYS_PER_CHUNK // S)
+
+        def chunk(start):
+            row, col = geometry.pixel_index(_display_points(geometry, q[start:start + step], u,
+                                                            sampling.focus_distance_mm))
+            keys = np.where(row >= 0, row * geometry.display_width_px + col, -1).astype(dtype)
+            return _row_runs(keys, S)
+
+        starts, total, per = range(0, M, step), M, 1
     blocks = []
-    for start in range(0, M, rows_per_chunk):
-        stop = min(M, start + rows_per_chunk)
-        r, c = _trace_chunk(geometry, q[start:stop], u, sampling.focus_distance_mm, 0)
-        block = sp.csr_array(
-            (np.full(r.size, 1.0 / S, dtype=np.float32), (r, c)), shape=(stop - start, N)
-        )
-        block.sum_duplicates()
-        blocks.append(block)
-        if progress is not None:
-            progress(stop, M)
-    matrix = sp.vstack(blocks, format="csr", dtype=np.float32)
-    return sp.csr_array(matrix)
+    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+        for start, block in zip(starts, pool.map(chunk, starts)):
+            blocks.append(block)
+            if progress is not None:
+                progress(min(total, start + step) * per, M)
+    return _assemble(blocks, (M, N))
 
 
 def build_projection(
@@ -317,3 +451,224 @@ def ideal_retina(view, geometry: DisplayGeometry, sampling: RetinalSampling) -> 
     image = sample_bilinear(texture, uv)
     image[~inside] = 0.0
     return image
+
+
+def eyebox_pupil_grid(geometry: DisplayGeometry, count: int = 9, *,
+                      pupil_diameter_mm: float | None = None) -> np.ndarray:
+    """Pupil centres on a regular n x n grid over the eye box, shape (count, 2), in mm.
+
+    Parameters
+    ----------
+    geometry : DisplayGeometry
+    count : int
+        A square number n^2 (1, 9, 25, ...); 1 gives the centre only.
+    pupil_diameter_mm : float, optional
+        Default ``geometry.pupil_diameter_mm``. The grid spans every position where the whole
+        pupil stays in the eye box: each coordinate in
+        ``[-(eye_box - diameter) / 2, +(eye_box - diameter) / 2]``.
+
+    Returns
+    -------
+    ndarray, shape (count, 2)
+        Offsets (x, y), x fastest, rows from the top (+y) down.
+
+    Raises
+    ------
+    ProjectionError
+        If ``count`` is not a positive square number.
+    """
+    n = math.isqrt(count) if isinstance(count, (int, np.integer)) and count > 0 else 0
+    if n * n != count:
+        raise ProjectionError(f"an eye-box grid needs a positive square number of pupils, got {count!r}")
+    diameter = geometry.pupil_diameter_mm if pupil_diameter_mm is None else float(pupil_diameter_mm)
+    reach = max(0.0, 0.5 * (geometry.eye_box_mm - diameter)) * (1 - 1e-9)
+    axis = np.linspace(-reach, reach, n) if n > 1 else np.zeros(1)
+    x, y = np.meshgrid(axis, axis[::-1])
+    return np.stack([x.ravel(), y.ravel()], axis=-1)
+
+
+@dataclass(frozen=True)
+class EyeboxProjection:
+    """P stacked over K pupil positions (the eye box): one least-squares problem for all of them.
+
+    Stacking is vertical concatenation: rows ``k M:(k + 1) M`` are the per-pupil P of pupil k
+    (M = M_y M_x retinal samples each, all on the same grid of directions), multiplied by
+    ``sqrt(weights[k])``, so that with a stacked target of the same scaling
+
+        || P_stack m - r_stack ||^2 = sum_k weights[k] || P_k m - r_k ||^2,
+
+    eq. S.4 over the whole eye box (any solver, unchanged). Use :meth:`stack` to build the target
+    and :meth:`unstack` / :meth:`retina_image` for per-pupil retinal images (unscaled).
+
+    Attributes
+    ----------
+    matrix : scipy.sparse.csr_array, shape (K M, H*W), float32
+        The stacked, row-scaled P.
+    samplings : tuple of RetinalSampling
+        Per pupil, in row-block order.
+    weights : ndarray, shape (K,), float64
+        Pupil weights (1 when none were given).
+    panel_shape : (int, int)
+    build_seconds : float
+        Time spent tracing (0 for blocks loaded from the cache).
+    from_cache : bool
+        Whether every block came from the on-disk cache.
+    """
+
+    matrix: sp.csr_array
+    samplings: tuple
+    weights: np.ndarray
+    panel_shape: tuple
+    build_seconds: float = 0.0
+    from_cache: bool = False
+
+    @property
+    def n_pupils(self) -> int:
+        """K."""
+        return len(self.samplings)
+
+    @property
+    def pupil_offsets_mm(self) -> np.ndarray:
+        """Pupil centres, shape (K, 2)."""
+        return np.array([s.pupil_offset_mm for s in self.samplings], dtype=np.float64)
+
+    @property
+    def retina_shape(self) -> tuple:
+        """(M_y, M_x) of every pupil's retinal image."""
+        return tuple(self.samplings[0].shape)
+
+    @property
+    def rows_per_pupil(self) -> int:
+        """M = M_y M_x."""
+        rows, cols = self.retina_shape
+        return rows * cols
+
+    def row_slice(self, k: int) -> slice:
+        """Rows of pupil ``k`` in :attr:`matrix`."""
+        if not 0 <= k < self.n_pupils:
+            raise ProjectionError(f"pupil index must be in [0, {self.n_pupils}), got {k}")
+        return slice(k * self.rows_per_pupil, (k + 1) * self.rows_per_pupil)
+
+    def block(self, k: int) -> Projection:
+        """Pupil ``k`` alone as a :class:`Projection` (unscaled, a copy of its rows)."""
+        rows = self.matrix[self.row_slice(k)]
+        scale = math.sqrt(self.weights[k])
+        if scale != 1.0:
+            rows = rows * np.float32(1.0 / scale) if scale > 0 else rows * np.float32(0.0)
+        return Projection(sp.csr_array(rows, dtype=np.float32), self.samplings[k], self.panel_shape)
+
+    def _row_scale(self) -> np.ndarray:
+        return np.repeat(np.sqrt(self.weights), self.rows_per_pupil)[:, None]
+
+    def stack(self, retinas) -> np.ndarray:
+        """Per-pupil retinal images as the stacked target: shape (K, M_y, M_x, C) -> (K M, C),
+        block k multiplied by ``sqrt(weights[k])``, float32."""
+        retinas = np.asarray(retinas, dtype=np.float64)
+        expected = (self.n_pupils, *self.retina_shape)
+        if retinas.ndim != 4 or retinas.shape[:3] != expected:
+            raise ProjectionError(f"retinas must have shape {expected + ('C',)}, got {retinas.shape}")
+        flat = retinas.reshape(self.n_pupils * self.rows_per_pupil, -1)
+        return (flat * self._row_scale()).astype(np.float32)
+
+    def unstack(self, values) -> np.ndarray:
+        """Inverse of :meth:`stack`: (K M, C) -> (K, M_y, M_x, C), unscaled (rows of a zero-weight
+        pupil come back as 0), float32."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim != 2 or values.shape[0] != self.matrix.shape[0]:
+            raise ProjectionError(f"values must have shape ({self.matrix.shape[0]}, C), got {values.shape}")
+        scale = self._row_scale()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            flat = np.where(scale > 0, values / scale, 0.0)
+        return flat.astype(np.float32).reshape(self.n_pupils, *self.retina_shape, -1)
+
+    def retina_image(self, panel: np.ndarray) -> np.ndarray:
+        """Retinal image of a panel (H, W, 3) from every pupil, shape (K, M_y, M_x, 3), float32."""
+        H, W = self.panel_shape
+        panel = np.asarray(panel, dtype=np.float32)
+        if panel.shape != (H, W, 3):
+            raise ProjectionError(f"panel must have shape {(H, W, 3)}, got {panel.shape}")
+        return self.unstack(self.matrix @ panel.reshape(H * W, 3))
+
+    @cached_property
+    def operator(self):
+        """The stacked P wrapped once for the solvers (see :attr:`Projection.operator`)."""
+        from solvers.kernels import fast_operator
+
+        return fast_operator(self.matrix)
+
+
+def build_eyebox_projection(geometry: DisplayGeometry, *, pupils=9, weights=None, progress=None,
+                            **options) -> EyeboxProjection:
+    """P stacked over pupil positions in the eye box (see :class:`EyeboxProjection`).
+
+    Parameters
+    ----------
+    geometry : DisplayGeometry
+    pupils : int or array_like, shape (K, 2)
+        A square number K for :func:`eyebox_pupil_grid` (default 9, a 3 x 3 grid), or the pupil
+        centres (x, y) in mm.
+    weights : array_like, shape (K,), optional
+        Nonnegative weight of each pupil; block k is scaled by ``sqrt(weights[k])`` so the stacked
+        objective is the weighted sum of the per-pupil ones. Used as given (pass weights that
+        sum to 1 for a mean over the eye box). Default all 1 (no scaling).
+    progress : callable(done_rows, total_rows), optional
+        Over all K M rows.
+    **options
+        Keyword arguments of :func:`build_projection` other than ``pupil_offset_mm`` and
+        ``progress`` (``retina_shape``, ``retina_oversample``, ``pupil_diameter_mm``,
+        ``accommodation_mm``, ``pupil_samples``, ``cache``, ``cache_dir``), the same for every
+        pupil; each block is cached on its own.
+
+    Returns
+    -------
+    EyeboxProjection
+
+    Raises
+    ------
+    ProjectionError
+        A pupil that leaves the eye box, bad pupil positions or weights, or any error of
+        :func:`build_projection`.
+
+    Examples
+    --------
+    >>> eyebox = build_eyebox_projection(DisplayGeometry.prototype(), pupils=9)  # doctest: +SKIP
+    >>> target = eyebox.matrix @ panel.reshape(-1, 3)  # the 'panel' target of every pupil  # doctest: +SKIP
+    """
+    if "pupil_offset_mm" in options:
+        raise ProjectionError("give the eye-box pupil positions as pupils=, not pupil_offset_mm=")
+    if isinstance(pupils, (int, np.integer)) and not isinstance(pupils, bool):
+        offsets = eyebox_pupil_grid(geometry, int(pupils), pupil_diameter_mm=options.get("pupil_diameter_mm"))
+    else:
+        offsets = np.asarray(pupils, dtype=np.float64)
+        if offsets.ndim != 2 or offsets.shape[1] != 2 or offsets.shape[0] < 1:
+            raise ProjectionError(
+                f"pupils must be a square number or pupil centres of shape (K, 2), got shape {offsets.shape}"
+            )
+    K = offsets.shape[0]
+    if weights is None:
+        weights = np.ones(K)
+    else:
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != (K,) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+            raise ProjectionError(
+                f"weights must be {K} finite nonnegative numbers (one per pupil), got {weights!r}"
+            )
+    samplings, pieces, seconds, cached = [], [], 0.0, True
+    for k, offset in enumerate(offsets):
+        def block_progress(done, total, k=k):
+            progress(k * total + done, K * total)
+
+        block = build_projection(geometry, pupil_offset_mm=tuple(offset),
+                                 progress=block_progress if progress is not None else None, **options)
+        matrix = block.matrix
+        data = matrix.data if weights[k] == 1.0 else matrix.data * np.float32(math.sqrt(weights[k]))
+        pieces.append((np.diff(matrix.indptr), matrix.indices, data))
+        samplings.append(block.sampling)
+        seconds += block.build_seconds
+        cached &= block.from_cache
+        del block, matrix, data
+    rows, cols = samplings[0].shape
+    N = geometry.display_width_px * geometry.display_height_px
+    return EyeboxProjection(_assemble(pieces, (K * rows * cols, N)), tuple(samplings), weights,
+                            (geometry.display_height_px, geometry.display_width_px), seconds,
+                            from_cache=cached)
