@@ -1,0 +1,79 @@
+"""``defectfix batch``: correct a lot of panels, resumably, locally or on a Dask cluster."""
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+__all__ = ["register"]
+
+
+def batch(
+    maps: List[str] = typer.Argument(..., help="Defect maps: directories, glob patterns (quote them) or files."),
+    out_dir: Path = typer.Option(..., "--out", help="Output directory (rerun with the same one to resume)."),
+    image: Optional[Path] = typer.Option(None, "--image", help="One view image for every panel."),
+    test_images: Optional[str] = typer.Option(
+        None, "--test-images", help="Bundled test images, comma separated, or 'all' (each panel x each image)."),
+    geometry_file: Optional[Path] = typer.Option(None, "--geometry", help="TOML geometry (default: prototype)."),
+    solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
+    iterations: int = typer.Option(30, min=1),
+    target: str = typer.Option("panel", help="panel | ideal"),
+    workers: Optional[int] = typer.Option(None, min=1, help="Local process pool size (default: the cores)."),
+    serial: bool = typer.Option(False, "--serial", help="Run in this process (no pool)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, tcp://HOST:PORT."),
+    dask_local: Optional[int] = typer.Option(None, "--dask-local", min=1,
+                                             help="Run on a Dask LocalCluster with N worker processes."),
+    pass_psnr: float = typer.Option(40.0, "--pass-psnr",
+                                    help="Yield rule: retinal PSNR vs the defect-free panel >= this (dB)."),
+    worst: int = typer.Option(6, min=0, help="Worst panels whose retinal images the report shows."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip jobs already done (content hash)."),
+):
+    """Correct every panel of a lot: per panel corrected.png/.npy + metrics, then summary.csv,
+    summary.md and report.html (yield before/after, PSNR histogram, worst panels)."""
+    from rich.table import Table
+
+    from ..batch import BatchSettings, YieldRule, run_batch, load_views
+    from ..cli import _load_geometry, _progress, console, out
+    from ..errors import DefectfixError
+
+    chosen = [name for name, on in (("--serial", serial), ("--scheduler", scheduler),
+                                    ("--dask-local", dask_local)) if on]
+    if len(chosen) > 1:
+        raise DefectfixError(f"choose one backend; got {' and '.join(chosen)}")
+    if workers and chosen:
+        raise DefectfixError(f"--workers sizes the local pool; it cannot go with {chosen[0]}")
+    backend = "serial" if serial else "dask" if (scheduler or dask_local) else "local"
+    geometry = _load_geometry(geometry_file)
+    views = load_views(image=image, test_images=test_images, geometry=geometry)
+    settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target)
+
+    with _progress() as progress:
+        task = progress.add_task(f"batch ({backend})", total=None)
+
+        def on_job(done, total, record):
+            progress.update(task, completed=done, total=total)
+
+        summary = run_batch(maps, views, out_dir, settings, backend=backend, workers=workers,
+                            scheduler=scheduler, dask_local=dask_local, rule=YieldRule(pass_psnr),
+                            worst=worst, resume=resume, progress=on_job)
+
+    c = summary.counts
+
+    def percent(share):
+        return "-" if share is None else f"{100 * share:.1f} %"
+
+    table = Table(title=f"batch: {c['panels']} panels, {c['jobs']} jobs")
+    table.add_column("")
+    table.add_column("value", justify="right")
+    table.add_row("ran / resumed / failed", f"{c['ran']} / {c['resumed']} / {c['errors']}")
+    table.add_row(f"yield uncorrected (>= {pass_psnr:g} dB)", percent(summary.yield_before))
+    table.add_row(f"yield corrected (>= {pass_psnr:g} dB)", percent(summary.yield_after))
+    table.add_row("wall time", f"{summary.timings['wall_s']:.1f} s")
+    out.print(table)
+    if c["errors"]:
+        console.print(f"{c['errors']} job(s) failed; see {summary.paths['summary_md']}")
+    out.print(f"wrote {summary.paths['summary_csv']}, {summary.paths['summary_md']}, {summary.paths['report_html']}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("batch")(batch)

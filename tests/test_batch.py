@@ -1,0 +1,270 @@
+"""defectfix batch: discovery, yield rule, identical results across backends, kill and resume."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from defectfix.batch import (
+    BatchSettings,
+    MapSource,
+    YieldRule,
+    discover_maps,
+    load_views,
+    run_batch,
+    stable_metrics,
+)
+from defectfix.defects import DefectMap
+from defectfix.errors import DefectfixError
+
+ITERATIONS = 5
+GOOD_MAPS = 6
+
+
+@pytest.fixture(scope="module")
+def lot(tmp_path_factory, small_geometry):
+    """A small lot: 6 good maps (JSON, CSV and PNG), one malformed, a small geometry and view."""
+    from skimage.io import imsave
+
+    root = tmp_path_factory.mktemp("lot")
+    maps = root / "maps"
+    maps.mkdir()
+    width, height = small_geometry.display_width_px, small_geometry.display_height_px
+    for i in range(GOOD_MAPS):
+        suffix = ("json", "csv", "png")[i % 3]
+        DefectMap.simulate(width, height, density_multiplier=20 * (i + 1), seed=i).write(maps / f"panel{i}.{suffix}")
+    (maps / "broken.json").write_text('{"width": 160, "height": ')
+    (maps / "notes.txt").write_text("not a map: ignored when discovering a directory")
+    geometry_file = root / "small.toml"
+    small_geometry.to_file(geometry_file)
+    # a small smooth view keeps the eq. S.2 prefilter cheap
+    v, u = np.meshgrid(np.linspace(0, 1, 54), np.linspace(0, 1, 96), indexing="ij")
+    view = np.stack([0.5 + 0.3 * np.cos(6 * u + 2 * v), 0.5 + 0.3 * np.sin(4 * u - 5 * v),
+                     0.5 + 0.2 * np.cos(9 * u)], axis=-1)
+    imsave(root / "view.png", np.rint(view * 255).astype(np.uint8), check_contrast=False)
+    return {"root": root, "maps": maps, "geometry_file": geometry_file, "geometry": small_geometry,
+            "view_file": root / "view.png"}
+
+
+@pytest.fixture(scope="module")
+def views(lot):
+    return load_views(image=lot["view_file"], geometry=lot["geometry"])
+
+
+@pytest.fixture(scope="module")
+def settings(lot):
+    return BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS)
+
+
+@pytest.fixture(scope="module")
+def reference(lot, views, settings, tmp_path_factory):
+    """The lot run serially in this process: what every other run must reproduce."""
+    out = tmp_path_factory.mktemp("serial")
+    summary = run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(40.0))
+    return out, summary
+
+
+def _outputs(out: Path) -> dict:
+    """Bytes of every panel's NPY and PNG, its metrics without wall-clock times, and summary.csv."""
+    result = {"summary.csv": (out / "summary.csv").read_bytes()}
+    for folder in sorted((out / "panels").glob("*/*")):
+        if not (folder / "done.json").exists():
+            continue
+        name = f"{folder.parent.name}/{folder.name}"
+        result[name] = (
+            (folder / "corrected.npy").read_bytes(),
+            (folder / "corrected.png").read_bytes(),
+            stable_metrics(json.loads((folder / "metrics.json").read_text())),
+        )
+    return result
+
+
+def _assert_same(out: Path, reference_out: Path):
+    got, want = _outputs(out), _outputs(reference_out)
+    assert sorted(got) == sorted(want)
+    for key in want:
+        assert got[key] == want[key], f"{key} differs from the serial run"
+
+
+# -- discovery, views, yield rule -------------------------------------------------------------
+
+
+def test_discover_directory_glob_and_file(lot):
+    from_dir = discover_maps(lot["maps"])
+    assert [s.panel for s in from_dir] == ["broken", *(f"panel{i}" for i in range(GOOD_MAPS))]
+    from_glob = discover_maps(str(lot["maps"] / "panel*.json"))
+    assert [s.panel for s in from_glob] == ["panel0", "panel3"]
+    both = discover_maps([lot["maps"], str(lot["maps"] / "panel0.json")])
+    assert len(both) == len(from_dir)  # repeats are dropped
+    assert discover_maps(lot["maps"] / "notes.txt")[0].panel == "notes"  # an explicit file is taken
+
+
+def test_discover_makes_panel_names_unique(tmp_path):
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "p.json").write_text("{}")
+    (tmp_path / "a" / "p.csv").write_text("")
+    names = [s.panel for s in discover_maps(str(tmp_path / "*" / "p.*"))]
+    assert len(set(names)) == 3
+    assert "p_csv" in names
+
+
+@pytest.mark.parametrize("inputs, match", [
+    ("no/such/dir", "no such defect map"),
+    ("no/such/*.json", "no defect maps"),
+])
+def test_discover_errors(inputs, match):
+    with pytest.raises(DefectfixError, match=match):
+        discover_maps(inputs)
+
+
+def test_load_views(lot):
+    views = load_views(test_images="astronaut,coffee", geometry=lot["geometry"])
+    assert list(views) == ["astronaut", "coffee"]
+    aspect = lot["geometry"].display_width_mm / lot["geometry"].display_height_mm
+    h, w = views["coffee"].shape[:2]
+    assert abs(w / h - aspect) < 0.01
+    with pytest.raises(DefectfixError, match="exactly one"):
+        load_views(image=lot["view_file"], test_images="all", geometry=lot["geometry"])
+    with pytest.raises(DefectfixError, match="unknown test image"):
+        load_views(test_images="nope", geometry=lot["geometry"])
+
+
+def test_yield_rule():
+    rule = YieldRule(40.0)
+    assert rule.passes(40.0) and rule.passes(None) and not rule.passes(39.99)
+    with pytest.raises(DefectfixError, match="finite"):
+        YieldRule(float("nan"))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"backend": "gpu"}, "backend must be one of"),
+    ({"backend": "dask"}, "scheduler address"),
+])
+def test_run_batch_errors(lot, views, settings, tmp_path, kwargs, match):
+    with pytest.raises(DefectfixError, match=match):
+        run_batch(lot["maps"], views, tmp_path, settings, **kwargs)
+
+
+# -- the serial run, its summary and report ---------------------------------------------------
+
+
+def test_summary_reports_yield_and_bad_map(reference, lot):
+    out, summary = reference
+    assert summary.counts["jobs"] == GOOD_MAPS + 1 and summary.counts["errors"] == 1
+    bad = [r for r in summary.records if r["status"] == "error"]
+    assert bad[0]["panel"] == "broken" and "broken.json" in bad[0]["error"]
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert [r["panel"] for r in rows] == sorted(r["panel"] for r in rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) == GOOD_MAPS
+    # correction raises the retinal PSNR of every panel; the yield follows the 40 dB rule
+    assert all(float(r["psnr_corrected_db"]) > float(r["psnr_defective_db"]) for r in ok)
+    passed_after = sum(float(r["psnr_corrected_db"]) >= 40.0 for r in ok)
+    assert summary.yield_after == pytest.approx(passed_after / GOOD_MAPS)
+    assert summary.yield_after > summary.yield_before
+    markdown = (out / "summary.md").read_text()
+    assert "broken" in markdown and "yield" in markdown and "malformed JSON" in markdown
+    page = (out / "report.html").read_text()
+    assert 'src="psnr_histogram.png"' in page
+    worst = min(ok, key=lambda r: float(r["psnr_corrected_db"]))
+    assert f'src="panels/{worst["panel"]}/view/retina.png"' in page
+    assert (out / "psnr_histogram.png").stat().st_size > 1000
+    for folder in (out / "panels").glob("panel*/view"):
+        assert {p.name for p in folder.iterdir()} == {"corrected.png", "corrected.npy", "metrics.json",
+                                                      "retina.png", "done.json"}
+    panel = np.load(out / "panels/panel0/view/corrected.npy")
+    assert panel.dtype == np.float32 and panel.shape == (90, 160, 3)
+
+
+def test_rerun_skips_everything_and_changed_settings_redo(reference, lot, views, settings, tmp_path):
+    out, _ = reference
+    again = run_batch(lot["maps"], views, out, settings, backend="serial")
+    assert again.counts["resumed"] == GOOD_MAPS and again.counts["ran"] == 1  # only the bad map
+    assert again.timings["projection_build_s"] >= 0
+    # a different rule needs no recomputation; different settings redo every job
+    strict = run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(80.0))
+    assert strict.counts["resumed"] == GOOD_MAPS and strict.yield_after == 0.0
+    sources = [MapSource("panel0", lot["maps"] / "panel0.json")]
+    other = BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS + 1)
+    redo = run_batch(sources, views, tmp_path, other, backend="serial")
+    assert redo.counts["ran"] == 1
+    run_batch(sources, views, tmp_path, settings, backend="serial")
+    assert (tmp_path / "panels/panel0/view/corrected.npy").read_bytes() == \
+        (out / "panels/panel0/view/corrected.npy").read_bytes()
+    # restore the 40 dB summary of the reference directory for the other tests
+    run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(40.0))
+
+
+# -- backends ---------------------------------------------------------------------------------
+
+
+def test_process_pool_matches_serial(reference, lot, views, settings, tmp_path):
+    summary = run_batch(lot["maps"], views, tmp_path, settings, backend="local", workers=2,
+                        rule=YieldRule(40.0))
+    assert summary.workers == 2
+    workers = {t["worker"] for t in summary.job_timings.values()}
+    assert all(not w.endswith(f":{os.getpid()}") for w in workers)
+    _assert_same(tmp_path, reference[0])
+
+
+def test_dask_local_cluster_matches_serial(reference, lot, views, settings, tmp_path):
+    pytest.importorskip("distributed")
+    environment = dict(os.environ)
+    summary = run_batch(lot["maps"], views, tmp_path, settings, backend="dask", dask_local=2,
+                        rule=YieldRule(40.0))
+    assert dict(os.environ) == environment  # the nannies' pre-spawn settings do not leak here
+    assert summary.workers == 2 and summary.timings["ship_s"] > 0
+    _assert_same(tmp_path, reference[0])
+
+
+# -- kill half way, resume --------------------------------------------------------------------
+
+
+def _cli(*args):
+    return [sys.executable, "-c", "from defectfix.cli import main; main()", *map(str, args)]
+
+
+def test_killed_batch_resumes_to_the_same_result(reference, lot, views, settings, tmp_path):
+    out = tmp_path / "out"
+    command = _cli("batch", lot["maps"], "--image", lot["view_file"], "--geometry", lot["geometry_file"],
+                   "--iterations", ITERATIONS, "--workers", 1, "--out", out)
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(out.glob("panels/*/view/done.json"))) < 2:
+            assert process.poll() is None, process.stderr.read().decode()
+            assert time.monotonic() < deadline, "the batch finished no job within 60 s"
+            time.sleep(0.05)
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)  # the CLI and its pool worker
+        process.wait()
+        process.stderr.close()
+    finished = len(list(out.glob("panels/*/view/done.json")))
+    assert finished < GOOD_MAPS, "the batch finished before it was killed"
+    assert not (out / "summary.csv").exists()
+    # damage one finished job and leave a partial one behind: both are redone
+    victim = sorted(out.glob("panels/*/view/corrected.npy"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])
+    (out / "panels/panel5/.view.tmp-1-dead").mkdir(parents=True)
+
+    resumed = run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(40.0))
+    assert resumed.counts["resumed"] == finished - 1
+    assert resumed.counts["removed_partial"] >= 1
+    assert resumed.counts["ran"] == GOOD_MAPS + 1 - (finished - 1)
+    _assert_same(out, reference[0])
+
+
+def test_cli_rejects_two_backends(lot, tmp_path):
+    result = subprocess.run(_cli("batch", lot["maps"], "--image", lot["view_file"], "--serial",
+                                 "--dask-local", 2, "--out", tmp_path), capture_output=True, text=True)
+    assert result.returncode == 2
+    assert "choose one backend" in result.stderr
