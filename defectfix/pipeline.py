@@ -9,6 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 
 import solvers
+from solvers.kernels import fast_operator
 
 from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
@@ -129,7 +130,7 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
         matrix = projection.matrix
         fixed_part = x0.copy()
         fixed_part[columns] = 0.0
-        operator = sp.csr_array(matrix[:, columns])
+        operator = fast_operator(sp.csr_array(matrix[:, columns]))
         problem = solvers.Problem(operator, goal - matrix @ fixed_part, mask.reshape(H * W, 3)[columns],
                                   values.reshape(H * W, 3)[columns])
     result = solvers.solve(problem, method=solver, x0=x0 if columns is None else x0[columns],
