@@ -590,15 +590,28 @@ def _run_dask(jobs, context, on_done, info, *, scheduler, dask_local):
             start = time.perf_counter()
             shared = client.scatter(context, broadcast=True, hash=False)  # P goes to each worker once
             info["ship_seconds"] = time.perf_counter() - start
-            futures = {client.submit(_dask_task, job, shared, pure=False): job for job in jobs}
-            for future in dask_as_completed(list(futures)):
-                job = futures[future]
+            # a bounded window of tasks in flight: the scheduler holds a few maps, not the whole lot
+            waiting, futures = iter(jobs), {}
+            completed = dask_as_completed()
+
+            def submit_next():
+                job = next(waiting, None)
+                if job is not None:
+                    future = client.submit(_dask_task, job, shared, pure=False)
+                    futures[future] = job
+                    completed.add(future)
+
+            for _ in range(max(8, 4 * info["workers"])):
+                submit_next()
+            for future in completed:
+                job = futures.pop(future)
                 try:
                     record = future.result()
                 except Exception as exc:  # e.g. KilledWorker
                     record = _error_record(job.panel, job.view, job.map_path, f"worker failed: {exc!r}")
                 on_done(job, record)
                 future.release()
+                submit_next()
         finally:
             client.close()
     finally:
