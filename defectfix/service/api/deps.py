@@ -1,0 +1,85 @@
+"""FastAPI dependencies, as ``Annotated`` aliases: the service state, a read session, access checks.
+
+Access: a key goes in the ``X-API-Key`` header. Writes need a write key; reads need nothing
+while ``public_read`` is on (the default), otherwise a read or write key.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import APIKeyHeader
+from sqlalchemy.orm import Session
+
+from ..core.config import Settings
+from ..core.state import ServiceState
+
+__all__ = ["StateDep", "SettingsDep", "SessionDep", "require_read", "require_write", "ReadAccess",
+           "WriteAccess"]
+
+_api_key = APIKeyHeader(name="X-API-Key", auto_error=False,
+                        description="An API key from DEFECTFIX_API_KEYS / --api-keys-file (write) or "
+                                    "DEFECTFIX_READ_API_KEYS / --read-api-keys-file (read only).")
+
+
+def get_state(request: Request) -> ServiceState:
+    return request.app.state.service
+
+
+StateDep = Annotated[ServiceState, Depends(get_state)]
+
+
+def get_settings(state: StateDep) -> Settings:
+    return state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_session(state: StateDep) -> Iterator[Session]:
+    with state.db.read() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def _role(settings: Settings, key: str | None) -> str | None:
+    if not key:
+        return None
+    for known, role in settings.key_roles.items():
+        if hmac.compare_digest(known.encode(), key.encode()):
+            return role
+    return "invalid"
+
+
+def _refuse(code: int, detail: str):
+    headers = {"WWW-Authenticate": "APIKey"} if code == status.HTTP_401_UNAUTHORIZED else None
+    raise HTTPException(status_code=code, detail=detail, headers=headers)
+
+
+def require_read(settings: SettingsDep, request: Request) -> None:
+    # The header is read directly, not declared: reads are public unless configured otherwise.
+    role = _role(settings, request.headers.get("X-API-Key"))
+    if role == "invalid":
+        _refuse(status.HTTP_403_FORBIDDEN, "the X-API-Key is not a known key")
+    if role is None and not settings.public_read:
+        _refuse(status.HTTP_401_UNAUTHORIZED, "reading needs an API key in the X-API-Key header")
+
+
+def require_write(settings: SettingsDep, key: Annotated[str | None, Depends(_api_key)]) -> None:
+    if "write" not in settings.key_roles.values():
+        _refuse(status.HTTP_403_FORBIDDEN, "writes are disabled: no write API key is configured "
+                                           "(set DEFECTFIX_API_KEYS or defectfix serve --api-keys-file)")
+    role = _role(settings, key)
+    if role is None:
+        _refuse(status.HTTP_401_UNAUTHORIZED, "writing needs a write API key in the X-API-Key header")
+    if role != "write":
+        _refuse(status.HTTP_403_FORBIDDEN, "the X-API-Key is not a write key")
+
+
+ReadAccess = Depends(require_read)
+WriteAccess = Depends(require_write)

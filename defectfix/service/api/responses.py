@@ -1,0 +1,24 @@
+"""The documented error answers of the routes (OpenAPI ``responses``)."""
+
+from ..schemas import ErrorPublic, ValidationErrorPublic
+
+__all__ = ["errors", "READ_ERRORS", "WRITE_ERRORS"]
+
+_DESCRIPTIONS = {
+    401: "No API key where one is needed.",
+    403: "The API key is unknown or may not do this (or writes are disabled: no write key configured).",
+    404: "No such record.",
+    409: "The request contradicts a stored record.",
+    413: "The request body is over the size limit.",
+    422: "The request or its defect map is invalid; the body names the problem.",
+}
+
+
+def errors(*codes: int) -> dict:
+    """``responses`` entries for these status codes, each with its JSON body."""
+    return {code: {"model": ErrorPublic | ValidationErrorPublic if code == 422 else ErrorPublic,
+                   "description": _DESCRIPTIONS[code]} for code in codes}
+
+
+READ_ERRORS = errors(401, 403, 422)
+WRITE_ERRORS = errors(401, 403, 413, 422)

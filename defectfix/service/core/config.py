@@ -1,0 +1,174 @@
+"""The service's settings: one pydantic-settings object, read from ``DEFECTFIX_*`` variables.
+
+Nested fields use ``__``: ``DEFECTFIX_POLICY__MIN_CORRECTED_PSNR_DB=38``,
+``DEFECTFIX_CORRECTION__PUPIL_OFFSETS_MM='[[0, 0], [1, 0]]'``. ``defectfix serve`` options
+override the environment.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from ..policy import PassFailPolicy
+
+__all__ = ["CorrectionSettings", "Settings", "KEY_ROLES"]
+
+KEY_ROLES = ("read", "write")
+"""What an API key may do: 'read' keys read, 'write' keys read and write."""
+
+
+class CorrectionSettings(BaseModel):
+    """What every correction job computes (snapshotted into each job when it is requested).
+
+    Attributes
+    ----------
+    pupil_offsets_mm : list of (float, float)
+        Pupil positions in the eye box (the policy checks every one). Each must keep the pupil
+        inside the geometry's eye box, or the job fails naming the offset.
+    test_images : list of str
+        Bundled test images (:data:`defectfix.images.TEST_IMAGES`) shown on the panel.
+    iterations : int
+        Solver iterations per case.
+    solver : str
+        A name from ``solvers.available()``.
+    target : {'panel', 'ideal'}
+        What the solver aims for (see :func:`defectfix.pipeline.correct_panel`).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    pupil_offsets_mm: list[tuple[float, float]] = Field(
+        default_factory=lambda: [(0.0, 0.0), (-1.0, 0.0), (1.0, 0.0)], min_length=1
+    )
+    test_images: list[str] = Field(default_factory=lambda: ["astronaut", "coffee"], min_length=1)
+    iterations: int = Field(30, ge=1, le=10_000)
+    solver: str = "sart"
+    target: Literal["panel", "ideal"] = "panel"
+
+    @field_validator("test_images")
+    @classmethod
+    def _known_images(cls, names):
+        from ...images import TEST_IMAGES
+
+        unknown = [n for n in names if n not in TEST_IMAGES]
+        if unknown:
+            raise ValueError(f"unknown test image(s) {unknown}; bundled: {', '.join(TEST_IMAGES)}")
+        return names
+
+    @field_validator("solver")
+    @classmethod
+    def _known_solver(cls, name):
+        import solvers
+
+        if name not in solvers.available():
+            raise ValueError(f"unknown solver {name!r}; available: {', '.join(solvers.available())}")
+        return name
+
+
+def _split_keys(value):
+    if isinstance(value, str):
+        return [k.strip() for k in value.split(",") if k.strip()]
+    return value
+
+
+def _read_key_file(path: Path) -> list[str]:
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as exc:
+        raise ValueError(f"cannot read API key file {path}: {exc.strerror}") from None
+    return [line.strip() for line in lines if line.strip() and not line.strip().startswith("#")]
+
+
+class Settings(BaseSettings):
+    """Every setting of the service.
+
+    Attributes
+    ----------
+    data_dir : Path
+        Where the default SQLite database and artifacts live (created on first start).
+    database_url : str, optional
+        SQLAlchemy URL; default a SQLite file ``data_dir/defectfix.db`` (WAL). ``postgresql://``
+        URLs use psycopg 3.
+    artifacts_dir : Path, optional
+        Corrected panels and retinal images; default ``data_dir/artifacts``.
+    cache_dir : Path, optional
+        On-disk cache of P (``DEFECTFIX_CACHE_DIR``, shared with the CLI).
+    api_keys, api_keys_file : list of str, Path
+        Keys that may write (and read); comma-separated in the environment, one per line in the
+        file (``#`` comments). None are built in: with no write key, writes are refused.
+    read_api_keys, read_api_keys_file : list of str, Path
+        Keys that may only read.
+    public_read : bool
+        Reads need no key (default); False requires a read or write key for every read.
+    max_request_bytes : int
+        Larger request bodies are refused with 413.
+    worker_backend : {'process', 'dask', 'none'}
+        Where correction jobs run: a local process pool, a Dask cluster (``dask_address``, or a
+        local one), or nowhere (an API-only node; jobs wait for a worker elsewhere).
+    workers : int
+        Processes of the local pool; jobs this node runs at once.
+    job_lease_s : float
+        A running job's claim lasts this long and is renewed while it runs; a claim that ran out
+        (its server died) is taken over by any worker.
+    job_max_attempts : int
+        A job interrupted this many times fails instead of running again.
+    geometry_files : dict of str to Path
+        Extra named geometries (TOML files) besides the built-in 'prototype' and 'small'.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="DEFECTFIX_", env_nested_delimiter="__", extra="ignore")
+
+    data_dir: Path = Path("defectfix-service")
+    database_url: str | None = None
+    artifacts_dir: Path | None = None
+    cache_dir: Path | None = None
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    api_keys_file: Path | None = None
+    read_api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    read_api_keys_file: Path | None = None
+    public_read: bool = True
+    max_request_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    worker_backend: Literal["process", "dask", "none"] = "process"
+    workers: int = Field(1, ge=1, le=64)
+    dask_address: str | None = None
+    job_lease_s: float = Field(60.0, gt=0)
+    job_poll_s: float = Field(0.5, gt=0)
+    job_max_attempts: int = Field(3, ge=1)
+    geometry_files: dict[str, Path] = Field(default_factory=dict)
+    correction: CorrectionSettings = Field(default_factory=CorrectionSettings)
+    policy: PassFailPolicy = Field(default_factory=PassFailPolicy)
+
+    _split = field_validator("api_keys", "read_api_keys", mode="before")(_split_keys)
+
+    @model_validator(mode="after")
+    def _check_key_files(self):
+        _ = self.key_roles  # reads the key files now: a missing file fails at start, not per request
+        return self
+
+    @cached_property
+    def key_roles(self) -> dict[str, str]:
+        """Every configured API key and its role ('read' or 'write'; write wins)."""
+        roles = {}
+        for keys, path, role in ((self.read_api_keys, self.read_api_keys_file, "read"),
+                                 (self.api_keys, self.api_keys_file, "write")):
+            for key in [*keys, *(_read_key_file(path) if path else [])]:
+                roles[key] = role
+        return roles
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The SQLAlchemy URL in use (PostgreSQL through psycopg 3)."""
+        url = self.database_url or f"sqlite:///{(self.data_dir / 'defectfix.db').as_posix()}"
+        for prefix in ("postgresql://", "postgres://"):
+            if url.startswith(prefix):
+                return "postgresql+psycopg://" + url[len(prefix):]
+        return url
+
+    @property
+    def resolved_artifacts_dir(self) -> Path:
+        return self.artifacts_dir or self.data_dir / "artifacts"

@@ -1,0 +1,128 @@
+"""One correction job, as run by a worker process: no database, plain data in and out.
+
+:func:`run_correction` corrects the panel for every configured pupil position and test image,
+writes the first case's corrected panel and retinal images as the job's artifacts and returns
+the metrics. It is a top-level function of picklable arguments so that any executor (a local
+process pool, a Dask cluster) can run it. Each worker process keeps the projections it built
+(P per geometry and pupil) in memory, on top of the on-disk cache.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+from ..defects import DefectMap
+from ..images import save_png16, test_image
+from ..optics import DisplayGeometry
+from ..pipeline import correct_panel
+from ..projection import build_projection
+from ..report import json_safe
+from .artifacts import ArtifactStore
+
+__all__ = ["run_correction"]
+
+_PROJECTIONS: OrderedDict = OrderedDict()
+_PROJECTIONS_KEPT = 16
+_VIEWS: dict = {}
+
+
+def _projection(geometry: DisplayGeometry, pupil, cache_dir):
+    key = (geometry.key(), tuple(pupil), cache_dir)
+    if key in _PROJECTIONS:
+        _PROJECTIONS.move_to_end(key)
+        return _PROJECTIONS[key]
+    projection = build_projection(geometry, pupil_offset_mm=tuple(pupil), cache_dir=cache_dir)
+    _PROJECTIONS[key] = projection
+    while len(_PROJECTIONS) > _PROJECTIONS_KEPT:
+        _PROJECTIONS.popitem(last=False)
+    return projection
+
+
+def _view(name: str, geometry: DisplayGeometry):
+    """A bundled test image cropped to the display's aspect, at most twice the panel's resolution.
+
+    A panel cannot show finer detail than its pixels, and the eq. S.2 prefilter's cost grows
+    with the view's size cubed, so a larger view only costs time.
+    """
+    aspect = geometry.display_width_mm / geometry.display_height_mm
+    limit = (2 * geometry.display_height_px, 2 * geometry.display_width_px)
+    key = (name, round(aspect, 9), limit)
+    if key not in _VIEWS:
+        view = test_image(name, aspect=aspect)
+        if view.shape[0] > limit[0] and view.shape[1] > limit[1]:
+            from skimage.transform import resize
+
+            view = resize(view, (*limit, 3), anti_aliasing=True).astype(np.float32)
+        _VIEWS[key] = view
+    return _VIEWS[key]
+
+
+def _save_png8(path, image) -> None:
+    import imageio.v3 as iio
+
+    iio.imwrite(path, np.rint(np.clip(image, 0, 1) * 255).astype(np.uint8), extension=".png")
+
+
+def _write_artifacts(folder, result) -> None:
+    save_png16(folder / "corrected.png", result.corrected_panel)
+    np.save(folder / "corrected.npy", result.corrected_panel.astype(np.float32))
+    for key in ("defect_free", "defective", "corrected"):
+        _save_png8(folder / f"retina_{key}.png", result.retina[key])
+
+
+def run_correction(job_id: int, spec: dict) -> dict:
+    """Run one job.
+
+    Parameters
+    ----------
+    job_id : int
+        Names the artifact folder.
+    spec : dict
+        ``geometry`` (:meth:`DisplayGeometry.to_dict`), ``defect_map`` (canonical JSON text),
+        ``correction`` (:class:`~defectfix.service.core.config.CorrectionSettings` as a dict),
+        ``artifacts_dir`` and ``cache_dir`` (str or None).
+
+    Returns
+    -------
+    dict
+        ``cases``: one per (pupil, image) with ``pupil_offset_mm``, ``image``, ``psnr_db`` and
+        ``ssim`` of the corrected retinal image and ``uncorrected_psnr_db`` of the defective one,
+        each keyed ``{'panel', 'ideal'}`` (None = identical, infinite PSNR), and ``solver``;
+        ``artifact_case``: the index of the case the artifacts show; ``seconds``.
+
+    Raises
+    ------
+    DefectfixError
+        For a pupil that leaves the eye box or any other bad setting (the job fails with it).
+    """
+    start = time.perf_counter()
+    geometry = DisplayGeometry.from_dict(spec["geometry"])
+    defects = DefectMap.from_bytes(spec["defect_map"], "json")
+    options = spec["correction"]
+    cases, first = [], None
+    for pupil in options["pupil_offsets_mm"]:
+        projection = _projection(geometry, pupil, spec["cache_dir"])
+        for image in options["test_images"]:
+            result = correct_panel(_view(image, geometry), defects, geometry, projection=projection,
+                                   solver=options["solver"], iterations=options["iterations"],
+                                   target=options["target"])
+            m = result.metrics
+            cases.append(json_safe({
+                "pupil_offset_mm": [float(v) for v in pupil],
+                "image": image,
+                "psnr_db": {"panel": m["against_panel"]["corrected"]["psnr_db"],
+                            "ideal": m["against_ideal"]["corrected"]["psnr_db"]},
+                "ssim": {"panel": m["against_panel"]["corrected"]["ssim"],
+                         "ideal": m["against_ideal"]["corrected"]["ssim"]},
+                "uncorrected_psnr_db": {"panel": m["against_panel"]["defective"]["psnr_db"],
+                                        "ideal": m["against_ideal"]["defective"]["psnr_db"]},
+                "solver": {k: m["solver"][k] for k in ("method", "iterations", "seconds", "kkt_residual")},
+            }))
+            if first is None:
+                first = result
+    with ArtifactStore(spec["artifacts_dir"]).staging(job_id) as folder:
+        _write_artifacts(folder, first)
+    return {"cases": cases, "artifact_case": 0, "seconds": time.perf_counter() - start}

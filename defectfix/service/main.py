@@ -1,0 +1,139 @@
+"""Builds the FastAPI app: routers, error bodies, the request size limit, startup and shutdown.
+
+Startup migrates the database to the newest schema (creating a SQLite file on first start),
+stores the configured policy, and starts the job worker; shutdown puts running jobs back in
+the queue. ``uvicorn`` serves :func:`create_app`'s app (``defectfix serve`` does this).
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from http import HTTPStatus
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse, RedirectResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .. import __version__
+from ..errors import DefectfixError
+from . import crud
+from .api.routes import dashboard, geometries, health, jobs, lots, panels, policy
+from .artifacts import ArtifactStore
+from .core.config import Settings
+from .core.db import Database
+from .core.state import ServiceState
+from .errors import NotFoundError, status_code_of
+from .geometries import GeometryRegistry
+from .worker import Worker
+
+__all__ = ["create_app", "BodyTooLarge"]
+
+log = logging.getLogger(__name__)
+
+_DESCRIPTION = """\
+The factory line posts each panel's ISO 13406-2 defect map as it leaves inspection; the service
+classifies it, corrects it for the configured pupil positions and test images (a job), decides
+pass/fail under the configured policy, keeps the record, and reports each lot's yield before and
+after correction. Writes need an `X-API-Key` write key. Errors are JSON bodies naming the problem.
+"""
+
+
+class BodyTooLarge(HTTPException):
+    """A request body over ``Settings.max_request_bytes`` (413)."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body larger than the limit of {limit} bytes")
+
+
+class _BodyLimit:
+    """ASGI middleware: refuse bodies over `limit` bytes, by Content-Length or while they stream in."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or []).get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.limit:
+            response = JSONResponse({"detail": str(BodyTooLarge(self.limit).detail), "error": "BodyTooLarge"},
+                                    status_code=413)
+            return await response(scope, receive, send)
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise BodyTooLarge(self.limit)
+            return message
+
+        return await self.app(scope, limited, send)
+
+
+def _error(status_code: int, detail: str, kind: str, headers=None) -> JSONResponse:
+    return JSONResponse({"detail": detail, "error": kind}, status_code=status_code, headers=headers)
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(DefectfixError)
+    async def _bad_input(request: Request, exc: DefectfixError):
+        return _error(status_code_of(exc), str(exc), type(exc).__name__)
+
+    @app.exception_handler(NotFoundError)
+    async def _not_found(request: Request, exc: NotFoundError):
+        return _error(404, str(exc), "NotFoundError")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        kind = type(exc).__name__ if isinstance(exc, BodyTooLarge) else HTTPStatus(exc.status_code).phrase
+        return _error(exc.status_code, str(exc.detail), kind, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _error(500, "internal server error (logged)", "InternalError")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The service app for `settings` (default: read from the environment)."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        db = Database(settings.resolved_database_url)
+        db.upgrade()
+        artifacts = ArtifactStore(settings.resolved_artifacts_dir)
+        artifacts.root.mkdir(parents=True, exist_ok=True)
+        worker = None if settings.worker_backend == "none" else Worker(settings, db, artifacts)
+        state = ServiceState(settings=settings, db=db, geometries=GeometryRegistry(settings.geometry_files),
+                             artifacts=artifacts, policy=crud.ensure_policy(db, settings.policy), worker=worker)
+        if "write" not in settings.key_roles.values():
+            log.warning("no write API key is configured: every write will be refused")
+        if worker is not None:
+            worker.start()
+        app.state.service = state
+        log.info("serving %s; artifacts in %s; worker %s", db.engine.url.render_as_string(hide_password=True),
+                 artifacts.root, settings.worker_backend)
+        try:
+            yield
+        finally:
+            if worker is not None:
+                worker.stop()
+            db.dispose()
+
+    app = FastAPI(title="defectfix factory yield service", version=__version__, description=_DESCRIPTION,
+                  openapi_url="/v1/openapi.json", docs_url="/v1/docs", redoc_url=None, lifespan=lifespan)
+    for module in (health, panels, jobs, lots, geometries, policy, dashboard):
+        app.include_router(module.router)
+    _install_error_handlers(app)
+    app.add_middleware(_BodyLimit, limit=settings.max_request_bytes)
+
+    @app.get("/", include_in_schema=False)
+    def root():
+        return RedirectResponse("/dashboard")
+
+    return app

@@ -1,0 +1,264 @@
+"""Helpers of the service tests: a real ``defectfix serve`` process, PostgreSQL databases, maps.
+
+Every server listens on 127.0.0.1 only, and every request has a timeout.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+
+from defectfix.defects import DefectMap
+
+WRITE_KEY = "test-write-key"
+READ_KEY = "test-read-key"
+WRITE = {"X-API-Key": WRITE_KEY}
+RESULTS = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
+
+# Cheap corrections: the 160 x 90 'small' geometry, two pupils, one image, three iterations.
+FAST_ENV = {
+    "DEFECTFIX_CORRECTION__ITERATIONS": "3",
+    "DEFECTFIX_CORRECTION__PUPIL_OFFSETS_MM": "[[0, 0], [1, 0]]",
+    "DEFECTFIX_CORRECTION__TEST_IMAGES": '["astronaut"]',
+    "DEFECTFIX_JOB_POLL_S": "0.1",
+    "DEFECTFIX_JOB_LEASE_S": "3",
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceProcess:
+    """``defectfix serve`` in a subprocess (its own process group), on a random loopback port.
+
+    Parameters
+    ----------
+    data_dir : Path
+        The server's data folder (SQLite file and artifacts unless overridden).
+    database_url : str, optional
+    env : dict, optional
+        Extra environment (on top of :data:`FAST_ENV` and the API keys).
+    """
+
+    def __init__(self, data_dir: Path, *, database_url: str | None = None, env: dict | None = None):
+        self.data_dir = Path(data_dir)
+        self.database_url = database_url
+        self.env = {**FAST_ENV, "DEFECTFIX_API_KEYS": WRITE_KEY, "DEFECTFIX_READ_API_KEYS": READ_KEY,
+                    **(env or {})}
+        self.process: subprocess.Popen | None = None
+        self.port: int | None = None
+        self.log_path = self.data_dir / "server.log"
+        self.starts = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def client(self, **kwargs) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30.0, **kwargs)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def start(self, timeout: float = 60.0) -> "ServiceProcess":
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("DEFECTFIX_") or k == "DEFECTFIX_CACHE_DIR"}
+        env.update(self.env)
+        for attempt in range(3):
+            self.port = free_port()
+            args = [sys.executable, "-c", "from defectfix.cli import main; main()", "serve",
+                    "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir),
+                    "--log-level", "info"]
+            if self.database_url:
+                args += ["--database-url", self.database_url]
+            self.starts += 1
+            with open(self.log_path, "a") as log:
+                log.write(f"\n==== start {self.starts} on port {self.port}\n")
+                log.flush()
+                self.process = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                                stdin=subprocess.DEVNULL, start_new_session=True)
+            if self._wait_ready(timeout):
+                return self
+            if "address already in use" not in self.log().lower():
+                break
+        self.stop()
+        raise RuntimeError(f"server did not become ready; log:\n{self.log()[-4000:]}")
+
+    def _wait_ready(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                return False
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{self.url}/v1/ready", timeout=2.0).status_code == 200:
+                    return True
+            time.sleep(0.1)
+        return False
+
+    def kill(self) -> None:
+        """SIGKILL the server process alone (a crash); its pool processes die with it."""
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=10)
+
+    def group_alive(self) -> bool:
+        try:
+            os.killpg(self.process.pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    def wait_group_gone(self, timeout: float = 15.0) -> bool:
+        """Wait until no process of the server's group is left (killed children take a moment)."""
+        deadline = time.monotonic() + timeout
+        while self.group_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not self.group_alive()
+
+    def stop(self) -> None:
+        """SIGTERM (graceful), then SIGKILL to the whole process group."""
+        if self.process is None:
+            return
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                pass
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=10)
+        self.wait_group_gone()
+
+
+@contextlib.contextmanager
+def running_service(data_dir, **kwargs):
+    server = ServiceProcess(data_dir, **kwargs)
+    try:
+        yield server.start()
+    finally:
+        server.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# PostgreSQL
+# --------------------------------------------------------------------------------------------
+
+
+def postgres_admin() -> str | None:
+    """A conninfo for the local PostgreSQL (127.0.0.1:5432) that may create databases, or None."""
+    import psycopg
+
+    for user in ("postgres", "root", os.environ.get("USER") or ""):
+        for dbname in ("test", "postgres"):
+            conninfo = f"host=127.0.0.1 port=5432 user={user} dbname={dbname} connect_timeout=3"
+            with contextlib.suppress(psycopg.Error):
+                with psycopg.connect(conninfo, autocommit=True) as conn:
+                    conn.execute("SELECT 1")
+                return conninfo
+    return None
+
+
+@contextlib.contextmanager
+def postgres_database(admin: str):
+    """Create a fresh database, yield its SQLAlchemy URL, drop it (with its connections) at the end."""
+    import psycopg
+    from psycopg import sql
+
+    name = f"defectfix_test_{uuid.uuid4().hex[:12]}"
+    params = dict(item.split("=", 1) for item in admin.split())
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
+    try:
+        yield f"postgresql+psycopg://{params['user']}@127.0.0.1:5432/{name}"
+    finally:
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
+
+
+def require_postgres():
+    """The admin conninfo; skips the test where none runs, except under CI, where it fails."""
+    import pytest
+
+    admin = postgres_admin()
+    if admin is None:
+        message = "no PostgreSQL on 127.0.0.1:5432 (user postgres or root)"
+        if os.environ.get("CI"):
+            pytest.fail(message + "; .ci/run must start one")
+        pytest.skip(message)
+    return admin
+
+
+# --------------------------------------------------------------------------------------------
+# Maps and polling
+# --------------------------------------------------------------------------------------------
+
+
+def small_map(multiplier: float, seed: int) -> DefectMap:
+    """A seeded map of the 160 x 90 'small' panel at `multiplier` x the class IV densities.
+
+    With the servers' test settings, 10x corrects to about 49 dB (passes the default 40 dB policy)
+    and 100x to about 37 dB (fails it).
+    """
+    return DefectMap.simulate(160, 90, density_multiplier=multiplier, seed=seed)
+
+
+def register(client: httpx.Client, serial: str, lot: str, defects: DefectMap, *, geometry="small"):
+    return client.post("/v1/panels", headers=WRITE, json={
+        "serial": serial, "lot": lot, "geometry": geometry, "defect_map": defects.to_json_dict()})
+
+
+def wait_job(client: httpx.Client, job_id: int, *, timeout: float = 90.0) -> dict:
+    """Poll a job until it succeeded or failed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("succeeded", "failed"):
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not finish in {timeout} s: {job}")
+
+
+# --------------------------------------------------------------------------------------------
+# Headless Chromium (Debian's chromium package)
+# --------------------------------------------------------------------------------------------
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars"]
+
+
+def require_chromium() -> str:
+    """Path of the chromium binary; skips where none is installed, except under CI, where it fails."""
+    import shutil
+
+    import pytest
+
+    for name in ("chromium", "chromium-browser"):
+        path = shutil.which(name)
+        if path:
+            return path
+    message = "no chromium (apt-get install -y chromium)"
+    if os.environ.get("CI"):
+        pytest.fail(message + "; .ci/run must install it")
+    pytest.skip(message)
+
+
+def chromium(binary: str, profile: Path, url: str, *args: str, timeout: float = 90.0) -> str:
+    """Run headless Chromium on `url` with a fresh profile; returns its stdout."""
+    done = subprocess.run([binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args, url],
+                          capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+    if done.returncode != 0:
+        raise RuntimeError(f"chromium exited {done.returncode}: {done.stderr[-2000:]}")
+    return done.stdout
