@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import ndimage
 
 from .optics import DisplayGeometry, pixel_centers_mm
 from .texture import as_image, sample_bilinear, screen_to_uv
@@ -30,16 +31,23 @@ def _default_samples(length: float, texels: int) -> int:
 
 
 def _box_pass(texture: np.ndarray, length: float, samples: int, axis: int) -> np.ndarray:
-    """One pass of Listing S.3's filter: mean of ``samples`` bilinear taps spanning ``length``."""
-    H, W = texture.shape[:2]
-    v, u = np.meshgrid((np.arange(H) + 0.5) / H, (np.arange(W) + 0.5) / W, indexing="ij")
-    out = np.zeros_like(texture)
+    """One pass of the eq. S.2 filter: mean of ``samples`` bilinear taps spanning ``length``.
+
+    Every texel's taps sit at the same offsets, so the mean of bilinear lookups with
+    clamp-to-edge is one 1-D correlation with the taps' interpolation weights and edge
+    replication ('nearest'): the shader's result, computed in one pass.
+    """
+    size = texture.shape[axis]
     step = length / (samples - 1)
-    for i in range(samples):
-        offset = step * i - 0.5 * length
-        uv = np.stack([u + offset, v] if axis == 1 else [u, v + offset], axis=-1)
-        out += sample_bilinear(texture, uv)
-    return out / samples
+    shifts = (step * np.arange(samples) - 0.5 * length) * size  # in texels
+    base = np.floor(shifts).astype(np.int64)
+    frac = shifts - base
+    reach = int(max(abs(base.min()), abs(base.max() + 1)))
+    weights = np.zeros(2 * reach + 1)  # centred kernel: index reach is offset 0
+    np.add.at(weights, base + reach, (1 - frac) / samples)
+    np.add.at(weights, base + 1 + reach, frac / samples)
+    filtered = ndimage.correlate1d(texture.astype(np.float64), weights, axis=axis, mode="nearest")
+    return filtered.astype(np.float32)
 
 
 def antialias_view(view, geometry: DisplayGeometry, *, samples: int | None = None) -> np.ndarray:

@@ -112,3 +112,20 @@ def test_bad_view_images_are_rejected(prototype):
         resample_view(np.zeros((4, 4, 2)), prototype)
     with pytest.raises(ImageError, match="NaN"):
         resample_view(np.full((4, 4, 3), np.nan), prototype)
+
+
+@pytest.mark.parametrize("length, samples, axis", [(0.0067, 5, 1), (0.05, 27, 0), (0.2, 40, 1)])
+def test_box_pass_equals_the_tap_loop_of_listing_s3(length, samples, axis):
+    """Oracle: Listing S.3's loop transcribed directly (one bilinear lookup per tap)."""
+    from defectfix.resample import _box_pass
+    from defectfix.texture import sample_bilinear
+
+    texture = np.random.default_rng(2).random((60, 90, 3), dtype=np.float32)
+    H, W = texture.shape[:2]
+    v, u = np.meshgrid((np.arange(H) + 0.5) / H, (np.arange(W) + 0.5) / W, indexing="ij")
+    expected = np.zeros_like(texture)
+    for i in range(samples):
+        offset = length / (samples - 1) * i - length / 2
+        uv = np.stack([u + offset, v] if axis == 1 else [u, v + offset], axis=-1)
+        expected += sample_bilinear(texture, uv) / samples
+    assert np.allclose(_box_pass(texture, length, samples, axis), expected, atol=1e-6)
