@@ -22,7 +22,11 @@ from defectfix.defects import DefectMap
 WRITE_KEY = "test-write-key"
 READ_KEY = "test-read-key"
 WRITE = {"X-API-Key": WRITE_KEY}
-RESULTS = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
+# Load-test numbers and dashboard screenshots go to benchmarks/results/ only when asked
+# (DEFECTFIX_RECORD_RESULTS=1), so an ordinary test run leaves the checkout clean.
+RESULTS = (Path(__file__).resolve().parent.parent / "benchmarks" / "results"
+           if os.environ.get("DEFECTFIX_RECORD_RESULTS") == "1"
+           else Path(os.environ.get("TMPDIR", "/tmp")) / f"defectfix-test-results-{os.getpid()}")
 
 # Cheap corrections: the 160 x 90 'small' geometry, two pupils, one image, three iterations.
 FAST_ENV = {
