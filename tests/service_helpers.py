@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -26,7 +27,7 @@ WRITE = {"X-API-Key": WRITE_KEY}
 # (DEFECTFIX_RECORD_RESULTS=1), so an ordinary test run leaves the checkout clean.
 RESULTS = (Path(__file__).resolve().parent.parent / "benchmarks" / "results"
            if os.environ.get("DEFECTFIX_RECORD_RESULTS") == "1"
-           else Path(os.environ.get("TMPDIR", "/tmp")) / f"defectfix-test-results-{os.getpid()}")
+           else Path(tempfile.gettempdir()) / f"defectfix-test-results-{os.getpid()}")
 
 # Cheap corrections: the 160 x 90 'small' geometry, two pupils, one image, three iterations.
 FAST_ENV = {
