@@ -1,0 +1,153 @@
+"""``defectfix export-onnx``, ``defectfix bundle`` and ``defectfix runtime``: the headset runtime."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Optional, Tuple
+
+import typer
+
+__all__ = ["register"]
+
+
+class Weights(str, Enum):
+    full = "full"
+    free = "free"
+
+
+class ModelTarget(str, Enum):
+    retina = "retina"
+    panel = "panel"
+
+
+class Antialias(str, Enum):
+    separable = "separable"
+    single_pass = "single_pass"
+    none = "none"
+
+
+class WarmStart(str, Enum):
+    shift = "shift"
+    previous = "previous"
+    none = "none"
+
+
+def _geometry_and_defects(geometry_file: Optional[Path], defects_file: Path):
+    from ..defects import DefectMap
+    from ..optics import DisplayGeometry
+
+    geometry = DisplayGeometry.from_file(geometry_file) if geometry_file else DisplayGeometry.prototype()
+    defects = DefectMap.read(defects_file, width=geometry.display_width_px,
+                             height=geometry.display_height_px)
+    return geometry, defects
+
+
+_GEOMETRY = typer.Option(None, "--geometry", help="TOML geometry (default: prototype).")
+_DEFECTS = typer.Option(..., "--defects", help="Defect map (.json, .csv or .png).")
+_PUPIL_OFFSET = typer.Option((0.0, 0.0), "--pupil-offset", help="Pupil centre in the eye box, x y (mm).")
+_PUPIL_DIAMETER = typer.Option(None, "--pupil-diameter", help="Pupil diameter (mm; default the geometry's).")
+_PUPIL_SAMPLES = typer.Option(64, "--pupil-samples", help="Rays per retinal sample (a square number).")
+_RELAXATION = typer.Option(1.0, help="SART relaxation lambda in (0, 2).")
+_WEIGHTS = typer.Option(Weights.full, help="Row weights (solvers.SART).")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("export-onnx")
+    def export_onnx(
+        geometry_file: Optional[Path] = _GEOMETRY,
+        defects_file: Path = _DEFECTS,
+        iterations: int = typer.Option(1, "--iterations", min=1, help="Unrolled SART iterations K."),
+        pupil_offset: Tuple[float, float] = _PUPIL_OFFSET,
+        pupil_diameter: Optional[float] = _PUPIL_DIAMETER,
+        pupil_samples: int = _PUPIL_SAMPLES,
+        relaxation: float = _RELAXATION,
+        weights: Weights = _WEIGHTS,
+        target: ModelTarget = typer.Option(ModelTarget.retina,
+                                           help="The 'target' input: the retinal target r, or a panel m0 (target P m0)."),
+        opset: int = typer.Option(17, help="ONNX opset."),
+        projection_out: Optional[Path] = typer.Option(None, "--projection-out",
+                                                      help="Also write the model r = P m here."),
+        out: Path = typer.Option(..., "--out", help="Output model, e.g. sart.onnx."),
+    ):
+        """Export K SART iterations for one panel (P, P^T, weights and defect mask inside) to ONNX."""
+        from ..cli import out as console
+        from ..export import export_sart
+
+        geometry, defects = _geometry_and_defects(geometry_file, defects_file)
+        result = export_sart(geometry, defects, out, iterations=iterations, pupil_offset_mm=pupil_offset,
+                             pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
+                             relaxation=relaxation, weights=weights.value, target=target.value,
+                             opset=opset, projection_path=projection_out)
+        P = result.projection.matrix
+        sizes = ", ".join(f"{p} ({p.stat().st_size / 1e6:.1f} MB)" for p in result.files)
+        console.print(f"wrote {sizes}: {iterations} SART iteration(s), P {P.shape[0]} x {P.shape[1]} "
+                      f"with {P.nnz} nonzeros, opset {opset}, geometry sha256 "
+                      f"{result.metadata['geometry_sha256'][:12]}, defects sha256 "
+                      f"{result.metadata['defects_sha256'][:12]}")
+
+    @app.command("bundle")
+    def bundle(
+        geometry_file: Optional[Path] = _GEOMETRY,
+        defects_file: Path = _DEFECTS,
+        iterations: int = typer.Option(5, "--iterations", min=1, help="SART iterations per frame."),
+        pupil_offset: Tuple[float, float] = _PUPIL_OFFSET,
+        pupil_diameter: Optional[float] = _PUPIL_DIAMETER,
+        pupil_samples: int = _PUPIL_SAMPLES,
+        relaxation: float = _RELAXATION,
+        weights: Weights = _WEIGHTS,
+        out: Path = typer.Option(..., "--out", help="Bundle folder."),
+    ):
+        """Write a runtime bundle: sart.onnx, project.onnx, shaders, uniforms.json and a README."""
+        from ..cli import out as console
+        from ..export import write_bundle
+
+        geometry, defects = _geometry_and_defects(geometry_file, defects_file)
+        paths = write_bundle(geometry, defects, out, iterations=iterations, pupil_offset_mm=pupil_offset,
+                             pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
+                             relaxation=relaxation, weights=weights.value)
+        console.print(f"wrote bundle {out}: {', '.join(sorted(paths))}")
+
+    @app.command("runtime")
+    def runtime(
+        bundle_dir: Path = typer.Argument(..., help="Bundle folder (defectfix bundle)."),
+        frames: str = typer.Option(..., "--frames",
+                                   help="Video, image folder, glob pattern or .npy array of frames."),
+        antialias: Antialias = typer.Option(Antialias.separable, help="View prefilter (eq. S.2)."),
+        warm_start: WarmStart = typer.Option(
+            WarmStart.shift, help="Start of each frame's SART: shift = new m0 + last correction, "
+                                  "previous = last corrected panel, none = cold."),
+        max_frames: Optional[int] = typer.Option(None, min=1),
+        model: str = typer.Option("sart.onnx", help="SART model file inside the bundle."),
+        no_measure: bool = typer.Option(False, "--no-measure", help="Skip the retinal PSNR."),
+        out_dir: Optional[Path] = typer.Option(None, "--out",
+                                               help="Write corrected frames (PNG) and runtime.json here."),
+        as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+    ):
+        """Run the per-frame loop (GLSL resample -> ONNX SART, warm-started) and report time and PSNR."""
+        from rich.table import Table
+
+        from ..cli import out as console
+        from ..report import json_safe
+        from ..runtime import run_runtime
+
+        report = run_runtime(bundle_dir, frames, antialias=antialias.value, warm_start=warm_start.value,
+                             max_frames=max_frames, out_dir=out_dir, measure=not no_measure, model=model)
+        summary = report.summary()
+        if as_json:
+            console.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
+            return
+        table = Table(title=f"defectfix runtime: {report.iterations} SART iteration(s) per frame, "
+                            f"antialias {report.antialias}, warm start {report.warm_start}")
+        columns = ["frame", "resample_ms", "sart_ms", "total_ms"]
+        if "psnr_corrected_db" in report.frames[0]:
+            columns += ["psnr_uncorrected_db", "psnr_corrected_db"]
+        for name in columns:
+            table.add_column(name.replace("_", " "), justify="right")
+        for row in report.frames:
+            table.add_row(*(str(row[c]) if c == "frame" else f"{row[c]:.2f}" for c in columns))
+        console.print(table)
+        console.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
+                      f"resample {summary['resample_ms']:.1f} ms, SART {summary['sart_ms']:.1f} ms; "
+                      "first frame left out)")
