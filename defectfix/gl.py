@@ -16,13 +16,13 @@ This module imports no torch: it is part of the runtime path (:mod:`defectfix.ru
 
 from __future__ import annotations
 
-import math
 import re
 from importlib import resources
 
 import numpy as np
 
 from .errors import DefectfixError, ImageError
+from .resample import antialias_samples
 
 __all__ = [
     "ANTIALIAS_MODES",
@@ -87,15 +87,6 @@ def shader_source(name: str) -> str:
         return path.read_text(encoding="utf-8")
 
     return _INCLUDE.sub(lambda match: read(match.group(1)).rstrip("\n"), read(name))
-
-
-def antialias_samples(length: float, texels: int) -> int:
-    """Taps of one prefilter pass: enough that neighbouring taps are at most one texel apart.
-
-    ``max(2, ceil(length * texels) + 1)``: the rule :func:`defectfix.resample.antialias_view`
-    uses when it is given no sample count.
-    """
-    return max(2, math.ceil(length * texels) + 1)
 
 
 def shader_uniforms(geometry) -> dict:

@@ -13,7 +13,7 @@ from scipy import ndimage
 from .optics import DisplayGeometry, pixel_centers_mm
 from .texture import as_image, sample_bilinear, screen_to_uv
 
-__all__ = ["resample_view", "antialias_view", "antialias_length"]
+__all__ = ["resample_view", "antialias_view", "antialias_length", "antialias_samples"]
 
 
 def antialias_length(geometry: DisplayGeometry) -> tuple[float, float]:
@@ -25,8 +25,9 @@ def antialias_length(geometry: DisplayGeometry) -> tuple[float, float]:
     return tuple(scale * p / w for p, w in zip(geometry.pixel_pitch_mm, geometry.screen_size))
 
 
-def _default_samples(length: float, texels: int) -> int:
-    # Enough taps that neighbouring taps are at most one texel apart.
+def antialias_samples(length: float, texels: int) -> int:
+    """Taps of one prefilter pass when none are given: ``max(2, ceil(length * texels) + 1)``,
+    enough that neighbouring taps are at most one texel apart."""
     return max(2, math.ceil(length * texels) + 1)
 
 
@@ -68,8 +69,8 @@ def antialias_view(view, geometry: DisplayGeometry, *, samples: int | None = Non
     texture = as_image(view, name="view")
     length_x, length_y = antialias_length(geometry)
     H, W = texture.shape[:2]
-    nx = samples or _default_samples(length_x, W)
-    ny = samples or _default_samples(length_y, H)
+    nx = samples or antialias_samples(length_x, W)
+    ny = samples or antialias_samples(length_y, H)
     texture = _box_pass(texture, length_x, nx, axis=1)
     return _box_pass(texture, length_y, ny, axis=0)
 
