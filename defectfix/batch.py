@@ -943,6 +943,11 @@ def run_batch(
     DefectfixError
         For no maps, an unknown backend, solver or target, or an unreachable scheduler. A bad
         map is not an exception: it is an error record in the summary.
+
+    Notes
+    -----
+    The 'local' and 'dask_local' backends start worker processes with ``forkserver`` / ``spawn``,
+    so a script that calls this must guard its entry point with ``if __name__ == "__main__":``.
     """
     import solvers
 
