@@ -62,11 +62,14 @@ def run_eyebox(out_dir: Path, *, densities=("III", 10.0, 100.0), solve_pupils=9,
         slug = label.replace(" ", "_").replace(".", "p")
         plot_eyebox_psnr(scores, eval_P.pupil_offsets_mm, out_dir / f"eyebox_{slug}.png",
                          title=f"PSNR over {eval_pupils} pupil positions, {label}")
+        distances = np.hypot(*eval_P.pupil_offsets_mm.T)
+        nearest = int(np.argmin(distances))
         for name, values in scores.items():
             rows.append({
                 "density": label, "method": name, "solve_seconds": seconds.get(name, 0.0),
                 "free_pixels_percent": 100.0 * free.get(name, 0) / reference[..., 0].size,
-                "psnr_db_centre": float(values[np.argmin(np.hypot(*eval_P.pupil_offsets_mm.T))]),
+                "nearest_centre_offset_mm": float(distances[nearest]),
+                "psnr_db_centre": float(values[nearest]),
                 "psnr_db_worst": float(values.min()), "psnr_db_mean": float(values.mean()),
                 "psnr_db_best": float(values.max()),
             })
@@ -87,7 +90,10 @@ def _markdown(rows, solve_pupils, eval_pupils, iterations, image) -> str:
         f"{eval_pupils} pupil positions over the eye box. PSNR (dB) of the retinal image against "
         "the defect-free panel's, over each pupil's fully lit field. `defectfix bench eyebox`.",
         "",
-        "| density | method | solve (s) | free pixels | centre | worst | mean | best |",
+        f"'near centre' is the evaluated position nearest the eye-box centre, "
+        f"{rows[0]['nearest_centre_offset_mm']:.2f} mm from it.",
+        "",
+        "| density | method | solve (s) | free pixels | near centre | worst | mean | best |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
