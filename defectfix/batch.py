@@ -346,6 +346,15 @@ class _Context:
     out_dir: str
     projection: object = None
     init_seconds: float = 0.0
+    _panels: dict = field(default_factory=dict, repr=False)
+
+    def panel(self, view: str):
+        """The view resampled into the panel image m0, once per view and process."""
+        if view not in self._panels:
+            from .resample import resample_view
+
+            self._panels[view] = resample_view(self.views[view], self.settings.geometry)
+        return self._panels[view]
 
 
 def _error_record(panel, view, map_path, message) -> dict:
@@ -409,7 +418,7 @@ def _run_job(job: Job, context: _Context) -> dict:
         timings["projection_s"] = time.perf_counter() - start
         start = time.perf_counter()
         result = correct_panel(context.views[job.view], defects, geometry, projection=context.projection,
-                               solver=settings.solver, iterations=settings.iterations, tol=settings.tol,
+                               panel=context.panel(job.view), solver=settings.solver, iterations=settings.iterations, tol=settings.tol,
                                target=settings.target)
         timings["correct_s"] = time.perf_counter() - start
         timings["resample_s"] = result.timings_s.get("resample", 0.0)

@@ -173,6 +173,7 @@ def correct_panel(
     callback=None,
     projection_options: dict | None = None,
     localize_radius_ei: float | None = None,
+    panel: np.ndarray | None = None,
 ) -> CorrectionResult:
     """Correct one panel's defects (eq. S.4) for one pupil or a whole eye box.
 
@@ -205,6 +206,9 @@ def correct_panel(
     localize_radius_ei : float, optional
         Localized correction: only pixels within this many elemental-image pitches of a defect
         may change (the others keep m0 and leave the problem, so the solve is smaller).
+    panel : ndarray, shape (H, W, 3), optional
+        ``resample_view(view, geometry, antialias=antialias)`` computed once by the caller, for
+        many panels shown the same view (a batch); resampled here when not given.
 
     Returns
     -------
@@ -217,7 +221,13 @@ def correct_panel(
     timings = {}
     start = time.perf_counter()
     view = as_image(view, name="view")
-    panel = resample_view(view, geometry, antialias=antialias)
+    if panel is None:
+        panel = resample_view(view, geometry, antialias=antialias)
+    else:
+        panel = np.asarray(panel, dtype=np.float32)
+        expected = (geometry.display_height_px, geometry.display_width_px, 3)
+        if panel.shape != expected:
+            raise DefectfixError(f"panel must have shape {expected}, got {panel.shape}")
     timings["resample"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -79,3 +79,16 @@ def test_lit_region_covers_only_fully_seen_samples(small_case):
     sums = np.asarray(projection.matrix.sum(axis=1)).reshape(projection.retina_shape)
     assert sums[rows, cols].mean() > 0.99
     assert 0 < (rows.stop - rows.start) < 60 and 0 < (cols.stop - cols.start) < 100
+
+
+def test_precomputed_panel_gives_the_same_correction(small_case):
+    from defectfix.resample import resample_view
+
+    geometry, projection, defects = small_case
+    view = smooth_view()
+    plain = correct_panel(view, defects, geometry, projection=projection, iterations=5)
+    given = correct_panel(view, defects, geometry, projection=projection, iterations=5,
+                          panel=resample_view(view, geometry))
+    assert np.array_equal(plain.corrected_panel, given.corrected_panel)
+    with pytest.raises(DefectfixError, match="panel must have shape"):
+        correct_panel(view, defects, geometry, projection=projection, panel=np.zeros((4, 4, 3)))
