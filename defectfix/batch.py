@@ -139,11 +139,25 @@ class BatchSettings:
     tol: float = 1e-5
     target: str = "panel"
     projection_options: dict = field(default_factory=dict)
+    pupils: str = "center"
 
     def key_text(self) -> str:
         """Stable text of every setting that changes a job's outputs."""
         return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
-                     self.target, sorted(self.projection_options.items())))
+                     self.target, sorted(self.projection_options.items()), self.pupils))
+
+    def build_projection(self, cache_dir):
+        """P for :attr:`pupils` ('center', 'grid:NxN' for the eye-box-robust correction, or
+        offsets 'x,y;x,y' in mm): one pupil's, or stacked over several."""
+        from .eyebox import parse_pupils
+        from .projection import build_eyebox_projection, build_projection
+
+        offsets = parse_pupils(self.pupils, self.geometry)
+        if len(offsets) == 1:
+            return build_projection(self.geometry, pupil_offset_mm=tuple(offsets[0]), cache_dir=cache_dir,
+                                    **self.projection_options)
+        return build_eyebox_projection(self.geometry, pupils=offsets, cache_dir=cache_dir,
+                                       **self.projection_options)
 
 
 @dataclass(frozen=True)
@@ -492,14 +506,12 @@ def _pool_init(context: _Context, cache_dir: str, build_seconds: float, from_cac
     first imported (torch, if the operator uses it), unless the environment already sets one.
     """
     global _WORKER_CONTEXT
-    from .projection import build_projection
 
     for name in _THREAD_VARIABLES:
         os.environ.setdefault(name, str(threads))
 
     start = time.perf_counter()
-    projection = build_projection(context.settings.geometry, cache_dir=cache_dir,
-                                  **context.settings.projection_options)
+    projection = context.settings.build_projection(cache_dir)
     # the parent's bookkeeping, so metrics.json does not depend on where P came from
     context.projection = dataclasses.replace(projection, build_seconds=build_seconds, from_cache=from_cache)
     context.init_seconds = time.perf_counter() - start
@@ -961,7 +973,7 @@ def run_batch(
     import solvers
 
     from .pipeline import TARGETS
-    from .projection import build_projection, default_cache_dir
+    from .projection import default_cache_dir
 
     wall = time.perf_counter()
     settings = settings or BatchSettings()
@@ -1002,7 +1014,7 @@ def run_batch(
     build_seconds = 0.0
     if pending:
         start = time.perf_counter()
-        projection = build_projection(settings.geometry, cache_dir=cache_dir, **settings.projection_options)
+        projection = settings.build_projection(cache_dir)
         build_seconds = time.perf_counter() - start
         context = _Context(settings, views, str(out_dir), projection)
 

@@ -19,7 +19,7 @@ from .projection import EyeboxProjection, Projection, build_projection, ideal_re
 from .resample import resample_view
 from .texture import as_image
 
-__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "localized_pixels", "TARGETS"]
+__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "localized_pixels", "pupil_metrics", "TARGETS"]
 
 TARGETS = ("panel", "ideal")
 
@@ -143,8 +143,13 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
     return result, x.reshape(H, W, 3)
 
 
-def _pupil_metrics(view, geometry, projection: Projection, panels: dict) -> dict:
-    """Retinal images of the panels for one pupil and their metrics over the lit region."""
+def pupil_metrics(view, geometry, projection: Projection, panels: dict) -> dict:
+    """Retinal images of panels seen from one pupil and their metrics over the lit region.
+
+    ``panels`` maps 'defect_free' (the reference m0), 'defective' and 'corrected' to panel
+    images; the result holds ``against_panel`` / ``against_ideal`` PSNR and SSIM, the region,
+    the pupil offset and the retinal images (key 'retina').
+    """
     retina = {"ideal": ideal_retina(view, geometry, projection.sampling)}
     retina.update({k: projection.retina_image(p) for k, p in panels.items()})
     box = lit_region(projection)
@@ -256,7 +261,7 @@ def correct_panel(
     timings["solve"] = time.perf_counter() - start
 
     panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
-    per_pupil = [_pupil_metrics(view, geometry, block, panels) for block in blocks]
+    per_pupil = [pupil_metrics(view, geometry, block, panels) for block in blocks]
     centre = int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))
     retina = per_pupil[centre].pop("retina")
     for entry in per_pupil:

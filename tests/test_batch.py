@@ -268,3 +268,17 @@ def test_cli_rejects_two_backends(lot, tmp_path):
                                  "--dask-local", 2, "--out", tmp_path), capture_output=True, text=True)
     assert result.returncode == 2
     assert "choose one backend" in result.stderr
+
+
+def test_eye_box_robust_batch_solves_over_the_pupil_grid(lot, views, tmp_path):
+    import json
+
+    sources = [MapSource("panel0", lot["maps"] / "panel0.json")]
+    robust = BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS, pupils="grid:2x2")
+    summary = run_batch(sources, views, tmp_path, robust, backend="serial")
+    assert summary.counts["ran"] == 1
+    metrics = json.loads((tmp_path / "panels/panel0/view/metrics.json").read_text())
+    assert metrics["projection"]["pupils"] == 4 and len(metrics["pupils"]) == 4
+    with pytest.raises(DefectfixError, match="grid"):
+        run_batch(sources, views, tmp_path / "bad", BatchSettings(geometry=lot["geometry"], pupils="grid:2x3"),
+                  backend="serial")

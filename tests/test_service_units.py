@@ -270,3 +270,29 @@ def test_private_reads_and_no_write_key(tmp_path):
         assert client.get("/v1/health").status_code == 200  # liveness needs no key
         refused = client.post("/v1/panels", headers={"X-API-Key": "r"}, json={})
         assert refused.status_code == 403 and "no write API key is configured" in refused.json()["detail"]
+
+
+def test_run_correction_corrects_one_panel_seen_from_every_pupil(tmp_path):
+    """The job solves once per image over the configured pupils stacked (eye-box robust) and
+    evaluates that one panel at each pupil; the artifact equals correct_panel on the stack."""
+    from defectfix.optics import DisplayGeometry
+    from defectfix.pipeline import correct_panel
+    from defectfix.projection import build_eyebox_projection
+    from defectfix.service.correction import _view, run_correction
+
+    geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90)
+    defects = DefectMap.simulate(160, 90, density_multiplier=50, seed=2)
+    pupils = [[0.0, 0.0], [1.0, 0.0]]
+    spec = {"geometry": geometry.to_dict(), "defect_map": defects.to_bytes("json"),
+            "correction": {"pupil_offsets_mm": pupils, "test_images": ["coffee"], "iterations": 4,
+                           "solver": "sart", "target": "panel", "solve_pupils": "configured"},
+            "artifacts_dir": str(tmp_path / "artifacts"), "cache_dir": str(tmp_path / "cache")}
+    out = run_correction(7, spec)
+    assert [c["pupil_offset_mm"] for c in out["cases"]] == pupils
+    stacked = build_eyebox_projection(geometry, pupils=np.array(pupils), cache_dir=tmp_path / "cache")
+    expected = correct_panel(_view("coffee", geometry), defects, geometry, projection=stacked, iterations=4)
+    saved = np.load(next((tmp_path / "artifacts").rglob("corrected.npy")))
+    assert np.array_equal(saved, expected.corrected_panel)
+    # the same panel seen from the second pupil: its PSNR is the stacked result's second pupil
+    assert out["cases"][1]["psnr_db"]["panel"] == pytest.approx(
+        expected.metrics["pupils"][1]["against_panel"]["corrected"]["psnr_db"])

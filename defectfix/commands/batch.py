@@ -18,6 +18,8 @@ def batch(
     solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
     iterations: int = typer.Option(30, min=1),
     target: str = typer.Option("panel", help="panel | ideal"),
+    pupils: str = typer.Option("center", help="Pupil positions solved for: 'center', 'grid:3x3' "
+                               "(eye-box robust) or offsets 'x,y;x,y' in mm."),
     workers: Optional[int] = typer.Option(None, min=1, help="Local process pool size (default: the cores)."),
     serial: bool = typer.Option(False, "--serial", help="Run in this process (no pool)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, tcp://HOST:PORT."),
@@ -45,7 +47,8 @@ def batch(
     backend = "serial" if serial else "dask" if (scheduler or dask_local) else "local"
     geometry = _load_geometry(geometry_file)
     views = load_views(image=image, test_images=test_images, geometry=geometry)
-    settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target)
+    settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target,
+                             pupils=pupils)
 
     with _progress() as progress:
         task = progress.add_task(f"batch ({backend})", total=None)

@@ -1,8 +1,10 @@
 """One correction job, as run by a worker process: no database, plain data in and out.
 
-:func:`run_correction` corrects the panel for every configured pupil position and test image,
-writes the first case's corrected panel and retinal images as the job's artifacts and returns
-the metrics. It is a top-level function of picklable arguments so that any executor (a local
+:func:`run_correction` corrects the panel once per test image, solving for the pupil
+positions ``solve_pupils`` names (by default every configured pupil position at once: the
+eye-box-robust correction), evaluates that one panel at every configured pupil position, writes
+the first image's corrected panel and retinal images as the job's artifacts and returns the
+metrics. It is a top-level function of picklable arguments so that any executor (a local
 process pool, a Dask cluster) can run it. Each worker process keeps the projections it built
 (P per geometry and pupil) in memory, on top of the on-disk cache.
 """
@@ -17,8 +19,9 @@ import numpy as np
 from ..defects import DefectMap
 from ..images import save_png16, test_image
 from ..optics import DisplayGeometry
-from ..pipeline import correct_panel
-from ..projection import build_projection
+from ..pipeline import correct_panel, pupil_metrics
+from ..eyebox import parse_pupils
+from ..projection import build_eyebox_projection, build_projection
 from ..report import json_safe
 from .artifacts import ArtifactStore
 
@@ -29,12 +32,17 @@ _PROJECTIONS_KEPT = 16
 _VIEWS: dict = {}
 
 
-def _projection(geometry: DisplayGeometry, pupil, cache_dir):
-    key = (geometry.key(), tuple(pupil), cache_dir)
+def _projection(geometry: DisplayGeometry, pupils, cache_dir):
+    """P for one pupil, or stacked over several (eye-box robust), kept per worker process."""
+    pupils = tuple(tuple(float(v) for v in p) for p in pupils)
+    key = (geometry.key(), pupils, cache_dir)
     if key in _PROJECTIONS:
         _PROJECTIONS.move_to_end(key)
         return _PROJECTIONS[key]
-    projection = build_projection(geometry, pupil_offset_mm=tuple(pupil), cache_dir=cache_dir)
+    if len(pupils) == 1:
+        projection = build_projection(geometry, pupil_offset_mm=pupils[0], cache_dir=cache_dir)
+    else:
+        projection = build_eyebox_projection(geometry, pupils=np.asarray(pupils), cache_dir=cache_dir)
     _PROJECTIONS[key] = projection
     while len(_PROJECTIONS) > _PROJECTIONS_KEPT:
         _PROJECTIONS.popitem(last=False)
@@ -102,14 +110,20 @@ def run_correction(job_id: int, spec: dict) -> dict:
     geometry = DisplayGeometry.from_dict(spec["geometry"])
     defects = DefectMap.from_bytes(spec["defect_map"], "json")
     options = spec["correction"]
+    offsets = [tuple(p) for p in options["pupil_offsets_mm"]]
+    solve_for = options.get("solve_pupils", "configured")
+    solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for, geometry)
+    projection = _projection(geometry, solve_offsets, spec["cache_dir"])
     cases, first = [], None
-    for pupil in options["pupil_offsets_mm"]:
-        projection = _projection(geometry, pupil, spec["cache_dir"])
-        for image in options["test_images"]:
-            result = correct_panel(_view(image, geometry), defects, geometry, projection=projection,
-                                   solver=options["solver"], iterations=options["iterations"],
-                                   target=options["target"])
-            m = result.metrics
+    for image in options["test_images"]:
+        # one corrected panel per image (a panel cannot follow the eye), seen from every pupil
+        view = _view(image, geometry)
+        result = correct_panel(view, defects, geometry, projection=projection, solver=options["solver"],
+                               iterations=options["iterations"], target=options["target"])
+        panels = {"defect_free": result.panel, "defective": result.defective_panel,
+                  "corrected": result.corrected_panel}
+        for pupil in offsets:
+            m = pupil_metrics(view, geometry, _projection(geometry, [pupil], spec["cache_dir"]), panels)
             cases.append(json_safe({
                 "pupil_offset_mm": [float(v) for v in pupil],
                 "image": image,
@@ -119,10 +133,11 @@ def run_correction(job_id: int, spec: dict) -> dict:
                          "ideal": m["against_ideal"]["corrected"]["ssim"]},
                 "uncorrected_psnr_db": {"panel": m["against_panel"]["defective"]["psnr_db"],
                                         "ideal": m["against_ideal"]["defective"]["psnr_db"]},
-                "solver": {k: m["solver"][k] for k in ("method", "iterations", "seconds", "kkt_residual")},
+                "solver": {k: result.metrics["solver"][k] for k in ("method", "iterations", "seconds",
+                                                                   "kkt_residual")},
             }))
-            if first is None:
-                first = result
+        if first is None:
+            first = result
     with ArtifactStore(spec["artifacts_dir"]).staging(job_id) as folder:
         _write_artifacts(folder, first)
     return {"cases": cases, "artifact_case": 0, "seconds": time.perf_counter() - start}

@@ -38,6 +38,11 @@ class CorrectionSettings(BaseModel):
         A name from ``solvers.available()``.
     target : {'panel', 'ideal'}
         What the solver aims for (see :func:`defectfix.pipeline.correct_panel`).
+    solve_pupils : str
+        Pupil positions the correction is solved for: 'configured' (default: all of
+        ``pupil_offsets_mm`` at once, the eye-box-robust correction), 'center' (the seed's
+        single-pupil method), 'grid:NxN' or offsets 'x,y;x,y' in mm. The panel is always
+        evaluated at ``pupil_offsets_mm``.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -49,6 +54,29 @@ class CorrectionSettings(BaseModel):
     iterations: int = Field(30, ge=1, le=10_000)
     solver: str = "sart"
     target: Literal["panel", "ideal"] = "panel"
+    solve_pupils: str = "configured"
+
+    @field_validator("solve_pupils")
+    @classmethod
+    def _pupil_spec(cls, spec):
+        if spec == "configured":
+            return spec
+        from ...errors import ProjectionError
+        from ...eyebox import parse_pupils
+        from ...optics import DisplayGeometry
+
+        try:  # the syntax; whether the pupils fit a geometry's eye box is checked per job
+            parse_pupils(spec, DisplayGeometry.prototype())
+        except ProjectionError as exc:
+            raise ValueError(str(exc)) from None
+        return spec
+        try:
+            points = [tuple(float(v) for v in item.split(",")) for item in spec.split(";") if item.strip()]
+        except ValueError:
+            points = []
+        if not points or any(len(p) != 2 for p in points):
+            raise ValueError(f"solve_pupils must be 'configured', 'center', 'grid:NxN' or 'x,y;x,y', got {spec!r}")
+        return spec
 
     @field_validator("test_images")
     @classmethod
