@@ -1,9 +1,13 @@
-"""SART kernel, P builder and eye-box scaling benchmark: ``python benchmarks/speed.py [--quick]``."""
+"""SART kernel, P builder and eye-box scaling benchmark: ``python benchmarks/speed.py [--quick]``.
 
-import sys
+The same command as ``defectfix bench speed`` (it registers only that one, so it runs alone).
+"""
 
-from defectfix.cli import main
+import typer
+
+from defectfix.bench import speed
 
 if __name__ == "__main__":
-    sys.argv = ["defectfix", "bench", "speed", *sys.argv[1:]]
-    main()
+    app = typer.Typer(add_completion=False)
+    speed.register(app)
+    app()

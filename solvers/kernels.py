@@ -553,6 +553,7 @@ class SARTKernel:
         self._w = torch.from_numpy(np.array(w))
         self._step = torch.from_numpy(np.array(float(relaxation) * v, dtype=np.float32))
         self._r = torch.from_numpy(self.problem.target.astype(np.float32))
+        self._neg_wr = -(self._w * self._r)  # w o (P x - r) = (P x) o w + (-w o r): one pass
         self._y = torch.empty((m, c), dtype=torch.float32)
         self._g = torch.empty((n, c), dtype=torch.float32)
         self._lower, self._upper = (self._bound(b) for b in self.problem.bounds)
@@ -585,7 +586,7 @@ class SARTKernel:
         xt = torch.from_numpy(x)
         y, g = self._y, self._g
         torch.mm(self._P, xt, out=y)
-        y.sub_(self._r).mul_(self._w)
+        torch.addcmul(self._neg_wr, y, self._w, out=y)
         torch.mm(self._PT, y, out=g)
         xt.addcmul_(g, self._step, value=-1.0)
         self._project(xt)

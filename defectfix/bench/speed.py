@@ -289,9 +289,9 @@ def _scaling_case(task: dict) -> dict:
     op = eyebox.operator
     setup = time.perf_counter() - start
     N = P.shape[1]
-    panel = np.random.default_rng(0).random((N, 3), dtype=np.float32)
-    problem = solvers.Problem(op, op.matvec(panel), None, None)
-    kernel = SARTKernel(problem)
+    compact_op, compaction = op.compacted()
+    panel = compaction.restrict(np.random.default_rng(0).random((N, 3), dtype=np.float32))
+    kernel = SARTKernel(solvers.Problem(compact_op, compact_op.matvec(panel), None, None))
     x = kernel.start(panel * 0.5)
     iteration = _median_seconds(lambda: kernel.step(x), task["repeats"])
     floor = floor_bytes(kernel.problem.operator.matrix)
@@ -330,9 +330,18 @@ def _correction_case(task: dict) -> dict:
     start = time.perf_counter()
     op = eyebox.operator
     target = op.matvec(panel)
-    problem = solvers.Problem(op, target, mask, values)
-    compact, compaction = compact_problem(problem)
+    compact_op, compaction = op.compacted() if hasattr(op, "compacted") else (op, None)
+    if compaction is None:
+        compact, compaction = compact_problem(solvers.Problem(op, target, mask, values))
+    else:
+        compact = solvers.Problem(compact_op, target, compaction.restrict(mask), compaction.restrict(values))
     setup = time.perf_counter() - start
+    xs = compaction.restrict(x0)
+    methods = [m for m in task["methods"] if m in solvers.available()]
+    # The peak of a correction as a user runs it (no measuring callback); also the warm-up that
+    # caches the solver's per-operator data (weights, Lipschitz constant).
+    solvers.solve(compact, method=methods[0], x0=xs, max_iter=20, tol=0.0)
+    peak = _rss_bytes("VmHWM") - base
     lit = _lit_rows(eyebox)
     scale = np.repeat(np.sqrt(eyebox.weights), eyebox.rows_per_pupil)[:, None]
     truth = (target / np.where(scale > 0, scale, 1))[lit]
@@ -341,12 +350,10 @@ def _correction_case(task: dict) -> dict:
     def quality(x):
         return psnr(truth, (cop.matvec(np.ascontiguousarray(x, dtype=np.float32)) / np.where(scale > 0, scale, 1))[lit])
 
-    xs = compaction.restrict(x0)
     runs = {}
-    methods = [m for m in task["methods"] if m in solvers.available()]
     for method in methods:
         options = {"record_objective": False} if method in ("pg", "sart") else {}
-        iterations = task["iterations"] if method != "lbfgsb" else min(150, task["iterations"])
+        iterations = task["iterations"]
         solvers.solve(compact, method=method, x0=xs, max_iter=1, tol=0.0, **options)  # caches weights / L
         curve, spent = [], [0.0]
 
@@ -360,7 +367,6 @@ def _correction_case(task: dict) -> dict:
                                callback=record, **options)
         runs[method] = {"curve": curve, "wall_s": time.perf_counter() - start - spent[0],
                         "iterations": int(result.iterations)}
-    peak = _rss_bytes("VmHWM") - base
     reference_method = next(m for m in ("reference", "pg", "sart") if m in solvers.available())
     reference = solvers.solve(compact, method=reference_method, x0=xs, max_iter=task["reference_iterations"])
     reference_db = max(quality(reference.x), max(c[2] for run in runs.values() for c in run["curve"]))
@@ -403,7 +409,7 @@ def _builder_rates(repeats: int, *, rotated: bool = True) -> list[dict]:
 
 
 def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | None = None,
-                        memory_budget_gib: float = 16.0, progress=None) -> dict:
+                        memory_budget_gib: float = 14.0, progress=None) -> dict:
     """Run every section and write ``speed[_quick].{md,png}``, ``speed[_quick]_*.csv``.
 
     Parameters
@@ -449,15 +455,15 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
         del P
 
     corrections = []
-    retina = 2.0 if quick else 4.0
+    # (retina, pupils, iterations per solver, iterations of the reference optimum)
+    cases = [(2.0, 1, 60, 300)] if quick else [(2.0, 1, 300, 1500), (4.0, 1, 300, 1500), (4.0, 25, 200, 500)]
     with tempfile.TemporaryDirectory(prefix="defectfix-speed-") as cache_dir:
-        for pupils in ((1,) if quick else (1, 25)):
+        for retina, pupils, iterations, reference_iterations in cases:
             say(f"correction: prototype, {retina:g}x retina, {pupils} pupil(s)")
             _eyebox("prototype", retina, pupils, cache=True, cache_dir=cache_dir)  # P cached
             task = {"kind": "correction", "panel": "prototype", "retina": retina, "pupils": pupils,
-                    "cache_dir": cache_dir, "iterations": 60 if quick else 400,
-                    "methods": ["pg", "sart"] if quick else ["pg", "lbfgsb", "sart"],
-                    "reference_iterations": 300 if quick else 3000}
+                    "cache_dir": cache_dir, "iterations": iterations, "methods": ["pg", "sart"],
+                    "reference_iterations": reference_iterations}
             corrections.append({"task": task, **_run_worker(task, timeout=3000)})
 
     scaling = []
@@ -468,10 +474,12 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
         say(f"scaling: {panel}, {r:g}x retina, {k} pupil(s)")
         row = {"panel": panel, "retina": r, "pupils": k}
         one = single.get((panel, r))
-        estimate = one["nnz"] * k * 20 / _GIB + 0.5 if one else None  # P, compact indices, P^T
+        # P, compact indices and P^T: 20 bytes per entry; targets (float32 + float64) and
+        # buffers: 36 bytes per row; panel vectors: 48 bytes per column.
+        estimate = (one["nnz"] * k * 20 + one["rows"] * k * 36 + one["columns"] * 48) / _GIB + 0.3 if one else None
         if estimate is not None and estimate > memory_budget_gib:
-            row["skipped"] = (f"estimated peak {estimate:.1f} GiB (about 20 bytes per entry x "
-                              f"{one['nnz'] * k / 1e6:.0f} M entries) exceeds the {memory_budget_gib:g} GiB budget")
+            row["skipped"] = (f"estimated peak {estimate:.1f} GiB ({one['nnz'] * k / 1e6:.0f} M entries at 20 "
+                              f"bytes plus vectors) exceeds the {memory_budget_gib:g} GiB budget")
         else:
             result = _run_worker({"kind": "scaling", "panel": panel, "retina": r, "pupils": k,
                                   "repeats": max(3, repeats // 2), "bandwidth": bw}, timeout=3000)
@@ -646,7 +654,7 @@ def register(bench_app: typer.Typer) -> None:
     def speed(
         quick: bool = typer.Option(False, "--quick", help="Prototype only, 2x retina, 1 and 9 pupils (about a minute)."),
         repeats: int = typer.Option(None, min=1, help="Timed repeats per measurement (default 7, quick 3)."),
-        memory_budget_gib: float = typer.Option(16.0, help="Skip scaling cases whose estimated peak exceeds this."),
+        memory_budget_gib: float = typer.Option(14.0, help="Skip scaling cases whose estimated peak exceeds this."),
         out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
     ):
         """SART kernel vs scipy and the memory floor, P builder rays/s, correction time and memory,
