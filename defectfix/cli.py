@@ -103,7 +103,8 @@ def _print_metrics(result, title: str):
     out.print(
         f"P: {p['rows']} x {p['columns']}, {p['nnz']} nonzeros ({built});"
         f" {s['method']}: {s['iterations']} iterations in {s['seconds']:.2f} s"
-        f" ({1000 * s['seconds'] / max(1, s['iterations']):.1f} ms each), KKT residual {s['kkt_residual']:.2e}"
+        f" ({1000 * s['seconds'] / max(1, s['iterations']):.1f} ms each, after {s['operator_setup_seconds']:.2f} s"
+        f" of one-time kernel setup), KKT residual {s['kkt_residual']:.2e}"
     )
 
 

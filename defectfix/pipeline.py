@@ -255,6 +255,10 @@ def correct_panel(
     free = None
     if localize_radius_ei is not None:
         free = localized_pixels(defects, geometry, localize_radius_ei)
+    else:
+        _ = projection.operator  # built once per P (transpose, compaction, weights): not per solve
+    timings["operator_setup"] = time.perf_counter() - start
+    start = time.perf_counter()
     result, corrected = _solve(projection, goal, mask, values, defective, free, solver=solver,
                                iterations=iterations, tol=tol, callback=callback,
                                options=solver_options or {})
@@ -276,6 +280,7 @@ def correct_panel(
             "iterations": int(result.iterations),
             "stop_reason": result.stop_reason,
             "seconds": timings["solve"],
+            "operator_setup_seconds": timings["operator_setup"],
             "kkt_residual": float(result.kkt_residual),
             "objective": float(result.objective),
             "free_pixels": int(H * W if free is None else free.sum()),
