@@ -84,7 +84,8 @@ log = logging.getLogger(__name__)
 
 BACKENDS = ("serial", "local", "dask")
 MAP_SUFFIXES = (".json", ".csv", ".png")
-VOLATILE_METRICS = (("solver", "seconds"), ("projection", "build_seconds"), ("projection", "from_cache"))
+VOLATILE_METRICS = (("solver", "seconds"), ("solver", "operator_setup_seconds"), ("projection", "build_seconds"),
+                    ("projection", "from_cache"))
 """Entries of ``metrics.json`` that differ between runs: wall-clock times, and whether this
 run's P came from the cache (every job of one run reports the parent's P)."""
 
