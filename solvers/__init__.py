@@ -16,10 +16,16 @@ Examples
 (20, 3)
 """
 
+import importlib.util
+
 from .errors import OperatorError, OptionError, ProblemError, SolverError
+from .lbfgsb import LBFGSB
 from .operators import LinearOperator, SparseOperator, aslinearoperator, dottest
+from .plugins import SolverPluginWarning, load_plugins
 from .problem import Problem
+from .projected_gradient import ProjectedGradient
 from .projection import fix_values, project, projection_box
+from .reference import Reference
 from .registry import available, get, register, solve, unregister
 from .result import SolverResult
 from .sart import SART, SARTState, sart_weights
@@ -34,6 +40,12 @@ __all__ = [
     "SART",
     "SARTState",
     "sart_weights",
+    "ProjectedGradient",
+    "LBFGSB",
+    "Reference",
+    "load_plugins",
+    "SolverPluginWarning",
+    "JAXOPT_AVAILABLE",
     "SolverResult",
     "LinearOperator",
     "SparseOperator",
@@ -48,4 +60,39 @@ __all__ = [
     "OptionError",
 ]
 
-register(SART.name, SART)
+for _solver in (SART, ProjectedGradient, LBFGSB, Reference):
+    register(_solver.name, _solver)
+
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # e.g. a module blocked with sys.modules[name] = None
+        return False
+
+
+#: Whether jax and jaxopt are installed, so that 'jaxopt-pg' and 'jaxopt-lbfgsb' are registered.
+JAXOPT_AVAILABLE = _installed("jax") and _installed("jaxopt")
+
+
+def _jaxopt_factory(class_name: str):
+    """A factory that imports :mod:`solvers.jaxopt_backend` (and jax) only when first used."""
+
+    def factory(**options):
+        try:
+            from . import jaxopt_backend
+        except Exception as exc:  # installed but broken: say so instead of a traceback
+            raise SolverError(
+                f"the jaxopt backend cannot be imported ({type(exc).__name__}: {exc}); "
+                "install it with: pip install 'defectfix[jax]'"
+            ) from exc
+        return getattr(jaxopt_backend, class_name)(**options)
+
+    factory.__name__ = factory.__qualname__ = class_name
+    return factory
+
+
+if JAXOPT_AVAILABLE:
+    register("jaxopt-pg", _jaxopt_factory("JaxoptProjectedGradient"))
+    register("jaxopt-lbfgsb", _jaxopt_factory("JaxoptLBFGSB"))

@@ -267,3 +267,28 @@ class Problem:
         if not free.any():
             return 0.0
         return float(np.max(np.abs(step[free])))
+
+    def duality_gap(self, x) -> float:
+        """Certified bound on ``objective(x) - min objective`` for a feasible ``x``.
+
+        ``sum over free entries of g_i (x_i - s_i)`` with ``g = P^T (P x - r)`` and ``s`` the
+        box corner minimising ``<g, s>`` (``lower`` where ``g > 0``, ``upper`` where
+        ``g < 0``): the Frank-Wolfe gap, which equals the Lagrangian duality gap at the dual
+        point ``P x - r``. Computed in float64; ``inf`` when a free entry's gradient points
+        towards an infinite bound.
+
+        Notes
+        -----
+        Convexity gives ``f(x*) >= f(x) + <g, x* - x> >= f(x) - <g, x - s>``. Because the
+        objective is quadratic, ``0.5 ||P x - P x*||^2 <= f(x) - f(x*)`` as well, so the gap
+        also bounds how far ``P x`` (the retinal image) can be from the optimum's. Meaningful
+        only for feasible ``x`` (fixed values exact, bounds held).
+        """
+        x = self._check_x(x).astype(np.float64)
+        g = self.gradient(x)
+        shape = x.shape
+        corner = np.where(g > 0, np.broadcast_to(self.lower, shape),
+                          np.broadcast_to(self.upper, shape))
+        with np.errstate(invalid="ignore"):
+            terms = np.where(g == 0.0, 0.0, g * (x - corner))
+        return float(max(np.sum(terms[self._free_mask]), 0.0))

@@ -2,7 +2,9 @@
 
 A factory is any callable taking hyperparameters as keyword arguments and returning a solver
 object with ``run(problem, x0=None, callback=None) -> SolverResult`` (a solver class itself is
-such a factory). Other modules (projected gradient, L-BFGS-B, plug-ins) call :func:`register`.
+such a factory). The package registers its own solvers on import; third-party solvers come
+from the ``defectfix.solvers`` entry-point group (:mod:`solvers.plugins`), loaded the first time
+:func:`available` or :func:`get` is called.
 """
 
 from __future__ import annotations
@@ -52,8 +54,15 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(_key(name), None)
 
 
+def _load_plugins() -> None:
+    from .plugins import load_plugins
+
+    load_plugins()
+
+
 def available() -> list[str]:
-    """Sorted names of the registered solvers."""
+    """Sorted names of the registered solvers, installed plug-ins included."""
+    _load_plugins()
     return sorted(_REGISTRY)
 
 
@@ -66,6 +75,8 @@ def get(name: str) -> Callable[..., Any]:
         If ``name`` is unknown; the message lists the available names.
     """
     key = _key(name)
+    if key not in _REGISTRY:
+        _load_plugins()
     try:
         return _REGISTRY[key]
     except KeyError:
@@ -94,7 +105,8 @@ def solve(problem, method: str = "sart", x0=None, max_iter: int | None = None,
         See the solver's ``run``.
     **options
         Further hyperparameters of the solver (for SART: ``relaxation``, ``dtype``,
-        ``weights``, ``record_objective``, ``record_kkt``).
+        ``weights``, ``record_objective``, ``record_kkt``; see each solver's class, and
+        ``docs/solvers.md``).
 
     Returns
     -------

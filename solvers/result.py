@@ -10,7 +10,7 @@ import numpy as np
 __all__ = ["SolverResult", "STOP_REASONS"]
 
 #: Values of :attr:`SolverResult.stop_reason`.
-STOP_REASONS = ("max_iter", "tol", "callback")
+STOP_REASONS = ("max_iter", "tol", "callback", "stalled", "non_finite")
 
 
 @dataclass
@@ -25,8 +25,10 @@ class SolverResult:
         Number of iterations performed in this run.
     converged : bool
         True when the solver's tolerance test was met (``stop_reason == "tol"``).
-    stop_reason : {'max_iter', 'tol', 'callback'}
-        Why the run ended.
+    stop_reason : {'max_iter', 'tol', 'callback', 'stalled', 'non_finite'}
+        Why the run ended: 'stalled' when the solver could make no further progress on its own
+        (e.g. a failed line search), 'non_finite' when an update produced NaN or inf (``x`` is
+        then the last finite iterate).
     history : list of dict
         One dict per iteration with at least ``iteration`` (1-based), ``objective``
         (``0.5 ||P x_k - r||_F^2`` or None when not recorded), ``change``
@@ -41,6 +43,9 @@ class SolverResult:
         Duration of the whole run, final evaluation included.
     state : object, optional
         The solver's final state, for a further ``update`` or for inspection.
+    info : dict
+        Solver-specific extras (e.g. function evaluations, line-search restarts, the
+        reference's optimality certificate); empty by default.
 
     Notes
     -----
@@ -57,6 +62,7 @@ class SolverResult:
     method: str = ""
     wall_time_s: float = 0.0
     state: Any = field(default=None, repr=False)
+    info: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def __iter__(self):
         return iter((self.x, self.state))
