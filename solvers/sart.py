@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import OptionError, ProblemError
 from .problem import Problem
+from .base import start_point
 from .result import SolverResult
 
 __all__ = ["SART", "SARTState", "sart_weights"]
@@ -299,19 +300,7 @@ class SART:
             If ``x0`` has the wrong shape or is not finite.
         """
         dt = self.dtype
-        n, c = problem.x_shape
-        if x0 is None:
-            x = np.zeros((n, c), dtype=dt)
-        else:
-            x0 = np.asarray(x0)
-            if x0.ndim == 1 and c == 1:
-                x0 = x0[:, None]
-            if x0.shape != (n, c):
-                raise ProblemError(f"x0 must have shape {(n, c)}, got {np.shape(x0)}")
-            if not np.all(np.isfinite(x0)):
-                raise ProblemError("x0 contains NaN or infinite values")
-            x = np.array(x0, dtype=dt)
-
+        x = start_point(problem, x0, dt)
         lower = problem.lower if np.ndim(problem.lower) == 0 else problem.lower.astype(dt)
         upper = problem.upper if np.ndim(problem.upper) == 0 else problem.upper.astype(dt)
         if np.ndim(lower) == 0:
@@ -320,8 +309,6 @@ class SART:
             upper = dt.type(upper)
         fixed_mask = problem.fixed_mask
         fixed_values = problem.fixed_values.astype(dt)
-        np.clip(x, lower, upper, out=x)
-        np.copyto(x, fixed_values, where=fixed_mask)
 
         base_op = problem.operator
         op = _typed_operator(base_op, dt)
