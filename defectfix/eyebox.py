@@ -75,8 +75,7 @@ def eyebox_psnr(panels: dict, reference: np.ndarray, projection: EyeboxProjectio
     from .pipeline import lit_region
 
     out = {name: np.zeros(projection.n_pupils) for name in panels}
-    for k in range(projection.n_pupils):
-        block = projection.block(k)
+    for k, block in enumerate(projection.blocks):
         box = lit_region(block)
         ref = block.retina_image(reference)[box]
         for name, panel in panels.items():

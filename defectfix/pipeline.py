@@ -114,7 +114,7 @@ def localized_pixels(defects: DefectMap, geometry: DisplayGeometry, radius_ei: f
 def _pupil_blocks(projection) -> list:
     """The per-pupil projections of a single or stacked P (unscaled)."""
     if isinstance(projection, EyeboxProjection):
-        return [projection.block(k) for k in range(projection.n_pupils)]
+        return list(projection.blocks)
     return [projection]
 
 

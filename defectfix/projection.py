@@ -549,6 +549,11 @@ class EyeboxProjection:
             raise ProjectionError(f"pupil index must be in [0, {self.n_pupils}), got {k}")
         return slice(k * self.rows_per_pupil, (k + 1) * self.rows_per_pupil)
 
+    @cached_property
+    def blocks(self) -> tuple:
+        """Every pupil's :meth:`block`, made once: a batch reuses them for every panel."""
+        return tuple(self.block(k) for k in range(self.n_pupils))
+
     def block(self, k: int) -> Projection:
         """Pupil ``k`` alone as a :class:`Projection` (unscaled, a copy of its rows)."""
         rows = self.matrix[self.row_slice(k)]
