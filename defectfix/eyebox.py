@@ -7,52 +7,29 @@ assume eye tracking, so defectfix can solve over P stacked for a grid of pupil p
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
 from .errors import ProjectionError
 from .metrics import psnr
 from .optics import DisplayGeometry
-from .projection import EyeboxProjection, eyebox_pupil_grid
+from .projection import EyeboxProjection
+from .pupils import parse_pupils as _parse_spec
 
 __all__ = ["parse_pupils", "eyebox_psnr", "plot_eyebox_psnr"]
 
-_GRID = re.compile(r"^grid:(\d+)x(\d+)$")
 
+def parse_pupils(spec, geometry: DisplayGeometry) -> np.ndarray:
+    """Pupil centres (K, 2) in mm of a pupil spec: ``parse_pupils(spec).offsets_mm(geometry)``.
 
-def parse_pupils(spec: str, geometry: DisplayGeometry) -> np.ndarray:
-    """Pupil centres (K, 2) in mm from a spec.
-
-    Parameters
-    ----------
-    spec : str
-        ``'center'``; ``'grid:NxN'`` (an N x N grid over every position where the pupil stays in
-        the eye box); or a list ``'x,y;x,y;...'`` of offsets in mm.
+    Kept for callers of the old name; the parser is :func:`defectfix.pupils.parse_pupils`
+    (which accepts every form listed there).
 
     Raises
     ------
     ProjectionError
         For a malformed spec or a non-square grid.
     """
-    text = spec.strip().lower()
-    if text in ("center", "centre"):
-        return np.zeros((1, 2))
-    match = _GRID.match(text)
-    if match:
-        nx, ny = int(match.group(1)), int(match.group(2))
-        if nx != ny or nx < 1:
-            raise ProjectionError(f"pupil grid must be square (grid:NxN with N >= 1), got {spec!r}")
-        return eyebox_pupil_grid(geometry, nx * ny)
-    try:
-        points = [tuple(float(v) for v in item.split(",")) for item in text.split(";") if item.strip()]
-    except ValueError:
-        points = []
-    if not points or any(len(p) != 2 for p in points):
-        raise ProjectionError(
-            f"cannot read pupils {spec!r}: use 'center', 'grid:5x5' or offsets 'x,y;x,y' in mm"
-        )
-    return np.asarray(points, dtype=np.float64)
+    return _parse_spec(spec).offsets_mm(geometry)
 
 
 def eyebox_psnr(panels: dict, reference: np.ndarray, projection: EyeboxProjection) -> dict:

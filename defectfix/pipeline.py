@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,9 +21,72 @@ from .projection import EyeboxProjection, Projection, build_projection, ideal_re
 from .resample import resample_view
 from .texture import as_image
 
-__all__ = ["CorrectionResult", "correct_panel", "magnifier_view", "lit_region", "localized_pixels", "pupil_metrics", "TARGETS"]
+__all__ = [
+    "CorrectionResult",
+    "correct_panel",
+    "magnifier_view",
+    "lit_region",
+    "localized_pixels",
+    "pupil_metrics",
+    "solver_operator",
+    "check_solver",
+    "check_target",
+    "TARGETS",
+]
 
 TARGETS = ("panel", "ideal")
+
+# Solver operators per projection object, dropped when the projection is collected. Keyed by
+# id() because a Projection (a frozen dataclass holding a sparse matrix) is not hashable.
+_OPERATORS: dict = {}
+_OPERATORS_LOCK = threading.Lock()
+
+
+def solver_operator(projection):
+    """The fast solvers operator of a projection's P, made once per projection object.
+
+    Its transpose, column compaction and SART weights are then computed once and reused by
+    every solve on that projection (a batch, the service's workers). The optics layer knows
+    nothing of solvers; this is where P meets them.
+
+    Parameters
+    ----------
+    projection : Projection or EyeboxProjection
+
+    Returns
+    -------
+    solvers operator
+        :func:`solvers.kernels.fast_operator` of ``projection.matrix``: the threaded torch kernel
+        when torch is installed, else ``solvers.SparseOperator``.
+    """
+    key = id(projection)
+    with _OPERATORS_LOCK:
+        entry = _OPERATORS.get(key)
+        if entry is not None and entry[0]() is projection:
+            return entry[1]
+    operator = fast_operator(projection.matrix)  # outside the lock: may take a while
+    with _OPERATORS_LOCK:
+        entry = _OPERATORS.get(key)
+        if entry is not None and entry[0]() is projection:
+            return entry[1]  # another thread made it first: keep one operator per projection
+        _OPERATORS[key] = (weakref.ref(projection), operator)
+        weakref.finalize(projection, _OPERATORS.pop, key, None)
+    return operator
+
+
+def check_solver(name: str) -> str:
+    """``name`` if it is a registered solver, else a DefectfixError naming the available ones."""
+    available = solvers.available()
+    if name not in available:
+        raise DefectfixError(f"unknown solver {name!r}; available: {', '.join(available)}")
+    return name
+
+
+def check_target(name: str) -> str:
+    """``name`` if it is one of :data:`TARGETS`, else a DefectfixError."""
+    if name not in TARGETS:
+        raise DefectfixError(f"target must be one of {TARGETS}, got {name!r}")
+    return name
 
 
 @dataclass
@@ -123,7 +188,7 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
     H, W = mask.shape[:2]
     x0 = x0.reshape(H * W, 3)
     if free is None:
-        operator, columns = projection.operator, None
+        operator, columns = solver_operator(projection), None
         problem = solvers.Problem(operator, goal, mask.reshape(H * W, 3), values.reshape(H * W, 3))
     else:
         columns = np.flatnonzero(free)
@@ -220,8 +285,8 @@ def correct_panel(
     CorrectionResult
     """
     geometry = geometry or DisplayGeometry.prototype()
-    if target not in TARGETS:
-        raise DefectfixError(f"target must be one of {TARGETS}, got {target!r}")
+    check_target(target)
+    check_solver(solver)
     _check_fits(defects, geometry)
     timings = {}
     start = time.perf_counter()
@@ -256,7 +321,7 @@ def correct_panel(
     if localize_radius_ei is not None:
         free = localized_pixels(defects, geometry, localize_radius_ei)
     else:
-        _ = projection.operator  # built once per P (transpose, compaction, weights): not per solve
+        solver_operator(projection)  # built once per P (transpose, compaction, weights): not per solve
     timings["operator_setup"] = time.perf_counter() - start
     start = time.perf_counter()
     result, corrected = _solve(projection, goal, mask, values, defective, free, solver=solver,

@@ -132,17 +132,15 @@ class Projection:
     build_seconds: float = 0.0
     from_cache: bool = False
 
-    @cached_property
+    @property
     def operator(self):
-        """P wrapped once for the solvers, so its transpose, column compaction and SART weights
-        are computed once and reused by every solve on this projection.
+        """Deprecated: use :func:`defectfix.pipeline.solver_operator` (the same cached object).
 
-        The threaded torch kernel (:class:`solvers.kernels.TorchCSROperator`) when torch is
-        installed, else ``solvers.SparseOperator`` (scipy; logged once).
+        Kept while callers switch; the optics layer itself does not pick solver kernels.
         """
-        from solvers.kernels import fast_operator
+        from .pipeline import solver_operator
 
-        return fast_operator(self.matrix)
+        return solver_operator(self)
 
     @property
     def retina_shape(self) -> tuple:
@@ -594,12 +592,12 @@ class EyeboxProjection:
             raise ProjectionError(f"panel must have shape {(H, W, 3)}, got {panel.shape}")
         return self.unstack(self.matrix @ panel.reshape(H * W, 3))
 
-    @cached_property
+    @property
     def operator(self):
-        """The stacked P wrapped once for the solvers (see :attr:`Projection.operator`)."""
-        from solvers.kernels import fast_operator
+        """Deprecated: use :func:`defectfix.pipeline.solver_operator` (the same cached object)."""
+        from .pipeline import solver_operator
 
-        return fast_operator(self.matrix)
+        return solver_operator(self)
 
 
 def build_eyebox_projection(geometry: DisplayGeometry, *, pupils=9, weights=None, progress=None,
