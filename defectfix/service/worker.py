@@ -7,26 +7,27 @@ lease until any worker claims it again (the attempt is counted; after
 ``Settings.job_max_attempts`` the job fails instead).
 
 The executor is the seam between the worker and where jobs run: anything with the
-``concurrent.futures.Executor`` interface. :func:`make_executor` builds a local process pool
-(default) or, with ``worker_backend='dask'``, a Dask ``Client.get_executor()`` on
-``dask_address`` (or a local cluster); both run :func:`defectfix.service.correction.run_correction`.
+``concurrent.futures.Executor`` interface. :func:`make_executor` builds, through
+:mod:`defectfix.executors` (the seam the batch shares), a local process pool (default) or, with
+``worker_backend='dask'``, a Dask executor on ``dask_address`` (or a local cluster); both run
+:func:`defectfix.service.correction.run_correction`.
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
-import multiprocessing
 import os
 import signal
 import socket
 import threading
 import time
 import uuid
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 
 from ..errors import DefectfixError
+from ..executors import DaskExecutor, process_pool
 from . import crud
 from .artifacts import ArtifactStore
 from .core.config import Settings
@@ -52,24 +53,6 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
-class _DaskExecutor:
-    """A Dask client's executor that also closes the client on shutdown."""
-
-    def __init__(self, address: str | None, workers: int):
-        from distributed import Client
-
-        self._client = Client(address) if address else Client(n_workers=workers, threads_per_worker=1,
-                                                               processes=True, dashboard_address=None)
-        self._executor = self._client.get_executor()
-
-    def submit(self, fn, /, *args, **kwargs) -> Future:
-        return self._executor.submit(fn, *args, **kwargs)
-
-    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
-        self._executor.shutdown(wait=wait)
-        self._client.close()
-
-
 def _warm_up() -> None:
     """Pool process initializer: die with the server, and import the pipeline before the first job."""
     _die_with_parent()
@@ -83,12 +66,9 @@ def make_executor(settings: Settings) -> Executor:
     so the first job does not wait for them.
     """
     if settings.worker_backend == "dask":
-        return _DaskExecutor(settings.dask_address, settings.workers)
-    pool = ProcessPoolExecutor(max_workers=settings.workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_warm_up)
-    for _ in range(settings.workers):
-        pool.submit(int)  # starts a process each (spawned on demand otherwise)
-    return pool
+        return DaskExecutor(settings.dask_address, workers=settings.workers)
+    # spawn, not forkserver: _die_with_parent needs the server itself as the process's parent
+    return process_pool(settings.workers, initializer=_warm_up, method="spawn", prestart=True)
 
 
 def _end(executor) -> None:
