@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from defectfix.defects import (
     ISO_CLASSES,
     ISO_LIMITS_PER_MILLION,
+    MAX_PANEL_SIDE,
     WORSE_THAN_IV,
     Classification,
     Defect,
@@ -701,6 +702,34 @@ def test_non_utf8_text():
 
 
 # ---- performance ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("side", [MAX_PANEL_SIDE + 1, 2**63 + 5, 10**20])
+def test_huge_panel_size_is_a_clear_error_not_an_overflow(side):
+    # Issue 14 item 2: width > 2^63 with two defects overflowed the int64 duplicate check.
+    two = [Defect.hot(0, 0), Defect.dead(1, 0)]
+    for size in ((side, 10), (10, side)):
+        with pytest.raises(DefectMapError, match="largest supported panel side"):
+            DefectMap(*size, two)
+    with pytest.raises(DefectMapError, match="largest supported panel side"):
+        DefectMap.from_bytes(f"# width={side}\n# height=10\nx,y,type,channel,state\n0,0,1,,\n1,0,2,,\n", "csv")
+    with pytest.raises(DefectMapError, match="largest supported panel side"):
+        DefectMap.from_json_dict({"width": side, "height": 10, "defects": [{"x": 0, "y": 0, "type": 1}]})
+    with pytest.raises(DefectMapError, match="largest supported panel side"):
+        DefectMap.simulate(side, 10, density_multiplier=1)
+
+
+def test_largest_panel_side_still_works_and_duplicates_are_found_there():
+    side = MAX_PANEL_SIDE
+    far = DefectMap(side, side, [Defect.hot(side - 1, side - 1), Defect.stuck(side - 2, side - 1, "b", 1)])
+    assert far.counts() == {"type1": 1, "type2": 0, "type3": 1}
+    with pytest.raises(DefectMapError, match="already taken by defect #0"):
+        DefectMap(side, side, [Defect.hot(side - 1, side - 1), Defect.stuck(side - 1, side - 1, "b", 1)])
+
+
+def test_deeply_nested_json_is_a_clear_error():
+    with pytest.raises(DefectMapError, match="nested too deeply"):
+        DefectMap.from_bytes(b"[" * 100_000, "json")
 
 
 def test_100x_class_iv_on_the_prototype_is_fast():
