@@ -1,0 +1,66 @@
+"""Build of the one compiled part of the package: the native kernels ``solvers._native._kernels``.
+
+Everything else (metadata, dependencies, packages) lives in ``pyproject.toml``; setuptools reads
+both. ``pip install -e .`` (or a wheel build) compiles the extension with the C compiler Python
+was built with; OpenMP is used when that compiler accepts ``-fopenmp`` (GCC, Clang with libomp),
+else the kernels run on one thread. No ``-march=native``: the baseline objects run on any CPU of
+the architecture and ``kernels_avx2.c`` carries its own target pragma, chosen at run time.
+
+The extension is optional: without a working compiler the install still succeeds and
+``solvers.native.available()`` is False (the solvers then fall back to torch or scipy).
+"""
+
+import os
+import tempfile
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+_SOURCES = ["module.c", "kernels_baseline.c", "kernels_avx2.c"]
+
+
+def _compiler_accepts(compiler, flag: str) -> bool:
+    """Whether ``compiler`` compiles and links a small OpenMP program with ``flag``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        source = os.path.join(tmp, "probe.c")
+        with open(source, "w") as f:
+            f.write("#include <omp.h>\nint main(void) { return omp_get_max_threads() > 0 ? 0 : 1; }\n")
+        try:
+            objects = compiler.compile([source], output_dir=tmp, extra_postargs=[flag])
+            compiler.link_executable(objects, "probe", output_dir=tmp, extra_postargs=[flag])
+        except Exception:  # CompileError, LinkError, a missing compiler: no OpenMP
+            return False
+    return True
+
+
+class BuildNative(build_ext):
+    """``build_ext`` that adds optimisation and, where the compiler has it, OpenMP."""
+
+    def build_extensions(self):
+        if self.compiler.compiler_type == "msvc":
+            compile_args, link_args = ["/O2", "/openmp"], []
+        else:
+            compile_args = ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-std=gnu11"]
+            link_args = []
+            if _compiler_accepts(self.compiler, "-fopenmp"):
+                compile_args.append("-fopenmp")
+                link_args.append("-fopenmp")
+            else:
+                self.announce("solvers._native: the compiler has no OpenMP, kernels run on one thread", level=3)
+        for ext in self.extensions:
+            ext.extra_compile_args = compile_args + list(ext.extra_compile_args or [])
+            ext.extra_link_args = link_args + list(ext.extra_link_args or [])
+        super().build_extensions()
+
+
+setup(
+    ext_modules=[
+        Extension(
+            "solvers._native._kernels",
+            sources=[os.path.join("solvers", "_native", name) for name in _SOURCES],
+            depends=[os.path.join("solvers", "_native", name) for name in ("kernels.h", "kernels_impl.h")],
+            optional=True,
+        )
+    ],
+    cmdclass={"build_ext": BuildNative},
+)

@@ -1,0 +1,54 @@
+/* Shared declarations of the native sparse kernels (see kernels_impl.h for the code).
+ *
+ * A CSR matrix is (indptr int64, indices int32, data float32). Dense blocks are row-major with
+ * a leading dimension ``ld`` (floats between consecutive rows) and ``nc`` <= 4 used lanes per
+ * row. Every kernel works on a range of rows [r0, r1) and is serial: the OpenMP drivers in
+ * module.c split the rows into fixed blocks, so results do not depend on the thread count.
+ */
+#ifndef SOLVERS_NATIVE_KERNELS_H
+#define SOLVERS_NATIVE_KERNELS_H
+
+#include <stdint.h>
+
+typedef struct {
+    const int64_t *indptr;
+    const int32_t *indices;
+    const float *data;
+} native_csr;
+
+/* Row pass: t = A x (lanes < nc); if r: t -= r; if res: res = t; if y: y = w o t (w per row
+ * when wmode == 1, per lane with leading dimension ldw when wmode == 2, none when 0).
+ * Returns the float64 sum of t^2 over the rows and lanes (0 when want_sq is 0). */
+typedef double (*native_rowpass_fn)(const native_csr *A, int64_t r0, int64_t r1, int nc,
+                                    const float *x, int64_t ldx,
+                                    const float *r, int64_t ldr,
+                                    float *res, int64_t ldres,
+                                    const float *w, int wmode, int64_t ldw,
+                                    float *y, int64_t ldy, int want_sq);
+
+/* Column pass of SART on A = P^T: g = A y; x_new = clip(x - step o g, lower, upper), then the
+ * fixed lanes (bit c of fixed_lanes[n]) reset to fixed_values; x is updated in place.
+ * sums[0] += ||x_new - x||^2, sums[1] += ||x||^2 (float64). lower / upper are arrays with their
+ * leading dimension when non-NULL, else the scalars lo / hi. */
+typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, int nc,
+                                  const float *y, int64_t ldy,
+                                  float *x, int64_t ldx,
+                                  const float *step,
+                                  float lo, const float *lower, int64_t ldlo,
+                                  float hi, const float *upper, int64_t ldhi,
+                                  const uint8_t *fixed_lanes, const float *fixed_values,
+                                  int64_t ldfv, double *sums);
+
+typedef struct {
+    const char *name;
+    native_rowpass_fn rowpass;
+    native_colpass_fn colpass;
+} native_isa_table;
+
+extern const native_isa_table native_table_baseline;
+#if defined(__x86_64__) || defined(__i386__) || defined(_M_X64)
+#define SOLVERS_NATIVE_HAVE_AVX2 1
+extern const native_isa_table native_table_avx2;
+#endif
+
+#endif

@@ -1,0 +1,171 @@
+/* The kernels themselves, compiled once per instruction set: kernels_baseline.c includes this
+ * file as it is, kernels_avx2.c after ``#pragma GCC target("avx2,fma")``. NATIVE_TABLE names the
+ * table of function pointers that module.c dispatches through.
+ *
+ * Layout: a pixel (a row of x) is ``nc`` <= 4 floats with leading dimension ``ld``. When
+ * ld >= 4 (RGB padded to 4 floats, RGBA) each nonzero of the gather is one 16-byte load and one
+ * multiply-add of a 4-float vector (GCC vector extensions: SSE on baseline x86-64, FMA on the
+ * AVX2 build, NEON or scalar elsewhere); otherwise the lanes are gathered one by one.
+ * Two accumulators per row halve the dependency chain of the multiply-adds.
+ */
+#include <stdint.h>
+#include <string.h>
+
+#include "kernels.h"
+
+#ifndef NATIVE_TABLE
+#error "define NATIVE_TABLE and NATIVE_ISA_NAME before including kernels_impl.h"
+#endif
+
+#if defined(__GNUC__)
+#define NATIVE_INLINE static inline __attribute__((always_inline))
+#else
+#define NATIVE_INLINE static inline
+#endif
+
+typedef float native_v4 __attribute__((vector_size(16)));
+
+NATIVE_INLINE native_v4 load4(const float *p) {
+    native_v4 v;
+    memcpy(&v, p, sizeof v); /* an unaligned 16-byte load; no aliasing assumptions */
+    return v;
+}
+
+/* acc[0..3] = row i of A times x; kind 4: 4-wide loads (ldx >= 4), else `kind` scalar lanes. */
+NATIVE_INLINE void gather(const native_csr *A, int64_t i, const float *x, int64_t ldx, const int kind,
+                          float acc[4]) {
+    const int32_t *idx = A->indices;
+    const float *d = A->data;
+    int64_t k = A->indptr[i];
+    const int64_t e = A->indptr[i + 1];
+    if (kind == 4) {
+        native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
+        for (; k + 2 <= e; k += 2) {
+            a0 += d[k] * load4(x + (int64_t)idx[k] * ldx);
+            a1 += d[k + 1] * load4(x + (int64_t)idx[k + 1] * ldx);
+        }
+        if (k < e) a0 += d[k] * load4(x + (int64_t)idx[k] * ldx);
+        a0 += a1;
+        memcpy(acc, &a0, sizeof a0);
+        return;
+    }
+    float a[4] = {0.0f, 0.0f, 0.0f, 0.0f}, b[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+    for (; k + 2 <= e; k += 2) {
+        const float *x0 = x + (int64_t)idx[k] * ldx, *x1 = x + (int64_t)idx[k + 1] * ldx;
+        for (int c = 0; c < kind; c++) {
+            a[c] += d[k] * x0[c];
+            b[c] += d[k + 1] * x1[c];
+        }
+    }
+    if (k < e) {
+        const float *x0 = x + (int64_t)idx[k] * ldx;
+        for (int c = 0; c < kind; c++) a[c] += d[k] * x0[c];
+    }
+    for (int c = 0; c < 4; c++) acc[c] = a[c] + b[c];
+}
+
+NATIVE_INLINE double rowpass_impl(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x,
+                                  int64_t ldx, const float *r, int64_t ldr, float *res, int64_t ldres,
+                                  const float *w, int wmode, int64_t ldw, float *y, int64_t ldy,
+                                  int want_sq, const int kind) {
+    double sq = 0.0;
+    for (int64_t i = r0; i < r1; i++) {
+        float t[4];
+        gather(A, i, x, ldx, kind, t);
+        if (r) {
+            const float *ri = r + i * ldr;
+            for (int c = 0; c < nc; c++) t[c] -= ri[c];
+        }
+        if (res) {
+            float *oi = res + i * ldres;
+            for (int c = 0; c < nc; c++) oi[c] = t[c];
+        }
+        if (want_sq)
+            for (int c = 0; c < nc; c++) sq += (double)t[c] * (double)t[c];
+        if (y) {
+            float *yi = y + i * ldy;
+            if (wmode == 1) {
+                const float wi = w[i];
+                for (int c = 0; c < nc; c++) yi[c] = wi * t[c];
+            } else if (wmode == 2) {
+                const float *wi = w + i * ldw;
+                for (int c = 0; c < nc; c++) yi[c] = wi[c] * t[c];
+            } else {
+                for (int c = 0; c < nc; c++) yi[c] = t[c];
+            }
+        }
+    }
+    return sq;
+}
+
+static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
+                      const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
+                      int64_t ldw, float *y, int64_t ldy, int want_sq) {
+    if (ldx >= 4)
+        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 4);
+    switch (nc) {
+    case 1:
+        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1);
+    case 2:
+        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 2);
+    default:
+        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 3);
+    }
+}
+
+NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y,
+                                int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
+                                const float *lower, int64_t ldlo, float hi, const float *upper,
+                                int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
+                                int64_t ldfv, double *sums, const int kind) {
+    double diff_sq = 0.0, old_sq = 0.0;
+    for (int64_t n = r0; n < r1; n++) {
+        float g[4];
+        gather(A, n, y, ldy, kind, g);
+        float *xn = x + n * ldx;
+        const float s = step[n];
+        const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
+        for (int c = 0; c < nc; c++) {
+            const float old = xn[c];
+            float v = old - s * g[c];
+            /* np.clip order: maximum with lower, then minimum with upper; NaN propagates */
+            const float l = lower ? lower[n * ldlo + c] : lo;
+            const float u = upper ? upper[n * ldhi + c] : hi;
+            v = v < l ? l : v;
+            v = v > u ? u : v;
+            if (fixed & (1u << c)) v = fixed_values[n * ldfv + c];
+            xn[c] = v;
+            const double dv = (double)v - (double)old;
+            diff_sq += dv * dv;
+            old_sq += (double)old * (double)old;
+        }
+    }
+    sums[0] += diff_sq;
+    sums[1] += old_sq;
+}
+
+static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
+                    float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
+                    float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
+                    const float *fixed_values, int64_t ldfv, double *sums) {
+    if (ldy >= 4) {
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, sums, 4);
+        return;
+    }
+    switch (nc) {
+    case 1:
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, sums, 1);
+        break;
+    case 2:
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, sums, 2);
+        break;
+    default:
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, sums, 3);
+    }
+}
+
+const native_isa_table NATIVE_TABLE = {NATIVE_ISA_NAME, rowpass, colpass};

@@ -1,0 +1,420 @@
+/* solvers._native._kernels: the CPython face of the native sparse kernels.
+ *
+ * Private: solvers/native.py validates shapes, dtypes and indices and is the public API. This
+ * module checks only what memory safety needs (buffer lengths against the sizes it is told).
+ *
+ * Parallelism: every pass splits its rows into fixed blocks of NATIVE_BLOCK rows; threads take
+ * blocks (OpenMP, dynamic schedule) and each block's float64 partial sum lands in its own slot,
+ * summed in block order afterwards, so results are bit-identical for every thread count. With
+ * one thread no OpenMP region is entered at all (which also keeps a forked child safe, see
+ * native.py). The GIL is released while a pass runs.
+ *
+ * ISA: a table of function pointers per instruction set (kernels_baseline.c, kernels_avx2.c),
+ * chosen at import by CPU detection and switchable with set_isa().
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#include "kernels.h"
+
+#define NATIVE_BLOCK 256
+
+static const native_isa_table *g_table = &native_table_baseline;
+static int g_threads = 1;
+static int g_omp_used = 0; /* a multi-threaded region has run in this process */
+
+static int isa_supported(const char *name) {
+    if (strcmp(name, "baseline") == 0) return 1;
+#ifdef SOLVERS_NATIVE_HAVE_AVX2
+    if (strcmp(name, "avx2") == 0) {
+#if defined(__GNUC__)
+        __builtin_cpu_init();
+        return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+        return 0;
+#endif
+    }
+#endif
+    return 0;
+}
+
+static const native_isa_table *isa_table(const char *name) {
+#ifdef SOLVERS_NATIVE_HAVE_AVX2
+    if (strcmp(name, "avx2") == 0) return &native_table_avx2;
+#endif
+    (void)name;
+    return &native_table_baseline;
+}
+
+/* ------------------------------------------------------------------------------ buffers */
+
+/* Get a C-contiguous buffer of at least need_bytes (None -> NULL when optional). */
+static int get_buffer(PyObject *obj, Py_buffer *view, int writable, int optional, const char *what,
+                      Py_ssize_t need_bytes) {
+    view->obj = NULL;
+    view->buf = NULL;
+    if (obj == Py_None) {
+        if (optional) return 0;
+        PyErr_Format(PyExc_TypeError, "%s must not be None", what);
+        return -1;
+    }
+    if (PyObject_GetBuffer(obj, view, (writable ? PyBUF_WRITABLE : 0) | PyBUF_C_CONTIGUOUS) < 0) return -1;
+    if (view->len < need_bytes) {
+        PyErr_Format(PyExc_ValueError, "%s holds %zd bytes, the kernel needs %zd", what, view->len,
+                     need_bytes);
+        PyBuffer_Release(view);
+        view->obj = NULL;
+        view->buf = NULL;
+        return -1;
+    }
+    return 0;
+}
+
+static void release(Py_buffer *views, int count) {
+    for (int i = 0; i < count; i++)
+        if (views[i].obj) PyBuffer_Release(&views[i]);
+}
+
+/* Bytes a block of `rows` rows with leading dimension ld and nc used lanes spans; wide loads
+ * (ld >= 4) read 4 floats of every row. */
+static Py_ssize_t block_bytes(int64_t rows, int64_t ld, int nc, int wide_reads) {
+    if (rows <= 0) return 0;
+    const int64_t last = wide_reads && ld >= 4 ? 4 : nc;
+    return (Py_ssize_t)(((rows - 1) * ld + last) * (int64_t)sizeof(float));
+}
+
+/* Check the CSR arrays: indptr has rows + 1 entries, monotone from 0, and indices / data hold
+ * its last value. Column indices are checked by native.py, once, when the matrix is built. */
+static int check_csr(Py_buffer *indptr, Py_buffer *indices, Py_buffer *data, int64_t rows) {
+    if (indptr->len < (Py_ssize_t)((rows + 1) * sizeof(int64_t))) {
+        PyErr_Format(PyExc_ValueError, "indptr holds %zd bytes, %lld rows need %lld", indptr->len,
+                     (long long)rows, (long long)((rows + 1) * sizeof(int64_t)));
+        return -1;
+    }
+    const int64_t *p = (const int64_t *)indptr->buf;
+    const int64_t nnz = p[rows];
+    if (p[0] != 0 || nnz < 0 || indices->len < (Py_ssize_t)(nnz * sizeof(int32_t)) ||
+        data->len < (Py_ssize_t)(nnz * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, "indptr does not match indices / data");
+        return -1;
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------------------ drivers */
+
+typedef struct {
+    const native_isa_table *table;
+    native_csr A;
+    int64_t rows;
+    int nc;
+    const float *x;
+    int64_t ldx;
+    const float *r;
+    int64_t ldr;
+    float *res;
+    int64_t ldres;
+    const float *w;
+    int wmode;
+    int64_t ldw;
+    float *y;
+    int64_t ldy;
+    int want_sq;
+} rowpass_args;
+
+static double drive_rowpass(const rowpass_args *a, int threads) {
+    const int64_t nblocks = (a->rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK;
+    if (nblocks == 0) return 0.0;
+    double *part = (double *)malloc((size_t)nblocks * sizeof(double));
+    if (!part) return -1.0;
+#ifdef _OPENMP
+    if (threads > 1 && nblocks > 1) {
+        g_omp_used = 1;
+#pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
+        for (int64_t b = 0; b < nblocks; b++) {
+            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+            part[b] = a->table->rowpass(&a->A, r0, r1, a->nc, a->x, a->ldx, a->r, a->ldr, a->res, a->ldres,
+                                        a->w, a->wmode, a->ldw, a->y, a->ldy, a->want_sq);
+        }
+    } else
+#endif
+    {
+        (void)threads;
+        for (int64_t b = 0; b < nblocks; b++) {
+            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+            part[b] = a->table->rowpass(&a->A, r0, r1, a->nc, a->x, a->ldx, a->r, a->ldr, a->res, a->ldres,
+                                        a->w, a->wmode, a->ldw, a->y, a->ldy, a->want_sq);
+        }
+    }
+    double sum = 0.0;
+    for (int64_t b = 0; b < nblocks; b++) sum += part[b];
+    free(part);
+    return sum;
+}
+
+typedef struct {
+    const native_isa_table *table;
+    native_csr A;
+    int64_t rows;
+    int nc;
+    const float *y;
+    int64_t ldy;
+    float *x;
+    int64_t ldx;
+    const float *step;
+    float lo;
+    const float *lower;
+    int64_t ldlo;
+    float hi;
+    const float *upper;
+    int64_t ldhi;
+    const uint8_t *fixed_lanes;
+    const float *fixed_values;
+    int64_t ldfv;
+} colpass_args;
+
+static int drive_colpass(const colpass_args *a, int threads, double sums[2]) {
+    const int64_t nblocks = (a->rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK;
+    sums[0] = sums[1] = 0.0;
+    if (nblocks == 0) return 0;
+    double *part = (double *)calloc((size_t)nblocks * 2, sizeof(double));
+    if (!part) return -1;
+#ifdef _OPENMP
+    if (threads > 1 && nblocks > 1) {
+        g_omp_used = 1;
+#pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
+        for (int64_t b = 0; b < nblocks; b++) {
+            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+            a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower,
+                              a->ldlo, a->hi, a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv,
+                              part + 2 * b);
+        }
+    } else
+#endif
+    {
+        (void)threads;
+        for (int64_t b = 0; b < nblocks; b++) {
+            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+            a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower,
+                              a->ldlo, a->hi, a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv,
+                              part + 2 * b);
+        }
+    }
+    for (int64_t b = 0; b < nblocks; b++) {
+        sums[0] += part[2 * b];
+        sums[1] += part[2 * b + 1];
+    }
+    free(part);
+    return 0;
+}
+
+/* ------------------------------------------------------------------------------ Python API */
+
+static int check_lanes(int nc, int64_t ld, const char *what) {
+    if (nc < 1 || nc > 4 || ld < nc) {
+        PyErr_Format(PyExc_ValueError, "%s: need 1 <= nc <= 4 and ld >= nc, got nc=%d ld=%lld", what, nc,
+                     (long long)ld);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(rowpass_doc,
+             "rowpass(indptr, indices, data, rows, nc, x, n_x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, "
+             "want_sq) -> float\n\n"
+             "t = A x (- r); res = t; y = w o t; returns sum(t**2) in float64 (0 unless want_sq).");
+
+static PyObject *py_rowpass(PyObject *self, PyObject *args) {
+    PyObject *o_indptr, *o_indices, *o_data, *o_x, *o_r, *o_res, *o_w, *o_y;
+    long long rows, n_x, ldx, ldr, ldres, ldw, ldy;
+    int nc, wmode, want_sq;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOLOiLOLp", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_x, &n_x,
+                          &ldx, &o_r, &ldr, &o_res, &ldres, &o_w, &wmode, &ldw, &o_y, &ldy, &want_sq))
+        return NULL;
+    if (rows < 0 || n_x < 0 || check_lanes(nc, ldx, "x") < 0) return NULL;
+    if (wmode < 0 || wmode > 2) return PyErr_Format(PyExc_ValueError, "wmode must be 0, 1 or 2, got %d", wmode);
+    Py_buffer v[8];
+    memset(v, 0, sizeof v);
+    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
+        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
+        get_buffer(o_x, &v[3], 0, 0, "x", block_bytes(n_x, ldx, nc, 1)) < 0 ||
+        (o_r != Py_None && check_lanes(nc, ldr, "r") < 0) ||
+        get_buffer(o_r, &v[4], 0, 1, "r", block_bytes(rows, ldr, nc, 0)) < 0 ||
+        (o_res != Py_None && check_lanes(nc, ldres, "res") < 0) ||
+        get_buffer(o_res, &v[5], 1, 1, "res", block_bytes(rows, ldres, nc, 0)) < 0 ||
+        (o_w != Py_None && wmode == 2 && check_lanes(nc, ldw, "w") < 0) ||
+        get_buffer(o_w, &v[6], 0, 1, "w", wmode == 2 ? block_bytes(rows, ldw, nc, 0) : (Py_ssize_t)(rows * 4)) < 0 ||
+        (o_y != Py_None && check_lanes(nc, ldy, "y") < 0) ||
+        get_buffer(o_y, &v[7], 1, 1, "y", block_bytes(rows, ldy, nc, 0)) < 0 ||
+        check_csr(&v[0], &v[1], &v[2], rows) < 0) {
+        release(v, 8);
+        return NULL;
+    }
+    if (v[7].buf && wmode != 0 && !v[6].buf) {
+        release(v, 8);
+        return PyErr_Format(PyExc_ValueError, "wmode %d needs w", wmode);
+    }
+    rowpass_args a = {g_table,
+                      {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
+                      rows, nc, (const float *)v[3].buf, ldx, (const float *)v[4].buf, ldr, (float *)v[5].buf,
+                      ldres, (const float *)v[6].buf, v[6].buf ? wmode : 0, ldw, (float *)v[7].buf, ldy, want_sq};
+    const int threads = g_threads;
+    double sum;
+    Py_BEGIN_ALLOW_THREADS
+    sum = drive_rowpass(&a, threads);
+    Py_END_ALLOW_THREADS
+    release(v, 8);
+    if (sum < 0.0) return PyErr_NoMemory();
+    return PyFloat_FromDouble(sum);
+}
+
+PyDoc_STRVAR(colpass_doc,
+             "colpass(indptr, indices, data, rows, nc, y, n_y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, "
+             "fixed_lanes, fixed_values, ldfv) -> (diff_sq, old_sq)\n\n"
+             "SART's second pass on A = P^T, in place on x.");
+
+static PyObject *py_colpass(PyObject *self, PyObject *args) {
+    PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv;
+    long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
+    int nc;
+    double lo, hi;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y, &ldy,
+                          &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv))
+        return NULL;
+    if (rows < 0 || n_y < 0 || check_lanes(nc, ldy, "y") < 0 || check_lanes(nc, ldx, "x") < 0) return NULL;
+    Py_buffer v[9];
+    memset(v, 0, sizeof v);
+    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
+        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
+        get_buffer(o_y, &v[3], 0, 0, "y", block_bytes(n_y, ldy, nc, 1)) < 0 ||
+        get_buffer(o_x, &v[4], 1, 0, "x", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        get_buffer(o_step, &v[5], 0, 0, "step", (Py_ssize_t)(rows * 4)) < 0 ||
+        (o_lower != Py_None && check_lanes(nc, ldlo, "lower") < 0) ||
+        get_buffer(o_lower, &v[6], 0, 1, "lower", block_bytes(rows, ldlo, nc, 0)) < 0 ||
+        (o_upper != Py_None && check_lanes(nc, ldhi, "upper") < 0) ||
+        get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
+        get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
+        check_csr(&v[0], &v[1], &v[2], rows) < 0) {
+        release(v, 9);
+        return NULL;
+    }
+    Py_buffer fv;
+    memset(&fv, 0, sizeof fv);
+    if (v[8].buf && ((o_fv != Py_None && check_lanes(nc, ldfv, "fixed_values") < 0) ||
+                     get_buffer(o_fv, &fv, 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0)) {
+        release(v, 9);
+        return NULL;
+    }
+    colpass_args a = {g_table,
+                      {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
+                      rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
+                      (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
+                      (const uint8_t *)v[8].buf, (const float *)fv.buf, ldfv};
+    const int threads = g_threads;
+    double sums[2];
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = drive_colpass(&a, threads, sums);
+    Py_END_ALLOW_THREADS
+    release(v, 9);
+    if (fv.obj) PyBuffer_Release(&fv);
+    if (rc < 0) return PyErr_NoMemory();
+    return Py_BuildValue("(dd)", sums[0], sums[1]);
+}
+
+static PyObject *py_set_threads(PyObject *self, PyObject *arg) {
+    (void)self;
+    long n = PyLong_AsLong(arg);
+    if (n == -1 && PyErr_Occurred()) return NULL;
+    if (n < 1) return PyErr_Format(PyExc_ValueError, "threads must be >= 1, got %ld", n);
+#ifdef _OPENMP
+    g_threads = (int)(n > 4096 ? 4096 : n);
+#else
+    g_threads = 1;
+#endif
+    return PyLong_FromLong(g_threads);
+}
+
+static PyObject *py_get_threads(PyObject *self, PyObject *unused) {
+    (void)self;
+    (void)unused;
+    return PyLong_FromLong(g_threads);
+}
+
+static PyObject *py_set_isa(PyObject *self, PyObject *arg) {
+    (void)self;
+    const char *name = PyUnicode_AsUTF8(arg);
+    if (!name) return NULL;
+    if (!isa_supported(name)) return PyErr_Format(PyExc_ValueError, "instruction set %s is not available here", name);
+    g_table = isa_table(name);
+    return PyUnicode_FromString(g_table->name);
+}
+
+static PyObject *py_get_isa(PyObject *self, PyObject *unused) {
+    (void)self;
+    (void)unused;
+    return PyUnicode_FromString(g_table->name);
+}
+
+static PyObject *py_isa_supported(PyObject *self, PyObject *arg) {
+    (void)self;
+    const char *name = PyUnicode_AsUTF8(arg);
+    if (!name) return NULL;
+    return PyBool_FromLong(isa_supported(name));
+}
+
+static PyObject *py_omp_used(PyObject *self, PyObject *unused) {
+    (void)self;
+    (void)unused;
+    return PyBool_FromLong(g_omp_used);
+}
+
+static PyMethodDef methods[] = {
+    {"rowpass", py_rowpass, METH_VARARGS, rowpass_doc},
+    {"colpass", py_colpass, METH_VARARGS, colpass_doc},
+    {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
+    {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
+    {"set_isa", py_set_isa, METH_O, "set_isa(name) -> name; ValueError if this CPU lacks it"},
+    {"get_isa", py_get_isa, METH_NOARGS, "get_isa() -> the instruction set in use"},
+    {"isa_supported", py_isa_supported, METH_O, "isa_supported(name) -> bool"},
+    {"omp_used", py_omp_used, METH_NOARGS, "omp_used() -> whether a multi-threaded pass has run"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernels", "Native CSR kernels of solvers (private; see solvers.native).", -1, methods,
+    NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__kernels(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    g_table = isa_supported("avx2") ? isa_table("avx2") : &native_table_baseline;
+#ifdef _OPENMP
+    const int openmp = 1;
+#else
+    const int openmp = 0;
+#endif
+    if (PyModule_AddIntConstant(m, "OPENMP", openmp) < 0 || PyModule_AddIntConstant(m, "BLOCK_ROWS", NATIVE_BLOCK) < 0 ||
+        PyModule_AddIntConstant(m, "HAVE_AVX2_BUILD",
+#ifdef SOLVERS_NATIVE_HAVE_AVX2
+                                1
+#else
+                                0
+#endif
+                                ) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -1,0 +1,742 @@
+"""Native CSR kernels: the products every solver needs and the fused SART iteration, in C.
+
+The compiled extension ``solvers._native._kernels`` (built by ``pip install -e .``; see
+``setup.py``) holds two row-parallel passes over a CSR matrix with float32 values and int32
+column indices, for 1 to 4 channels at once:
+
+* a **row pass** ``t = A x - r`` with optional outputs ``t`` itself, ``w o t`` and the float64
+  sum of ``t**2``: ``P x`` (:meth:`NativeCSR.matvec`), the residual ``P x - r``
+  (:meth:`NativeCSR.residual`) and, on ``P^T``, the gradient ``P^T (P x - r)``
+  (:meth:`NativeCSR.gradient`); and the first half of a SART iteration;
+* a **column pass** over the stored transpose: ``x = fix(clip(x - step o (P^T y), lower,
+  upper))`` in place, with the float64 norms the stopping test needs: the second half.
+
+:class:`NativeCSR` stores ``P`` and ``P^T`` once; :class:`SARTPlan` keeps a SART run's vectors in
+padded float32 buffers (RGB padded to 4 floats per pixel, so that each nonzero of the gather is
+one 16-byte load and one multiply-add) and iterates eq. S.5 / S.6 in two passes per iteration.
+
+Instruction sets: the kernels are compiled for the architecture's baseline and, on x86-64, once
+more for AVX2 + FMA; the wider one is picked at import when the CPU has it. :func:`set_isa` or
+the environment variable ``SOLVERS_NATIVE_ISA`` (``auto``, ``baseline``, ``avx2``) overrides it.
+
+Threads: :func:`set_threads` (default: the cores this process may run on, or the environment
+variable ``SOLVERS_NATIVE_THREADS``). Rows are split into fixed blocks of ``BLOCK_ROWS`` rows and
+every float64 partial sum is kept per block and summed in order, so every result is
+bit-identical for any number of threads (not across instruction sets: FMA rounds once).
+OpenMP threads wait passively (``OMP_WAIT_POLICY=PASSIVE`` is set before the runtime loads
+unless the environment chooses), so that idle threads do not steal a shared machine's cores.
+
+Fork: GNU OpenMP's thread pool does not survive ``fork()``; a child that enters a parallel
+region after its parent has used one can hang. A child forked after a multi-threaded pass
+therefore runs single-threaded (no OpenMP region at all) and :func:`set_threads` there keeps 1
+with a warning. Process pools should use ``spawn`` or ``forkserver`` (``defectfix.batch`` and
+the service worker do) to keep their workers' threads.
+
+The module imports without the extension: :func:`available` is then False and
+:func:`unavailable_reason` says why; building a :class:`NativeCSR` raises
+:class:`~solvers.OperatorError`.
+
+Examples
+--------
+>>> import numpy as np, scipy.sparse as sp
+>>> from solvers import native
+>>> P = sp.random_array((50, 40), density=0.2, rng=0, format="csr")
+>>> op = native.NativeCSR(P)  # doctest: +SKIP
+>>> x = np.ones((40, 3), np.float32)
+>>> np.allclose(op.matvec(x), P @ x, rtol=1e-5)  # doctest: +SKIP
+True
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import OperatorError, OptionError
+
+__all__ = [
+    "available",
+    "unavailable_reason",
+    "isa",
+    "isas",
+    "set_isa",
+    "threads",
+    "set_threads",
+    "default_threads",
+    "NativeCSR",
+    "SARTPlan",
+    "BLOCK_ROWS",
+]
+
+logger = logging.getLogger(__name__)
+
+_ISA_ENV = "SOLVERS_NATIVE_ISA"
+_THREADS_ENV = "SOLVERS_NATIVE_THREADS"
+_ISA_NAMES = ("baseline", "avx2")
+_TINY32 = float(np.finfo(np.float32).tiny)
+_INT32_MAX = int(np.iinfo(np.int32).max)
+
+# libgomp reads its wait policy once, when it loads with the extension: set it first (module doc).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+try:
+    from ._native import _kernels
+except ImportError as exc:  # not built (no compiler at install time) or built for another Python
+    _kernels = None
+    _IMPORT_ERROR: str | None = f"{type(exc).__name__}: {exc}"
+    logger.debug("native kernels unavailable: %s", _IMPORT_ERROR)
+else:
+    _IMPORT_ERROR = None
+
+#: Rows per block of every pass (the unit of work of a thread and of the float64 partial sums).
+BLOCK_ROWS: int = int(_kernels.BLOCK_ROWS) if _kernels is not None else 256
+
+_forked_child = False
+
+
+# ------------------------------------------------------------------------------------- settings
+
+
+def available() -> bool:
+    """Whether the compiled extension imported (``pip install -e .`` with a C compiler builds it)."""
+    return _kernels is not None
+
+
+def unavailable_reason() -> str | None:
+    """Why the extension is missing (the import error), or None when :func:`available`."""
+    return _IMPORT_ERROR
+
+
+def _require() -> None:
+    if _kernels is None:
+        raise OperatorError(
+            "the native kernels are not built (reinstall with a C compiler: pip install -e .): "
+            f"{_IMPORT_ERROR}"
+        )
+
+
+def isas() -> tuple[str, ...]:
+    """Instruction sets this CPU can run, narrowest first, e.g. ``('baseline', 'avx2')``."""
+    if _kernels is None:
+        return ()
+    return tuple(name for name in _ISA_NAMES if _kernels.isa_supported(name))
+
+
+def isa() -> str:
+    """The instruction set the kernels use now: ``'baseline'`` or ``'avx2'``."""
+    _require()
+    return _kernels.get_isa()
+
+
+def set_isa(name: str = "auto") -> str:
+    """Choose the kernels' instruction set.
+
+    Parameters
+    ----------
+    name : {'auto', 'baseline', 'avx2'}
+        'auto': the widest this CPU supports (what the import picks, unless ``SOLVERS_NATIVE_ISA``
+        says otherwise).
+
+    Returns
+    -------
+    str
+        The instruction set now in use.
+
+    Raises
+    ------
+    OptionError
+        If ``name`` is unknown or this CPU (or this build: non-x86) lacks it.
+    OperatorError
+        If the extension is not built.
+    """
+    _require()
+    if name == "auto":
+        return _kernels.set_isa(isas()[-1])
+    if name not in _ISA_NAMES:
+        raise OptionError(f"isa must be one of {('auto',) + _ISA_NAMES}, got {name!r}")
+    if not _kernels.isa_supported(name):
+        raise OptionError(f"instruction set {name!r} is not available on this CPU / build "
+                          f"(available: {', '.join(isas())})")
+    return _kernels.set_isa(name)
+
+
+def default_threads() -> int:
+    """The default thread count: ``SOLVERS_NATIVE_THREADS`` if set, else the cores this process
+    may run on (``os.sched_getaffinity``; ``os.cpu_count`` where that does not exist)."""
+    value = os.environ.get(_THREADS_ENV, "").strip()
+    if value:
+        try:
+            n = int(value)
+        except ValueError:
+            raise OptionError(f"{_THREADS_ENV} must be a positive integer, got {value!r}") from None
+        if n < 1:
+            raise OptionError(f"{_THREADS_ENV} must be a positive integer, got {value!r}")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def threads() -> int:
+    """Threads every pass runs on (1 without OpenMP, and in a child forked after a
+    multi-threaded pass)."""
+    _require()
+    return int(_kernels.get_threads())
+
+
+def set_threads(n: int | None = None) -> int:
+    """Set the number of threads of every pass.
+
+    Parameters
+    ----------
+    n : int or None
+        Threads, >= 1; None: :func:`default_threads`.
+
+    Returns
+    -------
+    int
+        The count in effect: ``n``, or 1 when the build has no OpenMP or this process is a child
+        forked after a multi-threaded pass (module doc; logged as a warning).
+
+    Raises
+    ------
+    OptionError
+        If ``n`` is not a positive integer.
+    """
+    _require()
+    if n is None:
+        n = default_threads()
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise OptionError(f"threads must be a positive integer, got {n!r}")
+    if _forked_child and n > 1:
+        logger.warning("native kernels: this process was forked after OpenMP threads ran; staying on "
+                       "1 thread (GNU OpenMP is not fork-safe; start workers with 'spawn' or 'forkserver')")
+        n = 1
+    return int(_kernels.set_threads(int(n)))
+
+
+def _after_fork_in_child() -> None:
+    global _forked_child
+    if _kernels is not None and _kernels.omp_used():
+        _forked_child = True
+        _kernels.set_threads(1)
+
+
+def _configure_from_environment() -> None:
+    set_threads(None)
+    choice = os.environ.get(_ISA_ENV, "auto").strip().lower() or "auto"
+    try:
+        set_isa(choice)
+    except OptionError as exc:
+        logger.warning("%s=%r ignored: %s", _ISA_ENV, choice, exc)
+        set_isa("auto")
+    if hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+if _kernels is not None:
+    _configure_from_environment()
+
+
+# ------------------------------------------------------------------------------------ validation
+
+
+def _float_block(a, rows: int, what: str) -> tuple[np.ndarray, bool]:
+    """``a`` as a C-contiguous float32 (rows, C) array (a copy only when needed) and whether it
+    was 1-D."""
+    arr = np.asarray(a)
+    if arr.ndim not in (1, 2) or arr.shape[0] != rows:
+        raise OperatorError(f"{what} must have shape ({rows}, C) or ({rows},), got {arr.shape}")
+    if arr.dtype.kind != "f":
+        raise OperatorError(f"{what} must be a real floating-point array (float32 is used as it is, "
+                            f"other float dtypes are converted to float32), got dtype {arr.dtype}")
+    flat = arr.ndim == 1
+    arr = np.ascontiguousarray(arr[:, None] if flat else arr, dtype=np.float32)
+    return arr, flat
+
+
+def _output(out, shape: tuple[int, int], flat: bool, what: str) -> np.ndarray:
+    """A float32 C-contiguous output of ``shape`` (``out`` itself when it is one)."""
+    if out is None:
+        return np.empty(shape, dtype=np.float32)
+    want = shape[:1] if flat else shape
+    if (not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != want
+            or not out.flags.c_contiguous or not out.flags.writeable):
+        got = f"{type(out).__name__} {getattr(out, 'dtype', '')} {getattr(out, 'shape', '')}"
+        raise OperatorError(f"out of {what} must be a writeable C-contiguous float32 array of shape "
+                            f"{want}, got {got.strip()}")
+    return out.reshape(shape)
+
+
+def _padded(a: np.ndarray, ld: int) -> np.ndarray:
+    """(rows, C) -> zero-padded (rows, ld) float32."""
+    if a.shape[1] == ld:
+        return np.ascontiguousarray(a, dtype=np.float32)
+    out = np.zeros((a.shape[0], ld), dtype=np.float32)
+    out[:, : a.shape[1]] = a
+    return out
+
+
+class _CSR:
+    """indptr (int64), indices (int32), data (float32) of one stored matrix, C-contiguous."""
+
+    __slots__ = ("indptr", "indices", "data", "rows", "cols")
+
+    def __init__(self, indptr, indices, data, rows: int, cols: int):
+        self.indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+        self.indices = np.ascontiguousarray(indices, dtype=np.int32)
+        self.data = np.ascontiguousarray(data, dtype=np.float32)
+        self.rows, self.cols = int(rows), int(cols)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.indptr.nbytes + self.indices.nbytes + self.data.nbytes)
+
+    def rowpass(self, nc, x, ldx, r=None, ldr=0, res=None, ldres=0, w=None, wmode=0, ldw=0, y=None,
+                ldy=0, want_sq=False) -> float:
+        return _kernels.rowpass(self.indptr, self.indices, self.data, self.rows, nc, x, self.cols, ldx,
+                                r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq)
+
+    def segment_sums(self) -> np.ndarray:
+        """Sum of every row in float64, shape (rows,); 0 for an empty row."""
+        out = np.zeros(self.rows, dtype=np.float64)
+        counts = np.diff(self.indptr)
+        nonempty = counts > 0
+        if self.data.size:
+            out[nonempty] = np.add.reduceat(self.data.astype(np.float64), self.indptr[:-1][nonempty])
+        return out
+
+
+def _canonical_csr(matrix) -> sp.csr_array:
+    if not sp.issparse(matrix):
+        raise OperatorError(f"NativeCSR needs a scipy sparse array or matrix, got {type(matrix).__name__}")
+    if matrix.ndim != 2:
+        raise OperatorError(f"NativeCSR needs a 2-D matrix, got shape {matrix.shape}")
+    if np.dtype(matrix.dtype).kind != "f":
+        raise OperatorError(f"NativeCSR needs real floating-point values (converted to float32), got "
+                            f"dtype {matrix.dtype}")
+    m, n = matrix.shape
+    if m > _INT32_MAX or n > _INT32_MAX:
+        raise OperatorError(f"NativeCSR stores int32 indices: shape {matrix.shape} is too large")
+    csr = sp.csr_array(matrix, dtype=np.float32, copy=False)
+    if not csr.has_canonical_format:
+        csr = csr.copy()  # its arrays may be the caller's: never sum duplicates in place
+        csr.sum_duplicates()
+    return csr
+
+
+def _check_structure(csr: sp.csr_array) -> None:
+    """Row pointers monotone from 0 to nnz and column indices in range: the C side trusts both."""
+    m, n = csr.shape
+    indptr, indices = csr.indptr, csr.indices
+    if indptr.shape != (m + 1,) or indptr[0] != 0 or indptr[-1] != indices.size or np.any(np.diff(indptr) < 0):
+        raise OperatorError("malformed CSR matrix: row pointers are not monotone from 0 to nnz")
+    if indices.size and (indices.min() < 0 or indices.max() >= n):
+        raise OperatorError(f"malformed CSR matrix: column indices outside [0, {n})")
+
+
+# ------------------------------------------------------------------------------------- operator
+
+
+class NativeCSR:
+    """A sparse ``P`` (M, N) and its transpose, stored for the native kernels.
+
+    Parameters
+    ----------
+    matrix : scipy sparse array or matrix, shape (M, N)
+        Real floating-point values, converted to float32 (rounded once); any format, converted to
+        canonical CSR (duplicates summed; the caller's arrays are never modified). ``P^T`` is
+        built once here (a full CSR copy).
+
+    Attributes
+    ----------
+    shape : tuple of int
+        (M, N).
+    dtype : numpy.dtype
+        float32: the stored values and every product.
+    matrix : scipy.sparse.csr_array
+        ``P`` as canonical float32 CSR (do not modify; may share arrays with the stored ``P``).
+
+    Raises
+    ------
+    OperatorError
+        If the extension is not built, ``matrix`` is not a 2-D scipy sparse matrix of real
+        floats, a dimension does not fit int32, or the CSR structure is malformed.
+
+    Notes
+    -----
+    Products accept (K, C) or (K,) arrays of any real float dtype: float32 C-contiguous arrays
+    are used as they are, anything else is converted to float32 C-contiguous first (one copy).
+    Results are float32 (``out=`` must then be float32, C-contiguous, of the result's shape, and
+    must not overlap the input). Every product is row-parallel: output row ``i`` is one thread's
+    dot product of row ``i`` with the input, so results do not depend on the thread count.
+    More than 4 channels are processed 4 at a time.
+
+    The products may be called from several Python threads at once (the GIL is released);
+    a :class:`SARTPlan` may not.
+    """
+
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, matrix):
+        _require()
+        csr = _canonical_csr(matrix)
+        _check_structure(csr)
+        m, n = (int(s) for s in csr.shape)
+        self.shape = (m, n)
+        self.matrix = csr
+        self._p = _CSR(csr.indptr, csr.indices, csr.data, m, n)
+        transposed = sp.csr_array(csr.T)  # CSR of P^T: rmatvec is a row pass too
+        self._pt = _CSR(transposed.indptr, transposed.indices, transposed.data, n, m)
+
+    def __repr__(self) -> str:
+        return f"<NativeCSR shape={self.shape} nnz={self.nnz} isa={isa()} threads={threads()}>"
+
+    @property
+    def nnz(self) -> int:
+        """Stored entries of ``P``."""
+        return int(self._p.indices.size)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the stored ``P`` and ``P^T`` (values, int32 indices, int64 row pointers)."""
+        return self._p.nbytes + self._pt.nbytes
+
+    # ------------------------------------------------------------------ products
+
+    def _product(self, a: _CSR, x, out, what: str, r=None) -> tuple[np.ndarray, float]:
+        x2, flat = _float_block(x, a.cols, what)
+        c = x2.shape[1]
+        r2 = None
+        if r is not None:
+            r2, r_flat = _float_block(r, a.rows, f"target of {what}")
+            if r2.shape[1] != c or r_flat != flat:
+                raise OperatorError(f"target of {what} must have shape {(a.rows, c) if not flat else (a.rows,)}, "
+                                    f"got {np.shape(r)}")
+        y = _output(out, (a.rows, c), flat, what)
+        sq = 0.0
+        if c <= 4:
+            sq = a.rowpass(c, x2, c, r2, c, None, 0, None, 0, 0, y, c, r2 is not None)
+        else:  # 4 channels at a time, each group copied contiguous
+            for j in range(0, c, 4):
+                k = min(4, c - j)
+                xg = np.ascontiguousarray(x2[:, j:j + k])
+                rg = None if r2 is None else np.ascontiguousarray(r2[:, j:j + k])
+                yg = np.empty((a.rows, k), dtype=np.float32)
+                sq += a.rowpass(k, xg, k, rg, k, None, 0, None, 0, 0, yg, k, rg is not None)
+                y[:, j:j + k] = yg
+        return (y[:, 0] if flat else y), sq
+
+    def matvec(self, x, *, out=None) -> np.ndarray:
+        """``P @ x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (N, C) or (N,)
+        out : ndarray of float32, shape (M, C) or (M,), optional
+
+        Returns
+        -------
+        ndarray of float32, shape (M, C) or (M,)
+
+        Raises
+        ------
+        OperatorError
+            If ``x`` does not have N rows, is not a real float array, or ``out`` does not fit.
+        """
+        return self._product(self._p, x, out, "matvec")[0]
+
+    def rmatvec(self, y, *, out=None) -> np.ndarray:
+        """``P^T @ y`` (a row pass over the stored transpose).
+
+        Parameters
+        ----------
+        y : ndarray, shape (M, C) or (M,)
+        out : ndarray of float32, shape (N, C) or (N,), optional
+
+        Returns
+        -------
+        ndarray of float32, shape (N, C) or (N,)
+        """
+        return self._product(self._pt, y, out, "rmatvec")[0]
+
+    def residual(self, x, target, *, out=None) -> tuple[np.ndarray, float]:
+        """``P x - r`` and its squared norm, in one pass.
+
+        Parameters
+        ----------
+        x : ndarray, shape (N, C) or (N,)
+        target : ndarray, shape (M, C) or (M,)
+            ``r``, same number of dimensions and channels as ``x``.
+        out : ndarray of float32, shape (M, C) or (M,), optional
+
+        Returns
+        -------
+        residual : ndarray of float32, shape (M, C) or (M,)
+        sqnorm : float
+            ``||P x - r||_F^2`` of the float32 residual, accumulated in float64.
+        """
+        return self._product(self._p, x, out, "residual", r=target)
+
+    def gradient(self, x, target, *, out=None) -> tuple[np.ndarray, float]:
+        """The least-squares gradient ``P^T (P x - r)`` and objective ``0.5 ||P x - r||^2``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (N, C) or (N,)
+        target : ndarray, shape (M, C) or (M,)
+        out : ndarray of float32, shape (N, C) or (N,), optional
+
+        Returns
+        -------
+        gradient : ndarray of float32, shape (N, C) or (N,)
+        objective : float
+            ``0.5 ||P x - r||_F^2`` (float64 accumulation).
+        """
+        residual, sq = self.residual(x, target)
+        return self.rmatvec(residual, out=out), 0.5 * sq
+
+    def row_sums(self) -> np.ndarray:
+        """``sum_n P_mn`` of every row, float64, shape (M,) (0 for an empty row)."""
+        return self._p.segment_sums()
+
+    def col_sums(self) -> np.ndarray:
+        """``sum_m P_mn`` of every column, float64, shape (N,) (0 for an empty column)."""
+        return self._pt.segment_sums()
+
+    def sart(self, target, *, row_weights, step, lower=0.0, upper=1.0, fixed_mask=None,
+             fixed_values=None, store_residual: bool = False) -> "SARTPlan":
+        """A :class:`SARTPlan` on this operator (see there for the parameters)."""
+        return SARTPlan(self, target, row_weights=row_weights, step=step, lower=lower, upper=upper,
+                        fixed_mask=fixed_mask, fixed_values=fixed_values, store_residual=store_residual)
+
+
+# -------------------------------------------------------------------------------------- SART plan
+
+
+class SARTPlan:
+    """Fused SART iterations (eq. S.5, S.6) on a :class:`NativeCSR`, state in padded buffers.
+
+    Parameters
+    ----------
+    operator : NativeCSR
+        ``P``, shape (M, N).
+    target : ndarray, shape (M, C) or (M,)
+        ``r``; 1 <= C <= 4.
+    row_weights : ndarray, shape (M,), (M, 1) or (M, C)
+        ``w`` (eq. S.6: ``1 / sum_n P_mn``, 0 for an empty row; per channel for SART's 'free'
+        weights).
+    step : ndarray, shape (N,) or (N, 1)
+        ``lambda v`` (relaxation times eq. S.6's ``v = 1 / sum_m P_mn``, 0 for an empty column).
+    lower, upper : float or array_like broadcastable to (N, C), optional
+        Bounds (default 0 and 1); ``-inf`` / ``inf`` for none.
+    fixed_mask : array_like of bool, shape (N, C), optional
+        Entries reset to ``fixed_values`` after every iteration.
+    fixed_values : array_like, shape (N, C), optional
+        Needed with ``fixed_mask``.
+    store_residual : bool, optional
+        Keep ``P x - r`` of the current iterate (:attr:`residual`); costs one more write of an
+        (M, C) array per iteration (default False).
+
+    Raises
+    ------
+    OperatorError
+        On shapes or dtypes that do not fit ``operator`` (messages name them).
+
+    Notes
+    -----
+    One :meth:`step` from ``x`` (with ``y = w o (P x - r)`` from the previous pass)::
+
+        x <- x - step o (P^T y);  x <- clip(x, lower, upper);  x[fixed] <- fixed_values
+        y <- w o (P x - r)
+
+    the second pass over ``P^T`` (column-parallel: gather, step, clip and fix, and the float64
+    norms of the change), then the row pass over ``P`` that the next step starts from (and that
+    gives this iterate's objective). Exactly :class:`~solvers.SART`'s update (``tests/
+    test_native.py`` compares both with a dense transcription), in float32 with float64 norms;
+    on AVX2 the step is one fused multiply-add. Channels are padded to 4 floats when C >= 3.
+
+    The iterate is taken as given by :meth:`start` (:class:`~solvers.SART` projects its start
+    first). A plan is not thread-safe.
+    """
+
+    def __init__(self, operator: NativeCSR, target, *, row_weights, step, lower=0.0, upper=1.0,
+                 fixed_mask=None, fixed_values=None, store_residual: bool = False):
+        if not isinstance(operator, NativeCSR):
+            raise OperatorError(f"SARTPlan needs a NativeCSR, got {type(operator).__name__}")
+        self.operator = operator
+        m, n = operator.shape
+        r, _ = _float_block(target, m, "SART target")
+        c = r.shape[1]
+        if not 1 <= c <= 4:
+            raise OperatorError(f"SARTPlan handles 1 to 4 channels, got a target of shape {np.shape(target)}")
+        self.shape = (n, c)
+        self.n_channels = c
+        self._ld = ld = 4 if c >= 3 else c
+        self._r = _padded(r, ld)
+
+        w = np.asarray(row_weights)
+        if w.dtype.kind != "f":
+            raise OperatorError(f"row_weights must be real floats, got dtype {w.dtype}")
+        if w.shape in ((m,), (m, 1)):
+            self._w, self._wmode = np.ascontiguousarray(w.reshape(m), dtype=np.float32), 1
+        elif w.shape == (m, c):
+            self._w, self._wmode = _padded(w.astype(np.float32, copy=False), ld), 2
+        else:
+            raise OperatorError(f"row_weights must have shape ({m},), ({m}, 1) or ({m}, {c}), got {w.shape}")
+
+        s = np.asarray(step)
+        if s.dtype.kind != "f" or s.shape not in ((n,), (n, 1)):
+            raise OperatorError(f"step must be a real float array of shape ({n},) or ({n}, 1), got "
+                                f"{s.dtype} {s.shape}")
+        self._step = np.ascontiguousarray(s.reshape(n), dtype=np.float32)
+
+        self._lo, self._lower = self._bound(lower, "lower")
+        self._hi, self._upper = self._bound(upper, "upper")
+
+        self._fixed_lanes = self._fixed_values = None
+        if fixed_mask is not None:
+            mask = np.asarray(fixed_mask)
+            if mask.dtype != np.bool_ or mask.shape != (n, c):
+                raise OperatorError(f"fixed_mask must be a bool array of shape ({n}, {c}), got "
+                                    f"{mask.dtype} {mask.shape}")
+            if mask.any():
+                if fixed_values is None:
+                    raise OperatorError("fixed_mask needs fixed_values")
+                values = np.asarray(fixed_values)
+                if values.dtype.kind not in "fiub" or values.shape != (n, c):
+                    raise OperatorError(f"fixed_values must be a real array of shape ({n}, {c}), got "
+                                        f"{values.dtype} {values.shape}")
+                bits = (mask.astype(np.uint8) << np.arange(c, dtype=np.uint8)).sum(axis=1, dtype=np.uint8)
+                self._fixed_lanes = np.ascontiguousarray(bits)
+                self._fixed_values = _padded(np.where(mask, values, 0).astype(np.float32), ld)
+
+        self._x = np.zeros((n, ld), dtype=np.float32)
+        self._y = np.zeros((m, ld), dtype=np.float32)
+        self._res = np.zeros((m, ld), dtype=np.float32) if store_residual else None
+        self.iteration = 0
+        self.objective: float | None = None
+        self.change = math.inf
+
+    def _bound(self, value, what: str):
+        """(scalar, None) for a scalar bound, (0, padded (N, ld) float32) for an array."""
+        b = np.asarray(value)
+        if b.dtype.kind not in "fiu":
+            raise OperatorError(f"{what} must be real, got dtype {b.dtype}")
+        if b.ndim == 0:
+            return float(b), None
+        n, c = self.shape
+        try:
+            full = np.broadcast_to(b, (n, c))
+        except ValueError:
+            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape {b.shape}") from None
+        return 0.0, _padded(full.astype(np.float32), self._ld)
+
+    # ------------------------------------------------------------------ passes
+
+    def _row_pass(self) -> None:
+        p = self.operator._p
+        ld = self._ld
+        sq = p.rowpass(self.n_channels, self._x, ld, self._r, ld, self._res, ld, self._w, self._wmode, ld,
+                       self._y, ld, True)
+        self.objective = 0.5 * sq
+
+    def _column_pass(self) -> float:
+        pt = self.operator._pt
+        ld = self._ld
+        diff_sq, old_sq = _kernels.colpass(
+            pt.indptr, pt.indices, pt.data, pt.rows, self.n_channels, self._y, pt.cols, ld, self._x, ld,
+            self._step, self._lo, self._lower, ld, self._hi, self._upper, ld, self._fixed_lanes,
+            self._fixed_values, ld)
+        return math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
+
+    # ------------------------------------------------------------------ API
+
+    def start(self, x) -> float:
+        """Take ``x`` as the iterate and compute ``w o (P x - r)``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (N, C) (or (N,) when C = 1)
+            Copied (converted to float32); not projected.
+
+        Returns
+        -------
+        float
+            Its objective ``0.5 ||P x - r||_F^2`` (float64 accumulation).
+        """
+        x2, _ = _float_block(x, self.shape[0], "SART start")
+        if x2.shape[1] != self.n_channels:
+            raise OperatorError(f"SART start must have shape {self.shape}, got {np.shape(x)}")
+        self._x[:, : self.n_channels] = x2
+        self.iteration = 0
+        self.change = math.inf
+        self._row_pass()
+        return self.objective
+
+    def step(self) -> tuple[float, float]:
+        """One SART iteration in place.
+
+        Returns
+        -------
+        objective : float
+            ``0.5 ||P x_k - r||_F^2`` of the new iterate.
+        change : float
+            ``||x_k - x_{k-1}||_F / max(||x_{k-1}||_F, tiny)`` (``tiny`` of float32), as
+            :class:`~solvers.SART` records it.
+
+        Raises
+        ------
+        OperatorError
+            If :meth:`start` was not called.
+        """
+        if self.objective is None:
+            raise OperatorError("SARTPlan.step needs start(x) first")
+        self.change = self._column_pass()
+        self._row_pass()
+        self.iteration += 1
+        return self.objective, self.change
+
+    def run(self, iterations: int, *, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Up to ``iterations`` steps; stop early once the change falls below ``tol``.
+
+        Returns
+        -------
+        objectives, changes : ndarray of float64, shape (K,)
+            Per iteration done (K <= ``iterations``).
+        """
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+            raise OptionError(f"iterations must be a non-negative integer, got {iterations!r}")
+        objectives, changes = [], []
+        for _ in range(int(iterations)):
+            objective, change = self.step()
+            objectives.append(objective)
+            changes.append(change)
+            if change < tol:
+                break
+        return np.array(objectives, dtype=np.float64), np.array(changes, dtype=np.float64)
+
+    def get_x(self, out=None) -> np.ndarray:
+        """The current iterate, shape (N, C) float32 (a copy, or written into ``out``)."""
+        n, c = self.shape
+        dest = _output(out, (n, c), False, "SARTPlan.get_x")
+        np.copyto(dest, self._x[:, :c])
+        return dest
+
+    @property
+    def x(self) -> np.ndarray:
+        """The current iterate, (N, C) float32, a new array."""
+        return self.get_x()
+
+    @property
+    def residual(self) -> np.ndarray:
+        """``P x - r`` of the current iterate, (M, C) float32, a new array (needs
+        ``store_residual=True``)."""
+        if self._res is None:
+            raise OperatorError("SARTPlan was built without store_residual=True")
+        return np.array(self._res[:, : self.n_channels])
