@@ -1,0 +1,74 @@
+"""Batch correction of a lot of panels: discovery, resume, backends, summary and report.
+
+One job per module: :mod:`.jobs` (settings, discovery, planning, resume, manifest),
+:mod:`.backends` (one job, and the backends through :mod:`defectfix.executors`), :mod:`.report`
+(yield rule, summary, CSV / Markdown / HTML / PNG) and :mod:`.run` (:func:`run_batch`).
+
+A batch is a set of defect maps (one per panel; JSON, CSV or PNG) times a set of view images
+(one image, or several bundled test images). Every (panel, view) pair is one *job*: the panel's
+defects are corrected for that view with :func:`defectfix.pipeline.correct_panel` and written
+with :func:`defectfix.report.write_correction` under ``OUT/panels/<panel>/<view>/``.
+
+Resume
+------
+Each finished job directory holds ``done.json``: the job's key (SHA-256 of the map's bytes, the
+view's pixels, the geometry and the solver settings) and the SHA-256 of every file written. A
+rerun skips a job whose ``done.json`` has the same key and whose files still hash to the
+recorded values, and redoes any other one. A job is written into a hidden temporary directory
+and renamed into place only when complete, so a batch killed half way leaves no half-written
+job that looks finished.
+
+Backends
+--------
+Every backend is an executor of :mod:`defectfix.executors`, the seam the service's job worker
+uses too. ``'serial'`` runs in this process. ``'local'`` (the default) is a process pool sized to the
+cores: P is built (or loaded) once here, which stores it in the projection cache, and every
+worker loads it once from that cache in its initializer. ``'dask'`` runs on a Dask
+distributed cluster (``scheduler='tcp://HOST:PORT'``, or ``dask_local=N`` for a
+``LocalCluster`` of N single-threaded worker processes): P, the views and the settings are
+scattered to every worker once (``broadcast=True``), never shipped per task. Every job's inputs
+(map bytes, view pixels, P) are the same whichever backend runs it, and so are its outputs, bit
+for bit (``tests/test_batch.py`` checks it); only the entries of ``metrics.json`` listed in
+:data:`VOLATILE_METRICS` (wall-clock times, whether P came from the cache) vary from run to run.
+With a remote cluster the workers write the outputs themselves, so ``out_dir`` must be a path
+every worker sees (a shared volume).
+
+Yield
+-----
+:class:`YieldRule`: a panel passes when, for every view, the retinal PSNR against the
+defect-free panel (over the lit region, :func:`defectfix.pipeline.lit_region`) is at least
+``min_psnr_db`` (40 dB by default). "Before" applies it to the uncorrected (defective) panel,
+"after" to the corrected one. Panels whose map could not be read or corrected are reported as
+errors and left out of both yields.
+"""
+
+from .backends import BACKENDS
+from .jobs import (
+    MAP_SUFFIXES,
+    VOLATILE_METRICS,
+    BatchSettings,
+    Job,
+    MapSource,
+    discover_maps,
+    load_views,
+    plan_jobs,
+    stable_metrics,
+)
+from .report import BatchSummary, YieldRule
+from .run import run_batch
+
+__all__ = [
+    "BACKENDS",
+    "MAP_SUFFIXES",
+    "VOLATILE_METRICS",
+    "YieldRule",
+    "BatchSettings",
+    "MapSource",
+    "Job",
+    "BatchSummary",
+    "discover_maps",
+    "load_views",
+    "plan_jobs",
+    "run_batch",
+    "stable_metrics",
+]

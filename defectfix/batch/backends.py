@@ -1,0 +1,232 @@
+"""Running a batch's jobs: one job (correct, write, record) and the backends that run them.
+
+Every backend is an executor of :mod:`defectfix.executors` (the seam the service's job worker
+uses too), driven by one loop (:func:`run_jobs`):
+
+- ``'serial'``: :class:`~defectfix.executors.SerialExecutor`, in this process;
+- ``'local'``: :func:`~defectfix.executors.process_pool` sized to the cores; P is built (or
+  loaded) once in the parent, which stores it in the projection cache, and every worker loads it
+  once from that cache in its initializer;
+- ``'dask'``: :class:`~defectfix.executors.DaskExecutor` on a scheduler or a local cluster; P,
+  the views and the settings are scattered to every worker once, never shipped per job.
+
+Whichever runs it, a job gets the same inputs (map bytes, view pixels, P) and writes the same
+outputs, bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import socket
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .. import executors
+from ..errors import DefectfixError
+from .jobs import DONE_FILE, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_sha256
+
+__all__ = ["BACKENDS", "JobContext", "run_job", "run_jobs"]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("serial", "local", "dask")
+
+
+@dataclass
+class JobContext:
+    """What every job needs besides its own map: shipped to each worker once."""
+
+    settings: BatchSettings
+    views: dict
+    out_dir: str
+    projection: object = None
+    init_seconds: float = 0.0
+    _panels: dict = field(default_factory=dict, repr=False)
+
+    def panel(self, view: str):
+        """The view resampled into the panel image m0, once per view and process."""
+        if view not in self._panels:
+            from ..resample import resample_view
+
+            self._panels[view] = resample_view(self.views[view], self.settings.geometry)
+        return self._panels[view]
+
+
+def _record(job: Job, metrics: dict) -> dict:
+    """The deterministic summary of a finished job (from JSON-safe metrics)."""
+    panel, defects, solver = metrics["against_panel"], metrics["defects"], metrics["solver"]
+    return {
+        "panel": job.panel,
+        "view": job.view,
+        "map": job.map_path,
+        "status": "ok",
+        "error": "",
+        "iso_class": defects["iso_class"],
+        "type1": defects["type1"],
+        "type2": defects["type2"],
+        "type3": defects["type3"],
+        "psnr_defective_db": panel["defective"]["psnr_db"],
+        "psnr_corrected_db": panel["corrected"]["psnr_db"],
+        "ssim_defective": panel["defective"]["ssim"],
+        "ssim_corrected": panel["corrected"]["ssim"],
+        "psnr_corrected_vs_ideal_db": metrics["against_ideal"]["corrected"]["psnr_db"],
+        "iterations": solver["iterations"],
+        "kkt_residual": solver["kkt_residual"],
+    }
+
+
+def _commit(tmp: Path, final: Path) -> None:
+    """Move a finished job directory into place (replacing an old or partial one)."""
+    for attempt in range(3):
+        if final.exists():
+            shutil.rmtree(final, ignore_errors=True)
+        try:
+            os.replace(tmp, final)
+            return
+        except OSError:
+            if attempt == 2:
+                raise
+
+
+def run_job(job: Job, context: JobContext) -> dict:
+    """Correct one panel for one view and write its outputs; never raises for bad input."""
+    import solvers
+
+    from ..defects import DefectMap
+    from ..pipeline import correct_panel
+    from ..report import json_safe, write_correction
+
+    settings, geometry = context.settings, context.settings.geometry
+    timings = {"start_unix": time.time()}
+    cpu = time.process_time()
+    try:
+        start = time.perf_counter()
+        defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
+                                       height=geometry.display_height_px)
+        timings["read_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        _ = context.projection.operator  # set up once per process, reused by every later job
+        timings["projection_s"] = time.perf_counter() - start
+        start = time.perf_counter()
+        result = correct_panel(context.views[job.view], defects, geometry, projection=context.projection,
+                               panel=context.panel(job.view), solver=settings.solver,
+                               iterations=settings.iterations, tol=settings.tol, target=settings.target)
+        timings["correct_s"] = time.perf_counter() - start
+        timings["resample_s"] = result.timings_s.get("resample", 0.0)
+        timings["solve_s"] = result.timings_s.get("solve", 0.0)
+    except (DefectfixError, solvers.ProblemError) as exc:
+        message = str(exc)  # maps are parsed from bytes: name the file instead of '<bytes>'
+        return error_record(job.panel, job.view, job.map_path, message.replace("<bytes>", job.map_path, 1))
+    except Exception as exc:  # one broken panel must not stop an overnight batch
+        log.exception("job %s/%s failed", job.panel, job.view)
+        return error_record(job.panel, job.view, job.map_path, f"{type(exc).__name__}: {exc}")
+
+    start = time.perf_counter()
+    final = Path(context.out_dir) / job.relative_dir
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".{final.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    written = write_correction(result, tmp, title=f"{job.panel} / {job.view}")
+    record = _record(job, json_safe(result.metrics))
+    files = {path.name: file_sha256(path) for path in written.values()}
+    done = {"format": FORMAT, "key": job.key, "files": files, "record": record}
+    (tmp / DONE_FILE).write_text(json.dumps(done, indent=1) + "\n")
+    _commit(tmp, final)
+    timings["write_s"] = time.perf_counter() - start
+    timings["end_unix"] = time.time()
+    timings["cpu_s"] = time.process_time() - cpu  # this process, all its threads
+    return {**record, "timings": timings, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+
+# --------------------------------------------------------------------------------------------
+# Backends
+# --------------------------------------------------------------------------------------------
+
+_WORKER_CONTEXT: JobContext | None = None
+
+
+def _pool_init(context: JobContext, cache_dir: str, build_seconds: float, from_cache: bool) -> None:
+    """Process-pool initializer: load P once from the cache the parent filled."""
+    global _WORKER_CONTEXT
+
+    start = time.perf_counter()
+    projection = context.settings.build_projection(cache_dir)
+    # the parent's bookkeeping, so metrics.json does not depend on where P came from
+    context.projection = dataclasses.replace(projection, build_seconds=build_seconds, from_cache=from_cache)
+    context.init_seconds = time.perf_counter() - start
+    _WORKER_CONTEXT = context
+
+
+def _task(job: Job, context: JobContext | None) -> dict:
+    """One job on a worker: with the shared context, or (a pool process) the one its initializer made."""
+    context = context if context is not None else _WORKER_CONTEXT
+    record = run_job(job, context)
+    init, context.init_seconds = context.init_seconds, 0.0  # counted once, with the worker's first job
+    if "timings" in record:
+        record["timings"]["projection_s"] += init
+    return record
+
+
+def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, dask_local, cache_dir):
+    """The backend's executor and what every job takes as its context."""
+    if backend == "serial":
+        return executors.SerialExecutor(), context
+    if backend == "local":
+        count = max(1, min(workers or os.cpu_count() or 1, jobs))
+        projection = context.projection
+        pool = executors.process_pool(
+            count, initializer=_pool_init,
+            initargs=(dataclasses.replace(context, projection=None), str(cache_dir),
+                      projection.build_seconds, projection.from_cache),
+            threads_per_worker=max(1, (os.cpu_count() or 1) // count))
+        return pool, None
+    if backend == "dask":
+        return executors.DaskExecutor(scheduler, workers=dask_local or 1, wait_for_workers=60), context
+    raise DefectfixError(f"backend must be one of {BACKENDS}, got {backend!r}")
+
+
+def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local", workers: int | None = None,
+             scheduler: str | None = None, dask_local: int | None = None, cache_dir=None) -> dict:
+    """Run ``jobs`` on a backend; ``on_done(job, record)`` as each one finishes.
+
+    Parameters
+    ----------
+    jobs : list of Job
+    context : JobContext
+        With the projection built (or loaded) here.
+    on_done : callable(Job, dict)
+        Called in this process, in completion order. A job whose worker died gets an error
+        record (the batch goes on).
+    backend, workers, scheduler, dask_local, cache_dir :
+        See :func:`defectfix.batch.run_batch`.
+
+    Returns
+    -------
+    dict
+        ``workers`` (processes that ran jobs) and ``ship_seconds`` (the Dask scatter).
+
+    Raises
+    ------
+    DefectfixError
+        For an unknown backend, or a Dask scheduler that cannot be reached or has no worker.
+    """
+    executor, shared = _open(backend, context, jobs=len(jobs), workers=workers, scheduler=scheduler,
+                             dask_local=dask_local, cache_dir=cache_dir)
+    try:
+        start = time.perf_counter()
+        shipped = executors.share(executor, shared)  # Dask: P goes to each worker once
+        info = {"workers": executors.worker_count(executor),
+                "ship_seconds": time.perf_counter() - start if shipped is not shared else 0.0}
+        for job, future in executors.as_completed_bounded(executor, _task, jobs, shipped):
+            try:
+                record = future.result()
+            except Exception as exc:  # a worker died (BrokenProcessPool, KilledWorker): report, go on
+                record = error_record(job.panel, job.view, job.map_path, f"worker failed: {exc!r}")
+            on_done(job, record)
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
+    return info

@@ -1,0 +1,326 @@
+"""Batch planning and resume: settings, map discovery, views, jobs, finished-job records, manifest.
+
+A job's key is the SHA-256 of the map's bytes, the view's pixels, the geometry and the solver
+settings; ``done.json`` in a finished job's directory records it with the SHA-256 of every file
+written (see :mod:`defectfix.batch`).
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DefectfixError
+from ..optics import DisplayGeometry
+
+__all__ = [
+    "MAP_SUFFIXES",
+    "VOLATILE_METRICS",
+    "BatchSettings",
+    "MapSource",
+    "Job",
+    "discover_maps",
+    "load_views",
+    "plan_jobs",
+    "finished_record",
+    "remove_partial",
+    "stable_metrics",
+    "manifest",
+]
+
+MAP_SUFFIXES = (".json", ".csv", ".png")
+VOLATILE_METRICS = (("solver", "seconds"), ("solver", "operator_setup_seconds"), ("projection", "build_seconds"),
+                    ("projection", "from_cache"))
+"""Entries of ``metrics.json`` that differ between runs: wall-clock times, and whether this
+run's P came from the cache (every job of one run reports the parent's P)."""
+
+FORMAT = "defectfix-batch-v1"
+DONE_FILE = "done.json"
+TMP_MARK = ".tmp-"
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """What every job of a batch shares: geometry and solver settings (see ``correct_panel``)."""
+
+    geometry: DisplayGeometry = field(default_factory=DisplayGeometry.prototype)
+    solver: str = "sart"
+    iterations: int = 30
+    tol: float = 1e-5
+    target: str = "panel"
+    projection_options: dict = field(default_factory=dict)
+    pupils: str = "center"
+
+    def key_text(self) -> str:
+        """Stable text of every setting that changes a job's outputs."""
+        return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
+                     self.target, sorted(self.projection_options.items()), self.pupils))
+
+    def build_projection(self, cache_dir):
+        """P for :attr:`pupils` ('center', 'grid:NxN' for the eye-box-robust correction, or
+        offsets 'x,y;x,y' in mm): one pupil's, or stacked over several."""
+        from ..eyebox import parse_pupils
+        from ..projection import build_eyebox_projection, build_projection
+
+        offsets = parse_pupils(self.pupils, self.geometry)
+        if len(offsets) == 1:
+            return build_projection(self.geometry, pupil_offset_mm=tuple(offsets[0]), cache_dir=cache_dir,
+                                    **self.projection_options)
+        return build_eyebox_projection(self.geometry, pupils=offsets, cache_dir=cache_dir,
+                                       **self.projection_options)
+
+
+@dataclass(frozen=True)
+class MapSource:
+    """A defect map file and the panel name it gets in the outputs."""
+
+    panel: str
+    path: Path
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (panel, view) correction: the map's bytes travel with the job, not its path."""
+
+    panel: str
+    view: str
+    map_path: str
+    map_format: str
+    map_bytes: bytes = field(repr=False)
+    key: str
+
+    @property
+    def relative_dir(self) -> str:
+        return f"panels/{self.panel}/{self.view}"
+
+
+def safe_name(text: str) -> str:
+    """``text`` as a file name: runs of other characters than letters, digits, ``._-`` become ``_``."""
+    return _SAFE.sub("_", text).strip("._") or "x"
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _view_sha256(view: np.ndarray) -> str:
+    view = np.ascontiguousarray(view, dtype=np.float32)
+    return _sha256(repr(view.shape).encode() + view.tobytes())
+
+
+# --------------------------------------------------------------------------------------------
+# Discovery
+# --------------------------------------------------------------------------------------------
+
+
+def _is_map_file(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in MAP_SUFFIXES
+
+
+def _unique_panel_names(paths: list[Path]) -> list[str]:
+    """The stem where it is unique, else stem + suffix, else parent folders too."""
+    def candidates(path: Path):
+        stem, ext = safe_name(path.stem), safe_name(path.suffix.lstrip("."))
+        yield stem
+        yield f"{stem}_{ext}"
+        parents = [safe_name(p) for p in path.parent.parts if p not in ("/", "")]
+        for depth in range(1, len(parents) + 1):
+            yield "__".join(parents[-depth:] + [f"{stem}_{ext}"])
+
+    names = [None] * len(paths)
+    options = [list(candidates(p)) for p in paths]
+    for level in range(max(len(o) for o in options)):
+        chosen = [o[min(level, len(o) - 1)] for o in options]
+        for i, name in enumerate(chosen):
+            if names[i] is None and chosen.count(name) == 1 and name not in names:
+                names[i] = name
+    for i, name in enumerate(names):  # identical names all the way up: number them
+        if name is None:
+            names[i] = f"{options[i][-1]}_{i}"
+    return names
+
+
+def discover_maps(inputs) -> list[MapSource]:
+    """Defect maps named by directories, glob patterns or files, sorted and without repeats.
+
+    Parameters
+    ----------
+    inputs : str or path, or a sequence of them
+        A directory (its ``.json``, ``.csv`` and ``.png`` files, not recursive), a glob pattern
+        (``**`` recurses; only those suffixes are kept) or a file (taken as it is, so a file of
+        another type is reported as a bad map).
+
+    Returns
+    -------
+    list of MapSource
+        Panel names are the file stems, made unique (suffix, then parent folders) where two
+        files share a stem.
+
+    Raises
+    ------
+    DefectfixError
+        If an input names nothing, or no map is found at all.
+    """
+    if isinstance(inputs, (str, os.PathLike)):
+        inputs = [inputs]
+    found: dict[Path, None] = {}
+    for item in inputs:
+        text = str(item)
+        path = Path(text)
+        if path.is_dir():
+            matches = sorted(p for p in path.iterdir() if _is_map_file(p))
+        elif path.is_file():
+            matches = [path]
+        elif glob.has_magic(text):
+            matches = sorted(p for p in map(Path, glob.glob(text, recursive=True)) if _is_map_file(p))
+        else:
+            raise DefectfixError(f"no such defect map, directory or pattern: {text}")
+        if not matches:
+            raise DefectfixError(f"no defect maps ({', '.join(MAP_SUFFIXES)}) in {text}")
+        for match in matches:
+            found.setdefault(match.resolve(), None)
+    paths = list(found)
+    return [MapSource(name, path) for name, path in zip(_unique_panel_names(paths), paths)]
+
+
+def load_views(*, image=None, test_images=None, geometry: DisplayGeometry) -> dict:
+    """The batch's view images by name: one image file, or bundled test images.
+
+    Parameters
+    ----------
+    image : path, optional
+        A view image (read as ``defectfix correct --image`` does).
+    test_images : str or sequence of str, optional
+        Names from :data:`defectfix.images.TEST_IMAGES` (or ``'all'``), each cropped to the
+        display's aspect as ``defectfix demo`` does.
+    geometry : DisplayGeometry
+
+    Returns
+    -------
+    dict of str to ndarray, shape (H_v, W_v, 3), float32
+
+    Raises
+    ------
+    DefectfixError
+        Unless exactly one of ``image`` and ``test_images`` is given; ImageError for an
+        unreadable image or an unknown test image.
+    """
+    from ..images import TEST_IMAGES, load_image, test_image
+
+    if (image is None) == (test_images is None):
+        raise DefectfixError("give exactly one of a view image and a test-image set")
+    if image is not None:
+        return {safe_name(Path(image).stem): load_image(image)}
+    if isinstance(test_images, str):
+        test_images = TEST_IMAGES if test_images == "all" else [n.strip() for n in test_images.split(",") if n.strip()]
+    if not test_images:
+        raise DefectfixError(f"the test-image set is empty; bundled: {', '.join(TEST_IMAGES)}")
+    aspect = geometry.display_width_mm / geometry.display_height_mm
+    return {name: test_image(name, aspect=aspect) for name in dict.fromkeys(test_images)}
+
+
+def plan_jobs(sources, views: dict, settings: BatchSettings) -> tuple[list[Job], list[dict]]:
+    """One job per (map, view); maps that cannot be read become error records instead.
+
+    Returns
+    -------
+    jobs : list of Job
+    errors : list of dict
+        Records (see :func:`run_batch`) of the maps that could not be read.
+    """
+    import defectfix
+
+    view_hashes = {name: _view_sha256(view) for name, view in views.items()}
+    jobs, errors = [], []
+    for source in sources:
+        try:
+            data = source.path.read_bytes()
+        except OSError as exc:
+            for view in views:
+                errors.append(error_record(source.panel, view, str(source.path),
+                                            f"cannot read defect map '{source.path}': {exc.strerror or exc}"))
+            continue
+        map_hash = _sha256(data)
+        for view in views:
+            key = _sha256(repr((FORMAT, defectfix.__version__, map_hash, view_hashes[view],
+                                settings.key_text())).encode())
+            jobs.append(Job(source.panel, view, str(source.path),
+                            source.path.suffix.lower().lstrip("."), data, key))
+    return jobs, errors
+
+
+def error_record(panel, view, map_path, message) -> dict:
+    """The summary record of a job that could not run (unreadable map, failed correction)."""
+    return {"panel": panel, "view": view, "map": map_path, "status": "error", "error": message}
+
+
+def finished_record(out_dir: Path, job: Job) -> dict | None:
+    """The record of a job already done with the same key and intact files, else None."""
+    folder = out_dir / job.relative_dir
+    try:
+        done = json.loads((folder / DONE_FILE).read_text())
+        if done.get("format") != FORMAT or done.get("key") != job.key:
+            return None
+        for name, digest in done["files"].items():
+            if file_sha256(folder / name) != digest:
+                return None
+        return {**done["record"], "map": job.map_path}  # the same content may have moved
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def remove_partial(out_dir: Path) -> int:
+    """Delete temporary job directories a killed run left behind; returns how many."""
+    stale = [p for p in out_dir.glob(f"panels/*/.*{TMP_MARK}*") if p.is_dir()]
+    for path in stale:
+        shutil.rmtree(path, ignore_errors=True)
+    return len(stale)
+
+
+def stable_metrics(metrics: dict) -> dict:
+    """A copy of a ``metrics.json`` mapping without :data:`VOLATILE_METRICS` (for comparisons)."""
+    out = json.loads(json.dumps(metrics))
+    for section, name in VOLATILE_METRICS:
+        out.get(section, {}).pop(name, None)
+    return out
+
+
+def atomic_write(path: Path, data) -> None:
+    """Write ``data`` (bytes or text) to ``path`` through a temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
+    tmp.write_bytes(data if isinstance(data, bytes) else data.encode("utf-8"))
+    os.replace(tmp, path)
+
+
+def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: dict, timings: dict,
+             jobs, resumed: set, job_timings: dict) -> dict:
+    """The batch's ``manifest.json``: settings, rule, backend, counts, timings and every job's key."""
+    return {
+        "format": FORMAT,
+        "settings": {"geometry": settings.geometry.to_dict(), "solver": settings.solver,
+                     "iterations": settings.iterations, "tol": settings.tol, "target": settings.target,
+                     "projection_options": settings.projection_options},
+        "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},
+        "backend": backend, "workers": workers, "counts": counts, "timings": timings,
+        "jobs": [{"panel": j.panel, "view": j.view, "map": j.map_path, "key": j.key,
+                  "resumed": (j.panel, j.view) in resumed,
+                  "timings": job_timings.get(f"{j.panel}/{j.view}")} for j in jobs],
+    }

@@ -1,0 +1,323 @@
+"""A batch's summary: the yield rule, per-panel results, and the CSV, Markdown, HTML and PNG reports."""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DefectfixError
+from ..report import json_safe
+from .jobs import atomic_write
+
+__all__ = ["YieldRule", "BatchSummary", "summarise", "write_reports"]
+
+
+@dataclass(frozen=True)
+class YieldRule:
+    """Pass/fail rule of one panel: retinal PSNR vs the defect-free panel >= ``min_psnr_db``.
+
+    Parameters
+    ----------
+    min_psnr_db : float
+        Threshold in dB on the PSNR of the retinal image against what a defect-free panel shows
+        the eye (``metrics['against_panel']``, over the lit region). A PSNR of ``inf``
+        (identical images, stored as ``null`` in JSON) passes.
+
+    Notes
+    -----
+    A panel shown with several views passes only if every view passes.
+    """
+
+    min_psnr_db: float = 40.0
+
+    def __post_init__(self):
+        if not math.isfinite(self.min_psnr_db):
+            raise DefectfixError(f"the yield threshold must be a finite PSNR in dB, got {self.min_psnr_db}")
+
+    def passes(self, psnr_db) -> bool:
+        """Whether a PSNR (None = identical images) meets the rule."""
+        return psnr_db is None or psnr_db >= self.min_psnr_db
+
+    def describe(self) -> str:
+        return f"retinal PSNR vs the defect-free panel >= {self.min_psnr_db:g} dB for every view"
+
+
+@dataclass
+class BatchSummary:
+    """What :func:`run_batch` did.
+
+    Attributes
+    ----------
+    records : list of dict
+        One per job, sorted by (panel, view): the deterministic columns of ``summary.csv``
+        (``status`` 'ok' or 'error' with ``error``) plus ``pass_before`` / ``pass_after``.
+    panels : list of dict
+        One per panel: worst PSNR over its views before and after, pass flags, status.
+    yield_before, yield_after : float or None
+        Share of the measured panels that pass :class:`YieldRule` (None with no panel measured).
+    counts : dict
+        'jobs', 'ran', 'resumed', 'errors', 'panels', 'measured_panels', 'removed_partial'.
+    timings : dict
+        Wall-clock seconds: 'projection_build_s' (P built or loaded here), 'ship_s' (the Dask
+        scatter), 'wall_s' (the whole call).
+    job_timings : dict
+        By 'panel/view', for the jobs this call ran: 'read_s', 'projection_s' (the worker's
+        P load and operator set-up, non-zero for its first job only), 'correct_s' (of which
+        'resample_s' and 'solve_s'), 'write_s', 'start_unix', 'end_unix', 'cpu_s' (CPU time of
+        the worker process over the job) and 'worker'.
+    rule : YieldRule
+    backend : str
+    workers : int or None
+        Processes that ran jobs (None when none ran, e.g. everything was resumed).
+    paths : dict
+        Files written, by role.
+    """
+
+    records: list
+    panels: list
+    yield_before: float | None
+    yield_after: float | None
+    counts: dict
+    timings: dict
+    job_timings: dict
+    rule: YieldRule
+    backend: str
+    workers: int | None
+    paths: dict = field(default_factory=dict)
+
+
+_CSV_COLUMNS = ("panel", "view", "map", "status", "iso_class", "type1", "type2", "type3",
+                "psnr_defective_db", "psnr_corrected_db", "psnr_gain_db", "ssim_defective",
+                "ssim_corrected", "psnr_corrected_vs_ideal_db", "iterations", "kkt_residual",
+                "pass_before", "pass_after", "error")
+
+
+def _psnr_value(value) -> float:
+    return math.inf if value is None else float(value)
+
+
+def _fmt(value, digits=3) -> str:
+    if value is None or value == "":
+        return ""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def _summarise_panels(records, rule: YieldRule) -> list[dict]:
+    panels: dict[str, list] = {}
+    for record in records:
+        panels.setdefault(record["panel"], []).append(record)
+    out = []
+    for name, rows in panels.items():
+        ok = [r for r in rows if r["status"] == "ok"]
+        entry = {"panel": name, "map": rows[0]["map"], "views": len(rows),
+                 "status": "ok" if len(ok) == len(rows) else "error"}
+        if entry["status"] == "ok":
+            entry["psnr_defective_db"] = min(_psnr_value(r["psnr_defective_db"]) for r in ok)
+            entry["psnr_corrected_db"] = min(_psnr_value(r["psnr_corrected_db"]) for r in ok)
+            entry["iso_class"] = ok[0]["iso_class"]
+            entry["pass_before"] = all(r["pass_before"] for r in ok)
+            entry["pass_after"] = all(r["pass_after"] for r in ok)
+        else:
+            entry["error"] = "; ".join(sorted({r["error"] for r in rows if r["status"] != "ok"}))
+        out.append(entry)
+    return out
+
+
+def _share(flags) -> float | None:
+    flags = list(flags)
+    return sum(flags) / len(flags) if flags else None
+
+
+def summarise(records: list, rule: YieldRule, *, ran: int, resumed: int, removed_partial: int,
+              timings: dict, job_timings: dict, backend: str, workers) -> BatchSummary:
+    """The :class:`BatchSummary` of every job's record (resumed or run), under ``rule``.
+
+    Sorts ``records`` by (panel, view) and adds ``pass_before`` / ``pass_after`` to the ones
+    that ran; the rule is applied here, so a rerun with another rule needs no recomputation.
+    """
+    records.sort(key=lambda r: (r["panel"], r["view"]))
+    for record in records:
+        if record["status"] == "ok":
+            record["pass_before"] = rule.passes(record["psnr_defective_db"])
+            record["pass_after"] = rule.passes(record["psnr_corrected_db"])
+    panels = _summarise_panels(records, rule)
+    measured = [p for p in panels if p["status"] == "ok"]
+    counts = {"jobs": len(records), "ran": ran, "resumed": resumed,
+              "errors": sum(r["status"] != "ok" for r in records), "panels": len(panels),
+              "measured_panels": len(measured), "removed_partial": removed_partial}
+    return BatchSummary(records=records, panels=panels,
+                        yield_before=_share(p["pass_before"] for p in measured),
+                        yield_after=_share(p["pass_after"] for p in measured),
+                        counts=counts, timings=timings, job_timings=job_timings, rule=rule,
+                        backend=backend, workers=workers)
+
+
+def _csv_text(records) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(_CSV_COLUMNS)
+    for record in records:
+        row = dict(record)
+        if record["status"] == "ok":
+            before, after = record["psnr_defective_db"], record["psnr_corrected_db"]
+            row["psnr_gain_db"] = None if before is None or after is None else after - before
+            for key in ("psnr_defective_db", "psnr_corrected_db", "psnr_corrected_vs_ideal_db"):
+                row[key] = _psnr_value(record[key])
+        writer.writerow([_fmt(row.get(c), 6 if c.startswith(("ssim", "kkt")) else 3) for c in _CSV_COLUMNS])
+    return buffer.getvalue()
+
+
+def _worst(records, count: int) -> list[dict]:
+    """The ``count`` panels with the lowest corrected PSNR, each by its worst view's record."""
+    def order(r):
+        return (_psnr_value(r["psnr_corrected_db"]), r["panel"], r["view"])
+
+    worst_view = {}
+    for record in sorted((r for r in records if r["status"] == "ok"), key=order):
+        worst_view.setdefault(record["panel"], record)
+    return sorted(worst_view.values(), key=order)[:count]
+
+
+def _percent(share) -> str:
+    return "-" if share is None else f"{100 * share:.1f} %"
+
+
+def _psnr_stats(records, key) -> dict:
+    values = np.array([_psnr_value(r[key]) for r in records if r["status"] == "ok"])
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return {"min": None, "median": None, "mean": None, "identical": int(values.size)}
+    return {"min": float(finite.min()), "median": float(np.median(finite)), "mean": float(finite.mean()),
+            "identical": int(values.size - finite.size)}
+
+
+def _histogram_png(records, rule: YieldRule, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    ok = [r for r in records if r["status"] == "ok"]
+    before = np.array([_psnr_value(r["psnr_defective_db"]) for r in ok])
+    after = np.array([_psnr_value(r["psnr_corrected_db"]) for r in ok])
+    finite = np.concatenate([before[np.isfinite(before)], after[np.isfinite(after)], [rule.min_psnr_db]])
+    bins = np.linspace(np.floor(finite.min()) - 1, np.ceil(finite.max()) + 1, 31)
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    ax.hist(before[np.isfinite(before)], bins=bins, alpha=0.6, label="uncorrected")
+    ax.hist(after[np.isfinite(after)], bins=bins, alpha=0.6, label="corrected")
+    ax.axvline(rule.min_psnr_db, color="k", linestyle="--", label=f"pass >= {rule.min_psnr_db:g} dB")
+    ax.set_xlabel("retinal PSNR vs defect-free panel (dB)")
+    ax.set_ylabel("jobs (panel x view)")
+    ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    identical = int((~np.isfinite(before)).sum())
+    ax.set_title(f"PSNR distribution, {len(ok)} jobs" + (f" ({identical} defect-free, not shown)" if identical else ""))
+    ax.legend()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _markdown(summary: BatchSummary, worst) -> str:
+    c = summary.counts
+    before, after = (_psnr_stats(summary.records, k) for k in ("psnr_defective_db", "psnr_corrected_db"))
+    lines = [
+        "# defectfix batch summary",
+        "",
+        f"{c['panels']} panels x {len({r['view'] for r in summary.records})} view(s) = {c['jobs']} jobs; "
+        f"{c['errors']} jobs failed. Pass rule: {summary.rule.describe()}.",
+        "",
+        "| | uncorrected | corrected |",
+        "|---|---:|---:|",
+        f"| yield ({c['measured_panels']} panels measured) | {_percent(summary.yield_before)} | "
+        f"{_percent(summary.yield_after)} |",
+    ]
+    for stat in ("min", "median", "mean"):
+        lines.append(f"| PSNR {stat} (dB) | {_fmt(before[stat], 2) or '-'} | {_fmt(after[stat], 2) or '-'} |")
+    lines += ["", f"## Worst {len(worst)} panels (lowest corrected PSNR, each at its worst view)", "",
+              "| panel | view | ISO class | uncorrected dB | corrected dB | retinal images |",
+              "|---|---|---|---:|---:|---|"]
+    for r in worst:
+        before, after = (_fmt(_psnr_value(r[k]), 2) for k in ("psnr_defective_db", "psnr_corrected_db"))
+        lines.append(f"| {r['panel']} | {r['view']} | {r['iso_class']} | {before} | {after} "
+                     f"| panels/{r['panel']}/{r['view']}/retina.png |")
+    errors = [r for r in summary.records if r["status"] != "ok"]
+    if errors:
+        lines += ["", f"## Failed ({len(errors)})", "", "| panel | view | map | error |", "|---|---|---|---|"]
+        for r in errors:
+            lines.append(f"| {r['panel']} | {r['view']} | {r['map']} | {r['error'].replace('|', '/')} |")
+    lines += ["", "Every job: summary.csv. Distribution: psnr_histogram.png. Report: report.html.", ""]
+    return "\n".join(lines)
+
+
+def _html_figure(record) -> str:
+    panel, view = html.escape(record["panel"]), html.escape(record["view"])
+    before = _fmt(_psnr_value(record["psnr_defective_db"]), 2)
+    after = _fmt(_psnr_value(record["psnr_corrected_db"]), 2)
+    return (f'<figure><img src="panels/{panel}/{view}/retina.png" alt="retinal images of {panel}">'
+            f"<figcaption>{panel} / {view}: {before} dB uncorrected, {after} dB corrected</figcaption></figure>")
+
+
+def _html(summary: BatchSummary, worst) -> str:
+    e = html.escape
+    c = summary.counts
+    rows = []
+    for r in summary.records:
+        if r["status"] == "ok":
+            cells = [r["panel"], r["view"], r["iso_class"], _fmt(_psnr_value(r["psnr_defective_db"]), 2),
+                     _fmt(_psnr_value(r["psnr_corrected_db"]), 2), _fmt(r["pass_before"]), _fmt(r["pass_after"]), ""]
+        else:
+            cells = [r["panel"], r["view"], "", "", "", "", "", r["error"]]
+        rows.append("<tr>" + "".join(f"<td>{e(str(x))}</td>" for x in cells) + "</tr>")
+    figures = "".join(_html_figure(r) for r in worst)
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>defectfix batch report</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}figure img{{max-width:100%}}</style>
+</head><body>
+<h1>defectfix batch report</h1>
+<p>{c['panels']} panels, {c['jobs']} jobs (panel x view), {c['errors']} jobs failed. Pass rule: {e(summary.rule.describe())}.</p>
+<table><tr><th></th><th>uncorrected</th><th>corrected</th></tr>
+<tr><th>yield ({c['measured_panels']} panels measured)</th><td>{_percent(summary.yield_before)}</td>
+<td>{_percent(summary.yield_after)}</td></tr></table>
+<h2>PSNR distribution</h2><img src="psnr_histogram.png" alt="PSNR histogram">
+<h2>Worst {len(worst)} panels: retinal images (each at its worst view)</h2>{figures}
+<h2>All jobs</h2>
+<table><tr><th>panel</th><th>view</th><th>ISO class</th><th>uncorrected dB</th><th>corrected dB</th>
+<th>pass before</th><th>pass after</th><th>error</th></tr>
+{chr(10).join(rows)}
+</table></body></html>
+"""
+
+
+def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict) -> dict:
+    """Write summary.csv, summary.md, report.html, psnr_histogram.png (if any job ran) and
+    manifest.json into ``out_dir``; returns their paths by role."""
+    worst = _worst(summary.records, worst_count)
+    paths = {
+        "summary_csv": out_dir / "summary.csv",
+        "summary_md": out_dir / "summary.md",
+        "report_html": out_dir / "report.html",
+        "histogram_png": out_dir / "psnr_histogram.png",
+        "manifest": out_dir / "manifest.json",
+    }
+    atomic_write(paths["summary_csv"], _csv_text(summary.records))
+    atomic_write(paths["summary_md"], _markdown(summary, worst))
+    atomic_write(paths["report_html"], _html(summary, worst))
+    if any(r["status"] == "ok" for r in summary.records):
+        _histogram_png(summary.records, summary.rule, paths["histogram_png"])
+    else:
+        paths.pop("histogram_png")
+    atomic_write(paths["manifest"], json.dumps(json_safe(manifest), indent=1) + "\n")
+    return paths
+

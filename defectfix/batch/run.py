@@ -1,0 +1,161 @@
+"""The batch: plan, resume, run on a backend, summarise (:func:`run_batch`)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DefectfixError
+from .backends import BACKENDS, JobContext, run_jobs
+from .jobs import (
+    BatchSettings,
+    MapSource,
+    discover_maps,
+    finished_record,
+    manifest,
+    plan_jobs,
+    remove_partial,
+    safe_name,
+)
+from .report import BatchSummary, YieldRule, summarise, write_reports
+
+__all__ = ["run_batch"]
+
+log = logging.getLogger(__name__)
+
+
+def run_batch(
+    maps,
+    views: dict,
+    out_dir,
+    settings: BatchSettings | None = None,
+    *,
+    backend: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    dask_local: int | None = None,
+    rule: YieldRule | None = None,
+    worst: int = 6,
+    resume: bool = True,
+    cache_dir=None,
+    progress=None,
+) -> BatchSummary:
+    """Correct every (panel, view) of a batch, resuming finished jobs, and write the summary.
+
+    Parameters
+    ----------
+    maps : path, glob or sequence of them, or list of MapSource
+        Defect maps (see :func:`discover_maps`).
+    views : dict of str to ndarray, shape (H_v, W_v, 3)
+        View images by name (see :func:`load_views`).
+    out_dir : path
+        ``panels/<panel>/<view>/`` per job (``corrected.png`` 16-bit, ``corrected.npy``,
+        ``metrics.json``, ``retina.png``, ``done.json``), then ``summary.csv``, ``summary.md``,
+        ``report.html``, ``psnr_histogram.png`` and ``manifest.json`` (timings, per job).
+    settings : BatchSettings, optional
+        Geometry and solver; default the prototype, SART, 30 iterations, target 'panel'.
+    backend : {'local', 'serial', 'dask'}
+        Process pool, this process, or a Dask cluster (needs ``scheduler`` or ``dask_local``).
+    workers : int, optional
+        Pool size for 'local'; default the number of cores (at most the number of jobs).
+    scheduler : str, optional
+        Address of a running Dask scheduler, ``tcp://HOST:PORT``.
+    dask_local : int, optional
+        Start a ``LocalCluster`` with this many single-threaded worker processes (closed at the end).
+    rule : YieldRule, optional
+        Pass/fail rule (default 40 dB); it is applied when summarising, so changing it on a
+        rerun needs no recomputation.
+    worst : int
+        How many of the worst panels' retinal images the report shows.
+    resume : bool
+        Skip jobs already done with the same inputs (verified by content hash). False redoes all.
+    cache_dir : path, optional
+        Projection cache (default :func:`defectfix.projection.default_cache_dir`).
+    progress : callable(done, total, record), optional
+        Called once with ``record=None`` after planning, then after every job.
+
+    Returns
+    -------
+    BatchSummary
+
+    Raises
+    ------
+    DefectfixError
+        For no maps, an unknown backend, solver or target, or an unreachable scheduler. A bad
+        map is not an exception: it is an error record in the summary.
+
+    Notes
+    -----
+    The 'local' and 'dask_local' backends start worker processes with ``forkserver`` / ``spawn``,
+    so a script that calls this must guard its entry point with ``if __name__ == "__main__":``.
+    """
+    import solvers
+
+    from ..pipeline import TARGETS
+    from ..projection import default_cache_dir
+
+    wall = time.perf_counter()
+    settings = settings or BatchSettings()
+    rule = rule or YieldRule()
+    if backend not in BACKENDS:
+        raise DefectfixError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "dask" and not (scheduler or dask_local):
+        raise DefectfixError("the Dask backend needs a scheduler address (tcp://HOST:PORT) or a LocalCluster size")
+    if settings.solver not in solvers.available():
+        raise DefectfixError(f"unknown solver {settings.solver!r}; available: {', '.join(solvers.available())}")
+    if settings.target not in TARGETS:
+        raise DefectfixError(f"target must be one of {TARGETS}, got {settings.target!r}")
+    if not views:
+        raise DefectfixError("a batch needs at least one view image")
+    out_dir = Path(out_dir).resolve()
+    cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+    is_sources = isinstance(maps, (list, tuple)) and maps and all(isinstance(m, MapSource) for m in maps)
+    sources = list(maps) if is_sources else discover_maps(maps)
+    views = {safe_name(name): np.asarray(view, dtype=np.float32) for name, view in views.items()}
+    jobs, records = plan_jobs(sources, views, settings)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    removed = remove_partial(out_dir)
+
+    pending, resumed = [], set()
+    for job in jobs:
+        record = finished_record(out_dir, job) if resume else None
+        if record is None:
+            pending.append(job)
+        else:
+            records.append(record)
+            resumed.add((job.panel, job.view))
+    total = len(jobs) + len(records) - len(resumed)
+    if progress:
+        progress(len(records), total, None)
+
+    info, job_timings, build_seconds = {"workers": None, "ship_seconds": 0.0}, {}, 0.0
+
+    def on_done(job, record):
+        if "timings" in record:
+            job_timings[f"{job.panel}/{job.view}"] = {**record.pop("timings"), "worker": record.pop("worker")}
+        records.append(record)
+        if record["status"] != "ok":
+            log.warning("%s / %s: %s", record["panel"], record["view"], record["error"])
+        if progress:
+            progress(len(records), total, record)
+
+    if pending:
+        start = time.perf_counter()
+        projection = settings.build_projection(cache_dir)
+        build_seconds = time.perf_counter() - start
+        info = run_jobs(pending, JobContext(settings, views, str(out_dir), projection), on_done,
+                        backend=backend, workers=workers, scheduler=scheduler, dask_local=dask_local,
+                        cache_dir=cache_dir)
+
+    summary = summarise(records, rule, ran=len(records) - len(resumed), resumed=len(resumed),
+                        removed_partial=removed, job_timings=job_timings, backend=backend,
+                        workers=info["workers"],
+                        timings={"projection_build_s": build_seconds, "ship_s": info["ship_seconds"]})
+    summary.timings["wall_s"] = time.perf_counter() - wall
+    summary.paths = write_reports(summary, out_dir, worst, manifest(
+        settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
+        timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings))
+    return summary
