@@ -232,7 +232,7 @@ class DaskExecutor(Executor):
         self._cluster = None if address else local_cluster(workers)
         try:
             try:
-                self.client = Client(address or self._cluster, timeout=f"{timeout}s")
+                self.client = Client(address or self._cluster, timeout=timeout)
             except (OSError, TimeoutError) as exc:
                 raise DefectfixError(f"cannot reach the Dask scheduler {address}: {exc}") from None
             if wait_for_workers is not None:

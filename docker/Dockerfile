@@ -41,7 +41,7 @@ ENV VIRTUAL_ENV=/opt/venv \
 
 # Dask config: the nannies of `dask worker` leave MALLOC_TRIM_THRESHOLD_ unset; set, it fixes
 # glibc's mmap threshold and the correction's large NumPy temporaries get much slower
-# (see defectfix.batch._local_cluster).
+# (see defectfix.executors.local_cluster).
 RUN groupadd --system --gid 10001 defectfix \
     && useradd --system --uid 10001 --gid defectfix --create-home --home-dir /home/defectfix defectfix \
     && mkdir -p /cache /data /artifacts /etc/dask \
