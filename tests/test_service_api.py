@@ -115,7 +115,7 @@ def _bad_requests():
 BAD = _bad_requests()
 MESSAGES = {
     "malformed JSON": "json", "wrong panel size": "1280 x 720", "coordinate out of range": "x=160",
-    "unknown geometry": "hololens", "bad serial": "serial", "bad defect type": "type=7",
+    "unknown geometry": "hololens", "bad serial": "serial", "bad defect type": '"input":7',
     "image not a mask": "not a defect mask", "mask of the wrong size": "160 x 80",
     "grey-scale image": "grayscale", "not an image": "not a PNG", "malformed CSV": "three",
     "malformed JSON file": "malformed JSON", "body too large": "larger than the limit",

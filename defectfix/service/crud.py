@@ -181,10 +181,17 @@ def latest_jobs(session, panel_ids) -> dict[int, dict[str, Job]]:
 # --------------------------------------------------------------------------------------------
 
 
-def request_correction(db: Database, panel_id: int, *, spec: dict, policy: ActivePolicy) -> tuple[Job, bool]:
+def request_correction(db: Database, panel_id: int, *, spec, policy: ActivePolicy) -> tuple[Job, bool]:
     """Queue a correction of one panel: ``(job, created)``; a queued or running job is returned as is.
 
     `spec` is a function of the panel (its geometry) returning the job's stored spec.
+
+    The database holds at most one active job per panel (a partial unique index, migration
+    0002), so concurrent requests cannot both insert: on SQLite the write lock orders them and
+    the second finds the first's job; on PostgreSQL the second insert waits for the first
+    transaction and fails on the index, and its retry finds the committed job. Either way every
+    caller gets the one active job (``created`` False for all but one), never a 409: asking for
+    a correction that is already under way is not an error.
     """
     def work(session):
         panel = get_panel(session, panel_id)

@@ -2,11 +2,19 @@
 
 Every failure is a :class:`~defectfix.errors.DefectMapError` whose message names the problem
 (malformed JSON at line/column, a coordinate out of range, an image that is not a mask, a
-panel size that does not match the geometry); nothing else escapes.
+panel size that does not match the geometry, more defects than the panel can have); nothing
+else escapes.
+
+The cost of reading a map is bounded by what the panel can hold. Before the map is built, cheap
+checks refuse, with the reason, a file whose declared panel size is not the geometry's (so a
+``# width=10**20`` never reaches the defect model), one with more entries than
+:func:`defect_limit` (three per pixel, or the service's ``max_defects`` if lower), and CSV lines
+longer than any defect row needs.
 """
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import PurePath
 
@@ -14,11 +22,23 @@ from ..defects import DefectMap
 from ..errors import DefectMapError
 from ..optics import DisplayGeometry
 
-__all__ = ["FORMATS", "detect_format", "read_defect_map", "submit_panel"]
+__all__ = ["FORMATS", "MAX_CSV_LINE", "MAX_CSV_OTHER_LINES", "defect_limit", "detect_format", "read_defect_map",
+           "submit_panel"]
 
 FORMATS = ("json", "csv", "png")
+MAX_CSV_LINE = 256
+"""Longest CSV line accepted, in bytes (a defect row needs about 20)."""
+MAX_CSV_OTHER_LINES = 1024
+"""Most header, comment and blank lines a CSV defect map may have besides its rows."""
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _MEDIA_TYPES = {"application/json": "json", "text/csv": "csv", "image/png": "png"}
+_CSV_SIZE_LINE = re.compile(rb"^[ \t]*#[ \t]*(width|height)[ \t]*[=:][ \t]*(.*?)[ \t]*\r?$", re.IGNORECASE | re.MULTILINE)
+
+
+def defect_limit(geometry: DisplayGeometry, max_defects: int | None = None) -> int:
+    """Most defects a map of `geometry`'s panel may list: one per sub-pixel, at most `max_defects`."""
+    panel = 3 * geometry.display_width_px * geometry.display_height_px
+    return panel if max_defects is None else min(panel, max_defects)
 
 
 def detect_format(data: bytes, *, declared: str | None = None, filename: str | None = None,
@@ -49,23 +69,69 @@ def _check_png_header(data: bytes, width: int, height: int) -> None:
         raise DefectMapError(f"the mask is {cols} x {rows} pixels but the panel is {width} x {height}")
 
 
-def _parse(data, fmt: str, width: int, height: int) -> DefectMap:
+def _too_many(count: int, limit: int, width: int, height: int) -> DefectMapError:
+    return DefectMapError(f"the map lists {count} defects, more than the {limit} a {width} x {height} panel "
+                          f"may have (one per sub-pixel, or the service's max_defects limit)")
+
+
+def _size_mismatch(width, height, panel_width: int, panel_height: int) -> DefectMapError:
+    return DefectMapError(f"the map is for a {width} x {height} panel but the geometry has a "
+                          f"{panel_width} x {panel_height} panel")
+
+
+def _check_document(data: dict, width: int, height: int, limit: int) -> None:
+    """Size and entry count of a decoded JSON map, before the defect model sees it."""
+    declared = (data.get("width"), data.get("height"))
+    if all(type(v) is int for v in declared) and declared != (width, height):
+        raise _size_mismatch(*declared, width, height)
+    entries = data.get("defects")
+    if isinstance(entries, list) and len(entries) > limit:
+        raise _too_many(len(entries), limit, width, height)
+
+
+def _check_csv(data: bytes, width: int, height: int, limit: int) -> None:
+    """Line count and length, and any '# width=' / '# height=' line, of a CSV map (bytes scans in C)."""
+    lines = data.count(b"\n") + 1
+    if lines > limit + MAX_CSV_OTHER_LINES:
+        raise DefectMapError(f"the file has {lines} lines: a map of a {width} x {height} panel has at most "
+                             f"{limit} defect rows and {MAX_CSV_OTHER_LINES} other lines")
+    longest = max(map(len, data.split(b"\n")))
+    if longest > MAX_CSV_LINE:
+        raise DefectMapError(f"a line is {longest} bytes long; defect map lines have at most {MAX_CSV_LINE}")
+    expected = {b"width": width, b"height": height}
+    for match in _CSV_SIZE_LINE.finditer(data):
+        key, value = match.group(1).lower(), match.group(2)
+        if value.strip() != str(expected[key]).encode():
+            shown = value.decode("utf-8", "replace")[:40]
+            raise DefectMapError(f"the file says {key.decode()}={shown} but the geometry has a {width} x {height} "
+                                 f"panel")
+
+
+def _parse(data, fmt: str, width: int, height: int, limit: int) -> DefectMap:
     if isinstance(data, dict):
+        _check_document(data, width, height, limit)
         return DefectMap.from_json_dict(data)
+    if isinstance(data, str):
+        data = data.encode()
     if fmt == "png":
-        _check_png_header(data if isinstance(data, bytes) else b"", width, height)
+        _check_png_header(data, width, height)
         return DefectMap.from_bytes(data, fmt)
     if fmt == "csv":
-        try:
-            return DefectMap.from_bytes(data, fmt)  # the file's own '# width=' / '# height=' lines
-        except DefectMapError as error:
-            if "does not give the panel" not in str(error):
-                raise
+        _check_csv(data, width, height, limit)
         return DefectMap.from_bytes(data, fmt, width=width, height=height)
-    return DefectMap.from_bytes(data, fmt)
+    from .bodies import decode_json
+
+    try:
+        document = decode_json(data, "file")
+    except ValueError as exc:
+        raise DefectMapError(f"malformed JSON: {exc}") from None
+    if not isinstance(document, dict):
+        raise DefectMapError(f"a defect map must be a JSON object, got {type(document).__name__}")
+    _check_document(document, width, height, limit)
+    return DefectMap.from_json_dict(document)
 
 
-def read_defect_map(data, fmt: str, geometry: DisplayGeometry) -> DefectMap:
+def read_defect_map(data, fmt: str, geometry: DisplayGeometry, *, max_defects: int | None = None) -> DefectMap:
     """Parse a defect map for `geometry`'s panel.
 
     Parameters
@@ -76,6 +142,8 @@ def read_defect_map(data, fmt: str, geometry: DisplayGeometry) -> DefectMap:
     geometry : DisplayGeometry
         The map must be ``display_width_px`` x ``display_height_px`` (a CSV file without
         ``# width=`` / ``# height=`` lines is taken to be).
+    max_defects : int, optional
+        Policy limit on the entries (besides the panel's three per pixel).
 
     Raises
     ------
@@ -83,7 +151,7 @@ def read_defect_map(data, fmt: str, geometry: DisplayGeometry) -> DefectMap:
     """
     width, height = geometry.display_width_px, geometry.display_height_px
     try:
-        defects = _parse(data, fmt, width, height)
+        defects = _parse(data, fmt, width, height, defect_limit(geometry, max_defects))
     except DefectMapError as error:
         message = str(error)
         for source in ("'<bytes>' ", "<bytes>: "):
@@ -118,6 +186,6 @@ def submit_panel(state, *, serial: str, lot: str, geometry: str, data, fmt: str)
     """
     from . import crud
 
-    defects = read_defect_map(data, fmt, state.geometries.get(geometry))
+    defects = read_defect_map(data, fmt, state.geometries.get(geometry), max_defects=state.settings.max_defects)
     return crud.register_panel(state.db, serial=serial, lot=lot, geometry=geometry, defects=defects,
                                policy=state.policy)

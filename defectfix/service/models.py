@@ -4,14 +4,15 @@
 - ``panels``: one row per revision of a serial's defect map, with its ISO class and the ISO-only
   decision under the policy in force when it was registered.
 - ``jobs``: correction requests; a finished job holds the metrics, the decision and the policy
-  it was made under, and the artifacts it wrote.
+  it was made under, and the artifacts it wrote. A partial unique index allows at most one
+  queued or running job per panel.
 """
 
 from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from sqlalchemy import JSON, Boolean, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint
+from sqlalchemy import JSON, Boolean, DateTime, ForeignKey, Index, Integer, String, Text, UniqueConstraint, text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
@@ -79,8 +80,14 @@ class Panel(Base):
     iso_policy: Mapped[Policy] = relationship(lazy="joined", innerjoin=True)
 
 
+_ACTIVE = text("status IN ({})".format(", ".join(f"'{state}'" for state in ACTIVE_STATES)))
+
+
 class Job(Base):
     __tablename__ = "jobs"
+    # At most one queued or running job per panel, whoever inserts it (migration 0002).
+    __table_args__ = (Index("uq_jobs_one_active_per_panel", "panel_id", unique=True,
+                            sqlite_where=_ACTIVE, postgresql_where=_ACTIVE),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     panel_id: Mapped[int] = mapped_column(ForeignKey("panels.id"), index=True)

@@ -20,13 +20,15 @@ __all__ = [
     "DefectEntry", "DefectMapDocument", "PanelBase", "PanelCreate", "PanelPublic", "PanelsPublic",
     "ClassificationPublic", "PolicyPublic", "CaseMetrics", "CorrectionResultPublic",
     "JobPublic", "JobsPublic", "LotYieldPublic", "LotsPublic", "GeometryPublic", "GeometriesPublic",
-    "MAX_PAGE", "MAX_ID",
+    "MAX_PAGE", "MAX_ID", "MAX_PANEL_PX",
 ]
 
 MAX_PAGE = 500
 """Largest page a list endpoint returns."""
 MAX_ID = 2**31 - 1
 """Largest record id (ids are 32-bit integers in every database)."""
+MAX_PANEL_PX = 65_535
+"""Largest panel width or height a map may state (a geometry's panel must match it anyway)."""
 
 Name = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")]
 """Serials, lot names and geometry names: 1-64 letters, digits, '.', '_', '-' (starting alphanumeric)."""
@@ -46,6 +48,9 @@ class ValidationIssue(BaseModel):
     loc: list[str | int] = Field(description="Where: e.g. ['body', 'defect_map', 'width'].")
     msg: str
     type: str
+    input: int | float | str | bool | None = Field(
+        None, description="The offending value, when it is a short scalar (never a NaN, an infinity or a "
+                          "large structure).")
 
 
 class ValidationErrorPublic(BaseModel):
@@ -70,27 +75,38 @@ class ReadyPublic(BaseModel):
 # --------------------------------------------------------------------------------------------
 
 
+PanelSide = Annotated[StrictInt, Field(ge=1, le=MAX_PANEL_PX)]
+PanelCoordinate = Annotated[StrictInt, Field(ge=0, le=MAX_PANEL_PX - 1)]
+
+
 class DefectEntry(BaseModel):
     """One ISO 13406-2 defect: type 1 hot, 2 dead, 3 one sub-pixel stuck (channel and state)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    x: StrictInt = Field(description="Pixel column, 0 .. width - 1.")
-    y: StrictInt = Field(description="Pixel row, 0 .. height - 1 (row 0 at the top).")
-    type: StrictInt = Field(description="1 hot, 2 dead, 3 stuck sub-pixel.")
-    channel: Literal["r", "g", "b"] | StrictInt | None = Field(None, description="Type 3 only: r, g, b or 0..2.")
-    state: StrictInt | None = Field(None, description="Type 3 only: 0 stuck off, 1 stuck on.")
+    x: PanelCoordinate = Field(description="Pixel column, 0 .. width - 1.")
+    y: PanelCoordinate = Field(description="Pixel row, 0 .. height - 1 (row 0 at the top).")
+    # StrictInt ranges, not Literal[1, 2, 3]: a Literal would take true or 1.0 for 1
+    type: Annotated[StrictInt, Field(ge=1, le=3)] = Field(description="1 hot, 2 dead, 3 stuck sub-pixel.")
+    channel: Literal["r", "g", "b"] | Annotated[StrictInt, Field(ge=0, le=2)] | None = Field(
+        None, description="Type 3 only (required there): r, g, b or 0..2.")
+    state: Annotated[StrictInt, Field(ge=0, le=1)] | None = Field(
+        None, description="Type 3 only (required there): 0 stuck off, 1 stuck on.")
 
 
 class DefectMapDocument(BaseModel):
-    """A defect map in the ``defectfix-defect-map`` JSON format (as ``defectfix defects simulate`` writes)."""
+    """A defect map in the ``defectfix-defect-map`` JSON format (as ``defectfix defects simulate`` writes).
+
+    ``width`` x ``height`` must be the geometry's panel size, and the list may hold at most
+    three defects per pixel (and at most the service's ``max_defects``).
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     format: Literal["defectfix-defect-map"] = "defectfix-defect-map"
     version: Literal[1] = 1
-    width: StrictInt
-    height: StrictInt
+    width: PanelSide = Field(description="Panel columns; must equal the geometry's display_width_px.")
+    height: PanelSide = Field(description="Panel rows; must equal the geometry's display_height_px.")
     defects: list[DefectEntry]
 
 
@@ -101,7 +117,9 @@ class PanelBase(BaseModel):
 
 
 class PanelCreate(PanelBase):
-    """Register a panel: the defect map must match the geometry's panel size."""
+    """Register a panel: the defect map must match the geometry's panel size. Unknown fields are refused."""
+
+    model_config = ConfigDict(extra="forbid")
 
     defect_map: DefectMapDocument
 

@@ -62,20 +62,12 @@ class CorrectionSettings(BaseModel):
         if spec == "configured":
             return spec
         from ...errors import ProjectionError
-        from ...eyebox import parse_pupils
-        from ...optics import DisplayGeometry
+        from ...pupils import parse_pupils
 
-        try:  # the syntax; whether the pupils fit a geometry's eye box is checked per job
-            parse_pupils(spec, DisplayGeometry.prototype())
+        try:  # the syntax only; whether the pupils fit a geometry's eye box is checked per job
+            parse_pupils(spec)
         except ProjectionError as exc:
-            raise ValueError(str(exc)) from None
-        return spec
-        try:
-            points = [tuple(float(v) for v in item.split(",")) for item in spec.split(";") if item.strip()]
-        except ValueError:
-            points = []
-        if not points or any(len(p) != 2 for p in points):
-            raise ValueError(f"solve_pupils must be 'configured', 'center', 'grid:NxN' or 'x,y;x,y', got {spec!r}")
+            raise ValueError(f"solve_pupils must be 'configured' or a pupil spec: {exc}") from None
         return spec
 
     @field_validator("test_images")
@@ -135,6 +127,14 @@ class Settings(BaseSettings):
         Reads need no key (default); False requires a read or write key for every read.
     max_request_bytes : int
         Larger request bodies are refused with 413.
+    max_defects : int
+        Policy limit on the defects one map may list (besides the panel's own limit of three
+        per pixel); a longer list is refused with 413 while it streams in, before it is parsed.
+    session_secret : str, optional
+        Key that signs the dashboard's login cookies; default a random one per process (a
+        restart logs everyone out; servers behind one address need the same secret).
+    session_max_age_s : int
+        How long a dashboard login lasts.
     worker_backend : {'process', 'dask', 'none'}
         Where correction jobs run: a local process pool, a Dask cluster (``dask_address``, or a
         local one), or nowhere (an API-only node; jobs wait for a worker elsewhere).
@@ -161,6 +161,9 @@ class Settings(BaseSettings):
     read_api_keys_file: Path | None = None
     public_read: bool = True
     max_request_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    max_defects: int = Field(100_000, ge=1, le=10_000_000)
+    session_secret: str | None = Field(None, min_length=16)
+    session_max_age_s: int = Field(8 * 3600, ge=60, le=30 * 24 * 3600)
     worker_backend: Literal["process", "dask", "none"] = "process"
     workers: int = Field(1, ge=1, le=64)
     dask_address: str | None = None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..api.sessions import SessionSigner
 from ..artifacts import ArtifactStore
 from ..crud import ActivePolicy
 from ..geometries import GeometryRegistry
@@ -22,6 +23,7 @@ class ServiceState:
     artifacts: ArtifactStore
     policy: ActivePolicy
     worker: Worker | None
+    sessions: SessionSigner
 
     def readiness(self):
         """Check the database, the schema version, the artifact folder and the worker thread."""

@@ -1,0 +1,157 @@
+"""Reading request bodies with bounded memory and time, after the caller is authenticated.
+
+The panel routes declare no body parameter, so FastAPI reads nothing before their access check
+(a dependency) has passed; then :func:`read_body` streams the body in. A :class:`StreamGuard`
+counts, chunk by chunk and at C speed, the bytes that every defect entry needs (``{`` and ``,``
+for JSON, a line break for CSV) and refuses the request as soon as they show more defects than
+``Settings.max_defects``, before anything is parsed. What a guarded body can then cost:
+
+- memory: the raw body (at most ``max_request_bytes``) plus parsed objects for at most
+  ``max_defects`` entries (a few structural bytes more than a legitimate map has);
+- time: one pass over the raw bytes in C (counting) plus parsing at most that many entries.
+
+A refused body is read to its end (and dropped) so that the connection stays usable.
+
+Errors: :class:`MalformedBody` (400: the body is not decodable JSON or multipart) and
+:class:`TooManyDefects` (413: more defects than any map may hold).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from fastapi import HTTPException, Request
+
+__all__ = ["MalformedBody", "TooManyDefects", "StreamGuard", "read_body", "decode_json", "parse_multipart"]
+_SLACK = 64  # structural bytes of a legitimate document besides its entries (keys, headers, form parts)
+_COMMAS_PER_ENTRY = 5  # {"x":1,"y":2,"type":3,"channel":"r","state":1}, and the one between entries
+_LINES_BESIDES_ROWS = 1024 + _SLACK  # CSV header and comment lines, multipart headers
+
+
+class MalformedBody(HTTPException):
+    """The body cannot be decoded as its media type says (400)."""
+
+    def __init__(self, detail: str):
+        super().__init__(400, detail)
+
+
+class TooManyDefects(HTTPException):
+    """The body lists more defects than a map may hold (413), found while it streamed in."""
+
+    def __init__(self, detail: str):
+        super().__init__(413, detail)
+
+
+class StreamGuard:
+    """Counts defect-bearing bytes of a body as it streams in; trips past `max_defects` entries.
+
+    Each defect entry of a JSON map needs one ``{`` and at most five ``,``; each CSV row needs
+    one line break. None of these bytes can hide in a legitimate document's strings (serials,
+    lots and geometry names are plain names), so a document that trips the guard is too long or
+    not a defect map, and a PNG mask (compressed, one such byte in about 256) never trips it.
+
+    Parameters
+    ----------
+    max_defects : int
+    """
+
+    def __init__(self, max_defects: int):
+        self.max_defects = max_defects
+        self.limits = {b"{": max_defects + _SLACK, b",": _COMMAS_PER_ENTRY * max_defects + _SLACK,
+                       b"\n": max_defects + _LINES_BESIDES_ROWS}
+        self.counts = dict.fromkeys(self.limits, 0)
+        self.tripped: str | None = None
+
+    def feed(self, chunk: bytes) -> None:
+        if self.tripped:
+            return
+        for byte, limit in self.limits.items():
+            self.counts[byte] += chunk.count(byte)
+            if self.counts[byte] > limit:
+                what = {b"{": "JSON objects", b",": "JSON values", b"\n": "lines"}[byte]
+                self.tripped = (f"the body holds more {what} than a defect map of at most {self.max_defects} "
+                                f"defects can (the service's max_defects limit); refused before parsing")
+                return
+
+
+async def read_body(request: Request, guard: StreamGuard) -> bytes:
+    """The whole body, fed through `guard`; a tripped guard raises :class:`TooManyDefects`.
+
+    The body size limit is the ASGI middleware's (413 past ``max_request_bytes``). After the
+    guard trips, the rest is read and dropped (constant memory) so the connection stays usable.
+    """
+    parts = []
+    async for chunk in request.stream():
+        guard.feed(chunk)
+        if not guard.tripped:
+            parts.append(chunk)
+        elif parts:
+            parts.clear()  # free what was kept; only drain from here on
+    if guard.tripped:
+        raise TooManyDefects(guard.tripped)
+    return b"".join(parts)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number (RFC 8259 has no NaN or Infinity)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"the number {text} is out of range (it is not a finite double)")
+    return value
+
+
+def decode_json(data: bytes, what: str = "body"):
+    """Decode JSON strictly: UTF-8, no NaN/Infinity, no number that overflows; deep nesting is refused.
+
+    Raises
+    ------
+    ValueError
+        Naming the problem and where (``what``: 'body' or the file).
+    """
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"the {what} is not UTF-8 text (byte {exc.start})") from None
+    try:
+        return json.loads(text, parse_constant=_refuse_constant, parse_float=_finite_float)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"the {what} is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") \
+            from None
+    except RecursionError:  # the C decoder stops at the interpreter's recursion limit
+        raise ValueError(f"the {what} nests JSON too deeply to be a defect map") from None
+    except ValueError as exc:  # our hooks, or an integer of more than 4300 digits
+        raise ValueError(f"the {what} is not acceptable JSON: {exc}") from None
+
+
+async def parse_multipart(request: Request, data: bytes, *, max_fields: int = 8):
+    """Parse a multipart/form-data body already read into `data`: ``{name: str or UploadFile}``.
+
+    File parts spool to disk past 1 MiB (Starlette's parser), so parsing adds little memory.
+
+    Raises
+    ------
+    MalformedBody
+        For a body that is not multipart/form-data or whose framing is broken.
+    """
+    from starlette.formparsers import MultiPartException, MultiPartParser
+
+    media = request.headers.get("content-type", "")
+    if not media.lower().startswith("multipart/form-data"):
+        raise MalformedBody(f"expected a multipart/form-data body, got content-type {media or '(none)'!r}")
+
+    async def stream():
+        yield data
+        yield b""
+
+    parser = MultiPartParser(request.headers, stream(), max_files=1, max_fields=max_fields)
+    try:
+        form = await parser.parse()
+    except MultiPartException as exc:
+        raise MalformedBody(f"broken multipart body: {exc.message}") from None
+    except Exception as exc:  # python-multipart's own errors on broken framing
+        raise MalformedBody(f"broken multipart body: {exc}") from None
+    return form
