@@ -15,7 +15,7 @@ from solvers.kernels import fast_operator
 
 from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
-from .metrics import compare
+from .metrics import ImageQuality, RetinalComparison, RetinalMetrics, compare
 from .optics import DisplayGeometry
 from .projection import EyeboxProjection, Projection, build_projection, ideal_retina
 from .resample import resample_view
@@ -104,10 +104,22 @@ class CorrectionResult:
     retina : dict of ndarray (M_y, M_x, 3)
         'ideal', 'defect_free', 'defective', 'corrected' retinal images.
     metrics : dict
-        PSNR / SSIM of each retinal image against both targets (over :func:`lit_region`), the conventional-magnifier
-        baseline, the solver's iterations, time and KKT residual, and the defect counts.
+        The metrics.json layout (plain dicts, written as it is): PSNR / SSIM of each retinal
+        image against both targets (over :func:`lit_region`), the conventional-magnifier
+        baseline, the solver's iterations, time and KKT residual, and the defect counts; for
+        several pupils also ``pupils`` and the worst-pupil PSNRs.
     solver_result : solvers.SolverResult
     projection : Projection
+    timings_s : dict of str to float
+        Seconds of 'resample', 'projection', 'operator_setup' and 'solve'; 'iterations' (the
+        solve without its one-time set-up) and 'kernel_setup' (operator set-up plus the
+        solve's own set-up).
+    retinal_metrics : RetinalMetrics
+        The centre pupil's metrics as a record (what ``metrics`` holds for it).
+    retinal_metrics_per_pupil : tuple of RetinalMetrics
+        One per pupil of the projection, in its order.
+    magnifier_metrics : ImageQuality
+        The conventional-magnifier baseline: its defective view against its clean one.
     """
 
     corrected_panel: np.ndarray
@@ -118,6 +130,9 @@ class CorrectionResult:
     solver_result: object
     projection: Projection
     timings_s: dict = field(default_factory=dict)
+    retinal_metrics: RetinalMetrics | None = None
+    retinal_metrics_per_pupil: tuple = ()
+    magnifier_metrics: ImageQuality | None = None
 
 
 def magnifier_view(view, defects: DefectMap) -> tuple[np.ndarray, np.ndarray]:
@@ -208,24 +223,53 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
     return result, x.reshape(H, W, 3)
 
 
-def pupil_metrics(view, geometry, projection: Projection, panels: dict) -> dict:
+def pupil_metrics(view, geometry, projection: Projection, panels: dict) -> RetinalMetrics:
     """Retinal images of panels seen from one pupil and their metrics over the lit region.
 
-    ``panels`` maps 'defect_free' (the reference m0), 'defective' and 'corrected' to panel
-    images; the result holds ``against_panel`` / ``against_ideal`` PSNR and SSIM, the region,
-    the pupil offset and the retinal images (key 'retina').
+    Parameters
+    ----------
+    view : array_like, shape (H_v, W_v, 3)
+    geometry : DisplayGeometry
+    projection : Projection
+        One pupil's P.
+    panels : dict of str to ndarray (H, W, 3)
+        'defect_free' (the reference m0), 'defective' and 'corrected'.
+
+    Returns
+    -------
+    RetinalMetrics
+        PSNR / SSIM against the defect-free panel's and the ideal retinal image, the region,
+        the pupil offset and the retinal images (``.retina``).
     """
     retina = {"ideal": ideal_retina(view, geometry, projection.sampling)}
     retina.update({k: projection.retina_image(p) for k, p in panels.items()})
     box = lit_region(projection)
     crop = {k: image[box] for k, image in retina.items()}
-    return {
-        "pupil_offset_mm": list(projection.sampling.pupil_offset_mm),
-        "region": {"rows": [box[0].start, box[0].stop], "columns": [box[1].start, box[1].stop]},
-        "against_panel": {k: compare(crop["defect_free"], crop[k]) for k in ("defective", "corrected")},
-        "against_ideal": {k: compare(crop["ideal"], crop[k]) for k in ("defect_free", "defective", "corrected")},
-        "retina": retina,
-    }
+    panel_ref, ideal_ref = crop["defect_free"], crop["ideal"]
+    return RetinalMetrics(
+        pupil_offset_mm=tuple(projection.sampling.pupil_offset_mm),
+        region=box,
+        against_panel=RetinalComparison(defective=compare(panel_ref, crop["defective"]),
+                                        corrected=compare(panel_ref, crop["corrected"])),
+        against_ideal=RetinalComparison(defect_free=compare(ideal_ref, crop["defect_free"]),
+                                        defective=compare(ideal_ref, crop["defective"]),
+                                        corrected=compare(ideal_ref, crop["corrected"])),
+        retina=retina,
+    )
+
+
+def _iteration_seconds(result, solve_seconds: float) -> float:
+    """Seconds the solver's iterations took, without its one-time set-up.
+
+    The history's ``elapsed_s`` counts from the start of the run, so its first entry holds the
+    set-up (weights, compaction, kernel warm-up) plus one iteration; the later ones are
+    iterations only. With fewer than two iterations nothing separates them: the whole solve.
+    """
+    elapsed = [entry.get("elapsed_s") for entry in getattr(result, "history", None) or []]
+    if len(elapsed) < 2 or any(e is None for e in elapsed):
+        return solve_seconds
+    per_iteration = (elapsed[-1] - elapsed[0]) / (len(elapsed) - 1)
+    return min(solve_seconds, per_iteration * len(elapsed))
 
 
 def correct_panel(
@@ -330,16 +374,18 @@ def correct_panel(
     timings["solve"] = time.perf_counter() - start
 
     panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
-    per_pupil = [pupil_metrics(view, geometry, block, panels) for block in blocks]
+    per_pupil = tuple(pupil_metrics(view, geometry, block, panels) for block in blocks)
     centre = int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))
-    retina = per_pupil[centre].pop("retina")
-    for entry in per_pupil:
-        entry.pop("retina", None)
-    magnifier_clean, magnifier_defective = magnifier_view(view, defects)
+    seen = per_pupil[centre]
+    # timings_s (not metrics.json): the solve split into its iterations and the one-time set-up
+    timings["iterations"] = _iteration_seconds(result, timings["solve"])
+    timings["kernel_setup"] = timings["operator_setup"] + timings["solve"] - timings["iterations"]
+    magnifier = compare(*magnifier_view(view, defects))
+    centre_dict = seen.to_dict()
     metrics = {
         "target": target,
-        **{k: per_pupil[centre][k] for k in ("region", "against_panel", "against_ideal")},
-        "magnifier": compare(magnifier_clean, magnifier_defective),
+        **{k: centre_dict[k] for k in ("region", "against_panel", "against_ideal")},
+        "magnifier": magnifier.to_dict(),
         "solver": {
             "method": solver,
             "iterations": int(result.iterations),
@@ -362,7 +408,8 @@ def correct_panel(
         "defects": {**defects.counts(), "iso_class": defects.classify().iso_class},
     }
     if len(blocks) > 1:
-        metrics["pupils"] = per_pupil
-        for key in ("defective", "corrected"):
-            metrics[f"worst_pupil_psnr_db_{key}"] = min(p["against_panel"][key]["psnr_db"] for p in per_pupil)
-    return CorrectionResult(corrected, panel, defective, retina, metrics, result, projection, timings)
+        metrics["pupils"] = [m.to_dict() for m in per_pupil]
+        metrics["worst_pupil_psnr_db_defective"] = min(m.against_panel.defective.psnr_db for m in per_pupil)
+        metrics["worst_pupil_psnr_db_corrected"] = min(m.against_panel.corrected.psnr_db for m in per_pupil)
+    return CorrectionResult(corrected, panel, defective, seen.retina, metrics, result, projection, timings,
+                            retinal_metrics=seen, retinal_metrics_per_pupil=per_pupil, magnifier_metrics=magnifier)

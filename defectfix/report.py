@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,11 @@ _RETINA_TITLES = {
 
 
 def json_safe(value):
-    """Replace non-finite floats (PSNR of identical images is inf) by None for strict JSON."""
-    if isinstance(value, dict):
+    """Plain JSON data: non-finite floats (PSNR of identical images is inf) become None, NumPy
+    scalars Python numbers, metric records (:mod:`defectfix.metrics`) their ``to_dict()``."""
+    if hasattr(value, "to_dict") and isinstance(value, Mapping):
+        value = value.to_dict()
+    if isinstance(value, Mapping):
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
@@ -41,12 +45,13 @@ def save_retina_figure(result, path, *, title: str | None = None) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.2), constrained_layout=True)
-    against = result.metrics["against_panel"]
+    against = result.retinal_metrics.against_panel
+    scores = {"defective": against.defective, "corrected": against.corrected}
     for ax, key in zip(axes, _RETINA_TITLES):
         ax.imshow(np.clip(result.retina[key], 0, 1))
         label = _RETINA_TITLES[key]
-        if key in against:
-            label += f"\n{against[key]['psnr_db']:.2f} dB vs defect-free"
+        if key in scores:
+            label += f"\n{scores[key].psnr_db:.2f} dB vs defect-free"
         ax.set_title(label, fontsize=10)
         ax.axis("off")
     if title:
@@ -75,16 +80,17 @@ def write_correction(result, out_dir, *, title: str | None = None) -> dict:
     return paths
 
 
-def summary_rows(metrics: dict) -> list[tuple[str, str, str]]:
-    """(image, PSNR vs defect-free panel, PSNR vs ideal) rows for the demo's table."""
-    panel, ideal = metrics["against_panel"], metrics["against_ideal"]
+def summary_rows(result) -> list[tuple[str, str, str]]:
+    """(image, PSNR / SSIM vs defect-free panel, PSNR / SSIM vs ideal) rows of a
+    :class:`~defectfix.pipeline.CorrectionResult` for the demo's table (the centre pupil)."""
+    panel, ideal = result.retinal_metrics.against_panel, result.retinal_metrics.against_ideal
 
-    def fmt(entry):
-        return "-" if entry is None else f"{entry['psnr_db']:.2f} dB / {entry['ssim']:.4f}"
+    def fmt(quality):
+        return "-" if quality is None else f"{quality.psnr_db:.2f} dB / {quality.ssim:.4f}"
 
     return [
-        ("defect-free panel", "(reference)", fmt(ideal["defect_free"])),
-        ("defective, uncorrected", fmt(panel["defective"]), fmt(ideal["defective"])),
-        ("corrected", fmt(panel["corrected"]), fmt(ideal["corrected"])),
-        ("conventional magnifier HMD", fmt(metrics["magnifier"]), "-"),
+        ("defect-free panel", "(reference)", fmt(ideal.defect_free)),
+        ("defective, uncorrected", fmt(panel.defective), fmt(ideal.defective)),
+        ("corrected", fmt(panel.corrected), fmt(ideal.corrected)),
+        ("conventional magnifier HMD", fmt(result.magnifier_metrics), "-"),
     ]

@@ -92,3 +92,61 @@ def test_precomputed_panel_gives_the_same_correction(small_case):
     assert np.array_equal(plain.corrected_panel, given.corrected_panel)
     with pytest.raises(DefectfixError, match="panel must have shape"):
         correct_panel(view, defects, geometry, projection=projection, panel=np.zeros((4, 4, 3)))
+
+
+def test_metrics_records_match_the_json_layout_and_an_independent_psnr(small_case):
+    import json
+
+    from defectfix.metrics import ImageQuality, RetinalMetrics
+    from defectfix.report import json_safe
+
+    geometry, projection, defects = small_case
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=8, tol=0)
+    seen = result.retinal_metrics
+    assert isinstance(seen, RetinalMetrics) and result.retinal_metrics_per_pupil == (seen,)
+    # attributes, keys and the metrics.json dict all say the same
+    assert seen.against_panel.corrected.psnr_db == seen["against_panel"]["corrected"]["psnr_db"] \
+        == result.metrics["against_panel"]["corrected"]["psnr_db"]
+    assert seen.to_dict()["against_ideal"] == result.metrics["against_ideal"]
+    assert seen["region"] == result.metrics["region"]
+    assert set(seen.against_panel) == {"defective", "corrected"}
+    assert result.magnifier_metrics.to_dict() == result.metrics["magnifier"]
+    # PSNR by its definition (peak 1) over the lit region, not through the library
+    box = lit_region(projection)
+    ref, test = result.retina["defect_free"][box], result.retina["corrected"][box]
+    mse = np.mean((ref.astype(np.float64) - test.astype(np.float64)) ** 2)
+    assert seen.against_panel.corrected.psnr_db == pytest.approx(10 * math.log10(1 / mse), rel=1e-9)
+    # records serialise through json_safe, with inf (identical images) as null
+    assert json.loads(json.dumps(json_safe(seen))) == json.loads(json.dumps(json_safe(seen.to_dict())))
+    assert json_safe({"q": ImageQuality(math.inf, 1.0)}) == {"q": {"psnr_db": None, "ssim": 1.0}}
+    # the solve's time split into iterations and one-time set-up
+    t = result.timings_s
+    assert 0 < t["iterations"] <= t["solve"]
+    assert t["kernel_setup"] == pytest.approx(t["operator_setup"] + t["solve"] - t["iterations"])
+    history = result.solver_result.history
+    assert t["iterations"] == pytest.approx(
+        (history[-1]["elapsed_s"] - history[0]["elapsed_s"]) / (len(history) - 1) * len(history))
+
+
+def test_solver_and_target_checks():
+    from defectfix.pipeline import TARGETS, check_solver, check_target
+
+    assert TARGETS == ("panel", "ideal")
+    assert check_target("ideal") == "ideal" and check_solver("sart") == "sart"
+    with pytest.raises(DefectfixError, match="target must be one of"):
+        check_target("retina")
+    with pytest.raises(DefectfixError, match="available: .*sart"):
+        check_solver("magic")
+
+
+def test_solver_operator_is_made_once_per_projection(small_case):
+    from defectfix.pipeline import solver_operator
+
+    geometry, projection, _ = small_case
+    op = solver_operator(projection)
+    assert solver_operator(projection) is op and projection.operator is op
+    assert op.shape == projection.matrix.shape
+    other = build_projection(geometry, retina_shape=(30, 50))
+    assert solver_operator(other) is not op
+    x = np.random.default_rng(0).random((projection.matrix.shape[1], 3)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(op.matvec(x)), projection.matrix @ x, rtol=1e-5, atol=1e-6)
