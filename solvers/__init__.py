@@ -20,15 +20,24 @@ import importlib.util
 
 from .errors import OperatorError, OptionError, ProblemError, SolverError
 from .lbfgsb import LBFGSB
-from .operators import LinearOperator, SparseOperator, aslinearoperator, dottest
-from .plugins import SolverPluginWarning, load_plugins
+from .backends import available_backends, select_backend, set_backend
+from .compaction import ColumnCompaction, compact_problem
+from .operators import (
+    LinearOperator,
+    SparseOperator,
+    TorchCSROperator,
+    aslinearoperator,
+    dottest,
+    fast_operator,
+)
+from .plugins import SolverPluginWarning
 from .problem import Problem
 from .projected_gradient import ProjectedGradient
-from .projection import fix_values, project, projection_box
+from .constraints import Constraints, fix_values, project, projection_box
 from .reference import Reference
-from .registry import available, get, register, solve, unregister
+from .registry import available, get, load_plugins, register, solve, unregister
 from .result import SolverResult
-from .sart import SART, SARTState, sart_weights
+from .sart import SART, SARTKernel, SARTState, sart_weights
 
 __all__ = [
     "Problem",
@@ -39,6 +48,7 @@ __all__ = [
     "get",
     "SART",
     "SARTState",
+    "SARTKernel",
     "sart_weights",
     "ProjectedGradient",
     "LBFGSB",
@@ -49,8 +59,16 @@ __all__ = [
     "SolverResult",
     "LinearOperator",
     "SparseOperator",
+    "TorchCSROperator",
+    "fast_operator",
+    "available_backends",
+    "select_backend",
+    "set_backend",
     "aslinearoperator",
     "dottest",
+    "ColumnCompaction",
+    "compact_problem",
+    "Constraints",
     "projection_box",
     "fix_values",
     "project",
@@ -62,7 +80,6 @@ __all__ = [
 
 for _solver in (SART, ProjectedGradient, LBFGSB, Reference):
     register(_solver.name, _solver)
-
 
 
 def _installed(module: str) -> bool:

@@ -1,16 +1,15 @@
-"""What the iterative solvers share: option checks, the run loop, and the coupled subproblem.
+"""What every solver shares: option checks, the run loop, warm starts and the stop rules.
 
-Every solver added after SART (projected gradient, L-BFGS-B, the jaxopt backends, the reference)
-builds on this module, so the stopping rule, the history, the callback protocol and the final
-evaluation are written once:
+Every built-in solver (SART, projected gradient, L-BFGS-B, the jaxopt backends, the reference)
+derives from :class:`IterativeSolver`, so the options, the stopping rule, the history, the
+callback protocol, warm starts and the final evaluation are written once:
 
 - :func:`check_common_options` validates ``max_iter``, ``tol``, ``kkt_tol`` and ``dtype``.
-- :class:`RunMonitor` records one history entry per iteration, calls the user's callback and
-  decides when to stop; :meth:`IterativeSolver.run` drives it with ``init_state`` / ``update``,
-  and a solver with its own loop (scipy's L-BFGS-B) calls it from that loop.
-- :class:`Subproblem` drops the columns of ``P`` that are all zero (pixels no retinal sample
-  sees): they have zero gradient, so every solver would leave them where they start, and on the
-  prototype they are four fifths of the panel.
+- :meth:`IterativeSolver.run` projects the start (:func:`start_point`), restricts the problem
+  to the coupled columns of ``P`` (:class:`~solvers.compaction.Subproblem`), or continues a
+  previous result's state, then drives ``update`` under a :class:`RunMonitor`, which records one
+  history entry per iteration, calls the user's callback and decides when to stop. A solver
+  with its own loop (scipy's L-BFGS-B) calls the monitor from that loop.
 
 The design follows jaxopt (``jaxopt/_src/base.py``): a solver is a dataclass of
 hyperparameters, the problem comes at call time, ``init_state`` / ``update`` / ``run``.
@@ -18,6 +17,7 @@ hyperparameters, the problem comes at call time, ``init_state`` / ``update`` / `
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
 import numpy as np
-import scipy.sparse as sp
 
+from .compaction import Subproblem, coupled_columns  # noqa: F401  (old import path)
+from .constraints import project
 from .errors import OptionError, ProblemError
-from .operators import SparseOperator
 from .problem import Problem
 from .result import SolverResult
 
@@ -37,11 +37,11 @@ __all__ = [
     "IterativeSolver",
     "IterateState",
     "RunMonitor",
-    "Subproblem",
+    "check_choice",
     "check_common_options",
+    "check_dtype",
     "check_number",
-    "coupled_columns",
-    "sparse_matrix",
+    "check_positive_int",
     "lipschitz_constant",
     "read_only",
     "sqnorm",
@@ -53,8 +53,6 @@ logger = logging.getLogger(__name__)
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
-# operator -> (columns or None, reduced operator); entries vanish with their operator.
-_COLUMN_CACHE: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
 # operator -> {dtype: operator with coefficients of that dtype}
 _TYPED_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 # operator -> {iterations: L}
@@ -91,7 +89,7 @@ def check_number(value, name: str, minimum: float = 0.0, *, strict: bool = False
     return out
 
 
-def _check_dtype(value) -> np.dtype:
+def check_dtype(value) -> np.dtype:
     try:
         dtype = np.dtype(value)
     except TypeError:
@@ -117,7 +115,7 @@ def check_common_options(solver) -> None:
     if hasattr(solver, "kkt_tol"):
         solver.kkt_tol = check_number(solver.kkt_tol, "kkt_tol")
     if hasattr(solver, "dtype"):
-        solver.dtype = _check_dtype(solver.dtype)
+        solver.dtype = check_dtype(solver.dtype)
 
 
 def check_positive_int(value, name: str) -> int:
@@ -150,11 +148,9 @@ def sqnorm(a: np.ndarray) -> float:
 def typed_operator(op, dtype):
     """``op`` with coefficients of ``dtype``, for products in that dtype (cached per operator).
 
-    ``op`` itself when its dtype matches. Otherwise an operator backed by a scipy sparse
-    matrix other than :class:`~solvers.SparseOperator` (the torch kernel, fast in float32
-    only) gets a :class:`~solvers.SparseOperator` copy of that matrix, which is several times
-    faster in float64; other operators their own ``astype`` when they have one, else
-    themselves.
+    ``op`` itself when its dtype matches; else its ``astype(dtype)`` when it has one (a
+    :class:`~solvers.SparseOperator` keeps its backend, whose products fall back to scipy for a
+    dtype the backend does not compute in); else ``op``.
     """
     dtype = np.dtype(dtype)
     if np.dtype(op.dtype) == dtype:
@@ -162,17 +158,13 @@ def typed_operator(op, dtype):
     per_op = _TYPED_CACHE.get(op) if _weakable(op) else None
     if per_op is not None and dtype in per_op:
         return per_op[dtype]
-    matrix = sparse_matrix(op)
-    if matrix is not None and not isinstance(op, SparseOperator):
-        typed = SparseOperator(matrix, dtype=dtype)
-    else:
-        typed = op
-        astype = getattr(op, "astype", None)
-        if callable(astype):
-            try:
-                typed = astype(dtype)
-            except Exception:  # an operator with an unrelated astype: use it as is
-                typed = op
+    typed = op
+    astype = getattr(op, "astype", None)
+    if callable(astype):
+        try:
+            typed = astype(dtype)
+        except Exception:  # an operator with an unrelated astype: use it as is
+            typed = op
     if _weakable(op):
         _TYPED_CACHE.setdefault(op, {})[dtype] = typed
     return typed
@@ -204,139 +196,7 @@ def start_point(problem: Problem, x0, dtype) -> np.ndarray:
         if not np.issubdtype(x0.dtype, np.number) or not np.all(np.isfinite(x0)):
             raise ProblemError("x0 contains NaN or infinite values")
         x = np.array(x0, dtype=dtype)
-    np.clip(x, problem.lower, problem.upper, out=x, casting="unsafe")
-    np.copyto(x, problem.fixed_values, where=problem.fixed_mask, casting="unsafe")
-    return x
-
-
-# ------------------------------------------------------------------------------ subproblem
-
-
-def sparse_matrix(operator):
-    """The scipy sparse matrix behind ``operator`` (its ``.matrix``), or None if it has none."""
-    matrix = getattr(operator, "matrix", None)
-    return matrix if sp.issparse(matrix) else None
-
-
-def coupled_columns(operator):
-    """Columns of ``P`` with an entry, and ``P`` restricted to them (cached per operator).
-
-    Uses the column compaction of :mod:`solvers.kernels`: an operator's own ``compacted()``
-    when it has one (:class:`~solvers.kernels.TorchCSROperator`), else
-    :func:`~solvers.kernels.compact_columns` of its scipy sparse ``.matrix`` wrapped by
-    :func:`~solvers.kernels.fast_operator`.
-
-    Parameters
-    ----------
-    operator : LinearOperator
-
-    Returns
-    -------
-    columns : ndarray of int or None
-        Sorted column indices; None when every column is coupled or the operator exposes no
-        sparse matrix (then nothing is dropped).
-    reduced : LinearOperator
-        ``P[:, columns]`` in the operator's dtype (``operator`` itself when ``columns`` is
-        None).
-    """
-    try:
-        return _COLUMN_CACHE[operator]
-    except (KeyError, TypeError):
-        pass
-    from .kernels import compact_columns, fast_operator
-
-    columns, reduced = None, operator
-    compacted = getattr(operator, "compacted", None)
-    if callable(compacted):
-        op, compaction = compacted()
-    elif sparse_matrix(operator) is not None:
-        csr, compaction = compact_columns(sparse_matrix(operator))
-        op = None if compaction.is_identity else fast_operator(csr, dtype=operator.dtype)
-    else:
-        compaction = None
-    if compaction is not None and not compaction.is_identity:
-        columns, reduced = compaction.columns, op
-    try:
-        _COLUMN_CACHE[operator] = (columns, reduced)
-    except TypeError:  # not weak-referenceable: do not cache
-        pass
-    return columns, reduced
-
-
-def _select_rows(bound, columns, n: int):
-    """Rows ``columns`` of a bound that has one row per column of P (scalars pass through)."""
-    if np.ndim(bound) == 2 and np.shape(bound)[0] == n and n > 1:
-        return np.asarray(bound)[columns]
-    return bound
-
-
-@dataclass(frozen=True, eq=False)
-class Subproblem:
-    """Eq. S.4 restricted to the coupled columns of ``P``, and the map back to the full panel.
-
-    A column of ``P`` that is all zero (a pixel no retinal sample sees) has zero gradient, so
-    every solver leaves it where it starts: solving on the other columns and putting them back
-    gives exactly the same iterates, for a fraction of the work on each vector.
-
-    Attributes
-    ----------
-    problem : Problem
-        The restricted problem (the full one when nothing is dropped).
-    columns : ndarray of int or None
-        Kept columns of the full problem; None: all.
-    template : ndarray, shape (N, C)
-        The projected start in the solver's dtype; its dropped rows are the values the result
-        keeps there.
-    rest_sqnorm : float
-        ``||template[dropped]||_F^2``, so that relative changes are those of the full iterate.
-    source : Problem
-        The full problem it was made from.
-    """
-
-    problem: Problem
-    columns: np.ndarray | None
-    template: np.ndarray
-    rest_sqnorm: float
-    source: Problem
-
-    def belongs_to(self, problem: Problem) -> bool:
-        """Whether this subproblem was made from ``problem`` (the same object)."""
-        return self.source is problem
-
-    @classmethod
-    def of(cls, problem: Problem, x_full: np.ndarray) -> "Subproblem":
-        """The subproblem of ``problem`` around the projected start ``x_full`` (N, C)."""
-        columns, reduced = coupled_columns(problem.operator)
-        if columns is None:
-            return cls(problem, None, x_full, 0.0, problem)
-        n = problem.shape[1]
-        sub = Problem(
-            reduced, problem.target, problem.fixed_mask[columns], problem.fixed_values[columns],
-            _select_rows(problem.lower, columns, n), _select_rows(problem.upper, columns, n),
-        )
-        dropped = np.ones(n, dtype=bool)
-        dropped[columns] = False
-        return cls(sub, columns, x_full, sqnorm(x_full[dropped]), problem)
-
-    def restrict(self, x_full: np.ndarray) -> np.ndarray:
-        """Rows of a full iterate (N, C) that the subproblem keeps (a copy when reduced)."""
-        return x_full if self.columns is None else x_full[self.columns]
-
-    def expand(self, x: np.ndarray) -> np.ndarray:
-        """A full iterate (N, C), a new array, from a subproblem iterate."""
-        out = self.template.copy()
-        if self.columns is None:
-            out[...] = x
-        else:
-            out[self.columns] = x
-        return out
-
-    def relative_change(self, x_new: np.ndarray, x_old: np.ndarray) -> float:
-        """``||x_new - x_old||_F / max(||x_old||_F, tiny)`` of the full iterates."""
-        tiny = float(np.finfo(x_old.dtype).tiny) if x_old.dtype in _FLOATS else 1e-308
-        num = math.sqrt(sqnorm(x_new - x_old))
-        den = math.sqrt(sqnorm(x_old) + self.rest_sqnorm)
-        return num / max(den, tiny)
+    return project(x, problem, out=x)
 
 
 # ------------------------------------------------------------------------------ Lipschitz
@@ -403,16 +263,21 @@ class IterateState:
     iteration : int
         Iterations done since the state was first made (a resumed state keeps counting).
     x : ndarray, shape (n, C)
-        The subproblem iterate this state describes (``n`` = coupled columns), feasible.
+        The subproblem iterate this state describes, feasible: in :meth:`IterativeSolver.run`
+        ``n`` is the number of coupled columns; a state from :meth:`IterativeSolver.init_state`
+        covers all N columns.
     residual : ndarray, shape (M, C)
         ``P x - r`` (the same for the subproblem and the full problem).
-    objective : float
-        ``0.5 ||P x - r||_F^2`` (float64 accumulation).
+    objective : float or None
+        ``0.5 ||P x - r||_F^2`` (float64 accumulation); None where the solver does not need it
+        and ``record_objective`` is False.
     change : float
         Relative change of the full iterate in the last update (inf in an initial state).
     halt : {None, 'stalled', 'non_finite'}
         Set by an update after which the solver cannot go on.
     subproblem : Subproblem
+    resume_key : tuple
+        The hyperparameters of the solver that made it (see :meth:`IterativeSolver.run`).
     """
 
     iteration: int
@@ -422,6 +287,7 @@ class IterateState:
     change: float
     halt: str | None = None
     subproblem: Subproblem = field(repr=False)
+    resume_key: tuple = field(default=(), repr=False)
 
     def full_x(self) -> np.ndarray:
         """The full iterate (N, C), a new array."""
@@ -539,13 +405,16 @@ class IterativeSolver:
 
     Notes
     -----
-    A subclass is a dataclass that adds its own options (calling ``super().__post_init__()``)
-    and implements
+    A subclass is a dataclass that adds its own options (calling ``super().__post_init__()``),
+    has a ``dtype`` (field or class attribute), and implements
 
-    - ``init_state(problem, x0=None) -> state`` (an :class:`IterateState`), with
-      ``state.x`` the projected start restricted to the coupled columns (use
-      :meth:`_subproblem`);
-    - ``update(x, state, problem) -> (x_new, state_new)``, one iteration, feasible ``x_new``.
+    - ``_start(subproblem) -> state``: the :class:`IterateState` at
+      ``subproblem.restrict(subproblem.template)`` (the projected start) on
+      ``subproblem.problem``;
+    - ``update(x, state, problem) -> (x_new, state_new)``: one iteration on ``problem`` (the
+      subproblem's), feasible ``x_new``; an ``x`` other than ``state.x`` restarts there.
+
+    ``init_state``, warm starts, the loop, the stop rules and the result come from here.
     """
 
     name: ClassVar[str] = ""
@@ -556,15 +425,66 @@ class IterativeSolver:
     record_objective: bool = True
     record_kkt: bool = False
 
+    #: Options that only steer a run (how long, what to record), not the iteration itself: a
+    #: state made under other values of these may be continued.
+    _RUN_OPTIONS: ClassVar[frozenset] = frozenset(
+        {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt"})
+
     def __post_init__(self):
         check_common_options(self)
 
-    def _subproblem(self, problem: Problem, x0) -> Subproblem:
-        """The projected start of a run (``x0`` an array, a previous result or None) and its
-        :class:`Subproblem`."""
+    def _start(self, subproblem: Subproblem) -> IterateState:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def update(self, x, state, problem: Problem):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _resume_key(self) -> tuple:
+        """The hyperparameters that shape an iteration (all fields but the run options)."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in self._RUN_OPTIONS)
+
+    def _subproblem(self, problem: Problem, x0, *, compact: bool = True) -> Subproblem:
+        """The projected start (``x0`` an array, a previous result or None) and its
+        :class:`Subproblem` (on the coupled columns unless ``compact`` is False)."""
         if isinstance(x0, SolverResult):
             x0 = x0.x
-        return Subproblem.of(problem, start_point(problem, x0, self.dtype))
+        return Subproblem.of(problem, start_point(problem, x0, self.dtype), compact=compact)
+
+    def _begin(self, subproblem: Subproblem) -> IterateState:
+        state = self._start(subproblem)
+        state.resume_key = self._resume_key()
+        return state
+
+    def init_state(self, problem: Problem, x0=None) -> IterateState:
+        """The state at the projected start, on all columns of ``problem``.
+
+        For stepping by hand with :meth:`update` (``x`` of shape ``problem.x_shape``);
+        :meth:`run` iterates on the coupled columns instead, with the same iterates.
+
+        Parameters
+        ----------
+        problem : Problem
+        x0 : ndarray, shape (N, C) (or (N,) when C = 1), or SolverResult, optional
+            Start; copied, cast to ``dtype`` and projected. Default: zeros, projected (fixed
+            values at fixed entries, 0 clamped to the bounds elsewhere).
+
+        Raises
+        ------
+        ProblemError
+            If ``x0`` has the wrong shape or is not finite.
+        """
+        return self._begin(self._subproblem(problem, x0, compact=False))
+
+    def _initial_state(self, problem: Problem, x0) -> IterateState:
+        """Where :meth:`run` starts: a previous result's state when it can be continued, else
+        the projected start on the coupled columns."""
+        state = getattr(x0, "state", None) if isinstance(x0, SolverResult) else None
+        if (isinstance(state, IterateState) and x0.method == self.name
+                and state.subproblem.belongs_to(problem) and state.halt is None
+                and state.resume_key == self._resume_key()):
+            return state
+        return self._begin(self._subproblem(problem, x0))
 
     def _info(self, state) -> dict:
         """Extra values for :attr:`SolverResult.info` (none by default)."""
@@ -578,9 +498,11 @@ class IterativeSolver:
         ----------
         problem : Problem
         x0 : ndarray, shape (N, C), or SolverResult, optional
-            Start, projected; pass a previous ``result.x`` to warm start. Solvers that keep
-            more than the iterate (momentum, memory) also accept the previous result itself
-            and then continue exactly where it stopped.
+            Start, projected (default zeros). A previous result of this solver, on this same
+            problem object and with the same hyperparameters (the run options ``max_iter``,
+            ``tol``, ``kkt_tol``, ``kkt_every`` and ``record_*`` may differ), continues its
+            state exactly (momentum and memory included); any other result starts from its
+            ``x``.
         callback : callable, optional
             Called after every iteration with a dict: ``iteration`` (1-based in this run),
             ``x`` (read-only full iterate, shape (N, C)), ``objective``, ``change``,
@@ -598,12 +520,13 @@ class IterativeSolver:
             final ``x`` in float64.
         """
         monitor = RunMonitor(self, callback)
-        state = self.init_state(problem, x0)
+        state = self._initial_state(problem, x0)
+        subproblem = state.subproblem.problem
         x = state.x
         reason = "max_iter"
         if self.max_iter > 0:
             while True:
-                x, state = self.update(x, state, problem)
+                x, state = self.update(x, state, subproblem)
                 reason = monitor.step(state)
                 if reason is not None:
                     break

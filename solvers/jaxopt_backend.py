@@ -38,13 +38,13 @@ from .base import (
     check_choice,
     check_number,
     check_positive_int,
-    coupled_columns,
     lipschitz_constant,
-    sparse_matrix,
     sqnorm,
     typed_operator,
 )
+from .compaction import Subproblem, coupled_columns
 from .errors import OptionError
+from .operators import sparse_matrix
 from .problem import Problem
 from .result import SolverResult
 
@@ -194,16 +194,9 @@ class _JaxoptSolver(IterativeSolver):
             return _value_and_grad(x, rows, cols, data, target, scale, n_rows)
         return fun
 
-    def init_state(self, problem: Problem, x0=None) -> JaxoptState:
-        """Project the start, put ``P`` and the data on the jax device, initialise jaxopt.
-
-        Parameters
-        ----------
-        problem : Problem
-        x0 : ndarray, shape (N, C), or SolverResult, optional
-            Start (default zeros), projected; a result's ``x`` is used.
-        """
-        sub = self._subproblem(problem, x0)
+    def _start(self, sub: Subproblem) -> JaxoptState:
+        """Put ``P`` and the data on the jax device and initialise jaxopt at the projected start
+        of ``sub``."""
         p = sub.problem
         x = sub.restrict(sub.template).astype(_F64, copy=True)
         shape = x.shape
@@ -213,7 +206,7 @@ class _JaxoptSolver(IterativeSolver):
         op = typed_operator(p.operator, _F64)
         target = p.target
         residual = np.asarray(op.matvec(x), dtype=_F64) - target
-        scale = self._scale(problem)
+        scale = self._scale(sub.source)
         with _x64():
             rows, cols, data = _device_operator(p.operator)
             args = ((jnp.asarray(lower), jnp.asarray(upper)), rows, cols, data,

@@ -23,6 +23,7 @@ from .base import (
     sqnorm,
     typed_operator,
 )
+from .compaction import Subproblem
 from .problem import Problem
 from .result import SolverResult
 
@@ -170,23 +171,10 @@ class LBFGSB(IterativeSolver):
 
     # ------------------------------------------------------------------ solver API
 
-    def init_state(self, problem: Problem, x0=None) -> LBFGSBState:
-        """Project the start, pick the variables, compute ``P x0 - r``.
-
-        Parameters
-        ----------
-        problem : Problem
-        x0 : ndarray, shape (N, C), or SolverResult, optional
-            Start (default zeros), projected; a result's ``x`` is used.
-
-        Raises
-        ------
-        ProblemError
-            If ``x0`` has the wrong shape or is not finite.
-        """
-        sub = self._subproblem(problem, x0)
-        p = sub.problem
-        x = sub.restrict(sub.template).astype(_F64, copy=True)
+    def _start(self, subproblem: Subproblem) -> LBFGSBState:
+        """The variables and ``P x0 - r`` at the projected start of ``subproblem``."""
+        p = subproblem.problem
+        x = subproblem.restrict(subproblem.template).astype(_F64, copy=True)
         free = np.array(p.free_mask)
         shape = x.shape
         lower = np.broadcast_to(p.lower, shape)[free].astype(_F64)
@@ -196,7 +184,7 @@ class LBFGSB(IterativeSolver):
         residual = np.asarray(op.matvec(x), dtype=_F64) - target
         return LBFGSBState(
             iteration=0, x=x, residual=residual, objective=0.5 * sqnorm(residual),
-            change=math.inf, subproblem=sub, free=free, lower=lower, upper=upper,
+            change=math.inf, subproblem=subproblem, free=free, lower=lower, upper=upper,
             operator=op, target=target,
         )
 
@@ -233,7 +221,7 @@ class LBFGSB(IterativeSolver):
         has scipy's words). An iteration that did not lower the objective is not counted.
         """
         monitor = RunMonitor(self, callback)
-        state = self.init_state(problem, x0)
+        state = self._initial_state(problem, x0)
         if self.max_iter == 0 or not state.free.any():
             reason = "max_iter" if self.max_iter == 0 else "tol"
             return monitor.finish(problem, state, reason, self._info(state))

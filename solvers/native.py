@@ -419,6 +419,7 @@ class NativeCSR:
                 raise OperatorError(f"target of {what} must have shape {(a.rows, c) if not flat else (a.rows,)}, "
                                     f"got {np.shape(r)}")
         y = _output(out, (a.rows, c), flat, what)
+        result = out if out is not None else (y[:, 0] if flat else y)
         sq = 0.0
         if c <= 4:
             sq = a.rowpass(c, x2, c, r2, c, None, 0, None, 0, 0, y, c, r2 is not None)
@@ -430,7 +431,7 @@ class NativeCSR:
                 yg = np.empty((a.rows, k), dtype=np.float32)
                 sq += a.rowpass(k, xg, k, rg, k, None, 0, None, 0, 0, yg, k, rg is not None)
                 y[:, j:j + k] = yg
-        return (y[:, 0] if flat else y), sq
+        return result, sq
 
     def matvec(self, x, *, out=None) -> np.ndarray:
         """``P @ x``.
@@ -726,7 +727,7 @@ class SARTPlan:
         n, c = self.shape
         dest = _output(out, (n, c), False, "SARTPlan.get_x")
         np.copyto(dest, self._x[:, :c])
-        return dest
+        return dest if out is None else out
 
     @property
     def x(self) -> np.ndarray:

@@ -1,21 +1,30 @@
 """Linear operator protocol used by every solver.
 
 A solver sees only ``shape``, ``dtype``, ``matvec`` and ``rmatvec``, batched over channels: it never
-knows what the matrix means. The design follows PyLops (``pylops/linearoperator.py``,
+knows what the matrix means. :class:`SparseOperator` is the one sparse operator type; its products
+run on a backend picked in :mod:`solvers.backends` (:func:`fast_operator` takes the fastest). The design follows PyLops (``pylops/linearoperator.py``,
 ``MatrixMult``, ``pylops/utils/dottest.py``).
 """
 
 from __future__ import annotations
 
+import threading
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
 
+from .backends import get_backend, select_backend
+from .compaction import ColumnCompaction, canonical_csr
 from .errors import OperatorError
 
 __all__ = [
     "LinearOperator",
     "SparseOperator",
+    "TorchCSROperator",
     "aslinearoperator",
+    "fast_operator",
+    "sparse_matrix",
     "is_linear_operator",
     "dottest",
 ]
@@ -117,27 +126,42 @@ class LinearOperator:
 
 
 class SparseOperator(LinearOperator):
-    """A scipy sparse matrix as a :class:`LinearOperator`.
+    """A scipy sparse matrix as a :class:`LinearOperator`, products on a chosen backend.
 
-    The matrix and its transpose are both stored once as CSR, so ``rmatvec`` is a CSR product
-    as fast as ``matvec``.
+    ``P`` and its transpose are both stored as canonical CSR (``P^T`` built on first use), so
+    ``rmatvec`` is a CSR product as fast as ``matvec``. The products themselves are done by a
+    product backend (:mod:`solvers.backends`: 'scipy', 'torch', ...); everything else (the
+    matrix, sums, dtype copies, column compaction) is the same for every backend.
 
     Parameters
     ----------
     matrix : scipy.sparse array or matrix, shape (M, N)
-        Any sparse format; converted to CSR with duplicates summed.
+        Any sparse format; converted to canonical CSR of ``dtype`` (no copy when it already is
+        one; the caller's arrays are never changed).
     dtype : {numpy.float32, numpy.float64}, optional
         Dtype of the stored coefficients (default float32).
+    backend : str, optional
+        Product backend; default the class's (:attr:`default_backend`: 'scipy'). Use
+        :func:`fast_operator` for the fastest one installed.
+    compact : bool, optional
+        Whether :meth:`compacted` may drop the columns no row reaches (default True).
 
     Raises
     ------
     OperatorError
-        If ``matrix`` is not a 2-D scipy sparse array/matrix, or ``dtype`` is not a float dtype.
+        If ``matrix`` is not a 2-D scipy sparse array/matrix, ``dtype`` is not a float dtype, or
+        the backend is unknown or not installed.
 
     Notes
     -----
-    The stored CSR arrays may share memory with ``matrix`` when no conversion is needed;
-    do not modify ``matrix`` in place after wrapping it. Memory: about twice the matrix.
+    Products of arrays of the operator's dtype run on the backend when it computes in that
+    dtype; any other product runs in scipy, in ``numpy.result_type(op.dtype, X.dtype)``, as
+    :class:`LinearOperator` promises. Do not modify ``matrix`` in place after wrapping it.
+
+    Memory: ``P`` (shared with ``matrix`` when that is canonical CSR of ``dtype``) and ``P^T``,
+    plus 4 bytes per entry for the compacted column indices once :meth:`compacted` is called
+    (the compacted ``P`` shares values and row pointers with ``P``, its transpose values and
+    column indices with ``P^T``).
 
     Examples
     --------
@@ -147,20 +171,47 @@ class SparseOperator(LinearOperator):
     (3, 2)
     """
 
-    def __init__(self, matrix, *, dtype=np.float32):
+    #: Backend used when none is given.
+    default_backend: str = "scipy"
+
+    def __init__(self, matrix, *, dtype=np.float32, backend: str | None = None,
+                 compact: bool = True):
+        name = type(self).__name__
         if not sp.issparse(matrix):
             raise OperatorError(
-                f"SparseOperator needs a scipy sparse array or matrix, got {type(matrix).__name__}"
+                f"{name} needs a scipy sparse array or matrix, got {type(matrix).__name__}"
             )
         if matrix.ndim != 2:
-            raise OperatorError(f"SparseOperator needs a 2-D matrix, got shape {matrix.shape}")
-        self.dtype = _float_dtype(dtype)
-        csr = sp.csr_array(matrix, dtype=self.dtype)
-        csr.sum_duplicates()
-        self._csr = csr
-        self._csr_t = sp.csr_array(csr.T)
+            raise OperatorError(f"{name} needs a 2-D matrix, got shape {matrix.shape}")
+        dtype = _float_dtype(dtype)
+        backend = self.default_backend if backend is None else backend
+        get_backend(backend)  # unknown or not installed: fail here
+        self._setup(canonical_csr(matrix, dtype), None, dtype, backend,
+                    None if compact else ColumnCompaction.identity(matrix.shape[1]), {})
+
+    def _setup(self, csr, csr_t, dtype, backend: str, compaction, astype_cache: dict) -> None:
+        self.dtype = dtype
         self.shape = (int(csr.shape[0]), int(csr.shape[1]))
-        self._astype_cache: dict[np.dtype, SparseOperator] = {self.dtype: self}
+        self._csr = csr
+        self._csr_t = csr_t
+        self._backend_name = backend
+        self._compaction = compaction
+        self._compacted = None
+        self._handles: dict[bool, Any] = {}
+        self._lock = threading.Lock()
+        self._astype_cache = astype_cache
+        astype_cache.setdefault(dtype, self)
+
+    def _derived(self, csr, csr_t, *, dtype=None, backend=None, compaction=None,
+                 astype_cache=None) -> "SparseOperator":
+        """An operator of the same class on other arrays (no canonicalisation, no copy)."""
+        op = type(self).__new__(type(self))
+        op._setup(csr, csr_t, self.dtype if dtype is None else dtype,
+                  self._backend_name if backend is None else backend, compaction,
+                  {} if astype_cache is None else astype_cache)
+        return op
+
+    # ------------------------------------------------------------------ properties
 
     @property
     def matrix(self) -> sp.csr_array:
@@ -168,25 +219,98 @@ class SparseOperator(LinearOperator):
         return self._csr
 
     @property
+    def backend(self) -> str:
+        """Name of the product backend."""
+        return self._backend_name
+
+    @property
     def nnz(self) -> int:
         """Number of stored entries."""
         return int(self._csr.nnz)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the stored ``P`` and ``P^T`` (values, indices, row pointers)."""
+        return sum(a.nbytes for m in (self._csr, self._transpose())
+                   for a in (m.data, m.indices, m.indptr))
+
+    @property
+    def compaction(self) -> ColumnCompaction:
+        """Which columns some row reaches (all of them with ``compact=False``)."""
+        if self._compaction is None:
+            self._compaction = ColumnCompaction.of(self._csr)
+        return self._compaction
+
+    def _transpose(self) -> sp.csr_array:
+        if self._csr_t is None:
+            with self._lock:
+                if self._csr_t is None:
+                    self._csr_t = sp.csr_array(self._csr.T)
+        return self._csr_t
+
+    def _handle(self, transpose: bool):
+        handle = self._handles.get(transpose)
+        if handle is None:
+            matrix = self._transpose() if transpose else self._csr
+            handle = self._handles[transpose] = get_backend(self._backend_name).prepare(matrix)
+        return handle
+
+    def product_handles(self) -> tuple[Any, Any]:
+        """The backend's prepared ``P`` and ``P^T`` (e.g. torch CSR tensors), for fused kernels
+        such as :class:`~solvers.sart.SARTKernel`."""
+        return self._handle(False), self._handle(True)
+
+    # ------------------------------------------------------------------ derived operators
+
+    def compacted(self) -> tuple["SparseOperator", ColumnCompaction]:
+        """The operator on the reached columns only, shape (M, N_used), and the compaction that
+        maps its columns back (cached; ``self`` when nothing is dropped).
+
+        Same class, dtype and backend; shares every array but the column indices of ``P``.
+        """
+        if self._compacted is None:
+            compaction = self.compaction
+            if compaction.is_identity:
+                op = self
+            else:
+                op = self._derived(compaction.compact(self._csr),
+                                   compaction.compact_rows(self._transpose()),
+                                   compaction=ColumnCompaction.identity(compaction.n_used))
+            self._compacted = (op, compaction)
+        return self._compacted
 
     def astype(self, dtype) -> "SparseOperator":
         """The same operator with coefficients of ``dtype`` (cached; ``self`` if unchanged)."""
         dtype = _float_dtype(dtype)
         op = self._astype_cache.get(dtype)
         if op is None:
-            op = SparseOperator(self._csr, dtype=dtype)
-            op._astype_cache = self._astype_cache
-            self._astype_cache[dtype] = op
+            csr_t = None if self._csr_t is None else self._csr_t.astype(dtype)
+            op = self._derived(self._csr.astype(dtype), csr_t, dtype=dtype,
+                               compaction=self._compaction, astype_cache=self._astype_cache)
         return op
 
+    def with_backend(self, backend: str) -> "SparseOperator":
+        """The same matrices with products on another backend (no copy)."""
+        get_backend(backend)
+        if backend == self._backend_name:
+            return self
+        return self._derived(self._csr, self._csr_t, backend=backend, compaction=self._compaction)
+
+    # ------------------------------------------------------------------ products
+
+    def _product(self, transpose: bool, a: np.ndarray) -> np.ndarray:
+        matrix = self._transpose() if transpose else self._csr
+        backend = get_backend(self._backend_name)
+        if a.dtype == self.dtype and self.dtype in backend.dtypes:
+            return backend.matmul(self._handle(transpose), matrix, a)
+        dtype = np.result_type(self.dtype, a.dtype)
+        return np.asarray(matrix @ a.astype(dtype, copy=False), dtype=dtype)
+
     def _matvec(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(self._csr @ x)
+        return self._product(False, x)
 
     def _rmatvec(self, y: np.ndarray) -> np.ndarray:
-        return np.asarray(self._csr_t @ y)
+        return self._product(True, y)
 
     def row_sums(self) -> np.ndarray:
         """Sum of each row, ``sum_n P_mn``.
@@ -199,14 +323,73 @@ class SparseOperator(LinearOperator):
         return self._csr.sum(axis=1, dtype=np.float64).astype(self.dtype)
 
     def col_sums(self) -> np.ndarray:
-        """Sum of each column, ``sum_m P_mn``.
+        """Sum of each column, ``sum_m P_mn`` (0 for a column no row reaches).
 
         Returns
         -------
         ndarray, shape (N,), dtype ``self.dtype``
             Accumulated in float64, then cast.
         """
-        return self._csr_t.sum(axis=1, dtype=np.float64).astype(self.dtype)
+        return self._transpose().sum(axis=1, dtype=np.float64).astype(self.dtype)
+
+    def __repr__(self) -> str:
+        return (f"<{type(self).__name__} shape={self.shape} dtype={self.dtype} "
+                f"backend={self._backend_name!r}>")
+
+
+class TorchCSROperator(SparseOperator):
+    """A :class:`SparseOperator` whose products run on torch's threaded CSR kernel.
+
+    The historical name of ``SparseOperator(matrix, backend='torch')``; everything but the
+    default backend is :class:`SparseOperator`'s.
+
+    Parameters
+    ----------
+    matrix : scipy sparse array or matrix, shape (M, N)
+    dtype : {numpy.float32, numpy.float64}, optional
+        Coefficient dtype (default float32; float64 products run in scipy).
+    compact : bool, optional
+        Whether :meth:`compacted` may drop unreached columns (default True).
+
+    Raises
+    ------
+    OperatorError
+        If ``matrix`` is not a 2-D scipy sparse matrix, or torch is not installed.
+    """
+
+    default_backend = "torch"
+
+
+def fast_operator(matrix, *, dtype=np.float32, backend: str | None = None) -> SparseOperator:
+    """The operator for ``matrix`` on the fastest installed product backend.
+
+    Parameters
+    ----------
+    matrix : scipy sparse array or matrix, shape (M, N)
+    dtype : {numpy.float32, numpy.float64}, optional
+    backend : str, optional
+        None or 'auto' (default): :func:`solvers.backends.select_backend` decides (torch when
+        installed, else scipy, logged once); a name forces that backend.
+
+    Returns
+    -------
+    SparseOperator
+        A :class:`TorchCSROperator` on the torch backend.
+
+    Raises
+    ------
+    OperatorError
+        Unknown ``backend``, or one that is not installed.
+    """
+    name = select_backend(backend)
+    cls = TorchCSROperator if name == TorchCSROperator.default_backend else SparseOperator
+    return cls(matrix, dtype=dtype, backend=name)
+
+
+def sparse_matrix(operator):
+    """The scipy sparse matrix behind ``operator`` (its ``.matrix``), or None if it has none."""
+    matrix = getattr(operator, "matrix", None)
+    return matrix if sp.issparse(matrix) else None
 
 
 def is_linear_operator(obj) -> bool:

@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import ProblemError
 from .operators import aslinearoperator
-from .projection import projection_box
+from .constraints import projection_box
 
 __all__ = ["Problem"]
 

@@ -23,8 +23,9 @@ from .base import (
     sqnorm,
     typed_operator,
 )
+from .compaction import Subproblem
+from .constraints import Constraints, project
 from .problem import Problem
-from .result import SolverResult
 
 __all__ = ["ProjectedGradient", "PGState"]
 
@@ -56,17 +57,10 @@ class PGState(IterateState):
     restarts: int
     operator: Any
     target: np.ndarray
-    lower: Any
-    upper: Any
-    fixed_mask: np.ndarray
-    fixed_values: np.ndarray
+    constraints: Constraints
 
     def extras(self) -> dict:
         return {"restarts": self.restarts}
-
-
-def _typed_bound(b, dt: np.dtype):
-    return dt.type(b) if np.ndim(b) == 0 else np.asarray(b, dtype=dt)
 
 
 @dataclass
@@ -115,7 +109,7 @@ class ProjectedGradient(IterativeSolver):
 
     ``P y_k`` is a combination of ``P x_k`` and ``P x_{k-1}``, so an iteration costs one
     product with ``P^T`` and one with ``P``. Only the columns of ``P`` that carry weight are
-    iterated (:class:`~solvers.base.Subproblem`); the others keep their start values.
+    iterated (:class:`~solvers.compaction.Subproblem`); the others keep their start values.
 
     Warm start: ``run(problem, x0=result.x)`` restarts the momentum at ``result.x``;
     ``run(problem, x0=result)`` with a previous result of this solver on the same problem
@@ -165,42 +159,19 @@ class ProjectedGradient(IterativeSolver):
         estimate = lipschitz_constant(operator, iterations=self.power_iterations)
         return 1.0 / (self.safety * estimate) if estimate > 0 else 0.0
 
-    def init_state(self, problem: Problem, x0=None) -> PGState:
-        """Project the start, restrict it to the coupled columns, compute ``P x0 - r``.
-
-        Parameters
-        ----------
-        problem : Problem
-        x0 : ndarray, shape (N, C), or SolverResult, optional
-            Start (default zeros), copied, cast to ``dtype`` and projected. A previous result
-            of this solver on ``problem`` continues its run (see the class Notes).
-
-        Returns
-        -------
-        PGState
-            ``state.x`` is the start restricted to the coupled columns.
-
-        Raises
-        ------
-        ProblemError
-            If ``x0`` has the wrong shape or is not finite.
-        """
-        resumed = self._resumable(problem, x0)
-        if resumed is not None:
-            return resumed
-        sub = self._subproblem(problem, x0)
-        p = sub.problem
+    def _start(self, subproblem: Subproblem) -> PGState:
+        """``P x0 - r`` and the step at the projected start of ``subproblem``."""
+        p = subproblem.problem
         dt = self.dtype
         op = typed_operator(p.operator, dt)
         target = p.target.astype(dt)
-        x = sub.restrict(sub.template).astype(dt, copy=True)
+        x = subproblem.restrict(subproblem.template).astype(dt, copy=True)
         residual = np.asarray(op.matvec(x), dtype=dt) - target
         return PGState(
             iteration=0, x=x, residual=residual, objective=0.5 * sqnorm(residual),
-            change=math.inf, subproblem=sub, x_prev=x, residual_prev=residual, t=1.0,
+            change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
             step=self.step_size(p.operator), restarts=0, operator=op, target=target,
-            lower=_typed_bound(p.lower, dt), upper=_typed_bound(p.upper, dt),
-            fixed_mask=p.fixed_mask, fixed_values=p.fixed_values.astype(dt),
+            constraints=Constraints.of(p, dt),
         )
 
     def update(self, x, state: PGState, problem: Problem) -> tuple[np.ndarray, PGState]:
@@ -242,8 +213,7 @@ class ProjectedGradient(IterativeSolver):
             y, residual_y = x, state.residual
         gradient = np.asarray(op.rmatvec(residual_y), dtype=dt)
         x_new = y - dt.type(state.step) * gradient
-        np.clip(x_new, state.lower, state.upper, out=x_new)
-        np.copyto(x_new, state.fixed_values, where=state.fixed_mask)
+        project(x_new, state.constraints, out=x_new)
         residual_new = np.asarray(op.matvec(x_new), dtype=dt) - state.target
         objective = 0.5 * sqnorm(residual_new)
 
@@ -264,14 +234,6 @@ class ProjectedGradient(IterativeSolver):
         return x_new, new_state
 
     # ------------------------------------------------------------------ helpers
-
-    def _resumable(self, problem: Problem, x0) -> PGState | None:
-        """The state of a previous result of this solver on ``problem``, else None."""
-        state = getattr(x0, "state", None) if isinstance(x0, SolverResult) else None
-        if (isinstance(state, PGState) and state.subproblem.belongs_to(problem)
-                and state.x.dtype == self.dtype):
-            return state
-        return None
 
     def _info(self, state: PGState) -> dict:
         return {"step": state.step, "restarts": state.restarts}

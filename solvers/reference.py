@@ -16,14 +16,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
-from .base import (
-    RunMonitor,
-    check_choice,
-    check_positive_int,
-    coupled_columns,
-    sparse_matrix,
-    sqnorm,
-)
+from .base import RunMonitor, check_choice, check_positive_int, sqnorm
+from .compaction import coupled_columns
+from .operators import sparse_matrix
 from .problem import Problem
 from .projected_gradient import ProjectedGradient
 from .result import SolverResult
@@ -116,7 +111,7 @@ class Reference(ProjectedGradient):
 
     def _run_direct(self, problem: Problem, x0, callback) -> SolverResult:
         monitor = RunMonitor(self, callback)
-        state = self.init_state(problem, x0)
+        state = self._initial_state(problem, x0)
         if self.max_iter == 0:
             return monitor.finish(problem, state, "max_iter", self._info(state))
         p = state.subproblem.problem

@@ -9,12 +9,16 @@ from the ``defectfix.solvers`` entry-point group (:mod:`solvers.plugins`), loade
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Callable
 
+from . import plugins
 from .errors import OptionError, ProblemError
 from .result import SolverResult
 
-__all__ = ["register", "unregister", "available", "get", "solve"]
+__all__ = ["register", "unregister", "available", "get", "load_plugins", "solve"]
+
+logger = logging.getLogger(__name__)
 
 _REGISTRY: dict[str, Callable[..., Any]] = {}
 
@@ -54,9 +58,59 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(_key(name), None)
 
 
-def _load_plugins() -> None:
-    from .plugins import load_plugins
+def load_plugins(*, reload: bool = False) -> dict[str, str]:
+    """Register the solvers of every installed ``defectfix.solvers`` entry point.
 
+    :func:`solvers.plugins.discover` finds and imports them; this registers each one whose name
+    is valid and free.
+
+    Parameters
+    ----------
+    reload : bool, optional
+        Scan again even if the plug-ins were loaded before (for example after installing one
+        in a running process). Plug-ins registered by an earlier scan stay registered.
+
+    Returns
+    -------
+    dict of str to str
+        For each entry point seen, 'loaded' or ``'skipped: <reason>'``.
+
+    Warns
+    -----
+    SolverPluginWarning
+        For each plug-in that fails to import, is not callable, or whose name is taken.
+    """
+    status = plugins.begin_scan(reload=reload)
+    if status is None:
+        return plugins.plugin_status()
+
+    def loaded(name: str) -> bool:
+        try:
+            return status.get(_key(name)) == "loaded"
+        except ProblemError:
+            return False
+
+    for found in plugins.discover(skip=loaded):
+        try:
+            name = _key(found.name)
+        except ProblemError:
+            plugins.skip(status, found.name, found.where,
+                         "the entry point's name is not a valid name")
+            continue
+        if found.problem is not None:
+            plugins.skip(status, name, found.where, found.problem)
+            continue
+        existing = _REGISTRY.get(name)
+        if existing is not None and existing is not found.factory:
+            plugins.skip(status, name, found.where, "a solver of that name is already registered")
+            continue
+        register(name, found.factory, overwrite=True)
+        status[name] = "loaded"
+        logger.debug("loaded solver plug-in %r from %s", name, found.where)
+    return plugins.plugin_status()
+
+
+def _load_plugins() -> None:
     load_plugins()
 
 
@@ -97,16 +151,16 @@ def solve(problem, method: str = "sart", x0=None, max_iter: int | None = None,
     problem : Problem
     method : str, optional
         A name from :func:`available` (default 'sart').
-    x0 : ndarray, shape (N, C), optional
-        Start; pass a previous ``result.x`` to warm start.
+    x0 : ndarray, shape (N, C), or SolverResult, optional
+        Start; pass a previous result (or its ``x``) to warm start.
     max_iter : int, optional
     tol : float, optional
     callback : callable, optional
         See the solver's ``run``.
     **options
-        Further hyperparameters of the solver (for SART: ``relaxation``, ``dtype``,
-        ``weights``, ``record_objective``, ``record_kkt``; see each solver's class, and
-        ``docs/solvers.md``).
+        Further hyperparameters of the solver: every solver takes ``kkt_tol``,
+        ``record_objective`` and ``record_kkt``; SART also ``relaxation``, ``dtype``,
+        ``weights`` (see each solver's class, and ``docs/solvers.md``).
 
     Returns
     -------

@@ -1,31 +1,35 @@
 """SART, the simultaneous algebraic reconstruction technique (eq. S.5, S.6).
 
-The solver is a dataclass of hyperparameters; the problem comes at call time, and ``init_state``,
-``update`` and ``run`` share the shape of every solver in this package (jaxopt,
-``jaxopt/_src/base.py``).
+:class:`SART` is an :class:`~solvers.base.IterativeSolver` like every other solver: same options,
+stop rules, warm starts and result. :class:`SARTKernel` is the same iteration fused in place on
+torch's threads, for callers that run a fixed number of iterations.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import time
 import weakref
-from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar
+from dataclasses import dataclass, field, replace
+from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import OptionError, ProblemError
+from .backends import _torch
+from .base import (
+    IterateState,
+    IterativeSolver,
+    check_dtype,
+    check_number,
+    sqnorm,
+    typed_operator,
+)
+from .compaction import Subproblem, compact_problem
+from .constraints import Constraints, project
+from .errors import OperatorError, OptionError
+from .operators import SparseOperator
 from .problem import Problem
-from .base import start_point
-from .result import SolverResult
 
-__all__ = ["SART", "SARTState", "sart_weights"]
-
-logger = logging.getLogger(__name__)
-
-_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+__all__ = ["SART", "SARTKernel", "SARTState", "sart_weights"]
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -45,19 +49,9 @@ def _reciprocal(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return out.astype(dtype)
 
 
-def _typed_operator(op, dtype: np.dtype):
-    astype = getattr(op, "astype", None)
-    if callable(astype):
-        try:
-            return astype(dtype)
-        except Exception:  # an operator with an unrelated astype: use it as is
-            return op
-    return op
-
-
 def _row_col_sums(op, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
     """Row and column sums of ``op`` in float64."""
-    typed = _typed_operator(op, dtype)
+    typed = typed_operator(op, dtype)
     if hasattr(typed, "row_sums") and hasattr(typed, "col_sums"):
         return (np.asarray(typed.row_sums(), dtype=np.float64).reshape(-1),
                 np.asarray(typed.col_sums(), dtype=np.float64).reshape(-1))
@@ -95,10 +89,7 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     (weakly, so the cache dies with the operator); repeated solves on the same operator reuse
     them. The returned arrays are read-only.
     """
-    dtype = np.dtype(dtype)
-    if dtype not in _FLOATS:
-        raise OptionError(f"dtype must be float32 or float64, got {dtype}")
-    cached = None
+    dtype = check_dtype(dtype)
     try:
         per_op = _WEIGHT_CACHE.setdefault(operator, {})
     except TypeError:  # operator not weak-referenceable (or unhashable): no caching
@@ -119,57 +110,33 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     return _readonly(_reciprocal(free_rows, dtype)), v
 
 
-@dataclass
-class SARTState:
-    """State of a SART run; describes the iterate ``x`` it was made with.
+@dataclass(kw_only=True)
+class SARTState(IterateState):
+    """State of a SART run (the fields of :class:`~solvers.base.IterateState` plus the weights).
 
     Attributes
     ----------
-    iteration : int
-        Iterations done since ``init_state`` (0 there).
-    x : ndarray, shape (N, C)
-        The iterate this state belongs to (``update`` recomputes ``residual`` if handed another
-        array).
-    residual : ndarray, shape (M, C)
-        ``P x - r`` in the solver's dtype, reused by the next update.
-    objective : float or None
-        ``0.5 ||P x - r||_F^2`` (float64 accumulation), or None if not recorded.
-    change : float
-        Relative change ``||x_k - x_{k-1}||_F / max(||x_{k-1}||_F, tiny)`` of the last update
-        (inf in the initial state).
     row_weights : ndarray, shape (M, 1) or (M, C)
         ``w`` of eq. S.6 (see :class:`SART` ``weights``).
-    step : ndarray, shape (N, 1)
-        ``relaxation * v``.
+    step : ndarray, shape (n, 1)
+        ``relaxation * v`` on the state's columns.
+    operator : LinearOperator
+        ``P`` (of the subproblem) with coefficients of the solver's dtype.
+    target : ndarray, shape (M, C)
+        ``r`` in the solver's dtype.
+    constraints : Constraints
+        Bounds and fixed values in the solver's dtype.
     """
 
-    iteration: int
-    x: np.ndarray
-    residual: np.ndarray
-    objective: float | None
-    change: float
     row_weights: np.ndarray
     step: np.ndarray
     operator: Any = field(repr=False)
     target: np.ndarray = field(repr=False)
-    lower: Any = field(repr=False)
-    upper: Any = field(repr=False)
-    fixed_mask: np.ndarray = field(repr=False)
-    fixed_values: np.ndarray = field(repr=False)
-
-
-def _sqnorm(a: np.ndarray) -> float:
-    return float(np.sum(np.square(a, dtype=np.float64)))
-
-
-def _view(a: np.ndarray) -> np.ndarray:
-    v = a.view()
-    v.flags.writeable = False
-    return v
+    constraints: Constraints = field(repr=False)
 
 
 @dataclass
-class SART:
+class SART(IterativeSolver):
     """SART for eq. S.4: bounded least squares with fixed entries, all channels at once.
 
     Parameters
@@ -181,6 +148,10 @@ class SART:
     tol : float, optional
         Stop when ``||x_k - x_{k-1}||_F / max(||x_{k-1}||_F, tiny) < tol`` (default 1e-5;
         0 disables the test). ``tiny`` is the smallest normal number of ``dtype``.
+    kkt_tol : float, optional
+        Also stop when the projected-gradient residual (:meth:`Problem.kkt_residual`) falls
+        below ``kkt_tol`` (default 0: off; when on it costs a product with ``P`` and ``P^T``
+        per iteration).
     dtype : {numpy.float32, numpy.float64}, optional
         Dtype of the iterate, weights and every product with ``P`` (default float32).
         Norms and objectives are accumulated in float64.
@@ -218,8 +189,14 @@ class SART:
     iteration k is exactly that of ``m_k`` (the iterate after the update) for one extra
     reduction. Weights 'full' are cached per operator (see :func:`sart_weights`).
 
+    Only the columns of ``P`` that some row reaches are iterated
+    (:class:`~solvers.compaction.Subproblem`): a column that no row reaches has ``v_n = 0`` and
+    never changes, so the iterates are the same.
+
     Default start ``x0``: zeros, projected, i.e. the fixed values at fixed entries and 0
-    (clamped into the bounds) elsewhere. A warm start is passing a previous ``result.x``.
+    (clamped into the bounds) elsewhere. A warm start is passing a previous ``result.x`` or
+    the result itself (SART keeps nothing but the iterate, so both continue exactly: 10 + 10
+    iterations equal 20).
 
     References
     ----------
@@ -239,91 +216,38 @@ class SART:
 
     name: ClassVar[str] = "sart"
 
-    relaxation: float = 1.0
     max_iter: int = 50
-    tol: float = 1e-5
+    relaxation: float = 1.0
     dtype: Any = np.float32
     weights: str = "full"
-    record_objective: bool = True
-    record_kkt: bool = False
 
     def __post_init__(self):
-        try:
-            relaxation = float(self.relaxation)
-        except (TypeError, ValueError):
-            raise OptionError(f"relaxation must be a number, got {self.relaxation!r}") from None
-        if not 0.0 < relaxation < 2.0:
+        super().__post_init__()
+        self.relaxation = check_number(self.relaxation, "relaxation")
+        if not 0.0 < self.relaxation < 2.0:
             raise OptionError(f"relaxation must lie in (0, 2), got {self.relaxation!r}")
-        self.relaxation = relaxation
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)):
-            raise OptionError(f"max_iter must be an integer, got {self.max_iter!r}")
-        if self.max_iter < 0:
-            raise OptionError(f"max_iter must be >= 0, got {self.max_iter}")
-        self.max_iter = int(self.max_iter)
-        try:
-            tol = float(self.tol)
-        except (TypeError, ValueError):
-            raise OptionError(f"tol must be a number, got {self.tol!r}") from None
-        if not (tol >= 0.0 and math.isfinite(tol)):
-            raise OptionError(f"tol must be finite and >= 0, got {self.tol!r}")
-        self.tol = tol
-        try:
-            dtype = np.dtype(self.dtype)
-        except TypeError:
-            raise OptionError(f"dtype must be float32 or float64, got {self.dtype!r}") from None
-        if dtype not in _FLOATS:
-            raise OptionError(f"dtype must be float32 or float64, got {dtype}")
-        self.dtype = dtype
         if self.weights not in ("full", "free"):
             raise OptionError(f"weights must be 'full' or 'free', got {self.weights!r}")
 
     # ------------------------------------------------------------------ solver API
 
-    def init_state(self, problem: Problem, x0=None) -> SARTState:
-        """Project the start and prepare weights, typed data and ``P x0 - r``.
-
-        Parameters
-        ----------
-        problem : Problem
-        x0 : ndarray, shape (N, C) (or (N,) when C = 1), optional
-            Start; copied, cast to ``dtype`` and projected. Default: zeros, projected (fixed
-            values at fixed entries, 0 clamped to the bounds elsewhere).
-
-        Returns
-        -------
-        SARTState
-            With ``state.x`` the projected start.
-
-        Raises
-        ------
-        ProblemError
-            If ``x0`` has the wrong shape or is not finite.
-        """
+    def _start(self, subproblem: Subproblem) -> SARTState:
+        """Weights, typed data and ``P x0 - r`` at the projected start of ``subproblem``."""
         dt = self.dtype
-        x = start_point(problem, x0, dt)
-        lower = problem.lower if np.ndim(problem.lower) == 0 else problem.lower.astype(dt)
-        upper = problem.upper if np.ndim(problem.upper) == 0 else problem.upper.astype(dt)
-        if np.ndim(lower) == 0:
-            lower = dt.type(lower)
-        if np.ndim(upper) == 0:
-            upper = dt.type(upper)
-        fixed_mask = problem.fixed_mask
-        fixed_values = problem.fixed_values.astype(dt)
-
-        base_op = problem.operator
-        op = _typed_operator(base_op, dt)
-        w, v = sart_weights(
-            base_op, dtype=dt,
-            free_mask=problem.free_mask if (self.weights == "free") else None,
-        )
-        step = _readonly((dt.type(self.relaxation) * v).astype(dt))
-        target = problem.target.astype(dt)
+        p, source = subproblem.problem, subproblem.source
+        op = typed_operator(p.operator, dt)
+        # Weights of the full operator (cached per operator; a dropped column's v is 0): the
+        # row sums of P and of its reached columns are the same.
+        w, v = sart_weights(source.operator, dtype=dt,
+                            free_mask=source.free_mask if self.weights == "free" else None)
+        step = _readonly((dt.type(self.relaxation) * subproblem.restrict(v)).astype(dt))
+        target = p.target.astype(dt)
+        x = np.array(subproblem.restrict(subproblem.template), dtype=dt)
         residual = self._matvec(op, x) - target
-        objective = 0.5 * _sqnorm(residual) if self.record_objective else None
         return SARTState(
-            iteration=0, x=x, residual=residual, objective=objective, change=math.inf,
-            row_weights=w, step=step, operator=op, target=target, lower=lower, upper=upper,
-            fixed_mask=fixed_mask, fixed_values=fixed_values,
+            iteration=0, x=x, residual=residual, objective=self._objective(residual),
+            change=math.inf, subproblem=subproblem, row_weights=w, step=step, operator=op,
+            target=target, constraints=Constraints.of(p, dt),
         )
 
     def update(self, x, state: SARTState, problem: Problem) -> tuple[np.ndarray, SARTState]:
@@ -331,15 +255,17 @@ class SART:
 
         Parameters
         ----------
-        x : ndarray, shape (N, C)
-            Current iterate (not modified).
+        x : ndarray, shape (n, C)
+            Current iterate (not modified); normally ``state.x``, another array is used after
+            recomputing ``P x - r``.
         state : SARTState
             From :meth:`init_state` or the previous :meth:`update`.
         problem : Problem
+            The problem ``state`` iterates on.
 
         Returns
         -------
-        x_new : ndarray, shape (N, C)
+        x_new : ndarray, shape (n, C)
             Feasible next iterate, a new array.
         state : SARTState
             Describing ``x_new``.
@@ -354,84 +280,19 @@ class SART:
         correction = self._rmatvec(op, state.row_weights * residual)
         correction *= state.step
         x_new = x - correction
-        np.clip(x_new, state.lower, state.upper, out=x_new)
-        np.copyto(x_new, state.fixed_values, where=state.fixed_mask)
-
+        project(x_new, state.constraints, out=x_new)
         residual_new = self._matvec(op, x_new) - state.target
-        diff = x_new - x
-        change = math.sqrt(_sqnorm(diff)) / max(math.sqrt(_sqnorm(x)), float(np.finfo(dt).tiny))
-        objective = 0.5 * _sqnorm(residual_new) if self.record_objective else None
-        new_state = SARTState(
-            iteration=state.iteration + 1, x=x_new, residual=residual_new, objective=objective,
-            change=change, row_weights=state.row_weights, step=state.step, operator=op,
-            target=state.target, lower=state.lower, upper=state.upper,
-            fixed_mask=state.fixed_mask, fixed_values=state.fixed_values,
+        new_state = replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
+            objective=self._objective(residual_new),
+            change=state.subproblem.relative_change(x_new, x),
         )
         return x_new, new_state
 
-    def run(self, problem: Problem, x0=None,
-            callback: Callable[[dict], Any] | None = None) -> SolverResult:
-        """Iterate until ``tol``, ``max_iter`` or the callback stops the run.
-
-        Parameters
-        ----------
-        problem : Problem
-        x0 : ndarray, shape (N, C), optional
-            Start (see :meth:`init_state`); pass a previous ``result.x`` to warm start.
-        callback : callable, optional
-            Called after every iteration with a dict: ``iteration`` (1-based), ``x`` (read-only
-            view of the new iterate), ``objective``, ``change``, ``elapsed_s``, ``residual``
-            (read-only ``P x - r``, shape (M, C)), ``state`` (and ``kkt_residual`` when recorded).
-            If it returns True (truthy) the run stops after that iteration with
-            ``stop_reason='callback'``.
-
-        Returns
-        -------
-        SolverResult
-            ``stop_reason`` is 'tol' if the tolerance test was met (checked before the callback's
-            request), else 'callback' or 'max_iter'. ``objective`` and ``kkt_residual`` are
-            evaluated on the final ``x`` in float64.
-        """
-        t0 = time.perf_counter()
-        state = self.init_state(problem, x0)
-        x = state.x
-        history: list[dict[str, Any]] = []
-        stop_reason = "max_iter"
-        for _ in range(self.max_iter):
-            x, state = self.update(x, state, problem)
-            entry: dict[str, Any] = {
-                "iteration": state.iteration,
-                "objective": state.objective,
-                "change": state.change,
-                "elapsed_s": time.perf_counter() - t0,
-            }
-            if self.record_kkt:
-                entry["kkt_residual"] = problem.kkt_residual(x)
-            history.append(entry)
-            logger.debug("sart iteration %d: objective=%s change=%.3g", state.iteration,
-                         state.objective, state.change)
-            stop_requested = False
-            if callback is not None:
-                info = dict(entry, x=_view(x), residual=_view(state.residual), state=state)
-                stop_requested = bool(callback(info))
-            if state.change < self.tol:
-                stop_reason = "tol"
-                break
-            if stop_requested:
-                stop_reason = "callback"
-                break
-        objective = problem.objective(x)
-        kkt = problem.kkt_residual(x)
-        wall = time.perf_counter() - t0
-        logger.info("sart: %d iterations, stop=%s, objective=%.6g, kkt=%.3g, %.3f s",
-                    state.iteration, stop_reason, objective, kkt, wall)
-        return SolverResult(
-            x=x, iterations=state.iteration, converged=stop_reason == "tol",
-            stop_reason=stop_reason, history=history, kkt_residual=kkt, objective=objective,
-            method=self.name, wall_time_s=wall, state=state,
-        )
-
     # ------------------------------------------------------------------ helpers
+
+    def _objective(self, residual: np.ndarray) -> float | None:
+        return 0.5 * sqnorm(residual) if self.record_objective else None
 
     def _matvec(self, op, x: np.ndarray) -> np.ndarray:
         return np.asarray(op.matvec(x), dtype=self.dtype)
@@ -441,3 +302,133 @@ class SART:
         if not out.flags.writeable:
             out = out.copy()
         return out
+
+
+# ------------------------------------------------------------------------------ fused kernel
+
+
+class SARTKernel:
+    """SART iterations (eq. S.5, S.6) fused in place on torch's threads; and the gradient.
+
+    What :class:`SART` does per iteration with ``weights='full'``, without its
+    bookkeeping (history, objective, change, copies): one product with ``P``, one with ``P^T``
+    and four elementwise passes, all in place on preallocated float32 buffers. For benchmarks and
+    for callers that run a fixed number of iterations; the solver API stays :class:`SART`.
+
+    Parameters
+    ----------
+    problem : Problem
+        Its operator must be a float32 :class:`~solvers.TorchCSROperator` (a
+        :class:`~solvers.SparseOperator` on the torch backend). A full-width problem is
+        compacted first (:func:`~solvers.compaction.compact_problem`); the kernel works on the
+        reached columns.
+    relaxation : float, optional
+        ``lambda`` in (0, 2) (default 1, the seed's eq. S.5).
+
+    Attributes
+    ----------
+    problem : Problem
+        The compact problem the kernel iterates on, shape (M, N_used).
+    compaction : ColumnCompaction
+        Maps its columns back to the original problem.
+
+    Raises
+    ------
+    OperatorError
+        If the operator is not a float32 operator on the torch backend, or ``relaxation`` is out
+        of range.
+
+    Notes
+    -----
+    One :meth:`step`, in place on ``x`` (N_used, C)::
+
+        y = w o (P x - r);  x -= lambda v o (P^T y);  x = clip(x, lower, upper);  x[D] = d
+
+    with the cached weights of :func:`sart_weights`. The iterates equal those of :class:`SART`
+    to float32 rounding (``tests/test_kernels.py``).
+
+    Examples
+    --------
+    >>> kernel = SARTKernel(problem)  # doctest: +SKIP
+    >>> x = kernel.start(x0)  # doctest: +SKIP
+    >>> for _ in range(30):  # doctest: +SKIP
+    ...     kernel.step(x)
+    >>> panel = kernel.solution(x)  # doctest: +SKIP
+    """
+
+    def __init__(self, problem: Problem, *, relaxation: float = 1.0):
+        if not 0.0 < float(relaxation) < 2.0:
+            raise OperatorError(f"relaxation must lie in (0, 2), got {relaxation!r}")
+        op = problem.operator
+        if not (isinstance(op, SparseOperator) and op.backend == "torch"
+                and op.dtype == np.float32):
+            raise OperatorError("SARTKernel needs a float32 TorchCSROperator (a SparseOperator "
+                                f"on the torch backend), got {op!r}")
+        self._full_problem = problem
+        if op.compaction.is_identity:
+            self.problem, self.compaction = problem, op.compaction
+        else:
+            self.problem, self.compaction = compact_problem(problem)
+        torch = _torch()
+        op = self.problem.operator
+        m, n = op.shape
+        c = self.problem.n_channels
+        w, v = sart_weights(op, dtype=np.float32)
+        self._P, self._PT = op.product_handles()
+        self._w = torch.from_numpy(np.array(w))
+        self._step = torch.from_numpy(np.array(float(relaxation) * v, dtype=np.float32))
+        self._r = torch.from_numpy(self.problem.target.astype(np.float32))
+        self._neg_wr = -(self._w * self._r)  # w o (P x - r) = (P x) o w + (-w o r): one pass
+        self._y = torch.empty((m, c), dtype=torch.float32)
+        self._g = torch.empty((n, c), dtype=torch.float32)
+        self._lower, self._upper = (self._bound(b) for b in self.problem.bounds)
+        fixed = np.flatnonzero(self.problem.fixed_mask)
+        self._fixed = torch.from_numpy(fixed)
+        self._fixed_values = torch.from_numpy(
+            self.problem.fixed_values.reshape(-1)[fixed].astype(np.float32))
+
+    @staticmethod
+    def _bound(b):
+        return float(b) if np.ndim(b) == 0 else _torch().from_numpy(np.asarray(b, np.float32))
+
+    def start(self, x0=None) -> np.ndarray:
+        """A feasible float32 start (N_used, C): ``x0`` (N, C) of the original problem (default
+        zeros), clamped and fixed as :func:`~solvers.base.start_point` does, restricted to the kernel's
+        columns. The projected full start is kept for :meth:`solution`."""
+        n, c = self._full_problem.x_shape
+        x0 = np.zeros((n, c), np.float32) if x0 is None else np.asarray(x0).reshape(n, c)
+        self._x0 = project(np.array(x0, dtype=np.float32), self._full_problem)
+        return np.ascontiguousarray(self.compaction.restrict(self._x0))
+
+    def _project(self, xt) -> None:
+        torch = _torch()
+        torch.clamp(xt, self._lower, self._upper, out=xt)
+        xt.view(-1).index_copy_(0, self._fixed, self._fixed_values)
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """One iteration in place on ``x`` (float32, C-contiguous, (N_used, C)); returns ``x``."""
+        torch = _torch()
+        xt = torch.from_numpy(x)
+        y, g = self._y, self._g
+        torch.mm(self._P, xt, out=y)
+        torch.addcmul(self._neg_wr, y, self._w, out=y)
+        torch.mm(self._PT, y, out=g)
+        xt.addcmul_(g, self._step, value=-1.0)
+        self._project(xt)
+        return x
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """``P^T (P x - r)`` of the compact problem, shape (N_used, C), float32 (a new array)."""
+        torch = _torch()
+        y = torch.mm(self._P, torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
+        out = np.empty(self._g.shape, dtype=np.float32)
+        torch.mm(self._PT, y.sub_(self._r), out=torch.from_numpy(out))
+        return out
+
+    def solution(self, x: np.ndarray) -> np.ndarray:
+        """``x`` mapped back to the original problem's (N, C), a new array; dropped columns hold
+        the projected start of the last :meth:`start` (what :class:`SART` leaves there)."""
+        if self.compaction.is_identity:
+            return np.array(x)
+        fill = self._x0 if hasattr(self, "_x0") else 0.0
+        return self.compaction.expand(np.asarray(x), fill=fill)

@@ -1,4 +1,4 @@
-"""Fast kernels (solvers.kernels), the fast P builder and eye-box stacking (defectfix.projection).
+"""Fast operators (solvers.operators, solvers.backends, solvers.kernels), the fast P builder and eye-box stacking (defectfix.projection).
 
 Oracles, each independent of the code under test:
 - products: the straightforward scipy CSR product ``P @ X`` / ``P.T @ Y`` (what a user writes);
@@ -151,11 +151,12 @@ def test_padded_layout_reproduces_the_matrix():
 
 
 def test_fast_operator_falls_back_to_scipy_without_torch(monkeypatch, caplog):
-    import solvers.kernels as kernels
+    import solvers.backends as backends
 
-    monkeypatch.setattr(kernels, "torch_available", lambda: False)
-    monkeypatch.setattr(kernels, "_FALLBACK_LOGGED", False)
-    with caplog.at_level(logging.INFO, logger="solvers.kernels"):
+    monkeypatch.setattr(backends, "torch_available", lambda: False)
+    monkeypatch.setattr(backends, "_FALLBACK_LOGGED", False)
+    monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
+    with caplog.at_level(logging.INFO, logger="solvers.backends"):
         op = fast_operator(sp.eye_array(4, format="csr"))
     assert type(op) is SparseOperator
     assert "torch is not installed" in caplog.text
@@ -385,8 +386,8 @@ def test_eyebox_operator_is_the_fast_kernel(small_geometry):
 
 
 def test_projection_operator_without_torch_is_scipy(small_geometry, monkeypatch):
-    import solvers.kernels as kernels
+    import solvers.backends as backends
 
-    monkeypatch.setattr(kernels, "torch_available", lambda: False)
+    monkeypatch.setattr(backends, "torch_available", lambda: False)
     projection = build_projection(small_geometry, retina_shape=(5, 5), cache=False)
     assert isinstance(projection.operator, solvers.SparseOperator)

@@ -26,7 +26,8 @@ from scipy.optimize import lsq_linear
 
 import solvers
 from solvers import LBFGSB, SART, Problem, ProjectedGradient, Reference, project
-from solvers.base import Subproblem, coupled_columns, lipschitz_constant, start_point
+from solvers.base import lipschitz_constant, start_point
+from solvers.compaction import Subproblem, coupled_columns
 from solvers.errors import OptionError, ProblemError
 
 JAXOPT = solvers.JAXOPT_AVAILABLE

@@ -29,7 +29,7 @@ from solvers import (
 )
 from solvers.errors import OperatorError, OptionError, ProblemError
 from solvers.operators import dottest
-from solvers.projection import fix_values, project
+from solvers.constraints import fix_values, project
 from solvers.sart import sart_weights
 
 DTYPES = [np.float32, np.float64]

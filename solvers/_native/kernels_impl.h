@@ -31,47 +31,76 @@ NATIVE_INLINE native_v4 load4(const float *p) {
     return v;
 }
 
-/* acc[0..3] = row i of A times x; kind 4: 4-wide loads (ldx >= 4), else `kind` scalar lanes. */
-NATIVE_INLINE void gather(const native_csr *A, int64_t i, const float *x, int64_t ldx, const int kind,
-                          float acc[4]) {
+/* acc = row i of A times x. kind 4: x rows are 4 floats (ld 4: RGB padded, RGBA), one 16-byte
+ * load and one multiply-add per nonzero; kind 1-3: x rows are `kind` floats, lane by lane. The
+ * row stride is a compile-time constant in both, so an index costs a shift, not a multiply. */
+NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
     int64_t k = A->indptr[i];
     const int64_t e = A->indptr[i + 1];
-    if (kind == 4) {
-        native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
-        for (; k + 2 <= e; k += 2) {
-            a0 += d[k] * load4(x + (int64_t)idx[k] * ldx);
-            a1 += d[k + 1] * load4(x + (int64_t)idx[k + 1] * ldx);
-        }
-        if (k < e) a0 += d[k] * load4(x + (int64_t)idx[k] * ldx);
-        a0 += a1;
-        memcpy(acc, &a0, sizeof a0);
-        return;
+    native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
+    for (; k + 4 <= e; k += 4) {
+        a0 += d[k] * load4(x + 4 * (int64_t)idx[k]);
+        a1 += d[k + 1] * load4(x + 4 * (int64_t)idx[k + 1]);
+        a0 += d[k + 2] * load4(x + 4 * (int64_t)idx[k + 2]);
+        a1 += d[k + 3] * load4(x + 4 * (int64_t)idx[k + 3]);
     }
+    for (; k < e; k++) a0 += d[k] * load4(x + 4 * (int64_t)idx[k]);
+    return a0 + a1;
+}
+
+NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, const int kind, float acc[4]) {
+    const int32_t *idx = A->indices;
+    const float *d = A->data;
+    int64_t k = A->indptr[i];
+    const int64_t e = A->indptr[i + 1];
     float a[4] = {0.0f, 0.0f, 0.0f, 0.0f}, b[4] = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 2 <= e; k += 2) {
-        const float *x0 = x + (int64_t)idx[k] * ldx, *x1 = x + (int64_t)idx[k + 1] * ldx;
+        const float *x0 = x + kind * (int64_t)idx[k], *x1 = x + kind * (int64_t)idx[k + 1];
         for (int c = 0; c < kind; c++) {
             a[c] += d[k] * x0[c];
             b[c] += d[k + 1] * x1[c];
         }
     }
     if (k < e) {
-        const float *x0 = x + (int64_t)idx[k] * ldx;
+        const float *x0 = x + kind * (int64_t)idx[k];
         for (int c = 0; c < kind; c++) a[c] += d[k] * x0[c];
     }
     for (int c = 0; c < 4; c++) acc[c] = a[c] + b[c];
 }
 
-NATIVE_INLINE double rowpass_impl(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x,
-                                  int64_t ldx, const float *r, int64_t ldr, float *res, int64_t ldres,
-                                  const float *w, int wmode, int64_t ldw, float *y, int64_t ldy,
-                                  int want_sq, const int kind) {
+/* Row pass with x rows of 4 floats and every other block of leading dimension 4. All four lanes
+ * are computed and stored: padding lanes of x, r and w are zero (native.py keeps them so), so
+ * they stay zero and add nothing to the sum of squares. */
+NATIVE_INLINE double rowpass4(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
+                              float *res, const float *w, int wmode, float *y, int want_sq) {
     double sq = 0.0;
     for (int64_t i = r0; i < r1; i++) {
+        native_v4 t = gather4(A, i, x);
+        if (r) t -= load4(r + 4 * i);
+        if (res) memcpy(res + 4 * i, &t, sizeof t);
+        if (want_sq)
+            for (int c = 0; c < 4; c++) sq += (double)t[c] * (double)t[c];
+        if (y) {
+            native_v4 o = t;
+            if (wmode == 1) o = w[i] * t;
+            else if (wmode == 2) o = load4(w + 4 * i) * t;
+            memcpy(y + 4 * i, &o, sizeof o);
+        }
+    }
+    return sq;
+}
+
+NATIVE_INLINE double rowpass_lanes(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x,
+                                   int64_t ldx, const float *r, int64_t ldr, float *res, int64_t ldres,
+                                   const float *w, int wmode, int64_t ldw, float *y, int64_t ldy,
+                                   int want_sq, const int kind) {
+    double sq = 0.0;
+    (void)ldx;
+    for (int64_t i = r0; i < r1; i++) {
         float t[4];
-        gather(A, i, x, ldx, kind, t);
+        gather_lanes(A, i, x, kind, t);
         if (r) {
             const float *ri = r + i * ldr;
             for (int c = 0; c < nc; c++) t[c] -= ri[c];
@@ -101,15 +130,19 @@ NATIVE_INLINE double rowpass_impl(const native_csr *A, int64_t r0, int64_t r1, i
 static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
                       const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
                       int64_t ldw, float *y, int64_t ldy, int want_sq) {
-    if (ldx >= 4)
-        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 4);
+    const int all4 = ldx == 4 && (!r || ldr == 4) && (!res || ldres == 4) && (!y || ldy == 4) &&
+                     (wmode != 2 || ldw == 4);
+    if (all4) return rowpass4(A, r0, r1, x, r, res, w, wmode, y, want_sq);
+    if (ldx != nc) return -1.0; /* module.c only passes ld == 4 or ld == nc */
     switch (nc) {
     case 1:
-        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1);
     case 2:
-        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 2);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 2);
+    case 3:
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 3);
     default:
-        return rowpass_impl(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 3);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 4);
     }
 }
 
@@ -121,7 +154,12 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
     double diff_sq = 0.0, old_sq = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
-        gather(A, n, y, ldy, kind, g);
+        if (kind == 4) {
+            const native_v4 gv = gather4(A, n, y);
+            memcpy(g, &gv, sizeof g);
+        } else {
+            gather_lanes(A, n, y, kind, g);
+        }
         float *xn = x + n * ldx;
         const float s = step[n];
         const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
@@ -148,12 +186,7 @@ static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const f
                     float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                     float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
                     const float *fixed_values, int64_t ldfv, double *sums) {
-    if (ldy >= 4) {
-        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, sums, 4);
-        return;
-    }
-    switch (nc) {
+    switch (ldy == 4 ? 4 : nc) {
     case 1:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, sums, 1);
@@ -162,9 +195,13 @@ static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const f
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, sums, 2);
         break;
-    default:
+    case 3:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, sums, 3);
+        break;
+    default:
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, sums, 4);
     }
 }
 

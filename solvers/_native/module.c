@@ -218,9 +218,20 @@ static int drive_colpass(const colpass_args *a, int threads, double sums[2]) {
 
 /* ------------------------------------------------------------------------------ Python API */
 
+/* The kernels take rows of `nc` floats either packed (ld == nc) or padded to 4 (ld == 4), the
+ * same layout for every block of one call. */
 static int check_lanes(int nc, int64_t ld, const char *what) {
-    if (nc < 1 || nc > 4 || ld < nc) {
-        PyErr_Format(PyExc_ValueError, "%s: need 1 <= nc <= 4 and ld >= nc, got nc=%d ld=%lld", what, nc,
+    if (nc < 1 || nc > 4 || (ld != nc && ld != 4)) {
+        PyErr_Format(PyExc_ValueError, "%s: need 1 <= nc <= 4 and ld == nc or ld == 4, got nc=%d ld=%lld",
+                     what, nc, (long long)ld);
+        return -1;
+    }
+    return 0;
+}
+
+static int check_same_ld(int64_t ld, int64_t other, int present, const char *what) {
+    if (present && other != ld) {
+        PyErr_Format(PyExc_ValueError, "%s: leading dimension %lld differs from x's %lld", what, (long long)other,
                      (long long)ld);
         return -1;
     }
@@ -242,6 +253,10 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
         return NULL;
     if (rows < 0 || n_x < 0 || check_lanes(nc, ldx, "x") < 0) return NULL;
     if (wmode < 0 || wmode > 2) return PyErr_Format(PyExc_ValueError, "wmode must be 0, 1 or 2, got %d", wmode);
+    if (check_same_ld(ldx, ldr, o_r != Py_None, "r") < 0 || check_same_ld(ldx, ldres, o_res != Py_None, "res") < 0 ||
+        check_same_ld(ldx, ldy, o_y != Py_None, "y") < 0 ||
+        check_same_ld(ldx, ldw, o_w != Py_None && wmode == 2, "w") < 0)
+        return NULL;
     Py_buffer v[8];
     memset(v, 0, sizeof v);
     if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
@@ -291,7 +306,11 @@ static PyObject *py_colpass(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y, &ldy,
                           &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv))
         return NULL;
-    if (rows < 0 || n_y < 0 || check_lanes(nc, ldy, "y") < 0 || check_lanes(nc, ldx, "x") < 0) return NULL;
+    if (rows < 0 || n_y < 0 || check_lanes(nc, ldy, "y") < 0 || check_same_ld(ldy, ldx, 1, "x") < 0 ||
+        check_same_ld(ldy, ldlo, o_lower != Py_None, "lower") < 0 ||
+        check_same_ld(ldy, ldhi, o_upper != Py_None, "upper") < 0 ||
+        check_same_ld(ldy, ldfv, o_fl != Py_None, "fixed_values") < 0)
+        return NULL;
     Py_buffer v[9];
     memset(v, 0, sizeof v);
     if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||

@@ -1,0 +1,380 @@
+"""Column compaction: solve on the columns of ``P`` that some row reaches, and map back.
+
+A column of ``P`` that is all zero (a panel pixel no retinal sample sees; four fifths of the
+prototype's panel for one pupil) has a zero gradient and a zero SART weight, so every solver
+leaves it at its projected start. Solving on the other columns and putting them back gives the
+same iterates for a fraction of the work on every vector. This module is the one place that
+knows how:
+
+- :class:`ColumnCompaction` and :func:`compact_columns`: which columns a sparse matrix reaches,
+  the matrix restricted to them, and the maps between the two index sets;
+- :func:`coupled_columns`: the reduced operator of an operator (its own ``compacted()``,
+  cached per operator);
+- :class:`Subproblem`: eq. S.4 restricted to those columns around a start point, with the map
+  back to the full panel; the run loop of every solver (:mod:`solvers.base`) iterates on it;
+- :func:`compact_problem`: the restricted :class:`~solvers.Problem` and its compaction, for
+  callers that iterate by hand.
+
+It imports nothing else of :mod:`solvers` (the operators import it), so problems are restricted
+with :func:`dataclasses.replace`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import OperatorError
+
+__all__ = [
+    "ColumnCompaction",
+    "Subproblem",
+    "canonical_csr",
+    "compact_columns",
+    "compact_problem",
+    "coupled_columns",
+]
+
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+# operator -> (columns or None, reduced operator); entries vanish with their operator.
+_COLUMN_CACHE: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
+
+
+def canonical_csr(matrix, dtype) -> sp.csr_array:
+    """``matrix`` as canonical CSR of ``dtype`` (sorted indices, no duplicates).
+
+    No copy when it already is one; the caller's arrays are never changed (duplicates are
+    summed on a copy).
+
+    Raises
+    ------
+    OperatorError
+        If ``matrix`` is not a 2-D scipy sparse array or matrix.
+    """
+    if not sp.issparse(matrix):
+        raise OperatorError(f"expected a scipy sparse array or matrix, got {type(matrix).__name__}")
+    if matrix.ndim != 2:
+        raise OperatorError(f"expected a 2-D matrix, got shape {matrix.shape}")
+    csr = sp.csr_array(matrix, dtype=dtype, copy=False)
+    if not csr.has_canonical_format:
+        csr = csr.copy()  # its arrays may be the caller's: never sum duplicates in place
+        csr.sum_duplicates()
+    return csr
+
+
+# ------------------------------------------------------------------------------ index maps
+
+
+@dataclass(frozen=True)
+class ColumnCompaction:
+    """Which columns of an (M, N) matrix some row reaches, and the maps between the index sets.
+
+    Attributes
+    ----------
+    columns : ndarray of int64, shape (N_used,)
+        Original index of every kept column, ascending.
+    n_columns : int
+        N, the number of columns before compaction.
+
+    Examples
+    --------
+    >>> import scipy.sparse as sp
+    >>> matrix, compaction = compact_columns(sp.csr_array([[0, 2, 0], [0, 0, 0]]))
+    >>> compaction.columns.tolist(), matrix.shape
+    ([1], (2, 1))
+    >>> compaction.expand(np.array([[5.0]]), fill=-1.0).ravel().tolist()
+    [-1.0, 5.0, -1.0]
+    """
+
+    columns: np.ndarray
+    n_columns: int
+
+    @classmethod
+    def identity(cls, n_columns: int) -> "ColumnCompaction":
+        """The compaction that keeps all ``n_columns`` columns."""
+        return cls(np.arange(int(n_columns)), int(n_columns))
+
+    @classmethod
+    def of(cls, csr: sp.csr_array) -> "ColumnCompaction":
+        """The columns that some stored entry of ``csr`` reaches (an explicit zero counts)."""
+        n = int(csr.shape[1])
+        return cls(np.flatnonzero(np.bincount(csr.indices, minlength=n) > 0), n)
+
+    @property
+    def n_used(self) -> int:
+        """N_used, the number of kept columns."""
+        return int(self.columns.size)
+
+    @property
+    def is_identity(self) -> bool:
+        """True when every column is kept (the maps are the identity)."""
+        return self.n_used == self.n_columns
+
+    def restrict(self, a) -> np.ndarray:
+        """Rows ``columns`` of ``a`` (shape (N, ...) -> (N_used, ...)); ``a`` itself if nothing is
+        dropped. Scalars are returned as they are."""
+        a = np.asarray(a)
+        if a.ndim == 0 or self.is_identity:
+            return a
+        if a.shape[0] != self.n_columns:
+            raise OperatorError(f"expected an array with {self.n_columns} rows, got shape {a.shape}")
+        return np.take(a, self.columns, axis=0)
+
+    def expand(self, a, *, fill=0.0) -> np.ndarray:
+        """Inverse of :meth:`restrict`: an (N, ...) array with ``a`` at ``columns``.
+
+        Parameters
+        ----------
+        a : ndarray, shape (N_used, ...)
+        fill : float or ndarray broadcastable to (N, ...)
+            Values of the dropped rows (e.g. the start panel, so unreached pixels keep it).
+
+        Returns
+        -------
+        ndarray, shape (N, ...)
+            A new array of ``a``'s dtype.
+        """
+        a = np.asarray(a)
+        if a.shape[:1] != (self.n_used,):
+            raise OperatorError(f"expected an array with {self.n_used} rows, got shape {a.shape}")
+        out = np.empty((self.n_columns,) + a.shape[1:], dtype=a.dtype)
+        out[...] = fill
+        out[self.columns] = a
+        return out
+
+    def compact(self, csr: sp.csr_array) -> sp.csr_array:
+        """``csr[:, columns]`` for the canonical CSR this compaction was made from.
+
+        Shares ``data`` and ``indptr`` with ``csr`` (only the column indices are new, 4 bytes
+        per entry); ``csr`` itself when nothing is dropped.
+        """
+        if self.is_identity:
+            return csr
+        reached = np.zeros(self.n_columns, dtype=bool)
+        reached[self.columns] = True
+        remap = np.cumsum(reached, dtype=csr.indices.dtype) - 1  # old column -> new column
+        out = sp.csr_array((csr.data, remap[csr.indices], csr.indptr),
+                           shape=(csr.shape[0], self.n_used), copy=False)
+        out.has_sorted_indices = True
+        out.has_canonical_format = True
+        return out
+
+    def compact_rows(self, csr_t: sp.csr_array) -> sp.csr_array:
+        """``csr_t[columns]`` for the transpose (N, M) of the matrix this compaction was made from.
+
+        The dropped rows are empty, so the result shares ``data`` and ``indices`` with
+        ``csr_t`` and only has a new ``indptr``.
+        """
+        if self.is_identity:
+            return csr_t
+        indptr = csr_t.indptr[np.append(self.columns, self.n_columns)]
+        out = sp.csr_array((csr_t.data, csr_t.indices, indptr),
+                           shape=(self.n_used, csr_t.shape[1]), copy=False)
+        out.has_sorted_indices = True
+        out.has_canonical_format = True
+        return out
+
+
+def compact_columns(matrix) -> tuple[sp.csr_array, ColumnCompaction]:
+    """Drop the columns of ``matrix`` that no row reaches (all-zero columns).
+
+    Parameters
+    ----------
+    matrix : scipy sparse array or matrix, shape (M, N)
+
+    Returns
+    -------
+    compacted : scipy.sparse.csr_array, shape (M, N_used)
+        Same dtype. Shares ``data`` and ``indptr`` with the canonical CSR form of ``matrix``
+        (only the column indices are new), so it costs 4 bytes per entry.
+    compaction : ColumnCompaction
+
+    Notes
+    -----
+    An explicitly stored zero counts as reaching its column (it is rare and harmless).
+    """
+    csr = canonical_csr(matrix, matrix.dtype)
+    compaction = ColumnCompaction.of(csr)
+    return compaction.compact(csr), compaction
+
+
+# ------------------------------------------------------------------------------ operators
+
+
+def coupled_columns(operator):
+    """Columns of ``P`` with an entry, and ``P`` restricted to them (cached per operator).
+
+    Parameters
+    ----------
+    operator : LinearOperator
+        An operator with ``compacted() -> (reduced, ColumnCompaction)`` (every
+        :class:`~solvers.SparseOperator`) is compacted; any other is used whole.
+
+    Returns
+    -------
+    columns : ndarray of int or None
+        Sorted column indices; None when every column is coupled or the operator cannot be
+        compacted (then nothing is dropped).
+    reduced : LinearOperator
+        ``P[:, columns]`` in the operator's dtype and backend (``operator`` itself when
+        ``columns`` is None).
+    """
+    try:
+        return _COLUMN_CACHE[operator]
+    except (KeyError, TypeError):
+        pass
+    columns, reduced = None, operator
+    compacted = getattr(operator, "compacted", None)
+    if callable(compacted):
+        op, compaction = compacted()
+        if not compaction.is_identity:
+            columns, reduced = compaction.columns, op
+    try:
+        _COLUMN_CACHE[operator] = (columns, reduced)
+    except TypeError:  # not weak-referenceable: do not cache
+        pass
+    return columns, reduced
+
+
+# ------------------------------------------------------------------------------ problems
+
+
+def _select_rows(bound, columns, n: int):
+    """Rows ``columns`` of a bound that has one row per column of P (scalars pass through)."""
+    if np.ndim(bound) == 2 and np.shape(bound)[0] == n and n > 1:
+        return np.asarray(bound)[columns]
+    return bound
+
+
+def _restricted_problem(problem, columns, reduced):
+    """``problem`` on the columns ``columns`` of P, with ``reduced`` as its operator."""
+    n = problem.shape[1]
+    return dataclasses.replace(
+        problem, matrix=reduced, fixed_mask=problem.fixed_mask[columns],
+        fixed_values=problem.fixed_values[columns],
+        lower=_select_rows(problem.lower, columns, n), upper=_select_rows(problem.upper, columns, n),
+    )
+
+
+def _sqnorm(a: np.ndarray) -> float:
+    return float(np.sum(np.square(a, dtype=np.float64)))
+
+
+@dataclass(frozen=True, eq=False)
+class Subproblem:
+    """Eq. S.4 restricted to the coupled columns of ``P``, and the map back to the full panel.
+
+    Attributes
+    ----------
+    problem : Problem
+        The restricted problem (the full one when nothing is dropped).
+    columns : ndarray of int or None
+        Kept columns of the full problem; None: all.
+    template : ndarray, shape (N, C)
+        The projected start in the solver's dtype; its dropped rows are the values the result
+        keeps there.
+    rest_sqnorm : float
+        ``||template[dropped]||_F^2``, so that relative changes are those of the full iterate.
+    source : Problem
+        The full problem it was made from.
+    """
+
+    problem: Any
+    columns: np.ndarray | None
+    template: np.ndarray
+    rest_sqnorm: float
+    source: Any
+
+    @classmethod
+    def of(cls, problem, x_full: np.ndarray, *, compact: bool = True) -> "Subproblem":
+        """The subproblem of ``problem`` around the projected start ``x_full`` (N, C).
+
+        ``compact=False`` keeps every column (the subproblem is ``problem`` itself).
+        """
+        columns, reduced = coupled_columns(problem.operator) if compact else (None, None)
+        if columns is None:
+            return cls(problem, None, x_full, 0.0, problem)
+        dropped = np.ones(problem.shape[1], dtype=bool)
+        dropped[columns] = False
+        return cls(_restricted_problem(problem, columns, reduced), columns, x_full,
+                   _sqnorm(x_full[dropped]), problem)
+
+    def belongs_to(self, problem) -> bool:
+        """Whether this subproblem was made from ``problem`` (the same object)."""
+        return self.source is problem
+
+    def restrict(self, x_full: np.ndarray) -> np.ndarray:
+        """Rows of a full array (N, ...) that the subproblem keeps (a copy when reduced)."""
+        return x_full if self.columns is None else x_full[self.columns]
+
+    def expand(self, x: np.ndarray) -> np.ndarray:
+        """A full iterate (N, C), a new array, from a subproblem iterate."""
+        out = self.template.copy()
+        if self.columns is None:
+            out[...] = x
+        else:
+            out[self.columns] = x
+        return out
+
+    def relative_change(self, x_new: np.ndarray, x_old: np.ndarray) -> float:
+        """``||x_new - x_old||_F / max(||x_old||_F, tiny)`` of the full iterates.
+
+        ``tiny`` is the smallest normal number of ``x_old``'s dtype.
+        """
+        tiny = float(np.finfo(x_old.dtype).tiny) if x_old.dtype in _FLOATS else 1e-308
+        num = math.sqrt(_sqnorm(x_new - x_old))
+        den = math.sqrt(_sqnorm(x_old) + self.rest_sqnorm)
+        return num / max(den, tiny)
+
+
+def compact_problem(problem, *, backend: str | None = None):
+    """``problem`` restricted to the columns that some row of ``P`` reaches.
+
+    Parameters
+    ----------
+    problem : Problem
+        Its operator must be compactable (a :class:`~solvers.SparseOperator`, whatever its
+        backend).
+    backend : str, optional
+        Product backend of the compact operator (see :func:`solvers.backends.select_backend`);
+        default: the operator's own.
+
+    Returns
+    -------
+    compact : Problem
+        Same target; fixed mask, values and array bounds restricted to the kept columns.
+    compaction : ColumnCompaction
+        ``compaction.expand(result.x, fill=x0)`` maps a solution back (dropped pixels keep
+        ``x0``; they do not change the retinal image).
+
+    Raises
+    ------
+    OperatorError
+        If the operator has no ``compacted()``.
+
+    Notes
+    -----
+    Every solver of this package gives the same iterates on the kept columns as on the full
+    problem: a dropped column has zero gradient and zero SART weight ``v``, so it only ever holds
+    its projected start. :meth:`IterativeSolver.run` does this by itself; this function is for
+    callers that step a solver by hand.
+    """
+    op = problem.operator
+    compacted = getattr(op, "compacted", None)
+    if not callable(compacted):
+        raise OperatorError(
+            f"compact_problem needs an operator with compacted() (a SparseOperator), got {op!r}"
+        )
+    compact_op, compaction = compacted()
+    if backend is not None and backend != "auto" and backend != getattr(compact_op, "backend", None):
+        compact_op = compact_op.with_backend(backend)
+    if compaction.is_identity and compact_op is op:
+        return problem, compaction
+    return _restricted_problem(problem, compaction.columns, compact_op), compaction
