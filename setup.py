@@ -40,7 +40,7 @@ class BuildNative(build_ext):
         if self.compiler.compiler_type == "msvc":
             compile_args, link_args = ["/O2", "/openmp"], []
         else:
-            compile_args = ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-std=gnu11"]
+            compile_args = ["-O3", "-fno-tree-vectorize", "-ffp-contract=fast", "-fno-math-errno", "-std=gnu11"]
             link_args = []
             if _compiler_accepts(self.compiler, "-fopenmp"):
                 compile_args.append("-fopenmp")
