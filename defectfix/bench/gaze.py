@@ -1,0 +1,335 @@
+"""``defectfix bench gaze``: eye-tracked correction along simulated gaze traces.
+
+Simulates a gaze trace (:func:`defectfix.gaze.simulate_gaze`: fixations, saccades, drift,
+tracker noise and latency), and shows the prototype panel at 10x the class IV defect density,
+frame by frame, corrected five ways:
+
+- uncorrected; centre-only (the seed's single centred pupil); eye-box robust (P stacked over a
+  grid of pupils);
+- tracked, bank: a grid of panels solved in advance, the entry nearest the measured pupil, or
+  the bilinear blend of the four around it;
+- tracked, re-solve per fixation (:mod:`defectfix.tracking`): the robust panel during saccades
+  and until the fixation's panel is ready, for several solve latencies (the measured one of
+  this machine among them).
+
+Every frame is scored from the TRUE pupil: P is built for where the eye really is, and the PSNR
+of ``P_true m`` against ``P_true m0`` over that pupil's lit field. Writes ``gaze.csv`` (one row
+per method), ``gaze_frames.csv`` (per frame), ``gaze.md`` and ``gaze.png`` (PSNR along time).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+
+__all__ = ["register", "run_gaze"]
+
+_MiB = 1 << 20
+
+
+def _percent(values) -> float:
+    return 100.0 * float(np.mean(values))
+
+
+def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, seed: int = 0,
+             retina_oversample: float = 2.0, iterations: int = 30, fixation_iterations: int = 5,
+             robust_pupils: int = 9, bank_pupils: int = 25, latencies_ms=(0.0, 10.0, 20.0, 50.0, 100.0, 200.0),
+             image: str = "astronaut", offsets_mm=(0.0, 0.05, 0.1, 0.2, 0.5)) -> dict:
+    """Run the comparison and write CSV, Markdown and the plot under ``out_dir``.
+
+    Parameters
+    ----------
+    density : float
+        Multiple of the ISO 13406-2 class IV densities.
+    duration_s : float
+        Length of the simulated trace (90 frames per second).
+    retina_oversample : float
+        Retinal sampling of every P (solving and scoring).
+    iterations : int
+        SART iterations of the centre-only and robust panels (cold start).
+    fixation_iterations : int
+        SART iterations of every tracked solve (bank entries and fixations), warm from the robust panel.
+    robust_pupils, bank_pupils : int
+        Square numbers: the robust panel's pupil grid and the bank's.
+    latencies_ms : sequence of float
+        Solve latencies to evaluate the re-solve design at, besides the one measured here.
+    offsets_mm : sequence of float
+        Pupil errors for the 'gain against pupil error' table (centre-only panel).
+    """
+    from ..defects import DefectMap
+    from ..gaze import GazeModel, simulate_gaze
+    from ..images import test_image
+    from ..metrics import psnr
+    from ..optics import DisplayGeometry
+    from ..pipeline import correct_panel, lit_region
+    from ..projection import eyebox_pupil_grid
+    from ..pupils import projection_for
+    from ..tracking import FALLBACK, FixationSolver, PanelBank, plan_fixations, shown_panels
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    geometry = DisplayGeometry.prototype()
+    options = {"retina_oversample": retina_oversample}
+    view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
+    defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
+                                 density_multiplier=density, seed=0)
+    label = f"{density:g}x class IV"
+
+    start = time.perf_counter()
+    centre = correct_panel(view, defects, geometry, projection=projection_for(geometry, "center", **options),
+                           iterations=iterations)
+    centre_seconds = time.perf_counter() - start
+    m0, defective = centre.panel, centre.defective_panel
+    start = time.perf_counter()
+    robust = correct_panel(view, defects, geometry, projection=projection_for(geometry, robust_pupils, **options),
+                           iterations=iterations, panel=m0).corrected_panel
+    robust_seconds = time.perf_counter() - start
+
+    model = GazeModel()
+    rate = model.frame_rate_hz
+    gaze = simulate_gaze(geometry, duration_s, model=model, seed=seed)
+    plan = plan_fixations(gaze.measured, geometry=geometry)
+    solver = FixationSolver(m0, defects, geometry, fallback=robust, iterations=fixation_iterations,
+                            projection_options=options)
+    fixation_panels = [solver.solve(r.pupil_mm, key=r.key) for r in plan.requests]
+    fixation_timings = list(solver.timings)
+    state_nbytes = solver.state_nbytes
+    projection_nbytes = solver.last_projection_nbytes
+    measured_latency_s = float(np.median([t.total_s for t in fixation_timings])) if fixation_timings else 0.0
+
+    bank_offsets = eyebox_pupil_grid(geometry, bank_pupils)
+    start = time.perf_counter()
+    bank_solver = FixationSolver(m0, defects, geometry, fallback=robust, iterations=fixation_iterations,
+                                 projection_options=options, cache_panels=0)
+    bank = PanelBank(bank_offsets, np.stack([bank_solver.solve(p) for p in bank_offsets]))
+    bank_seconds = time.perf_counter() - start
+    measured = gaze.measured.pupil_mm
+    start = time.perf_counter()
+    nearest = np.array([bank.nearest(p) for p in measured])
+    nearest_ms = 1e3 * (time.perf_counter() - start) / len(measured)
+    start = time.perf_counter()
+    bank.blended_panel(measured[0])
+    blend_ms = 1e3 * (time.perf_counter() - start)
+
+    latencies = {"measured here": measured_latency_s, **{f"{ms:g} ms": ms / 1e3 for ms in latencies_ms}}
+    shown = {name: shown_panels(plan, int(math.ceil(seconds * rate - 1e-9))) for name, seconds in latencies.items()}
+
+    # Score every frame from the true pupil; each distinct panel once per frame.
+    names = ["uncorrected", "centre-only", f"eye-box robust ({robust_pupils} pupils)",
+             f"bank nearest ({bank_pupils})", f"bank blended ({bank_pupils})",
+             *[f"re-solve per fixation ({name})" for name in latencies]]
+    scores = {name: np.zeros(len(gaze.true)) for name in names}
+    start = time.perf_counter()
+    for i, pupil in enumerate(gaze.true.pupil_mm):
+        P = projection_for(geometry, pupil.reshape(1, 2), cache=False, **options)
+        box = lit_region(P)
+        reference = P.retina_image(m0)[box]
+        cache = {}
+
+        def score(key, panel):
+            if key not in cache:
+                cache[key] = psnr(reference, P.retina_image(panel)[box])
+            return cache[key]
+
+        scores[names[0]][i] = score("uncorrected", defective)
+        scores[names[1]][i] = score("centre", centre.corrected_panel)
+        scores[names[2]][i] = score(FALLBACK, robust)
+        scores[names[3]][i] = score(("bank", int(nearest[i])), bank.panels[nearest[i]])
+        scores[names[4]][i] = score("blend", bank.blended_panel(measured[i]))
+        for name in latencies:
+            k = int(shown[name][i])
+            scores[f"re-solve per fixation ({name})"][i] = score(k, robust if k == FALLBACK else fixation_panels[k])
+    scoring_seconds = time.perf_counter() - start
+
+    # Gain of a single-pupil panel against the pupil error (why a bank needs a fine grid).
+    error_rows = []
+    for d in offsets_mm:
+        P = projection_for(geometry, np.array([[d, 0.0]]), cache=False, **options)
+        box = lit_region(P)
+        reference = P.retina_image(m0)[box]
+        base = psnr(reference, P.retina_image(defective)[box])
+        error_rows.append({"pupil_error_mm": d,
+                           "centre_gain_db": psnr(reference, P.retina_image(centre.corrected_panel)[box]) - base,
+                           "robust_gain_db": psnr(reference, P.retina_image(robust)[box]) - base})
+
+    uncorrected = scores[names[0]]
+    robust_p5 = float(np.percentile(scores[names[2]], 5))
+    rows = []
+    for name in names:
+        values = scores[name]
+        row = {"density": label, "method": name, "psnr_db_mean": float(values.mean()),
+               "psnr_db_p5": float(np.percentile(values, 5)), "psnr_db_worst": float(values.min()),
+               "gain_db_mean": float((values - uncorrected).mean()), "fallback_frames_percent": "",
+               "p5_minus_robust_p5_db": float(np.percentile(values, 5)) - robust_p5}
+        if name.startswith("re-solve"):
+            key = name[len("re-solve per fixation ("):-1]
+            row["fallback_frames_percent"] = _percent(shown[key] == FALLBACK)
+            row["latency_ms"] = 1e3 * latencies[key]
+        rows.append(row)
+    fields = ["density", "method", "latency_ms", "psnr_db_mean", "psnr_db_p5", "psnr_db_worst", "gain_db_mean",
+              "p5_minus_robust_p5_db", "fallback_frames_percent"]
+    with open(out_dir / "gaze.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(out_dir / "gaze_frames.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["time_s", "true_x_mm", "true_y_mm", "measured_x_mm", "measured_y_mm", "in_saccade", *names])
+        for i in range(len(gaze.true)):
+            writer.writerow([f"{gaze.true.time_s[i]:.4f}", *(f"{v:.4f}" for v in gaze.true.pupil_mm[i]),
+                             *(f"{v:.4f}" for v in gaze.measured.pupil_mm[i]), int(gaze.in_saccade[i]),
+                             *(f"{scores[n][i]:.3f}" for n in names)])
+
+    panel_bytes = m0.astype(np.float32).nbytes
+    reach = 0.5 * (geometry.eye_box_mm - geometry.pupil_diameter_mm)
+    fine_bank = (int(round(2 * reach / 0.1)) + 1) ** 2
+    info = {
+        "label": label, "image": image, "duration_s": duration_s, "seed": seed, "frames": len(gaze.true),
+        "frame_rate_hz": rate, "model": model, "iterations": iterations, "fixation_iterations": fixation_iterations,
+        "robust_pupils": robust_pupils, "bank_pupils": bank_pupils, "retina_oversample": retina_oversample,
+        "retina_shape": centre.projection.retina_shape,
+        "centre_seconds": centre_seconds, "robust_seconds": robust_seconds, "bank_seconds": bank_seconds,
+        "scoring_seconds": scoring_seconds,
+        "fixations": len(gaze.fixations()), "saccades": len(gaze.saccades()), "requests": len(plan.requests),
+        "timings": fixation_timings, "measured_latency_s": measured_latency_s,
+        "nearest_ms": nearest_ms, "blend_ms": blend_ms, "panel_mib": panel_bytes / _MiB,
+        "bank_mib": bank.nbytes / _MiB, "projection_mib": projection_nbytes / _MiB,
+        "state_mib": state_nbytes / _MiB, "fine_bank": fine_bank, "error_rows": error_rows,
+        "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
+    }
+    (out_dir / "gaze.md").write_text(_markdown(rows, info))
+    _plot(gaze, scores, names, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
+    return {"rows": rows, "info": info}
+
+
+def _markdown(rows, info) -> str:
+    m = info["model"]
+    t = info["timings"]
+    med = lambda attr: 1e3 * float(np.median([getattr(x, attr) for x in t])) if t else 0.0  # noqa: E731
+    lines = [
+        "# Eye-tracked correction along a simulated gaze trace",
+        "",
+        f"Prototype, image '{info['image']}', {info['label']} defects, retina {info['retina_shape'][0]} x "
+        f"{info['retina_shape'][1]} ({info['retina_oversample']:g}x the perceived resolution). A {info['duration_s']:g} s "
+        f"gaze trace (seed {info['seed']}, {info['frames']} frames at {info['frame_rate_hz']:g} Hz: "
+        f"{info['fixations']} fixations, {info['saccades']} saccades, {info['saccade_percent']:.0f} % of frames in a "
+        f"saccade) from `defectfix.gaze.GazeModel()`: fixations Gamma(mean {1e3 * m.fixation_duration_mean_s:.0f} ms, "
+        f"shape {m.fixation_duration_shape:g}), main-sequence saccades, drift {m.drift_std_mm_per_sqrt_s} mm/sqrt(s), "
+        f"tracker noise {m.tracker_noise_std_mm} mm, latency {m.latency_frames} frames. "
+        "Every frame is scored from the TRUE pupil: PSNR (dB) of `P_true m` against `P_true m0` over that pupil's lit "
+        "field. `defectfix bench gaze`" + (" --quick" if info["duration_s"] < 10 else "") + ".",
+        "",
+        f"Centre-only and robust ({info['robust_pupils']} pupils): SART {info['iterations']} iterations from the "
+        f"defective panel. Every tracked panel (bank entries, fixations): SART {info['fixation_iterations']} "
+        "iterations warm-started from the robust panel, for P of that pupil.",
+        "",
+        "| method | solve latency | mean | 5th percentile | worst frame | mean gain vs uncorrected | "
+        "5th pct vs robust | frames on fallback |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        latency = f"{r['latency_ms']:.0f} ms" if "latency_ms" in r else "-"
+        fallback = f"{r['fallback_frames_percent']:.0f} %" if r["fallback_frames_percent"] != "" else "-"
+        lines.append(f"| {r['method']} | {latency} | {r['psnr_db_mean']:.2f} | {r['psnr_db_p5']:.2f} | "
+                     f"{r['psnr_db_worst']:.2f} | {r['gain_db_mean']:+.2f} | {r['p5_minus_robust_p5_db']:+.2f} | "
+                     f"{fallback} |")
+    lines += ["", "## Targets (tracked = re-solve per fixation)", ""]
+    for r in rows:
+        if not r["method"].startswith("re-solve"):
+            continue
+        gain_ok = r["gain_db_mean"] >= 6.0
+        p5_ok = r["p5_minus_robust_p5_db"] >= 0.0
+        lines.append(f"- latency {r['latency_ms']:.0f} ms: mean gain {r['gain_db_mean']:+.2f} dB "
+                     f"({'met' if gain_ok else 'NOT met'}, target >= +6 dB); 5th percentile "
+                     f"{r['p5_minus_robust_p5_db']:+.2f} dB vs the robust panel's "
+                     f"({'met' if p5_ok else 'NOT met'}, target >= 0)")
+    lines += [
+        "",
+        "## Gain against pupil error (why a bank needs a fine grid)",
+        "",
+        "PSNR gain over the uncorrected panel, seen from a pupil this far (in x) from the centre.",
+        "",
+        "| pupil error (mm) | centre-only panel | eye-box robust panel |",
+        "|---:|---:|---:|",
+    ]
+    for e in info["error_rows"]:
+        lines.append(f"| {e['pupil_error_mm']:.2f} | {e['centre_gain_db']:+.2f} | {e['robust_gain_db']:+.2f} |")
+    requests_per_s = info["requests"] / info["duration_s"]
+    total = float(np.sum([x.total_s for x in t])) if t else 0.0
+    lines += [
+        "",
+        "## Cost of following the pupil (this machine: 2 shared CPU cores)",
+        "",
+        "| design | per-frame work | time | memory |",
+        "|---|---|---:|---:|",
+        f"| bank of panels, nearest ({info['bank_pupils']} entries) | pick an index | {1e3 * info['nearest_ms']:.1f} us "
+        f"per frame | {info['bank_mib']:.0f} MiB ({info['panel_mib']:.1f} MiB per panel) |",
+        f"| bank of panels, blended | 4 weighted panel sums | {info['blend_ms']:.1f} ms per frame | "
+        f"{info['bank_mib']:.0f} MiB |",
+        f"| bank at 0.1 mm spacing (keeps the gain) | as above | as above | {info['fine_bank']} entries: "
+        f"{info['fine_bank'] * info['panel_mib'] / 1024:.1f} GiB of panels, or "
+        f"{info['fine_bank'] * info['projection_mib'] / 1024:.1f} GiB of P |",
+        f"| re-solve per fixation | build P + operator + {info['fixation_iterations']} SART iterations, once per "
+        f"fixation ({requests_per_s:.1f} per s) | {med('total_s'):.0f} ms per solve (median: build {med('build_s'):.0f}, "
+        f"setup {med('setup_s'):.0f}, solve {med('solve_s'):.0f}); {1e3 * total / info['frames']:.0f} ms per frame "
+        f"amortized | {info['state_mib']:.0f} MiB state (robust + current panel, P {info['projection_mib']:.1f} MiB, "
+        "panel cache) |",
+        "",
+        f"Setup here: centre-only solve {info['centre_seconds']:.1f} s, robust {info['robust_seconds']:.1f} s, "
+        f"bank {info['bank_seconds']:.1f} s ({info['bank_pupils']} warm solves); {info['requests']} fixation solves; "
+        f"scoring {info['scoring_seconds']:.1f} s (P built at every frame's true pupil). "
+        f"{info['moving_percent']:.0f} % of frames were classified moving (saccade or settling).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _plot(gaze, scores, names, path, *, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    times = gaze.true.time_s
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, constrained_layout=True,
+                                      gridspec_kw={"height_ratios": [3, 1]})
+    shown = [n for n in names if not n.startswith("bank blended")]
+    for name in shown:
+        top.plot(times, scores[name], lw=1.0, label=name)
+    edges = np.flatnonzero(np.diff(np.r_[0, gaze.in_saccade.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        for ax in (top, bottom):
+            ax.axvspan(times[a], times[min(b, len(times) - 1)], color="0.85", lw=0)
+    top.set_ylabel("retinal PSNR from the true pupil (dB)")
+    top.legend(fontsize=7, ncol=2, loc="lower right")
+    top.set_title(title)
+    bottom.plot(times, gaze.true.pupil_mm[:, 0], label="x true", color="C0")
+    bottom.plot(times, gaze.true.pupil_mm[:, 1], label="y true", color="C1")
+    bottom.plot(times, gaze.measured.pupil_mm[:, 0], ".", ms=1.5, color="C0", alpha=0.5)
+    bottom.plot(times, gaze.measured.pupil_mm[:, 1], ".", ms=1.5, color="C1", alpha=0.5)
+    bottom.set_ylabel("pupil (mm)")
+    bottom.set_xlabel("time (s); grey: saccades")
+    bottom.legend(fontsize=7, loc="upper right")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def register(bench_app: typer.Typer) -> None:
+    @bench_app.command("gaze")
+    def gaze(
+        quick: bool = typer.Option(False, "--quick", help="A 3 s trace, 1x retina, a 3 x 3 bank (about a minute)."),
+        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+    ):
+        """Eye-tracked correction along simulated gaze traces vs centre-only, eye-box robust, uncorrected."""
+        from . import results_dir
+
+        out_dir = out or results_dir()
+        kwargs = ({"duration_s": 3.0, "retina_oversample": 1.0, "iterations": 20, "bank_pupils": 9}
+                  if quick else {})
+        run_gaze(out_dir, **kwargs)
+        typer.echo((Path(out_dir) / "gaze.md").read_text())

@@ -1,0 +1,426 @@
+"""Eye-tracked correction: correct the panel for where the tracker says the pupil is.
+
+A panel corrected for one pupil keeps most of its gain only within about 0.1 mm of that pupil
+(``benchmarks/results/gaze.md``), the eye-box-robust panel holds a smaller gain everywhere. Two
+designs follow the pupil, both measured by ``defectfix bench gaze``:
+
+**Bank** (:class:`PanelBank`): panels corrected in advance for a grid of pupil positions; every
+frame shows the entry nearest the measured pupil (:meth:`PanelBank.nearest`) or a bilinear blend
+of the four around it (:meth:`PanelBank.blend`). Selection costs microseconds; memory is one
+panel per entry (``H W 3`` float32, 11 MB at 1280 x 720), and its pupil error is up to half the
+grid spacing, so a bank that keeps the gain needs a spacing near 0.1 mm: thousands of panels
+per view. A bank of per-pupil operators (P, or the compiled correction) instead of panels serves
+video (solve every frame with the selected operator) at the same spacing problem and
+``nnz(P)`` x 8 bytes per entry.
+
+**Re-solve per fixation** (:func:`plan_fixations` + :class:`FixationSolver`): an I-VT classifier
+on the measured trace separates saccades from fixations; once a fixation has been still for
+``settle_frames`` frames, P is built for the measured fixation pupil (tens of ms) and the panel
+is re-solved, warm-started from the eye-box-robust panel (a few SART iterations recover most of
+the single-pupil gain). Until that panel is ready (tracker latency, settling, build + solve), and
+during saccades, the robust panel is shown: the fallback is never worse than correcting without
+tracking. State: the robust panel, the current fixation's panel and its P (plus a small cache of
+recent fixations' panels).
+
+:func:`shown_panels` turns a plan and a solve latency into the panel shown at each frame, so the
+same solved panels can be evaluated for any latency of the hardware that solves them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import DefectfixError, ProjectionError
+from .gaze import GazeTrace, check_pupils_in_eyebox, eyebox_reach_mm
+
+__all__ = [
+    "FollowPolicy",
+    "FixationRequest",
+    "FixationPlan",
+    "plan_fixations",
+    "shown_panels",
+    "PanelBank",
+    "FixationSolver",
+    "SolveTiming",
+    "FALLBACK",
+]
+
+log = logging.getLogger(__name__)
+
+# Index of the fallback (eye-box-robust) panel in the lists :func:`shown_panels` returns.
+FALLBACK = -1
+
+
+@dataclass(frozen=True)
+class FollowPolicy:
+    """How the tracked runtime reacts to the measured pupil.
+
+    Attributes
+    ----------
+    saccade_speed_mm_s : float
+        I-VT threshold: a frame whose measured pupil moved faster than this since the last frame
+        is in a saccade (10 mm/s is about 57 deg/s of eye rotation, four standard deviations of
+        the speed noise of a 0.02 mm tracker at 90 Hz).
+    settle_frames : int
+        Frames below the threshold before a fixation is confirmed and solved for.
+    resolve_distance_mm : float
+        Re-solve within a fixation when the running estimate has moved this far from the pupil
+        last solved for (drift, or a saccade too small for the threshold).
+    quantum_mm : float
+        Solved pupils are rounded to this grid, so revisiting a position reuses its panel.
+    """
+
+    saccade_speed_mm_s: float = 10.0
+    settle_frames: int = 2
+    resolve_distance_mm: float = 0.08
+    quantum_mm: float = 0.01
+
+    def __post_init__(self):
+        for name in ("saccade_speed_mm_s", "resolve_distance_mm", "quantum_mm"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise DefectfixError(f"FollowPolicy.{name} must be a positive number, got {value!r}")
+        if not isinstance(self.settle_frames, (int, np.integer)) or self.settle_frames < 1:
+            raise DefectfixError(f"FollowPolicy.settle_frames must be an integer >= 1, got {self.settle_frames!r}")
+
+
+@dataclass(frozen=True)
+class FixationRequest:
+    """A panel to solve: for ``pupil_mm``, asked for at ``frame`` (index into the trace)."""
+
+    frame: int
+    pupil_mm: tuple
+    key: tuple
+
+
+@dataclass(frozen=True)
+class FixationPlan:
+    """What :func:`plan_fixations` decides from a measured trace.
+
+    Attributes
+    ----------
+    moving : ndarray, shape (T,), bool
+        The frame is classified as a saccade (or still settling after one).
+    requests : tuple of FixationRequest
+        Solves asked for, in frame order.
+    wanted : ndarray, shape (T,), int
+        Per frame, the index into ``requests`` of the panel the frame should show, or -1 (the
+        fallback) while moving or before the fixation's first request.
+    distinct_keys : int
+        Distinct (quantized) pupils among the requests: the solves actually needed.
+    """
+
+    moving: np.ndarray
+    requests: tuple
+    wanted: np.ndarray
+    distinct_keys: int = field(default=0)
+
+
+def _quantize(point, quantum: float) -> tuple:
+    return tuple(int(round(v / quantum)) for v in point)
+
+
+def plan_fixations(measured: GazeTrace, policy: FollowPolicy | None = None, *, geometry=None) -> FixationPlan:
+    """Classify a measured trace into saccades and fixations and decide what to solve when.
+
+    Causal: frame i uses only the samples up to i, as the runtime would.
+
+    Parameters
+    ----------
+    measured : GazeTrace
+        What the tracker reports, one sample per frame.
+    policy : FollowPolicy, optional
+    geometry : DisplayGeometry, optional
+        When given, estimates are clipped to the positions where the pupil stays in the eye box
+        (the tracker's noise can put a sample just past the edge).
+
+    Returns
+    -------
+    FixationPlan
+    """
+    policy = policy or FollowPolicy()
+    points, times = measured.pupil_mm, measured.time_s
+    count = len(measured)
+    speed = np.zeros(count)
+    speed[1:] = np.hypot(*np.diff(points, axis=0).T) / np.diff(times)
+    reach = eyebox_reach_mm(geometry) if geometry is not None else math.inf
+    moving = np.ones(count, dtype=bool)
+    wanted = np.full(count, FALLBACK, dtype=np.int64)
+    requests, keys = [], set()
+    still, start, current = 0, 0, FALLBACK
+    for i in range(count):
+        if i > 0 and speed[i] > policy.saccade_speed_mm_s:
+            still, current = 0, FALLBACK
+            continue
+        if still == 0:
+            start = i
+        still += 1
+        if still < policy.settle_frames:
+            continue
+        moving[i] = False
+        estimate = np.clip(points[start:i + 1].mean(axis=0), -reach, reach)
+        if current == FALLBACK or math.dist(estimate, requests[current].pupil_mm) > policy.resolve_distance_mm:
+            key = _quantize(estimate, policy.quantum_mm)
+            pupil = tuple(k * policy.quantum_mm for k in key)
+            requests.append(FixationRequest(i, pupil, key))
+            keys.add(key)
+            current = len(requests) - 1
+        wanted[i] = current
+    return FixationPlan(moving, tuple(requests), wanted, len(keys))
+
+
+def shown_panels(plan: FixationPlan, latency_frames: int) -> np.ndarray:
+    """The request whose panel each frame shows, given the frames a solve takes.
+
+    A request asked for at frame f is ready from frame ``f + latency_frames``. A frame shows the
+    panel it wants if ready; else the newest earlier request of the same fixation that is ready
+    (a re-solve after drift keeps the previous panel until the new one is done); else the
+    fallback (:data:`FALLBACK`).
+
+    Parameters
+    ----------
+    plan : FixationPlan
+    latency_frames : int
+        ``ceil(solve seconds * frame rate)``, at least 0.
+
+    Returns
+    -------
+    ndarray, shape (T,), int
+        Index into ``plan.requests`` or :data:`FALLBACK`.
+    """
+    if not isinstance(latency_frames, (int, np.integer)) or latency_frames < 0:
+        raise DefectfixError(f"latency_frames must be an integer >= 0, got {latency_frames!r}")
+    ready = np.array([r.frame + latency_frames for r in plan.requests], dtype=np.int64)
+    shown = np.full(plan.wanted.shape, FALLBACK, dtype=np.int64)
+    for i, want in enumerate(plan.wanted):
+        k = int(want)
+        # walk back through this fixation's requests (consecutive, all wanted by its frames)
+        while k != FALLBACK and ready[k] > i:
+            previous = k - 1
+            if previous < 0 or not _same_fixation(plan, previous, k):
+                k = FALLBACK
+            else:
+                k = previous
+        shown[i] = k
+    return shown
+
+
+def _same_fixation(plan: FixationPlan, earlier: int, later: int) -> bool:
+    """Whether two requests were made without a moving frame between them."""
+    a, b = plan.requests[earlier].frame, plan.requests[later].frame
+    return not plan.moving[a:b + 1].any()
+
+
+@dataclass
+class PanelBank:
+    """Panels corrected in advance for pupil positions; nearest or bilinear selection.
+
+    Attributes
+    ----------
+    offsets_mm : ndarray, shape (K, 2)
+        The pupils solved for. A regular n x n grid (as :func:`defectfix.projection.eyebox_pupil_grid`
+        makes) also allows :meth:`blend`.
+    panels : ndarray, shape (K, H, W, 3), float32
+    """
+
+    offsets_mm: np.ndarray
+    panels: np.ndarray
+
+    def __post_init__(self):
+        self.offsets_mm = np.asarray(self.offsets_mm, dtype=np.float64)
+        self.panels = np.asarray(self.panels, dtype=np.float32)
+        if self.offsets_mm.ndim != 2 or self.offsets_mm.shape[1] != 2 or len(self.offsets_mm) < 1:
+            raise DefectfixError(f"bank offsets must have shape (K, 2), got {self.offsets_mm.shape}")
+        if self.panels.ndim != 4 or self.panels.shape[0] != len(self.offsets_mm) or self.panels.shape[-1] != 3:
+            raise DefectfixError(
+                f"bank panels must have shape ({len(self.offsets_mm)}, H, W, 3), got {self.panels.shape}"
+            )
+        self._axes = self._regular_axes()
+
+    def __len__(self) -> int:
+        return len(self.offsets_mm)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the panels."""
+        return int(self.panels.nbytes)
+
+    def _regular_axes(self):
+        """(x axis, y axis) when the offsets are a full grid in row-major order, else None."""
+        xs, ys = np.unique(self.offsets_mm[:, 0]), np.unique(self.offsets_mm[:, 1])
+        if xs.size * ys.size != len(self) or len(self) < 4:
+            return None
+        gx, gy = np.meshgrid(xs, ys[::-1])
+        if not np.allclose(np.stack([gx.ravel(), gy.ravel()], axis=-1), self.offsets_mm):
+            return None
+        return xs, ys
+
+    def nearest(self, pupil_mm) -> int:
+        """Index of the entry nearest ``pupil_mm`` (Euclidean; the lower index on a tie)."""
+        point = np.asarray(pupil_mm, dtype=np.float64)
+        if point.shape != (2,) or not np.all(np.isfinite(point)):
+            raise ProjectionError(f"a pupil is two finite numbers (x_mm, y_mm), got {pupil_mm!r}")
+        return int(np.argmin(np.sum((self.offsets_mm - point) ** 2, axis=1)))
+
+    def blend(self, pupil_mm) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear weights of the grid entries around ``pupil_mm`` (clamped to the grid).
+
+        Returns
+        -------
+        indices : ndarray, shape (4,), int
+        weights : ndarray, shape (4,), float64
+            Nonnegative, summing to 1.
+
+        Raises
+        ------
+        DefectfixError
+            If the bank is not a regular grid.
+        """
+        if self._axes is None:
+            raise DefectfixError("bilinear blending needs a bank on a regular n x n grid of at least 2 x 2")
+        xs, ys = self._axes
+        point = np.asarray(pupil_mm, dtype=np.float64)
+        ix = int(np.clip(np.searchsorted(xs, point[0]) - 1, 0, xs.size - 2))
+        iy = int(np.clip(np.searchsorted(ys, point[1]) - 1, 0, ys.size - 2))
+        fx = float(np.clip((point[0] - xs[ix]) / (xs[ix + 1] - xs[ix]), 0, 1))
+        fy = float(np.clip((point[1] - ys[iy]) / (ys[iy + 1] - ys[iy]), 0, 1))
+        nx = xs.size
+        row = lambda j: ys.size - 1 - j  # rows run from the top (+y) down  # noqa: E731
+        indices = np.array([row(iy) * nx + ix, row(iy) * nx + ix + 1,
+                            row(iy + 1) * nx + ix, row(iy + 1) * nx + ix + 1])
+        weights = np.array([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+        return indices, weights
+
+    def blended_panel(self, pupil_mm) -> np.ndarray:
+        """The bilinear blend of the four panels around ``pupil_mm``, shape (H, W, 3)."""
+        indices, weights = self.blend(pupil_mm)
+        out = np.zeros(self.panels.shape[1:], dtype=np.float32)
+        for k, w in zip(indices, weights):
+            if w > 0:
+                out += np.float32(w) * self.panels[k]
+        return out
+
+
+@dataclass(frozen=True)
+class SolveTiming:
+    """Wall time of one fixation solve (seconds): build P, operator setup, SART iterations."""
+
+    build_s: float
+    setup_s: float
+    solve_s: float
+
+    @property
+    def total_s(self) -> float:
+        return self.build_s + self.setup_s + self.solve_s
+
+
+class FixationSolver:
+    """Solve the panel for one pupil, warm-started from the fallback panel.
+
+    Parameters
+    ----------
+    panel : ndarray, shape (H, W, 3)
+        m0, the resampled view (the 'panel' target P m0 of the new pupil).
+    defects : DefectMap
+    geometry : DisplayGeometry
+    fallback : ndarray, shape (H, W, 3)
+        The eye-box-robust correction: the warm start, and what is shown while solving.
+    iterations : int
+        SART iterations per solve (5 recover most of the single-pupil gain from the robust start).
+    solver : str
+    projection_options : dict, optional
+        Keywords of :func:`defectfix.pupils.projection_for` (``retina_oversample``, ...). The
+        disk cache is off by default (every fixation is a new pupil).
+    cache_panels : int
+        Recently solved panels kept in memory by quantized pupil (revisits are free).
+    """
+
+    def __init__(self, panel, defects, geometry, *, fallback, iterations: int = 5, solver: str = "sart",
+                 projection_options: dict | None = None, cache_panels: int = 8):
+        self.panel = np.asarray(panel, dtype=np.float32)
+        self.fallback = np.asarray(fallback, dtype=np.float32)
+        expected = (geometry.display_height_px, geometry.display_width_px, 3)
+        for name, image in (("panel", self.panel), ("fallback", self.fallback)):
+            if image.shape != expected:
+                raise DefectfixError(f"{name} must have shape {expected}, got {image.shape}")
+        if not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise DefectfixError(f"iterations must be an integer >= 1, got {iterations!r}")
+        self.defects, self.geometry = defects, geometry
+        self.iterations, self.solver = int(iterations), solver
+        self.projection_options = {"cache": False, **(projection_options or {})}
+        self._cache: OrderedDict = OrderedDict()
+        self._capacity = max(0, int(cache_panels))
+        self.timings: list[SolveTiming] = []
+        self.last_projection_nbytes = 0
+
+    def solve(self, pupil_mm, *, key=None) -> np.ndarray:
+        """The corrected panel for ``pupil_mm`` (from the cache when ``key`` was solved before).
+
+        Raises
+        ------
+        ProjectionError
+            A pupil outside the eye box.
+        """
+        if key is not None and key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        import solvers
+
+        from .pipeline import solver_operator
+        from .pupils import projection_for
+
+        point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
+        check_pupils_in_eyebox(point, self.geometry)
+        start = time.perf_counter()
+        projection = projection_for(self.geometry, point, **self.projection_options)
+        built = time.perf_counter()
+        operator = solver_operator(projection)
+        ready = time.perf_counter()
+        H, W = self.panel.shape[:2]
+        mask = self.defects.fixed_mask.reshape(H * W, 3)
+        values = self.defects.fixed_values.reshape(H * W, 3)
+        goal = projection.matrix @ self.panel.reshape(H * W, 3)
+        problem = solvers.Problem(operator, goal, mask, values)
+        corrected = self._iterate(problem, self.fallback.reshape(H * W, 3)).reshape(H, W, 3)
+        done = time.perf_counter()
+        self.timings.append(SolveTiming(built - start, ready - built, done - ready))
+        matrix = projection.matrix
+        self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
+        log.debug("fixation solve at %s: %.3f s", tuple(point[0]), done - start)
+        if key is not None and self._capacity:
+            self._cache[key] = corrected
+            while len(self._cache) > self._capacity:
+                self._cache.popitem(last=False)
+        return corrected
+
+    def _iterate(self, problem, x0) -> np.ndarray:
+        """``self.iterations`` solver iterations from ``x0``: SART through the fused in-place kernel
+        (what a runtime runs: no per-run bookkeeping or final KKT evaluation) when the operator
+        allows it, else ``solvers.solve``."""
+        import solvers
+        from solvers.kernels import SARTKernel
+
+        if self.solver == "sart":
+            try:
+                kernel = SARTKernel(problem)
+            except solvers.OperatorError:
+                kernel = None  # not the torch backend: the generic path below
+            if kernel is not None:
+                x = kernel.start(x0)
+                for _ in range(self.iterations):
+                    kernel.step(x)
+                return np.asarray(kernel.solution(x), dtype=np.float32)
+        result = solvers.solve(problem, method=self.solver, x0=x0, max_iter=self.iterations, tol=0.0)
+        return np.asarray(result.x, dtype=np.float32)
+
+    @property
+    def state_nbytes(self) -> int:
+        """Memory the tracked runtime holds: fallback, current panel, its P and the panel cache."""
+        panel = self.fallback.nbytes
+        return int(2 * panel + self.last_projection_nbytes + len(self._cache) * panel)

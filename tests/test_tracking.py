@@ -1,0 +1,165 @@
+"""Eye-tracked correction (defectfix.tracking): bank selection against brute force and analytic
+interpolation, the fixation planner on hand-built traces, and the fixation solve against a
+hand-built eq. S.4 problem."""
+
+import math
+
+import numpy as np
+import pytest
+
+import solvers
+from defectfix.defects import DefectMap
+from defectfix.errors import DefectfixError, ProjectionError
+from defectfix.gaze import GazeTrace
+from defectfix.metrics import psnr
+from defectfix.pipeline import lit_region
+from defectfix.projection import build_projection, eyebox_pupil_grid
+from defectfix.resample import resample_view
+from defectfix.tracking import FALLBACK, FixationSolver, FollowPolicy, PanelBank, plan_fixations, shown_panels
+
+from conftest import smooth_view
+
+RATE = 90.0
+
+
+def _constant_panels(values):
+    return np.stack([np.full((2, 3, 3), v, dtype=np.float32) for v in values])
+
+
+def _brute_nearest(offsets, point):
+    best, index = math.inf, -1
+    for k, (x, y) in enumerate(offsets):
+        d = math.hypot(x - point[0], y - point[1])
+        if d < best:
+            best, index = d, k
+    return index
+
+
+@pytest.mark.parametrize("regular", [True, False])
+def test_nearest_entry_is_the_brute_force_nearest(prototype, regular):
+    rng = np.random.default_rng(0)
+    offsets = eyebox_pupil_grid(prototype, 25) if regular else rng.uniform(-2, 2, size=(17, 2))
+    bank = PanelBank(offsets, _constant_panels(range(len(offsets))))
+    for point in rng.uniform(-2.5, 2.5, size=(500, 2)):
+        assert bank.nearest(point) == _brute_nearest(offsets, point)
+    with pytest.raises(ProjectionError):
+        bank.nearest((np.nan, 0.0))
+
+
+def test_blend_reproduces_affine_panels(prototype):
+    # bilinear interpolation is exact for affine functions of the pupil: an analytic oracle
+    offsets = eyebox_pupil_grid(prototype, 16)
+    a, b, c = 0.1, -0.05, 0.4
+    bank = PanelBank(offsets, _constant_panels(a * offsets[:, 0] + b * offsets[:, 1] + c))
+    rng = np.random.default_rng(1)
+    reach = np.abs(offsets).max()
+    for point in rng.uniform(-reach, reach, size=(50, 2)):
+        indices, weights = bank.blend(point)
+        assert np.all(weights >= 0) and weights.sum() == pytest.approx(1.0)
+        np.testing.assert_allclose(bank.blended_panel(point), a * point[0] + b * point[1] + c, atol=1e-6)
+    # at a grid node the node alone
+    indices, weights = bank.blend(offsets[5])
+    assert weights[list(indices).index(5)] == pytest.approx(1.0)
+    # outside the grid: clamped to the edge
+    np.testing.assert_allclose(bank.blended_panel((10.0, 0.0)), a * reach + c, atol=1e-6)
+
+
+def test_blend_needs_a_regular_grid():
+    bank = PanelBank(np.array([[0.0, 0.0], [1.0, 0.3], [0.2, 1.0]]), _constant_panels([0, 1, 2]))
+    with pytest.raises(DefectfixError, match="regular"):
+        bank.blend((0.1, 0.1))
+    with pytest.raises(DefectfixError, match="shape"):
+        PanelBank(np.zeros((2, 2)), _constant_panels([0]))
+
+
+def _trace(points):
+    points = np.asarray(points, dtype=np.float64)
+    return GazeTrace(np.arange(len(points)) / RATE, points)
+
+
+def test_plan_on_a_fixation_saccade_fixation():
+    a, b = np.array([0.2, -0.1]), np.array([1.0, 0.5])
+    jump = [a + (b - a) * s for s in (0.2, 0.5, 0.8)]  # |b - a| = 1 mm: steps of 0.2 mm or more, > 10 mm/s
+    points = [a] * 20 + jump + [b] * 20
+    plan = plan_fixations(_trace(points), FollowPolicy(settle_frames=2))
+    # first fixation: confirmed on its second frame; frames 20-23 move (the step into b at 23 is
+    # 0.2 mm); the first still frame is 24, confirmed on its second frame, 25
+    assert [r.frame for r in plan.requests] == [1, 25]
+    np.testing.assert_allclose(plan.requests[0].pupil_mm, a, atol=0.005)
+    np.testing.assert_allclose(plan.requests[1].pupil_mm, b, atol=0.005)
+    expected_moving = np.zeros(len(points), dtype=bool)
+    expected_moving[[0, 20, 21, 22, 23, 24]] = True
+    np.testing.assert_array_equal(plan.moving, expected_moving)
+    want = np.full(len(points), FALLBACK)
+    want[1:20], want[25:] = 0, 1
+    np.testing.assert_array_equal(plan.wanted, want)
+    # latency L: each request's frames show the fallback until frame + L
+    for latency in (0, 3, 30):
+        shown = shown_panels(plan, latency)
+        expected = want.copy()
+        expected[1:min(20, 1 + latency)] = FALLBACK
+        expected[25:min(len(points), 25 + latency)] = FALLBACK
+        np.testing.assert_array_equal(shown, expected)
+
+
+def test_drift_resolves_and_keeps_the_previous_panel_until_ready():
+    policy = FollowPolicy(settle_frames=1, resolve_distance_mm=0.05, saccade_speed_mm_s=10.0)
+    drift = [np.array([0.003 * i, 0.0]) for i in range(80)]  # 0.27 mm/s: a slow drift, never moving
+    plan = plan_fixations(_trace(drift), policy)
+    assert len(plan.requests) >= 2 and not plan.moving.any()
+    # the running mean of x = 0.003 i over frames 0..i is 0.0015 i: first exceeds 0.05 at i = 34
+    assert plan.requests[1].frame == 34
+    shown = shown_panels(plan, 5)
+    assert shown[33] == 0 and np.all(shown[34:39] == 0) and shown[39] == 1
+    assert np.all(shown[:5] == FALLBACK)
+
+
+def test_policy_and_latency_errors():
+    with pytest.raises(DefectfixError, match="settle_frames"):
+        FollowPolicy(settle_frames=0)
+    with pytest.raises(DefectfixError, match="saccade_speed_mm_s"):
+        FollowPolicy(saccade_speed_mm_s=-1)
+    plan = plan_fixations(_trace([[0.0, 0.0]] * 3))
+    with pytest.raises(DefectfixError, match="latency_frames"):
+        shown_panels(plan, -1)
+
+
+@pytest.fixture(scope="module")
+def small_problem(small_geometry):
+    view = smooth_view()
+    defects = DefectMap.simulate(160, 90, density_multiplier=30, seed=5)
+    panel = resample_view(view, small_geometry)
+    defective = np.where(defects.fixed_mask, defects.fixed_values, panel).astype(np.float32)
+    return panel, defects, defective
+
+
+def test_fixation_solve_is_eq_s4_for_that_pupil(small_geometry, small_problem):
+    panel, defects, defective = small_problem
+    options = {"retina_shape": (30, 50)}
+    solver = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=6,
+                            projection_options=options)
+    pupil = (0.4, -0.3)
+    corrected = solver.solve(pupil, key=(40, -30))
+    # by hand: P of that pupil, target P m0, defects fixed, start at the fallback, 6 SART iterations
+    P = build_projection(small_geometry, pupil_offset_mm=pupil, cache=False, **options)
+    n = panel.shape[0] * panel.shape[1]
+    problem = solvers.Problem(P.matrix, P.matrix @ panel.reshape(n, 3), defects.fixed_mask.reshape(n, 3),
+                              defects.fixed_values.reshape(n, 3))
+    by_hand = solvers.solve(problem, method="sart", x0=defective.reshape(n, 3), max_iter=6, tol=0).x
+    np.testing.assert_allclose(corrected.reshape(n, 3), by_hand, atol=2e-5)
+    # seen from that pupil it beats its start
+    box = lit_region(P)
+    ref = P.retina_image(panel)[box]
+    assert psnr(ref, P.retina_image(corrected)[box]) > psnr(ref, P.retina_image(defective)[box]) + 1.0
+    # a revisit of the same key is served from the cache
+    assert solver.solve((0.41, -0.3), key=(40, -30)) is corrected
+    assert len(solver.timings) == 1 and solver.state_nbytes > 2 * panel.nbytes
+
+
+def test_fixation_solve_refuses_a_pupil_outside_the_eye_box(small_geometry, small_problem):
+    panel, defects, defective = small_problem
+    solver = FixationSolver(panel, defects, small_geometry, fallback=defective)
+    with pytest.raises(ProjectionError, match="leaves the"):
+        solver.solve((3.5, 0.0))
+    with pytest.raises(DefectfixError, match="fallback must have shape"):
+        FixationSolver(panel, defects, small_geometry, fallback=defective[:10])
