@@ -18,7 +18,7 @@ import scipy.sparse as sp
 import solvers
 from defectfix.defects import DefectMap
 from defectfix.errors import DefectMapError
-from defectfix.export import (
+from defectfix.deploy import (
     DEFAULT_OPSET,
     METADATA_PREFIX,
     ExportError,

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from defectfix.errors import DefectfixError, ImageError
-from defectfix.gl import (
+from defectfix.deploy.gl import (
     GLError,
     GLResampler,
     GLUnavailableError,

@@ -17,11 +17,11 @@ import pytest
 import solvers
 from defectfix.defects import DefectMap
 from defectfix.errors import ImageError
-from defectfix.export import export_sart, write_bundle
-from defectfix.gl import shader_source
+from defectfix.deploy import export_sart, write_bundle
+from defectfix.deploy import shader_source
 from defectfix.projection import build_projection
 from defectfix.resample import resample_view
-from defectfix.runtime import BundleError, FrameLoop, load_bundle, read_frames, run_runtime
+from defectfix.deploy import BundleError, FrameLoop, load_bundle, read_frames, run_runtime
 
 from conftest import smooth_view
 from test_glsl import gl_context  # noqa: F401  (the EGL context fixture: fails where EGL exists)
@@ -130,7 +130,7 @@ def test_runtime_path_imports_no_torch(bundle_dir, tmp_path, gl_context):
                     raise ImportError("torch is not installed here")
 
         sys.meta_path.insert(0, NoTorch())
-        from defectfix.runtime import run_runtime
+        from defectfix.deploy import run_runtime
         report = run_runtime({str(bundle_dir)!r}, {str(tmp_path / "clip.npy")!r}, measure=True)
         loaded = [name for name in ("torch", "onnx", "solvers", "defectfix.export",
                                     "defectfix.projection") if sys.modules.get(name) is not None]

@@ -24,7 +24,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import typer
 
 __all__ = ["register", "run_batch_benchmark"]
 
@@ -64,7 +63,8 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
     from ..batch import BatchSettings, load_views, run_batch
     from ..defects import DefectMap
     from ..optics import DisplayGeometry
-    from ..projection import build_projection
+    from ..pipeline import solver_operator
+    from ..pupils import projection_for
 
     geometry = geometry or DisplayGeometry.prototype()
     settings = BatchSettings(geometry=geometry, iterations=iterations)
@@ -81,10 +81,10 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
             DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
                                density_multiplier=density_multiplier, seed=seed).write(maps / f"panel{seed:04d}.json")
         cache = tmp / "cache"
-        build_projection(geometry, cache_dir=cache)  # traced once and stored, as a first batch does
-        _ = build_projection(geometry, cache=False).operator  # imports what the operator needs
+        projection_for(geometry, cache_dir=cache)  # traced once and stored, as a first batch does
+        solver_operator(projection_for(geometry, cache=False))  # imports what the operator needs
         start = time.perf_counter()
-        _ = build_projection(geometry, cache=False).operator
+        solver_operator(projection_for(geometry, cache=False))
         per_task_s = time.perf_counter() - start  # what every task would pay without sharing P
         runs = [(f"process pool ({n})", "local", {"workers": n}, n) for n in workers]
         runs.append((f"Dask LocalCluster ({dask_workers})", "dask", {"dask_local": dask_workers}, dask_workers))
@@ -156,27 +156,3 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "",
     ]
     (out_dir / "batch.md").write_text("\n".join(lines))
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("batch")
-    def batch(
-        panels: int = typer.Option(8, min=1, help="Panels in the lot."),
-        iterations: int = typer.Option(30, min=1, help="SART iterations."),
-        rounds: int = typer.Option(2, min=1, help="Interleaved rounds; each backend's fastest is kept."),
-        small: bool = typer.Option(False, "--small", help="A 160 x 90 panel instead of the prototype (seconds)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Panels per minute for 1 and 2 pool workers and a 2-worker Dask LocalCluster, and the
-        cost per panel split into P reuse, correction and I/O."""
-        from ..optics import DisplayGeometry
-        from . import results_dir
-
-        geometry = DisplayGeometry.prototype()
-        if small:
-            geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
-        out_dir = out or results_dir()
-        run_batch_benchmark(out_dir, panels=panels, iterations=iterations, geometry=geometry, rounds=rounds,
-                            progress=lambda name: typer.echo(f"running {name} ...", err=True))
-        typer.echo((Path(out_dir) / "batch.md").read_text())
-        typer.echo(f"wrote {out_dir}/batch.csv, batch.md")

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import typer
 
 __all__ = ["register", "run_runtime_benchmark"]
 
@@ -69,14 +68,15 @@ def _time_step_kernels(projection, defects, panel, target, onnx_paths, repeats: 
     """Median ms per call of each SART kernel, interleaved."""
     import solvers
 
-    from ..runtime import ModelSession
+    from ..deploy import ModelSession
+    from ..pipeline import solver_operator
 
     H, W = projection.panel_shape
     mask, values = defects.fixed_mask.reshape(-1, 3), defects.fixed_values.reshape(-1, 3)
     target_rows = projection.matrix @ target.reshape(-1, 3)
     kernels = {}
 
-    problem = solvers.Problem(projection.operator, target_rows, mask, values)
+    problem = solvers.Problem(solver_operator(projection), target_rows, mask, values)
     sart = solvers.SART(max_iter=1, tol=0.0, record_objective=False)
     state = {"s": sart.init_state(problem, panel.reshape(-1, 3))}
     state["x"] = state["s"].x
@@ -113,7 +113,7 @@ def _time_step_kernels(projection, defects, panel, target, onnx_paths, repeats: 
 
 
 def _loops(bundles, *, antialias_modes, warm_starts, measure, context):
-    from ..runtime import FrameLoop
+    from ..deploy import FrameLoop
 
     return {(k, aa, ws): FrameLoop(bundles[k], antialias=aa, warm_start=ws, measure=measure,
                                    context=context)
@@ -133,7 +133,7 @@ def _run_round_robin(loops, clip):
 
 
 def _time_gl_modes(geometry, clip, repeats: int, context):
-    from ..gl import GLResampler
+    from ..deploy import GLResampler
 
     runners = {mode: GLResampler(geometry, antialias=mode, context=context) for mode, _ in _GL_MODES}
     samples = {mode: [] for mode in runners}
@@ -185,11 +185,9 @@ def run_runtime_benchmark(out_dir: Path, *, geometry=None, view_shape=(720, 1280
         Everything that went into the files.
     """
     from ..defects import DefectMap
-    from ..export import export_sart, write_bundle
-    from ..gl import create_context
+    from ..deploy import create_context, export_sart, load_bundle, write_bundle
     from ..optics import DisplayGeometry
-    from ..projection import build_projection
-    from ..runtime import load_bundle
+    from ..pupils import projection_for
 
     say = progress or (lambda text: log.info(text))
     geometry = geometry or DisplayGeometry.prototype()
@@ -197,7 +195,7 @@ def run_runtime_benchmark(out_dir: Path, *, geometry=None, view_shape=(720, 1280
     started = time.perf_counter()
     defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
                                  density_multiplier=density_multiplier, seed=seed)
-    projection = build_projection(geometry)
+    projection = projection_for(geometry)
     clip = _clip(view_shape, frames)
     context = create_context()
     info = {
@@ -217,7 +215,7 @@ def run_runtime_benchmark(out_dir: Path, *, geometry=None, view_shape=(720, 1280
             models[k] = tmp / f"sart-{k}.onnx"
         bundles = {k: load_bundle(tmp, model=path.name) for k, path in models.items()}
 
-        from ..gl import GLResampler
+        from ..deploy import GLResampler
 
         with GLResampler(geometry, context=context) as gl:
             m0 = gl.resample(clip[0])
@@ -402,33 +400,3 @@ def _plot(psnr_rows, path: Path, frames: int) -> None:
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def register(bench_app: typer.Typer) -> None:
-    from . import results_dir
-
-    @bench_app.command("runtime")
-    def runtime(
-        out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default benchmarks/results)."),
-        frames: int = typer.Option(30, min=2, help="Frames of the panning clip."),
-        repeats: int = typer.Option(5, min=1, help="Rounds of the step timing and passes of the GL timing."),
-        view_width: int = typer.Option(1280, min=16, help="View (source frame) width."),
-        view_height: int = typer.Option(720, min=16, help="View (source frame) height."),
-        quick: bool = typer.Option(False, help="A 160 x 90 panel and a short clip (a smoke test)."),
-    ):
-        """ONNX SART step vs the torch/scipy kernels, runtime-loop fps, warm-start PSNR, Figure S.7."""
-        from ..cli import console
-        from ..optics import DisplayGeometry
-
-        geometry = None
-        view_shape = (view_height, view_width)
-        if quick:
-            geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90,
-                                                           name="small")
-            view_shape, frames, repeats = (144, 256), min(frames, 4), 1
-        out_dir = out or results_dir()
-        results = run_runtime_benchmark(out_dir, geometry=geometry, view_shape=view_shape,
-                                        frames=frames, repeats=repeats,
-                                        progress=lambda text: console.print(text))
-        console.print(f"wrote {out_dir}/runtime.md, runtime.csv, runtime_psnr.csv, runtime_psnr.png "
-                      f"in {results['seconds']:.0f} s")

@@ -1,4 +1,4 @@
-"""The GLSL resampler (``defectfix/shaders``) on a real OpenGL context, through moderngl.
+"""The GLSL resampler (``defectfix/deploy/shaders``) on a real OpenGL context, through moderngl.
 
 The shaders are the GPU form of :mod:`defectfix.resample`: ``resample.frag`` evaluates eq. S.1
 per panel pixel, ``antialias.frag`` is one pass of the separable eq. S.2 box prefilter (drawn
@@ -11,7 +11,7 @@ Conventions (those of :mod:`defectfix.texture`): texel row 0 of the view texture
 (the top), framebuffer row 0 of the panel is panel row 0, so uploads and read-backs are plain
 row-major copies with no flip. Pass ``flipY`` (uniform) to draw into a bottom-up GL window.
 
-This module imports no torch: it is part of the runtime path (:mod:`defectfix.runtime`).
+This module imports no torch: it is part of the runtime path (:mod:`defectfix.deploy.runtime`).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from importlib import resources
 
 import numpy as np
 
-from .errors import DefectfixError, ImageError
-from .resample import antialias_samples
+from ..errors import DefectfixError, ImageError
+from ..resample import antialias_samples
 
 __all__ = [
     "ANTIALIAS_MODES",
@@ -43,7 +43,7 @@ __all__ = [
 #: single-pass non-separable 2D box (Listing S.4's design).
 ANTIALIAS_MODES = ("none", "separable", "single_pass")
 
-#: The shader programs: role -> (vertex file, fragment file) under ``defectfix/shaders``.
+#: The shader programs: role -> (vertex file, fragment file) under ``defectfix/deploy/shaders``.
 SHADER_FILES = {
     "resample": ("fullscreen.vert", "resample.frag"),
     "antialias": ("fullscreen.vert", "antialias.frag"),
@@ -68,7 +68,7 @@ class GLError(RuntimeError):
 
 
 def shader_source(name: str) -> str:
-    """GLSL source of ``defectfix/shaders/<name>`` with ``#include "file"`` lines spliced in.
+    """GLSL source of ``defectfix/deploy/shaders/<name>`` with ``#include "file"`` lines spliced in.
 
     GLSL 3.30 has no include directive; the shared eq. S.1 code lives in
     ``panel_to_screen.frag`` and is spliced here (one level, the line replaced by the file).
@@ -78,7 +78,7 @@ def shader_source(name: str) -> str:
     FileNotFoundError
         If the shader (or an included file) does not exist.
     """
-    folder = resources.files("defectfix") / "shaders"
+    folder = resources.files(__package__) / "shaders"
 
     def read(file_name: str) -> str:
         path = folder / file_name
@@ -106,7 +106,7 @@ def shader_uniforms(geometry) -> dict:
         shaders (``antialiasLength`` as a vec2: x for the horizontal pass, y for the vertical)
         and the rule for the tap count, which depends on the view's size.
     """
-    from .resample import antialias_length
+    from ..resample import antialias_length
 
     g = geometry
 
@@ -413,7 +413,7 @@ class GLResampler:
     def _upload(self, view) -> None:
         array = np.asarray(view)
         if array.dtype != np.uint8:
-            from .texture import as_image
+            from ..texture import as_image
 
             array = as_image(array, name="view")
         elif array.ndim != 3 or array.shape[2] != 3:
