@@ -1,0 +1,218 @@
+"""The one sparse operator type, the seam that picks its product backend, and the package's
+import graph.
+
+Oracles: scipy's own CSR products ``P @ X`` and ``P.T @ Y`` in float64 on the caller's matrix;
+for the import graph, the ``import`` statements of solvers/*.py read with ``ast``.
+"""
+
+from __future__ import annotations
+
+import ast
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from numpy.testing import assert_allclose, assert_array_equal
+
+import solvers
+import solvers.backends as backends
+from solvers import SparseOperator, dottest, fast_operator
+from solvers.errors import OperatorError
+
+PACKAGE = Path(solvers.__file__).resolve().parent
+
+
+def _matrix(seed=0, m=30, n=40, empty_cols=(0, 5, 39)):
+    rng = np.random.default_rng(seed)
+    dense = rng.uniform(size=(m, n)) * (rng.uniform(size=(m, n)) < 0.2)
+    dense[:, list(empty_cols)] = 0.0
+    return sp.csr_array(dense)
+
+
+class CountingBackend(backends.ScipyBackend):
+    """A backend that is scipy, counting its products: stands in for a new (native) one."""
+
+    name = "counting"
+    products = 0
+
+    def matmul(self, handle, csr, a):
+        type(self).products += 1
+        return super().matmul(handle, csr, a)
+
+
+@pytest.fixture
+def counting(monkeypatch):
+    monkeypatch.setitem(backends._FACTORIES, "counting", CountingBackend)
+    monkeypatch.setattr(backends, "PREFERENCE", ("counting",) + backends.PREFERENCE)
+    monkeypatch.setattr(backends, "_CHOSEN", None)
+    monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
+    CountingBackend.products = 0
+    return CountingBackend
+
+
+# ---------------------------------------------------------------------------------------------
+# The seam
+
+
+def test_a_new_backend_plugs_into_the_seam_and_becomes_the_default(counting):
+    matrix = _matrix()
+    assert backends.select_backend() == "counting"
+    op = fast_operator(matrix)
+    assert type(op) is SparseOperator and op.backend == "counting"
+    x = np.random.default_rng(1).standard_normal((40, 3)).astype(np.float32)
+    assert_allclose(op.matvec(x), matrix @ x.astype(np.float64), rtol=1e-5, atol=1e-6)
+    assert counting.products == 1
+    # the solvers use it, compacted operator included
+    problem = solvers.Problem(op, op.matvec(np.full((40, 3), 0.5, np.float32)))
+    result = solvers.solve(problem, "sart", max_iter=3, tol=0.0)
+    assert counting.products >= 1 + 2 * 3 and result.state.operator.backend == "counting"
+    assert result.state.operator.shape == (30, 37)
+
+
+def test_explicit_choice_environment_and_set_backend(counting, monkeypatch):
+    assert backends.select_backend("scipy") == "scipy"
+    monkeypatch.setenv(backends.ENV_VARIABLE, "scipy")
+    assert backends.select_backend() == "scipy" and fast_operator(_matrix()).backend == "scipy"
+    backends.set_backend("counting")
+    assert backends.select_backend() == "counting"  # set_backend wins over the environment
+    backends.set_backend(None)
+    assert backends.select_backend() == "scipy"
+    monkeypatch.setenv(backends.ENV_VARIABLE, "auto")
+    assert backends.select_backend() == "counting"
+    monkeypatch.setenv(backends.ENV_VARIABLE, "cuda")
+    with pytest.raises(OperatorError, match="backend must be one of"):
+        backends.select_backend()
+    with pytest.raises(OperatorError, match="backend must be one of"):
+        backends.set_backend("cuda")
+    assert backends.available_backends()[0] == "counting"
+
+
+def test_fallback_is_logged_once(monkeypatch, caplog):
+    monkeypatch.setattr(backends, "torch_available", lambda: False)
+    monkeypatch.setattr(backends, "_FALLBACK_LOGGED", False)
+    monkeypatch.setattr(backends, "_CHOSEN", None)
+    monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
+    with caplog.at_level(logging.INFO, logger="solvers.backends"):
+        assert backends.select_backend() == "scipy"
+        assert backends.select_backend() == "scipy"
+    assert caplog.text.count("slower") == 1 and "torch is not installed" in caplog.text
+    with pytest.raises(OperatorError, match="needs torch"):
+        backends.select_backend("torch")
+
+
+# ---------------------------------------------------------------------------------------------
+# One operator type
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_compacted_operator_shares_the_arrays_and_equals_scipy(dtype):
+    matrix = _matrix(2)
+    op = SparseOperator(matrix, dtype=dtype)
+    small, compaction = op.compacted()
+    assert op.compacted()[0] is small  # cached
+    assert_array_equal(compaction.columns, np.setdiff1d(np.arange(40), [0, 5, 39]))
+    assert small.shape == (30, 37) and small.dtype == dtype and small.backend == op.backend
+    assert np.shares_memory(small.matrix.data, op.matrix.data)
+    assert np.shares_memory(small.matrix.indptr, op.matrix.indptr)
+    # P^T: only a new indptr
+    assert np.shares_memory(small._transpose().data, op._transpose().data)
+    assert np.shares_memory(small._transpose().indices, op._transpose().indices)
+    dense = matrix.toarray()[:, compaction.columns]
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((37, 2)).astype(dtype)
+    y = rng.standard_normal((30, 2)).astype(dtype)
+    tol = 1e-5 if dtype == np.float32 else 1e-12
+    assert_allclose(small.matvec(x), dense @ x, rtol=tol, atol=tol)
+    assert_allclose(small.rmatvec(y), dense.T @ y, rtol=tol, atol=tol)
+    assert dottest(small, rng=0)
+    assert_allclose(op.col_sums(), matrix.toarray().sum(axis=0), rtol=1e-6)
+    assert small.compacted()[0] is small  # nothing left to drop
+    other = op.astype(np.float64 if dtype == np.float32 else np.float32)
+    assert other.astype(dtype) is op and other.backend == op.backend
+    assert SparseOperator(matrix, compact=False).compacted()[1].is_identity
+
+
+def test_operator_never_changes_the_callers_matrix():
+    coo = sp.coo_array((np.ones(4), ([0, 0, 1, 1], [2, 2, 0, 1])), shape=(2, 3))
+    csr = sp.csr_array((coo.data, coo.col, np.array([0, 2, 4])), shape=(2, 3))  # duplicates
+    before = (csr.data.copy(), csr.indices.copy(), csr.indptr.copy())
+    op = SparseOperator(csr, dtype=np.float64)
+    assert_allclose(op.matvec(np.ones(3)), [2.0, 2.0])
+    for a, b in zip((csr.data, csr.indices, csr.indptr), before):
+        assert_array_equal(a, b)
+    with pytest.raises(OperatorError, match="SparseOperator needs a scipy sparse"):
+        SparseOperator(np.ones((2, 2)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Import graph
+
+
+def _imports():
+    """Module -> modules of the package it imports (anywhere in the file, lazy ones too)."""
+    modules = {p.stem: p for p in PACKAGE.glob("*.py")}
+    edges = {}
+    for name, path in modules.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                heads = [node.module] if node.module else [a.name for a in node.names]
+                targets |= {h.split(".")[0] for h in heads}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("solvers."):
+                targets.add(node.module.split(".")[1])
+            elif isinstance(node, ast.Import):
+                targets |= {a.name.split(".")[1] for a in node.names
+                            if a.name.startswith("solvers.")}
+        edges[name] = {t for t in targets if t in modules and t != name}
+    return edges
+
+
+def _cycle(edges):
+    """A list of modules that import each other in a circle, or None."""
+    state = {}
+
+    def visit(node, path):
+        state[node] = "open"
+        for nxt in sorted(edges[node]):
+            if state.get(nxt) == "open":
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = visit(nxt, path + [nxt])
+                if found:
+                    return found
+        state[node] = "done"
+        return None
+
+    for start in sorted(edges):
+        if start not in state:
+            found = visit(start, [start])
+            if found:
+                return found
+    return None
+
+
+def test_cycle_finder_finds_a_circle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_import_circles_in_solvers():
+    edges = _imports()
+    assert _cycle({k: v - {"__init__"} for k, v in edges.items()}) is None
+    assert "registry" not in edges["plugins"]  # plugins discover, the registry registers
+    for low in ("operators", "backends", "compaction", "constraints", "problem"):
+        assert not edges[low] & {"base", "sart", "kernels", "registry"}, low
+    source = "\n".join(p.read_text() for p in PACKAGE.glob("*.py"))
+    assert "defectfix" not in {n.split(".")[0] for n in _all_imported_names(source)}
+
+
+def _all_imported_names(source):
+    names = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+    return names
