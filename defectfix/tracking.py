@@ -13,7 +13,7 @@ per view. A bank of per-pupil operators (P, or the compiled correction) instead 
 video (solve every frame with the selected operator) at the same spacing problem and
 ``nnz(P)`` x 8 bytes per entry.
 
-**Re-solve per fixation** (:func:`plan_fixations` + :class:`FixationSolver`): an I-VT classifier
+**Re-solve per fixation** (:class:`PupilFollower` + :class:`FixationSolver`): an I-VT classifier
 on the measured trace separates saccades from fixations; once a fixation has been still for
 ``settle_frames`` frames, P is built for the measured fixation pupil (tens of ms) and the panel
 is re-solved, warm-started from the eye-box-robust panel (a few SART iterations recover most of
@@ -37,12 +37,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import DefectfixError, ProjectionError
-from .gaze import GazeTrace, check_pupils_in_eyebox, eyebox_reach_mm
+from .gaze import GazeTrace, GazeTraceError, check_pupils_in_eyebox, eyebox_reach_mm
 
 __all__ = [
     "FollowPolicy",
     "FixationRequest",
     "FixationPlan",
+    "PupilFollower",
+    "FrameDecision",
     "plan_fixations",
     "shown_panels",
     "PanelBank",
@@ -126,10 +128,90 @@ def _quantize(point, quantum: float) -> tuple:
     return tuple(int(round(v / quantum)) for v in point)
 
 
-def plan_fixations(measured: GazeTrace, policy: FollowPolicy | None = None, *, geometry=None) -> FixationPlan:
-    """Classify a measured trace into saccades and fixations and decide what to solve when.
+@dataclass(frozen=True)
+class FrameDecision:
+    """What :meth:`PupilFollower.update` decides for one frame.
 
-    Causal: frame i uses only the samples up to i, as the runtime would.
+    Attributes
+    ----------
+    moving : bool
+        In a saccade, or still settling after one: show the fallback.
+    request : FixationRequest or None
+        A new solve to start this frame (fixation confirmed, or drifted past
+        ``resolve_distance_mm``).
+    pupil_mm : (float, float) or None
+        The pupil the wanted panel is (being) solved for; None while moving.
+    """
+
+    moving: bool
+    request: FixationRequest | None
+    pupil_mm: tuple | None
+
+
+class PupilFollower:
+    """The per-frame pupil follower of the tracked runtime (I-VT saccade detection, fixation
+    estimate, solve requests). Causal: each call sees one new tracker sample.
+
+    Parameters
+    ----------
+    policy : FollowPolicy, optional
+    geometry : DisplayGeometry, optional
+        When given, estimates are clipped to the positions where the pupil stays in the eye box
+        (the tracker's noise can put a sample just past the edge).
+
+    Examples
+    --------
+    >>> follower = PupilFollower(geometry=geometry)  # doctest: +SKIP
+    >>> for frame, (t, xy) in enumerate(tracker):  # doctest: +SKIP
+    ...     decision = follower.update(t, xy)
+    ...     if decision.request:                     # start a solve for decision.request.pupil_mm
+    ...         queue.submit(decision.request)
+    ...     panel = fallback if decision.moving else newest_ready_panel_of_this_fixation
+    """
+
+    def __init__(self, policy: FollowPolicy | None = None, *, geometry=None):
+        self.policy = policy or FollowPolicy()
+        self._reach = eyebox_reach_mm(geometry) if geometry is not None else math.inf
+        self._frame = -1
+        self._last = None  # (time, point) of the previous sample
+        self._still = 0
+        self._sum = np.zeros(2)
+        self._solved = None  # pupil of the current fixation's latest request
+
+    def update(self, time_s: float, pupil_mm) -> FrameDecision:
+        """Take the tracker's sample of the next frame and decide.
+
+        Raises
+        ------
+        GazeTraceError
+            A time not after the previous one, or a pupil that is not two finite numbers.
+        """
+        point = np.asarray(pupil_mm, dtype=np.float64)
+        if point.shape != (2,) or not np.all(np.isfinite(point)) or not math.isfinite(time_s):
+            raise GazeTraceError(f"a tracker sample is a finite time and two finite numbers, got {time_s!r}, {pupil_mm!r}")
+        if self._last is not None and time_s <= self._last[0]:
+            raise GazeTraceError(f"tracker sample times must increase: {time_s} s after {self._last[0]} s")
+        self._frame += 1
+        previous, self._last = self._last, (float(time_s), point)
+        policy = self.policy
+        if previous is not None and math.dist(point, previous[1]) / (time_s - previous[0]) > policy.saccade_speed_mm_s:
+            self._still, self._sum, self._solved = 0, np.zeros(2), None
+            return FrameDecision(True, None, None)
+        self._still += 1
+        self._sum = self._sum + point
+        if self._still < policy.settle_frames:
+            return FrameDecision(True, None, None)
+        estimate = np.clip(self._sum / self._still, -self._reach, self._reach)
+        request = None
+        if self._solved is None or math.dist(estimate, self._solved) > policy.resolve_distance_mm:
+            key = _quantize(estimate, policy.quantum_mm)
+            self._solved = tuple(k * policy.quantum_mm for k in key)
+            request = FixationRequest(self._frame, self._solved, key)
+        return FrameDecision(False, request, self._solved)
+
+
+def plan_fixations(measured: GazeTrace, policy: FollowPolicy | None = None, *, geometry=None) -> FixationPlan:
+    """Run a :class:`PupilFollower` over a whole measured trace (for simulation and benchmarks).
 
     Parameters
     ----------
@@ -137,42 +219,25 @@ def plan_fixations(measured: GazeTrace, policy: FollowPolicy | None = None, *, g
         What the tracker reports, one sample per frame.
     policy : FollowPolicy, optional
     geometry : DisplayGeometry, optional
-        When given, estimates are clipped to the positions where the pupil stays in the eye box
-        (the tracker's noise can put a sample just past the edge).
+        See :class:`PupilFollower`.
 
     Returns
     -------
     FixationPlan
     """
-    policy = policy or FollowPolicy()
-    points, times = measured.pupil_mm, measured.time_s
+    follower = PupilFollower(policy, geometry=geometry)
     count = len(measured)
-    speed = np.zeros(count)
-    speed[1:] = np.hypot(*np.diff(points, axis=0).T) / np.diff(times)
-    reach = eyebox_reach_mm(geometry) if geometry is not None else math.inf
     moving = np.ones(count, dtype=bool)
     wanted = np.full(count, FALLBACK, dtype=np.int64)
-    requests, keys = [], set()
-    still, start, current = 0, 0, FALLBACK
-    for i in range(count):
-        if i > 0 and speed[i] > policy.saccade_speed_mm_s:
-            still, current = 0, FALLBACK
-            continue
-        if still == 0:
-            start = i
-        still += 1
-        if still < policy.settle_frames:
-            continue
-        moving[i] = False
-        estimate = np.clip(points[start:i + 1].mean(axis=0), -reach, reach)
-        if current == FALLBACK or math.dist(estimate, requests[current].pupil_mm) > policy.resolve_distance_mm:
-            key = _quantize(estimate, policy.quantum_mm)
-            pupil = tuple(k * policy.quantum_mm for k in key)
-            requests.append(FixationRequest(i, pupil, key))
-            keys.add(key)
-            current = len(requests) - 1
-        wanted[i] = current
-    return FixationPlan(moving, tuple(requests), wanted, len(keys))
+    requests = []
+    for i, (t, point) in enumerate(zip(measured.time_s, measured.pupil_mm)):
+        decision = follower.update(float(t), point)
+        if decision.request is not None:
+            requests.append(decision.request)
+        if not decision.moving:
+            moving[i] = False
+            wanted[i] = len(requests) - 1
+    return FixationPlan(moving, tuple(requests), wanted, len({r.key for r in requests}))
 
 
 def shown_panels(plan: FixationPlan, latency_frames: int) -> np.ndarray:

@@ -163,3 +163,15 @@ def test_fixation_solve_refuses_a_pupil_outside_the_eye_box(small_geometry, smal
         solver.solve((3.5, 0.0))
     with pytest.raises(DefectfixError, match="fallback must have shape"):
         FixationSolver(panel, defects, small_geometry, fallback=defective[:10])
+
+
+def test_follower_refuses_bad_samples():
+    from defectfix.gaze import GazeTraceError
+    from defectfix.tracking import PupilFollower
+
+    follower = PupilFollower()
+    follower.update(0.0, (0.0, 0.0))
+    with pytest.raises(GazeTraceError, match="increase"):
+        follower.update(0.0, (0.0, 0.0))
+    with pytest.raises(GazeTraceError, match="two finite numbers"):
+        follower.update(0.1, (np.nan, 0.0))
