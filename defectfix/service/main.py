@@ -235,6 +235,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   openapi_url="/v1/openapi.json", docs_url="/v1/docs", redoc_url=None, lifespan=lifespan)
     for module in (health, panels, jobs, lots, geometries, policy, dashboard):
         app.include_router(module.router)
+    app.include_router(dashboard.auth_router)
     _install_error_handlers(app)
     app.add_middleware(_BodyLimit, limit=settings.max_request_bytes)
     app.add_middleware(_SecurityHeaders, docs_path=app.docs_url)

@@ -20,6 +20,7 @@ __all__ = [
     "DefectEntry", "DefectMapDocument", "PanelBase", "PanelCreate", "PanelPublic", "PanelsPublic",
     "ClassificationPublic", "PolicyPublic", "CaseMetrics", "CorrectionResultPublic",
     "JobPublic", "JobsPublic", "LotYieldPublic", "LotsPublic", "GeometryPublic", "GeometriesPublic",
+    "ClassYieldPublic", "PsnrHistogramPublic", "HeatmapPublic", "LotReportPublic",
     "MAX_PAGE", "MAX_ID", "MAX_PANEL_PX",
 ]
 
@@ -248,6 +249,53 @@ class LotYieldPublic(BaseModel):
     iso_yield: float | None = Field(description="iso_pass / panels.")
     corrected_yield: float | None = Field(description="corrected_pass / panels.")
     by_class: dict[str, int] = Field(description="Panels per ISO 13406-2 class.")
+
+
+class ClassYieldPublic(BaseModel):
+    """One ISO class of a lot: how its panels fare on the class alone and after correction."""
+
+    iso_class: IsoClassName
+    panels: int
+    iso_pass: int
+    corrected_pass: int
+    corrected_fail: int
+    pending: int
+    iso_yield: float | None
+    corrected_yield: float | None
+
+
+class PsnrHistogramPublic(BaseModel):
+    """Worst retinal PSNR per corrected panel (over its cases), before and after correction."""
+
+    edges_db: list[float] = Field(description="Bin edges; bin i is [edges[i], edges[i+1]).")
+    before: list[int] = Field(description="Panels per bin: the defective panel, uncorrected.")
+    after: list[int] = Field(description="Panels per bin: the corrected panel.")
+    exact_before: int = Field(description="Panels whose every case is exact (infinite PSNR) uncorrected.")
+    exact_after: int
+    panels: int = Field(description="Corrected panels counted.")
+    thresholds_db: list[float] = Field(description="The min_corrected_psnr_db of the policies the jobs were "
+                                                   "decided under.")
+
+
+class HeatmapPublic(BaseModel):
+    """Defects per bin of panel position, summed over the lot's panels, per defect type."""
+
+    bins_x: int
+    bins_y: int
+    panels: int
+    counts: dict[Literal["hot", "dead", "stuck"], list[list[int]]] = Field(
+        description="Per type (ISO 13406-2 type 1 hot, 2 dead, 3 stuck sub-pixel): bins_y rows of bins_x counts; "
+                    "a defect at column x of a W-column panel is in column x * bins_x // W.")
+
+
+class LotReportPublic(BaseModel):
+    """A lot's figures for a yield engineer (each serial's newest revision)."""
+
+    lot: str
+    panels: int
+    by_class: list[ClassYieldPublic]
+    psnr: PsnrHistogramPublic
+    heatmap: HeatmapPublic
 
 
 class LotsPublic(BaseModel):

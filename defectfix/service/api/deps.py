@@ -21,7 +21,7 @@ from ..core.state import ServiceState
 from .sessions import COOKIE
 
 __all__ = ["StateDep", "SettingsDep", "SessionDep", "require_read", "require_write", "require_page",
-           "reader_role", "ReadAccess", "WriteAccess", "PageAccess", "LoginRequired"]
+           "reader_role", "key_role", "ReadAccess", "WriteAccess", "PageAccess", "LoginRequired"]
 
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False,
                         description="An API key from DEFECTFIX_API_KEYS / --api-keys-file (write) or "
@@ -50,7 +50,8 @@ def get_session(state: StateDep) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def _role(settings: Settings, key: str | None) -> str | None:
+def key_role(settings: Settings, key: str | None) -> str | None:
+    """'read' or 'write' for a configured key (compared in constant time), 'invalid', or None for no key."""
     if not key:
         return None
     for known, role in settings.key_roles.items():
@@ -79,7 +80,7 @@ def reader_role(state: ServiceState, request: Request) -> str | None:
     HTTPException
         403 for an X-API-Key that is not a configured key.
     """
-    role = _role(state.settings, request.headers.get("X-API-Key"))
+    role = key_role(state.settings, request.headers.get("X-API-Key"))
     if role == "invalid":
         _refuse(status.HTTP_403_FORBIDDEN, "the X-API-Key is not a known key")
     if role is None:
@@ -107,7 +108,7 @@ def require_write(settings: SettingsDep, key: Annotated[str | None, Depends(_api
     if "write" not in settings.key_roles.values():
         _refuse(status.HTTP_403_FORBIDDEN, "writes are disabled: no write API key is configured "
                                            "(set DEFECTFIX_API_KEYS or defectfix serve --api-keys-file)")
-    role = _role(settings, key)
+    role = key_role(settings, key)
     if role is None:
         _refuse(status.HTTP_401_UNAUTHORIZED, "writing needs a write API key in the X-API-Key header")
     if role != "write":

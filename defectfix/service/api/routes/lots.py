@@ -1,12 +1,13 @@
-"""Lots: yield by ISO class alone and after correction."""
+"""Lots: yield by ISO class alone and after correction; a lot's report and CSV export."""
 
 from typing import Annotated
 
 from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
-from ... import crud
+from ... import crud, lotview
 from ...errors import NotFoundError
-from ...schemas import MAX_ID, MAX_PAGE, LotsPublic, LotYieldPublic, Name
+from ...schemas import MAX_ID, MAX_PAGE, LotReportPublic, LotsPublic, LotYieldPublic, Name
 from ..deps import ReadAccess, SessionDep
 from ..responses import READ_ERRORS, errors
 
@@ -31,3 +32,32 @@ def read_lot(lot: Name, session: SessionDep):
     if not lots:
         raise NotFoundError(f"no panel is registered in lot {lot!r}")
     return lots[0]
+
+
+def report_of(session, lot: str, *, bins_x: int | None = None, bins_y: int | None = None) -> lotview.LotReport:
+    """The lot's :class:`~defectfix.service.lotview.LotReport`; NotFoundError for an empty lot."""
+    panels, _ = crud.list_panels(session, lot=lot, limit=None)
+    if not panels:
+        raise NotFoundError(f"no panel is registered in lot {lot!r}")
+    return lotview.lot_report(lot, panels, crud.latest_jobs(session, [p.id for p in panels]),
+                              bins_x=bins_x, bins_y=bins_y)
+
+
+@router.get("/{lot}/report", response_model=LotReportPublic, responses=errors(404),
+            summary="A lot's PSNR histogram before/after, yield by ISO class and defect heat maps")
+def read_lot_report(
+    lot: Name,
+    session: SessionDep,
+    bins_x: Annotated[int | None, Query(ge=1, le=512, description="Heat map columns (default <= 80).")] = None,
+    bins_y: Annotated[int | None, Query(ge=1, le=512, description="Heat map rows (default: the aspect).")] = None,
+):
+    return report_of(session, lot, bins_x=bins_x, bins_y=bins_y).to_dict()
+
+
+@router.get("/{lot}/panels.csv", response_class=Response, summary="A lot's panels as CSV (one row per serial)",
+            responses={**errors(404), 200: {"content": {"text/csv": {"schema": {"type": "string"}}},
+                                            "description": "One row per panel, newest first."}})
+def export_lot(lot: Name, session: SessionDep):
+    text = lotview.csv_export(report_of(session, lot, bins_x=1, bins_y=1))
+    return Response(text, media_type="text/csv; charset=utf-8",
+                    headers={"Content-Disposition": f'attachment; filename="lot-{lot}.csv"'})
