@@ -99,7 +99,7 @@ def run_job(job: Job, context: JobContext) -> dict:
     import solvers
 
     from ..defects import DefectMap
-    from ..pipeline import correct_panel
+    from ..pipeline import correct_panel, solver_operator
     from ..report import json_safe, write_correction
 
     settings, geometry = context.settings, context.settings.geometry
@@ -111,7 +111,7 @@ def run_job(job: Job, context: JobContext) -> dict:
                                        height=geometry.display_height_px)
         timings["read_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        _ = context.projection.operator  # set up once per process, reused by every later job
+        solver_operator(context.projection)  # set up once per process, reused by every later job
         timings["projection_s"] = time.perf_counter() - start
         start = time.perf_counter()
         result = correct_panel(context.views[job.view], defects, geometry, projection=context.projection,

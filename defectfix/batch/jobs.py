@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import DefectfixError
 from ..optics import DisplayGeometry
+from ..pupils import PupilSpec, parse_pupils, projection_for
 
 __all__ = [
     "MAP_SUFFIXES",
@@ -50,7 +51,20 @@ _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 @dataclass(frozen=True)
 class BatchSettings:
-    """What every job of a batch shares: geometry and solver settings (see ``correct_panel``)."""
+    """What every job of a batch shares: geometry, pupils and solver settings (see ``correct_panel``).
+
+    Attributes
+    ----------
+    pupils : PupilSpec
+        Given in any form :func:`defectfix.pupils.parse_pupils` accepts ('center', 'grid:NxN'
+        for the eye-box-robust correction, offsets 'x,y;x,y' in mm, a square number, (K, 2)
+        centres) and kept as the parsed spec.
+
+    Raises
+    ------
+    ProjectionError
+        For a malformed pupil spec.
+    """
 
     geometry: DisplayGeometry = field(default_factory=DisplayGeometry.prototype)
     solver: str = "sart"
@@ -58,25 +72,19 @@ class BatchSettings:
     tol: float = 1e-5
     target: str = "panel"
     projection_options: dict = field(default_factory=dict)
-    pupils: str = "center"
+    pupils: PupilSpec = "center"
+
+    def __post_init__(self):
+        object.__setattr__(self, "pupils", parse_pupils(self.pupils))
 
     def key_text(self) -> str:
         """Stable text of every setting that changes a job's outputs."""
         return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
-                     self.target, sorted(self.projection_options.items()), self.pupils))
+                     self.target, sorted(self.projection_options.items()), str(self.pupils)))
 
     def build_projection(self, cache_dir):
-        """P for :attr:`pupils` ('center', 'grid:NxN' for the eye-box-robust correction, or
-        offsets 'x,y;x,y' in mm): one pupil's, or stacked over several."""
-        from ..eyebox import parse_pupils
-        from ..projection import build_eyebox_projection, build_projection
-
-        offsets = parse_pupils(self.pupils, self.geometry)
-        if len(offsets) == 1:
-            return build_projection(self.geometry, pupil_offset_mm=tuple(offsets[0]), cache_dir=cache_dir,
-                                    **self.projection_options)
-        return build_eyebox_projection(self.geometry, pupils=offsets, cache_dir=cache_dir,
-                                       **self.projection_options)
+        """P for :attr:`pupils`: one pupil's, or stacked over several (:func:`projection_for`)."""
+        return projection_for(self.geometry, self.pupils, cache_dir=cache_dir, **self.projection_options)
 
 
 @dataclass(frozen=True)
@@ -315,7 +323,7 @@ def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: di
     """The batch's ``manifest.json``: settings, rule, backend, counts, timings and every job's key."""
     return {
         "format": FORMAT,
-        "settings": {"geometry": settings.geometry.to_dict(), "solver": settings.solver,
+        "settings": {"geometry": settings.geometry.to_dict(), "pupils": str(settings.pupils), "solver": settings.solver,
                      "iterations": settings.iterations, "tol": settings.tol, "target": settings.target,
                      "projection_options": settings.projection_options},
         "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},

@@ -92,9 +92,7 @@ def run_batch(
     The 'local' and 'dask_local' backends start worker processes with ``forkserver`` / ``spawn``,
     so a script that calls this must guard its entry point with ``if __name__ == "__main__":``.
     """
-    import solvers
-
-    from ..pipeline import TARGETS
+    from ..pipeline import check_solver, check_target
     from ..projection import default_cache_dir
 
     wall = time.perf_counter()
@@ -104,10 +102,8 @@ def run_batch(
         raise DefectfixError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "dask" and not (scheduler or dask_local):
         raise DefectfixError("the Dask backend needs a scheduler address (tcp://HOST:PORT) or a LocalCluster size")
-    if settings.solver not in solvers.available():
-        raise DefectfixError(f"unknown solver {settings.solver!r}; available: {', '.join(solvers.available())}")
-    if settings.target not in TARGETS:
-        raise DefectfixError(f"target must be one of {TARGETS}, got {settings.target!r}")
+    check_solver(settings.solver)
+    check_target(settings.target)
     if not views:
         raise DefectfixError("a batch needs at least one view image")
     out_dir = Path(out_dir).resolve()
