@@ -279,3 +279,27 @@ def test_export_onnx_command(tmp_path, small_geometry):
     assert "2 SART iteration(s)" in " ".join(result.output.split())
     meta = _metadata(onnx.load(str(tmp_path / "s.onnx")))
     assert json.loads(meta["pupil_offset_mm"]) == [0.5, 0.0]
+
+
+@pytest.mark.parametrize("pupils", ["0.5,0", [(0.5, 0.0)], (0.5, 0.0), np.array([[0.5, 0.0]])])
+def test_export_takes_one_pupil_in_every_form_the_cli_takes(tmp_path, small_geometry, pupils):
+    defects = DefectMap.simulate(160, 90, density_multiplier=100, seed=0)
+    result = export_sart(small_geometry, defects, tmp_path / "sart.onnx", pupils=pupils)
+    assert json.loads(result.metadata["pupil_offset_mm"]) == [0.5, 0.0]
+    assert result.projection.sampling.pupil_offset_mm == pytest.approx((0.5, 0.0))
+
+
+def test_export_refuses_an_eye_box_of_pupils_and_says_why(tmp_path, small_geometry):
+    from defectfix.errors import ProjectionError
+    from defectfix.pupils import projection_for
+
+    defects = DefectMap.simulate(160, 90, density_multiplier=100, seed=0)
+    for pupils in ("grid:2x2", 4, [(0.0, 0.0), (0.5, 0.0)]):
+        with pytest.raises(ExportError, match="one pupil position"):
+            export_sart(small_geometry, defects, tmp_path / "sart.onnx", pupils=pupils)
+    stacked = projection_for(small_geometry, [(0.0, 0.0), (0.5, 0.0)])
+    with pytest.raises(ExportError, match="one pupil position"):
+        export_sart(small_geometry, defects, tmp_path / "sart.onnx", projection=stacked)
+    with pytest.raises(ProjectionError):
+        export_sart(small_geometry, defects, tmp_path / "sart.onnx", pupils="grid:2x3")
+    assert not (tmp_path / "sart.onnx").exists()
