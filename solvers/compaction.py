@@ -124,7 +124,8 @@ class ColumnCompaction:
         if a.ndim == 0 or self.is_identity:
             return a
         if a.shape[0] != self.n_columns:
-            raise OperatorError(f"expected an array with {self.n_columns} rows, got shape {a.shape}")
+            raise OperatorError(
+                f"expected an array with {self.n_columns} rows, got shape {a.shape}")
         return np.take(a, self.columns, axis=0)
 
     def expand(self, a, *, fill=0.0) -> np.ndarray:
@@ -259,7 +260,8 @@ def _restricted_problem(problem, columns, reduced):
     return dataclasses.replace(
         problem, matrix=reduced, fixed_mask=problem.fixed_mask[columns],
         fixed_values=problem.fixed_values[columns],
-        lower=_select_rows(problem.lower, columns, n), upper=_select_rows(problem.upper, columns, n),
+        lower=_select_rows(problem.lower, columns, n),
+        upper=_select_rows(problem.upper, columns, n),
     )
 
 
@@ -373,8 +375,8 @@ def compact_problem(problem, *, backend: str | None = None):
             f"compact_problem needs an operator with compacted() (a SparseOperator), got {op!r}"
         )
     compact_op, compaction = compacted()
-    if backend is not None and backend != "auto" and backend != getattr(compact_op, "backend", None):
-        compact_op = compact_op.with_backend(backend)
+    if backend not in (None, "auto"):
+        compact_op = compact_op.with_backend(backend)  # the same operator when it is that one
     if compaction.is_identity and compact_op is op:
         return problem, compaction
     return _restricted_problem(problem, compaction.columns, compact_op), compaction

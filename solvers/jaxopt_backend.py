@@ -46,7 +46,6 @@ from .compaction import Subproblem, coupled_columns
 from .errors import OptionError
 from .operators import sparse_matrix
 from .problem import Problem
-from .result import SolverResult
 
 __all__ = ["JaxoptProjectedGradient", "JaxoptLBFGSB", "JaxoptState"]
 

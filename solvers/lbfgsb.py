@@ -145,8 +145,8 @@ class LBFGSB(IterativeSolver):
 
     ``run`` keeps the L-BFGS memory across iterations. ``update`` does one L-BFGS-B iteration
     from ``x`` with an empty memory (scipy keeps its memory private), so a sequence of updates
-    is not the same as ``run``; a warm start ``run(problem, x0=result.x)`` likewise starts with
-    an empty memory.
+    is not the same as ``run``; a warm start ``run(problem, x0=result.x)`` (or ``x0=result``,
+    whose state carries no scipy memory) likewise starts with an empty memory.
 
     References
     ----------

@@ -2,8 +2,9 @@
 
 A solver sees only ``shape``, ``dtype``, ``matvec`` and ``rmatvec``, batched over channels: it never
 knows what the matrix means. :class:`SparseOperator` is the one sparse operator type; its products
-run on a backend picked in :mod:`solvers.backends` (:func:`fast_operator` takes the fastest). The design follows PyLops (``pylops/linearoperator.py``,
-``MatrixMult``, ``pylops/utils/dottest.py``).
+run on a backend picked in :mod:`solvers.backends` (:func:`fast_operator` takes the fastest).
+The design follows PyLops (``pylops/linearoperator.py``, ``MatrixMult``,
+``pylops/utils/dottest.py``).
 """
 
 from __future__ import annotations

@@ -8,11 +8,13 @@ A distribution declares, in its ``pyproject.toml``::
 The entry point's name is the solver's registry name and its object a factory:
 ``MySolver(**hyperparameters)`` returns a solver with ``run(problem, x0=None, callback=None)``
 returning a :class:`~solvers.SolverResult` (see ``docs/solvers.md``). Plug-ins are loaded once,
-the first time :func:`solvers.available` or :func:`solvers.get` needs them. This module finds
-and imports them (:func:`discover`) and keeps what happened to each (:func:`plugin_status`);
-:func:`solvers.registry.load_plugins` registers them. It imports nothing of the registry. A plug-in that fails
+the first time :func:`solvers.available` or :func:`solvers.get` needs them. A plug-in that fails
 to import, is not callable, or takes a name already registered is skipped with a
 :class:`SolverPluginWarning` naming it; it never breaks the built-in solvers.
+
+This module finds and imports them (:func:`discover`) and keeps what happened to each
+(:func:`plugin_status`); :func:`solvers.registry.load_plugins` registers them. It imports
+nothing of the registry.
 """
 
 from __future__ import annotations

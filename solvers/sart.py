@@ -393,8 +393,8 @@ class SARTKernel:
 
     def start(self, x0=None) -> np.ndarray:
         """A feasible float32 start (N_used, C): ``x0`` (N, C) of the original problem (default
-        zeros), clamped and fixed as :func:`~solvers.base.start_point` does, restricted to the kernel's
-        columns. The projected full start is kept for :meth:`solution`."""
+        zeros), clamped and fixed as :func:`~solvers.base.start_point` does, restricted to the
+        kernel's columns. The projected full start is kept for :meth:`solution`."""
         n, c = self._full_problem.x_shape
         x0 = np.zeros((n, c), np.float32) if x0 is None else np.asarray(x0).reshape(n, c)
         self._x0 = project(np.array(x0, dtype=np.float32), self._full_problem)

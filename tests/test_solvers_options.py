@@ -216,7 +216,8 @@ def test_run_iterates_on_the_coupled_columns_only(name):
     result = solvers.solve(problem, method=name, x0=x0, max_iter=4, tol=0.0, **_options(name))
     assert result.state.x.shape == (28, 3)  # columns 3 and 7 reach no row
     assert result.x.shape == problem.x_shape
-    assert_array_equal(result.x[[3, 7]], solvers.project(x0, problem)[[3, 7]].astype(result.x.dtype))
+    start = solvers.project(x0, problem).astype(result.x.dtype)
+    assert_array_equal(result.x[[3, 7]], start[[3, 7]])
     assert result.method == name and result.wall_time_s >= 0
     assert set(result.history[0]) >= {"iteration", "objective", "change", "elapsed_s"}
     # stepping by hand: init_state works on every column of the problem it is given
