@@ -339,7 +339,7 @@ def _layouts(csr: sp.csr_array, step: np.ndarray | None, growth: float) -> _Layo
     The active pixels are the columns the solvers' column compaction keeps, in the bucket order
     of the transpose's layout, so that ``P^T``'s output position i is active position i.
     """
-    from solvers.kernels import compact_columns  # here: the runtime path imports no solvers
+    from solvers.compaction import compact_columns  # here: the runtime path imports no solvers
 
     compacted, compaction = compact_columns(csr)
     transpose = sp.csr_array(compacted.T)
