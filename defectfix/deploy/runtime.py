@@ -180,7 +180,7 @@ class FrameLoop:
     ----------
     bundle : Bundle or path
     antialias : {'separable', 'single_pass', 'none'}
-        Prefilter of the view (see :class:`defectfix.gl.GLResampler`).
+        Prefilter of the view (see :class:`defectfix.deploy.gl.GLResampler`).
     warm_start : {'shift', 'previous', 'none'}
         See :data:`WARM_STARTS`.
     measure : bool

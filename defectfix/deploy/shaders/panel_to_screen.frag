@@ -1,6 +1,6 @@
 // defectfix: shared part of the resampling fragment shaders; no main() of its own.
 //
-// The loader (defectfix.gl.shader_source) splices this file in place of a shader's include
+// The loader (defectfix.deploy.gl.shader_source) splices this file in place of a shader's include
 // line for it (GLSL 3.30 has no include directive; the bundle's shaders are written out
 // already spliced, so a runtime compiles them as they are).
 //
