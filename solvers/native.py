@@ -228,7 +228,17 @@ def _after_fork_in_child() -> None:
 
 
 def _configure_from_environment() -> None:
-    set_threads(None)
+    """Threads and ISA from the environment; a bad value is logged and ignored (never an import
+    error: the solvers import this module)."""
+    try:
+        set_threads(None)
+    except OptionError as exc:
+        logger.warning("%s ignored: %s", _THREADS_ENV, exc)
+        os_default = os.environ.pop(_THREADS_ENV)
+        try:
+            set_threads(None)
+        finally:
+            os.environ[_THREADS_ENV] = os_default
     choice = os.environ.get(_ISA_ENV, "auto").strip().lower() or "auto"
     try:
         set_isa(choice)

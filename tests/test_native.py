@@ -453,6 +453,12 @@ def test_environment_overrides():
     code = "from solvers import native; print(native.isa(), native.threads())"
     assert _python(code, SOLVERS_NATIVE_ISA="baseline", SOLVERS_NATIVE_THREADS="1") == "baseline 1"
     assert _python(code, SOLVERS_NATIVE_ISA="auto", SOLVERS_NATIVE_THREADS="2") == f"{native.isas()[-1]} 2"
+    # a bad value is a warning at import, never an import error
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, SOLVERS_NATIVE_ISA="sse9", SOLVERS_NATIVE_THREADS="many"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [native.isas()[-1], str(len(os.sched_getaffinity(0)))]
+    assert "SOLVERS_NATIVE_ISA" in out.stderr and "SOLVERS_NATIVE_THREADS" in out.stderr
     code = "import os; from solvers import native; print(os.environ['OMP_WAIT_POLICY'])"
     assert _python(code) == os.environ.get("OMP_WAIT_POLICY", "PASSIVE")
 
