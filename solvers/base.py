@@ -243,6 +243,14 @@ def lipschitz_constant(operator, *, iterations: int = 50, seed: int = 0) -> floa
     return estimate
 
 
+def _same(a: tuple, b: tuple) -> bool:
+    """Whether two hyperparameter tuples are equal (False where ``==`` is not a plain bool)."""
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):  # e.g. an array-valued option
+        return False
+
+
 def _weakable(obj) -> bool:
     try:
         weakref.ref(obj)
@@ -482,7 +490,7 @@ class IterativeSolver:
         state = getattr(x0, "state", None) if isinstance(x0, SolverResult) else None
         if (isinstance(state, IterateState) and x0.method == self.name
                 and state.subproblem.belongs_to(problem) and state.halt is None
-                and state.resume_key == self._resume_key()):
+                and _same(state.resume_key, self._resume_key())):
             return state
         return self._begin(self._subproblem(problem, x0))
 

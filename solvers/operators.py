@@ -9,7 +9,6 @@ The design follows PyLops (``pylops/linearoperator.py``, ``MatrixMult``,
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
@@ -186,7 +185,6 @@ class SparseOperator(LinearOperator):
             raise OperatorError(f"{name} needs a 2-D matrix, got shape {matrix.shape}")
         dtype = _float_dtype(dtype)
         backend = self.default_backend if backend is None else backend
-        get_backend(backend)  # unknown or not installed: fail here
         self._setup(canonical_csr(matrix, dtype), None, dtype, backend,
                     None if compact else ColumnCompaction.identity(matrix.shape[1]), {})
 
@@ -195,11 +193,10 @@ class SparseOperator(LinearOperator):
         self.shape = (int(csr.shape[0]), int(csr.shape[1]))
         self._csr = csr
         self._csr_t = csr_t
-        self._backend_name = backend
+        self._backend = get_backend(backend)  # unknown or not installed: fail here
         self._compaction = compaction
         self._compacted = None
-        self._handles: dict[bool, Any] = {}
-        self._lock = threading.Lock()
+        self._handles: dict[bool, Any] = {}  # transpose? -> the backend's prepared matrix
         self._astype_cache = astype_cache
         astype_cache.setdefault(dtype, self)
 
@@ -208,7 +205,7 @@ class SparseOperator(LinearOperator):
         """An operator of the same class on other arrays (no canonicalisation, no copy)."""
         op = type(self).__new__(type(self))
         op._setup(csr, csr_t, self.dtype if dtype is None else dtype,
-                  self._backend_name if backend is None else backend, compaction,
+                  self._backend.name if backend is None else backend, compaction,
                   {} if astype_cache is None else astype_cache)
         return op
 
@@ -222,7 +219,7 @@ class SparseOperator(LinearOperator):
     @property
     def backend(self) -> str:
         """Name of the product backend."""
-        return self._backend_name
+        return self._backend.name
 
     @property
     def nnz(self) -> int:
@@ -243,18 +240,26 @@ class SparseOperator(LinearOperator):
         return self._compaction
 
     def _transpose(self) -> sp.csr_array:
+        # Built on first use; two threads racing here build it twice, harmlessly.
         if self._csr_t is None:
-            with self._lock:
-                if self._csr_t is None:
-                    self._csr_t = sp.csr_array(self._csr.T)
+            self._csr_t = sp.csr_array(self._csr.T)
         return self._csr_t
 
     def _handle(self, transpose: bool):
         handle = self._handles.get(transpose)
         if handle is None:
             matrix = self._transpose() if transpose else self._csr
-            handle = self._handles[transpose] = get_backend(self._backend_name).prepare(matrix)
+            handle = self._handles[transpose] = self._backend.prepare(matrix)
         return handle
+
+    def __getstate__(self) -> dict:
+        # Pickled (to a worker process) as the matrices and the backend's name; the backend's
+        # prepared matrices are made again there on first use.
+        state = dict(self.__dict__, _handles={}, _backend=self._backend.name)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _backend=get_backend(state["_backend"]))
 
     def product_handles(self) -> tuple[Any, Any]:
         """The backend's prepared ``P`` and ``P^T`` (e.g. torch CSR tensors), for fused kernels
@@ -292,8 +297,7 @@ class SparseOperator(LinearOperator):
 
     def with_backend(self, backend: str) -> "SparseOperator":
         """The same matrices with products on another backend (no copy)."""
-        get_backend(backend)
-        if backend == self._backend_name:
+        if get_backend(backend) is self._backend:
             return self
         return self._derived(self._csr, self._csr_t, backend=backend, compaction=self._compaction)
 
@@ -301,9 +305,8 @@ class SparseOperator(LinearOperator):
 
     def _product(self, transpose: bool, a: np.ndarray) -> np.ndarray:
         matrix = self._transpose() if transpose else self._csr
-        backend = get_backend(self._backend_name)
-        if a.dtype == self.dtype and self.dtype in backend.dtypes:
-            return backend.matmul(self._handle(transpose), matrix, a)
+        if a.dtype == self.dtype and self.dtype in self._backend.dtypes:
+            return self._backend.matmul(self._handle(transpose), matrix, a)
         dtype = np.result_type(self.dtype, a.dtype)
         return np.asarray(matrix @ a.astype(dtype, copy=False), dtype=dtype)
 
@@ -335,7 +338,7 @@ class SparseOperator(LinearOperator):
 
     def __repr__(self) -> str:
         return (f"<{type(self).__name__} shape={self.shape} dtype={self.dtype} "
-                f"backend={self._backend_name!r}>")
+                f"backend={self._backend.name!r}>")
 
 
 class TorchCSROperator(SparseOperator):

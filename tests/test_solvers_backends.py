@@ -134,6 +134,19 @@ def test_compacted_operator_shares_the_arrays_and_equals_scipy(dtype):
     assert SparseOperator(matrix, compact=False).compacted()[1].is_identity
 
 
+def test_operator_pickles_with_its_backend(counting):
+    import pickle
+
+    op = fast_operator(_matrix(4))
+    x = np.random.default_rng(5).standard_normal((40, 2)).astype(np.float32)
+    expected = op.matvec(x)
+    small, _ = op.compacted()
+    copy = pickle.loads(pickle.dumps(op))
+    assert copy.backend == "counting" and copy.shape == op.shape
+    assert_array_equal(copy.matvec(x), expected)
+    assert copy.compacted()[0].shape == small.shape
+
+
 def test_operator_never_changes_the_callers_matrix():
     coo = sp.coo_array((np.ones(4), ([0, 0, 1, 1], [2, 2, 0, 1])), shape=(2, 3))
     csr = sp.csr_array((coo.data, coo.col, np.array([0, 2, 4])), shape=(2, 3))  # duplicates
