@@ -148,6 +148,18 @@ def _validation_issues(errors) -> list[dict]:
     return issues
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves at this path (for a 405's Allow header)."""
+    from starlette.routing import Match
+
+    methods = set()
+    for route in request.app.routes:
+        match, _ = route.matches({**request.scope, "method": "\x00"})  # no method matches: path only
+        if match == Match.PARTIAL and getattr(route, "methods", None):
+            methods |= set(route.methods)
+    return sorted(methods)
+
+
 def _error(status_code: int, detail: str, kind: str, headers=None) -> JSONResponse:
     return JSONResponse({"detail": detail, "error": kind}, status_code=status_code, headers=headers)
 
@@ -165,7 +177,10 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def _http(request: Request, exc: StarletteHTTPException):
         named = isinstance(exc, (BodyTooLarge, MalformedBody, TooManyDefects))
         kind = type(exc).__name__ if named else HTTPStatus(exc.status_code).phrase
-        return _error(exc.status_code, str(exc.detail), kind, getattr(exc, "headers", None))
+        headers = getattr(exc, "headers", None)
+        if exc.status_code == 405:  # Starlette names only the first matching route's methods
+            headers = {**(headers or {}), "Allow": ", ".join(_allowed_methods(request))}
+        return _error(exc.status_code, str(exc.detail), kind, headers)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError):

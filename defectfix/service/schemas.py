@@ -120,7 +120,11 @@ class PanelBase(BaseModel):
 class PanelCreate(PanelBase):
     """Register a panel: the defect map must match the geometry's panel size. Unknown fields are refused."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "serial": "SN-0001", "lot": "LOT-2026-12", "geometry": "small",
+        "defect_map": {"format": "defectfix-defect-map", "version": 1, "width": 160, "height": 90,
+                       "defects": [{"x": 3, "y": 4, "type": 1}, {"x": 100, "y": 50, "type": 2},
+                                   {"x": 20, "y": 80, "type": 3, "channel": "b", "state": 1}]}}]})
 
     defect_map: DefectMapDocument
 
