@@ -46,7 +46,8 @@ typedef struct {
 } native_isa_table;
 
 extern const native_isa_table native_table_baseline;
-#if defined(__x86_64__) || defined(__i386__) || defined(_M_X64)
+/* x86 builds carry an AVX2 + FMA copy (SOLVERS_NATIVE_NO_AVX2 leaves it out, as on other CPUs) */
+#if (defined(__x86_64__) || defined(__i386__)) && !defined(SOLVERS_NATIVE_NO_AVX2)
 #define SOLVERS_NATIVE_HAVE_AVX2 1
 extern const native_isa_table native_table_avx2;
 #endif

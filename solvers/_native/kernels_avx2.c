@@ -4,7 +4,8 @@
  * 256-bit-capable code with fused multiply-adds without -mavx2 on the command line: the rest of
  * the extension stays baseline and runs on any x86-64 CPU. Elsewhere this file is empty.
  */
-#if defined(__x86_64__) || defined(__i386__)
+#include "kernels.h"
+#ifdef SOLVERS_NATIVE_HAVE_AVX2
 #include <stdint.h>
 #include <string.h>
 #if defined(__clang__)

@@ -151,6 +151,7 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
                                 int64_t ldfv, double *sums, const int kind) {
+    (void)ldy; /* implied by kind: 4 (padded) or nc */
     double diff_sq = 0.0, old_sq = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
