@@ -5,9 +5,9 @@ The same command as ``defectfix bench speed`` (it registers only that one, so it
 
 import typer
 
-from defectfix.bench import speed
+from defectfix.cli.bench import register
 
 if __name__ == "__main__":
     app = typer.Typer(add_completion=False)
-    speed.register(app)
+    register(app, only="speed", group=False)
     app()

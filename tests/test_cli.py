@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -113,3 +114,46 @@ def test_demo_runs_with_no_arguments_and_writes_results(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["against_panel"]["corrected"]["psnr_db"] > metrics["against_panel"]["defective"]["psnr_db"] + 3
     assert "conventional magnifier" in proc.stdout and "corrected" in proc.stdout
+    # the per-iteration time is the solve's own; the one-time set-up is reported beside it
+    line = re.search(r"(\d+) iterations in ([\d.]+) s \(([\d.]+) ms each\), after ([\d.]+) s of one-time "
+                     r"kernel setup", " ".join(proc.stdout.split()))
+    assert line, proc.stdout
+    count, seconds, each_ms = int(line[1]), float(line[2]), float(line[3])
+    assert count == metrics["solver"]["iterations"] == 30
+    # both printed rounded: seconds to 0.005 s, milliseconds to 0.05 ms
+    assert each_ms == pytest.approx(1000 * seconds / count, abs=1000 * 0.005 / count + 0.05)
+    assert seconds <= metrics["solver"]["seconds"] + 0.01
+
+
+def test_batch_without_views_uses_the_bundled_test_images(tmp_path):
+    from defectfix.images import TEST_IMAGES
+
+    geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90)
+    geometry.to_file(tmp_path / "small.toml")
+    (tmp_path / "lot").mkdir()
+    DefectMap.simulate(160, 90, density_multiplier=100, seed=2).write(tmp_path / "lot" / "p1.json")
+    proc = run("batch", tmp_path / "lot", "--geometry", tmp_path / "small.toml", "--iterations", 2, "--serial",
+               "--out", tmp_path / "out")
+    said = " ".join(proc.stderr.split())
+    assert "no --image or --test-images" in said and ", ".join(TEST_IMAGES) in said
+    done = sorted(p.parent.name for p in (tmp_path / "out" / "panels" / "p1").glob("*/metrics.json"))
+    assert done == sorted(TEST_IMAGES)
+    rows = (tmp_path / "out" / "summary.csv").read_text().splitlines()
+    assert len(rows) == 1 + len(TEST_IMAGES)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["correct", "--image", "v.png", "--defects", "m.json", "--pupils", "grid:2x3", "--out", "o"], "square"),
+    (["correct", "--image", "v.png", "--defects", "m.json", "--target", "retina", "--out", "o"], "target"),
+    (["batch", "lot", "--pupils", "left", "--out", "o"], "grid:NxN"),
+    (["bundle", "--defects", "m.json", "--pupils", "0,0", "--pupil-offset", "0.5", "0", "--out", "b"], "not both"),
+    (["bundle", "--defects", "m.json", "--pupils", "grid:3x3", "--out", "b"], "one pupil position"),
+])
+def test_bad_pupils_solver_or_target_give_one_line(tmp_path, args, message):
+    save_png16(tmp_path / "v.png", smooth_view(90, 160))
+    DefectMap(1280, 720, ()).write(tmp_path / "m.json")
+    (tmp_path / "lot").mkdir()
+    proc = run(*args, cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("defectfix: error:") and message in lines[0], proc.stderr

@@ -1,8 +1,8 @@
 """Benchmarks behind ``defectfix bench NAME`` (the scripts in ``benchmarks/`` call these).
 
-Every module here defines ``register(bench_app: typer.Typer) -> None`` adding one command, and
-writes its CSV + Markdown (+ PNG) under ``benchmarks/results/`` by default. Use
-:func:`results_dir` for the default location.
+Every module here measures one thing and writes its CSV + Markdown (+ PNG) under
+``benchmarks/results/`` by default (:func:`results_dir`); the ``defectfix bench NAME`` commands
+that run them live in :mod:`defectfix.cli.bench`.
 """
 
 from pathlib import Path

@@ -19,13 +19,12 @@ import logging
 import math
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["AccuracyConfig", "DENSITIES", "register", "replot", "run_accuracy"]
+__all__ = ["AccuracyConfig", "DENSITIES", "replot", "run_accuracy"]
 
 log = logging.getLogger(__name__)
 
@@ -662,50 +661,3 @@ def replot(out_dir) -> dict:
     _plot_psnr(paths["png"], pairs, config, names)
     _plot_gap(paths["gap_png"], pairs, config, names)
     return paths
-
-
-# ------------------------------------------------------------------------------ CLI
-
-
-def _split(text):
-    return tuple(t.strip() for t in text.split(",") if t.strip()) if text else None
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("accuracy")
-    def accuracy(
-        quick: bool = typer.Option(False, "--quick", help="A 320 x 180 panel, one image, one seed "
-                                                          "(about a minute)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-        images: str = typer.Option(None, help="Comma-separated bundled images."),
-        densities: str = typer.Option(None, help=f"Comma-separated, of: {', '.join(DENSITIES)}."),
-        seeds: str = typer.Option(None, help="Comma-separated defect-map seeds."),
-        solver: str = typer.Option(None, "--solvers", help="Comma-separated solver names "
-                                                           "(default: every registered one)."),
-        time_limit: float = typer.Option(None, help="Seconds of solver time per run."),
-        max_iter: int = typer.Option(None, help="Iterations per run."),
-        redraw: bool = typer.Option(False, "--replot", help="Only draw the PNGs again from the "
-                                                            "CSVs in the output directory."),
-    ):
-        """Every solver vs the reference optimum: PSNR / SSIM / objective vs iteration and time."""
-        from ..errors import DefectfixError
-        from . import results_dir
-
-        if redraw:
-            paths = replot(out or results_dir())
-            typer.echo(f"wrote {', '.join(str(p) for p in paths.values())}")
-            return
-        config = AccuracyConfig.quick() if quick else AccuracyConfig()
-        changes = {"images": _split(images), "densities": _split(densities),
-                   "seeds": tuple(int(s) for s in _split(seeds)) if seeds else None,
-                   "solvers": _split(solver), "time_limit_s": time_limit, "max_iter": max_iter}
-        config = AccuracyConfig(**{**asdict(config),
-                                   **{k: v for k, v in changes.items() if v is not None}})
-        unknown = [d for d in config.densities if d not in DENSITIES]
-        if unknown:
-            raise DefectfixError(f"unknown density {unknown[0]!r}; use {', '.join(DENSITIES)}")
-        out_dir = out or results_dir()
-        result = run_accuracy(out_dir, config, progress=lambda line: typer.echo(line, err=True))
-        typer.echo(result["summary"])
-        typer.echo(f"wrote {', '.join(str(p) for p in result['paths'].values())} "
-                   f"in {result['seconds']:.0f} s")

@@ -24,9 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import typer
 
-__all__ = ["register", "run_batch_benchmark"]
+__all__ = ["run_batch_benchmark"]
 
 _COLUMNS = ("backend", "workers", "panels", "rounds", "wall_s", "panels_per_min", "span_panels_per_min",
             "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "correct_ms", "resample_ms",
@@ -157,27 +156,3 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "",
     ]
     (out_dir / "batch.md").write_text("\n".join(lines))
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("batch")
-    def batch(
-        panels: int = typer.Option(8, min=1, help="Panels in the lot."),
-        iterations: int = typer.Option(30, min=1, help="SART iterations."),
-        rounds: int = typer.Option(2, min=1, help="Interleaved rounds; each backend's fastest is kept."),
-        small: bool = typer.Option(False, "--small", help="A 160 x 90 panel instead of the prototype (seconds)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Panels per minute for 1 and 2 pool workers and a 2-worker Dask LocalCluster, and the
-        cost per panel split into P reuse, correction and I/O."""
-        from ..optics import DisplayGeometry
-        from . import results_dir
-
-        geometry = DisplayGeometry.prototype()
-        if small:
-            geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
-        out_dir = out or results_dir()
-        run_batch_benchmark(out_dir, panels=panels, iterations=iterations, geometry=geometry, rounds=rounds,
-                            progress=lambda name: typer.echo(f"running {name} ...", err=True))
-        typer.echo((Path(out_dir) / "batch.md").read_text())
-        typer.echo(f"wrote {out_dir}/batch.csv, batch.md")

@@ -14,14 +14,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_defocus"]
+__all__ = ["run_defocus", "QUICK_DIOPTRES"]
 
 log = logging.getLogger(__name__)
 
 _FULL_DIOPTRES = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
-_QUICK_DIOPTRES = (0.5, 1.5, 3.0)
+QUICK_DIOPTRES = (0.5, 1.5, 3.0)
 
 
 def run_defocus(out_dir: Path, *, dioptres=_FULL_DIOPTRES, images=None, retina_oversample=2.0,
@@ -158,19 +157,3 @@ def _plot(table, dioptres, path):
     axes[1].legend(loc="upper left", fontsize=8, framealpha=0.6)
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("defocus")
-    def defocus(
-        quick: bool = typer.Option(False, "--quick", help="3 x 3 distances and one image (seconds)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Retinal defocus PSNR over object x accommodation distance (seed Appendix D, Fig. S.9)."""
-        from . import results_dir
-
-        out_dir = out or results_dir()
-        kwargs = {"dioptres": _QUICK_DIOPTRES, "images": ("astronaut",), "retina_oversample": 1.0} if quick else {}
-        result = run_defocus(out_dir, **kwargs)
-        typer.echo((Path(out_dir) / "defocus.md").read_text())
-        typer.echo(f"wrote {out_dir}/defocus.csv, defocus.md, defocus.png in {result['seconds']:.0f} s")

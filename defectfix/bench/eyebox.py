@@ -13,9 +13,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_eyebox"]
+__all__ = ["run_eyebox"]
 
 
 def run_eyebox(out_dir: Path, *, densities=("III", 10.0, 100.0), solve_pupils=9, eval_pupils=36,
@@ -111,19 +110,3 @@ def _markdown(rows, solve_pupils, eval_pupils, iterations, image) -> str:
         lines.append(f"- {density} (uncorrected worst {base:.2f} dB): " + "; ".join(parts))
     lines.append("")
     return "\n".join(lines)
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("eyebox")
-    def eyebox(
-        quick: bool = typer.Option(False, "--quick", help="One density, small grids, 1x retina."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Eye-box-robust and localized correction vs the seed's single-pupil correction."""
-        from . import results_dir
-
-        out_dir = out or results_dir()
-        kwargs = ({"densities": (10.0,), "solve_pupils": 4, "eval_pupils": 9, "iterations": 15,
-                   "retina_oversample": 1.0} if quick else {})
-        run_eyebox(out_dir, **kwargs)
-        typer.echo((Path(out_dir) / "eyebox.md").read_text())

@@ -10,7 +10,8 @@ frame by frame, corrected five ways:
   the bilinear blend of the four around it;
 - tracked, re-solve per fixation (:mod:`defectfix.tracking`): the robust panel during saccades
   and until the fixation's panel is ready, for several solve latencies (the measured one of
-  this machine among them).
+  this machine among them); and the same with the bank's blend as the fallback and warm start
+  (both designs at once).
 
 Every frame is scored from the TRUE pupil: P is built for where the eye really is, and the PSNR
 of ``P_true m`` against ``P_true m0`` over that pupil's lit field. Writes ``gaze.csv`` (one row
@@ -25,9 +26,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_gaze"]
+__all__ = ["run_gaze"]
 
 _MiB = 1 << 20
 
@@ -37,7 +37,7 @@ def _percent(values) -> float:
 
 
 def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, seed: int = 0,
-             retina_oversample: float = 2.0, iterations: int = 30, fixation_iterations: int = 5,
+             retina_oversample: float = 2.0, iterations: int = 30, fixation_iterations: int = 10,
              robust_pupils: int = 9, bank_pupils: int = 25, latencies_ms=(0.0, 10.0, 20.0, 50.0, 100.0, 200.0),
              image: str = "astronaut", offsets_mm=(0.0, 0.05, 0.1, 0.2, 0.5)) -> dict:
     """Run the comparison and write CSV, Markdown and the plot under ``out_dir``.
@@ -108,6 +108,11 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                                  projection_options=options, cache_panels=0)
     bank = PanelBank(bank_offsets, np.stack([bank_solver.solve(p) for p in bank_offsets]))
     bank_seconds = time.perf_counter() - start
+    # Both designs at once: the bank's blend while a fixation's panel is not ready, and as its warm start.
+    both_solver = FixationSolver(m0, defects, geometry, fallback=bank, iterations=fixation_iterations,
+                                 projection_options=options)
+    both_panels = [both_solver.solve(r.pupil_mm, key=r.key) for r in plan.requests]
+    both_state_nbytes = both_solver.state_nbytes
     measured = gaze.measured.pupil_mm
     start = time.perf_counter()
     nearest = np.array([bank.nearest(p) for p in measured])
@@ -122,7 +127,8 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     # Score every frame from the true pupil; each distinct panel once per frame.
     names = ["uncorrected", "centre-only", f"eye-box robust ({robust_pupils} pupils)",
              f"bank nearest ({bank_pupils})", f"bank blended ({bank_pupils})",
-             *[f"re-solve per fixation ({name})" for name in latencies]]
+             *[f"re-solve per fixation ({name})" for name in latencies],
+             *[f"re-solve + bank fallback ({name})" for name in latencies]]
     scores = {name: np.zeros(len(gaze.true)) for name in names}
     start = time.perf_counter()
     for i, pupil in enumerate(gaze.true.pupil_mm):
@@ -144,6 +150,8 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         for name in latencies:
             k = int(shown[name][i])
             scores[f"re-solve per fixation ({name})"][i] = score(k, robust if k == FALLBACK else fixation_panels[k])
+            scores[f"re-solve + bank fallback ({name})"][i] = (scores[names[4]][i] if k == FALLBACK
+                                                               else score(("both", k), both_panels[k]))
     scoring_seconds = time.perf_counter() - start
 
     # Gain of a single-pupil panel against the pupil error (why a bank needs a fine grid).
@@ -167,7 +175,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                "gain_db_mean": float((values - uncorrected).mean()), "fallback_frames_percent": "",
                "p5_minus_robust_p5_db": float(np.percentile(values, 5)) - robust_p5}
         if name.startswith("re-solve"):
-            key = name[len("re-solve per fixation ("):-1]
+            key = name[name.index("(") + 1:-1]
             row["fallback_frames_percent"] = _percent(shown[key] == FALLBACK)
             row["latency_ms"] = 1e3 * latencies[key]
         rows.append(row)
@@ -199,11 +207,13 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "timings": fixation_timings, "measured_latency_s": measured_latency_s,
         "nearest_ms": nearest_ms, "blend_ms": blend_ms, "panel_mib": panel_bytes / _MiB,
         "bank_mib": bank.nbytes / _MiB, "projection_mib": projection_nbytes / _MiB,
-        "state_mib": state_nbytes / _MiB, "fine_bank": fine_bank, "error_rows": error_rows,
+        "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank, "error_rows": error_rows,
         "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
     }
     (out_dir / "gaze.md").write_text(_markdown(rows, info))
-    _plot(gaze, scores, names, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
+    plotted = [*names[:3], names[4], *(n for n in names if n.startswith("re-solve") and
+                                        (n.endswith("(measured here)") or n.endswith(f"({latencies_ms[2]:g} ms)")))]
+    _plot(gaze, scores, plotted, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
     return {"rows": rows, "info": info}
 
 
@@ -238,13 +248,13 @@ def _markdown(rows, info) -> str:
         lines.append(f"| {r['method']} | {latency} | {r['psnr_db_mean']:.2f} | {r['psnr_db_p5']:.2f} | "
                      f"{r['psnr_db_worst']:.2f} | {r['gain_db_mean']:+.2f} | {r['p5_minus_robust_p5_db']:+.2f} | "
                      f"{fallback} |")
-    lines += ["", "## Targets (tracked = re-solve per fixation)", ""]
+    lines += ["", "## Targets (tracked = re-solve per fixation, with the robust panel or the bank as fallback)", ""]
     for r in rows:
         if not r["method"].startswith("re-solve"):
             continue
         gain_ok = r["gain_db_mean"] >= 6.0
         p5_ok = r["p5_minus_robust_p5_db"] >= 0.0
-        lines.append(f"- latency {r['latency_ms']:.0f} ms: mean gain {r['gain_db_mean']:+.2f} dB "
+        lines.append(f"- {r['method']}, latency {r['latency_ms']:.0f} ms: mean gain {r['gain_db_mean']:+.2f} dB "
                      f"({'met' if gain_ok else 'NOT met'}, target >= +6 dB); 5th percentile "
                      f"{r['p5_minus_robust_p5_db']:+.2f} dB vs the robust panel's "
                      f"({'met' if p5_ok else 'NOT met'}, target >= 0)")
@@ -279,6 +289,8 @@ def _markdown(rows, info) -> str:
         f"setup {med('setup_s'):.0f}, solve {med('solve_s'):.0f}); {1e3 * total / info['frames']:.0f} ms per frame "
         f"amortized | {info['state_mib']:.0f} MiB state (robust + current panel, P {info['projection_mib']:.1f} MiB, "
         "panel cache) |",
+        f"| re-solve + bank fallback | as above, and the bank's blend on fallback frames | as above, plus the blend "
+        f"on fallback frames | {info['both_state_mib']:.0f} MiB state (bank, current panel, P, panel cache) |",
         "",
         f"Setup here: centre-only solve {info['centre_seconds']:.1f} s, robust {info['robust_seconds']:.1f} s, "
         f"bank {info['bank_seconds']:.1f} s ({info['bank_pupils']} warm solves); {info['requests']} fixation solves; "
@@ -298,8 +310,7 @@ def _plot(gaze, scores, names, path, *, title: str) -> None:
     times = gaze.true.time_s
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, constrained_layout=True,
                                       gridspec_kw={"height_ratios": [3, 1]})
-    shown = [n for n in names if not n.startswith("bank blended")]
-    for name in shown:
+    for name in names:
         top.plot(times, scores[name], lw=1.0, label=name)
     edges = np.flatnonzero(np.diff(np.r_[0, gaze.in_saccade.astype(int), 0]))
     for a, b in zip(edges[::2], edges[1::2]):
@@ -317,19 +328,3 @@ def _plot(gaze, scores, names, path, *, title: str) -> None:
     bottom.legend(fontsize=7, loc="upper right")
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("gaze")
-    def gaze(
-        quick: bool = typer.Option(False, "--quick", help="A 3 s trace, 1x retina, a 3 x 3 bank (about a minute)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Eye-tracked correction along simulated gaze traces vs centre-only, eye-box robust, uncorrected."""
-        from . import results_dir
-
-        out_dir = out or results_dir()
-        kwargs = ({"duration_s": 3.0, "retina_oversample": 1.0, "iterations": 20, "bank_pupils": 9}
-                  if quick else {})
-        run_gaze(out_dir, **kwargs)
-        typer.echo((Path(out_dir) / "gaze.md").read_text())

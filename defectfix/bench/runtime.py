@@ -26,12 +26,10 @@ import platform
 import tempfile
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_runtime_benchmark"]
+__all__ = ["run_runtime_benchmark"]
 
 log = logging.getLogger(__name__)
 
@@ -401,33 +399,3 @@ def _plot(psnr_rows, path: Path, frames: int) -> None:
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def register(bench_app: typer.Typer) -> None:
-    from . import results_dir
-
-    @bench_app.command("runtime")
-    def runtime(
-        out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default benchmarks/results)."),
-        frames: int = typer.Option(30, min=2, help="Frames of the panning clip."),
-        repeats: int = typer.Option(5, min=1, help="Rounds of the step timing and passes of the GL timing."),
-        view_width: int = typer.Option(1280, min=16, help="View (source frame) width."),
-        view_height: int = typer.Option(720, min=16, help="View (source frame) height."),
-        quick: bool = typer.Option(False, help="A 160 x 90 panel and a short clip (a smoke test)."),
-    ):
-        """ONNX SART step vs the torch/scipy kernels, runtime-loop fps, warm-start PSNR, Figure S.7."""
-        from ..cli import console
-        from ..optics import DisplayGeometry
-
-        geometry = None
-        view_shape = (view_height, view_width)
-        if quick:
-            geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90,
-                                                           name="small")
-            view_shape, frames, repeats = (144, 256), min(frames, 4), 1
-        out_dir = out or results_dir()
-        results = run_runtime_benchmark(out_dir, geometry=geometry, view_shape=view_shape,
-                                        frames=frames, repeats=repeats,
-                                        progress=lambda text: console.print(text))
-        console.print(f"wrote {out_dir}/runtime.md, runtime.csv, runtime_psnr.csv, runtime_psnr.png "
-                      f"in {results['seconds']:.0f} s")

@@ -36,9 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_speed_benchmark", "read_bandwidth", "scipy_sart_iteration"]
+__all__ = ["run_speed_benchmark", "read_bandwidth", "scipy_sart_iteration"]
 
 _PSNR_MARGIN_DB = 0.1
 _CLASS_IV_MULTIPLIER = 10.0
@@ -647,23 +646,3 @@ def _write(out_dir: Path, stem: str, results: dict) -> None:
                      f"{r['floor_ms']:.1f} | {r['p_plus_pt_gib']:.2f} | {r['peak_gib']:.2f} |")
     lines += ["", f"![cost against nnz]({stem}.png)", ""]
     (out_dir / f"{stem}.md").write_text("\n".join(lines))
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("speed")
-    def speed(
-        quick: bool = typer.Option(False, "--quick", help="Prototype only, 2x retina, 1 and 9 pupils (about a minute)."),
-        repeats: int = typer.Option(None, min=1, help="Timed repeats per measurement (default 7, quick 3)."),
-        memory_budget_gib: float = typer.Option(14.0, help="Skip scaling cases whose estimated peak exceeds this."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """SART kernel vs scipy and the memory floor, P builder rays/s, correction time and memory,
-        scaling over retina x pupils x panel."""
-        from . import results_dir
-
-        out_dir = out or results_dir()
-        run_speed_benchmark(out_dir, quick=quick, repeats=repeats, memory_budget_gib=memory_budget_gib,
-                            progress=lambda text: typer.echo(f"{text} ...", err=True))
-        stem = "speed_quick" if quick else "speed"
-        typer.echo((Path(out_dir) / f"{stem}.md").read_text())
-        typer.echo(f"wrote {out_dir}/{stem}.md, {stem}_kernel.csv, {stem}_scaling.csv, {stem}.png")

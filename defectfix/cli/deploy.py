@@ -1,4 +1,4 @@
-"""``defectfix export-onnx``, ``defectfix bundle`` and ``defectfix runtime``: the headset runtime."""
+"""``defectfix export-onnx``, ``defectfix bundle`` and ``defectfix runtime``: deployment on a headset."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Optional, Tuple
 
 import typer
+
+from .common import GEOMETRY_HELP, load_geometry, out
 
 __all__ = ["register"]
 
@@ -36,17 +38,31 @@ class WarmStart(str, Enum):
 
 def _geometry_and_defects(geometry_file: Optional[Path], defects_file: Path):
     from ..defects import DefectMap
-    from ..optics import DisplayGeometry
 
-    geometry = DisplayGeometry.from_file(geometry_file) if geometry_file else DisplayGeometry.prototype()
+    geometry = load_geometry(geometry_file)
     defects = DefectMap.read(defects_file, width=geometry.display_width_px,
                              height=geometry.display_height_px)
     return geometry, defects
 
 
-_GEOMETRY = typer.Option(None, "--geometry", help="TOML geometry (default: prototype).")
+def _pupil(pupils: Optional[str], pupil_offset: Optional[Tuple[float, float]]):
+    """The bundle's pupil spec: ``--pupils``, or ``--pupil-offset X Y`` as sugar for ``--pupils X,Y``."""
+    from ..errors import DefectfixError
+    from ..pupils import PupilSpec, parse_pupils
+
+    if pupil_offset is not None and pupils is not None:
+        raise DefectfixError("give the pupil as --pupils or as --pupil-offset, not both")
+    if pupil_offset is not None:
+        return PupilSpec.points([pupil_offset])
+    return parse_pupils("center" if pupils is None else pupils)
+
+
+_GEOMETRY = typer.Option(None, "--geometry", help=GEOMETRY_HELP)
 _DEFECTS = typer.Option(..., "--defects", help="Defect map (.json, .csv or .png).")
-_PUPIL_OFFSET = typer.Option((0.0, 0.0), "--pupil-offset", help="Pupil centre in the eye box, x y (mm).")
+_PUPILS = typer.Option(None, "--pupils", help="The one pupil position the models are made for: 'center' "
+                       "(default) or 'x,y' in mm (a bundle cannot follow the eye: one position).")
+_PUPIL_OFFSET = typer.Option(None, "--pupil-offset", help="Pupil centre in the eye box, x y (mm); "
+                             "the same as --pupils x,y.")
 _PUPIL_DIAMETER = typer.Option(None, "--pupil-diameter", help="Pupil diameter (mm; default the geometry's).")
 _PUPIL_SAMPLES = typer.Option(64, "--pupil-samples", help="Rays per retinal sample (a square number).")
 _RELAXATION = typer.Option(1.0, help="SART relaxation lambda in (0, 2).")
@@ -54,12 +70,15 @@ _WEIGHTS = typer.Option(Weights.full, help="Row weights (solvers.SART).")
 
 
 def register(app: typer.Typer) -> None:
+    """Add ``export-onnx``, ``bundle`` and ``runtime`` to ``app``."""
+
     @app.command("export-onnx")
     def export_onnx(
         geometry_file: Optional[Path] = _GEOMETRY,
         defects_file: Path = _DEFECTS,
         iterations: int = typer.Option(1, "--iterations", min=1, help="Unrolled SART iterations K."),
-        pupil_offset: Tuple[float, float] = _PUPIL_OFFSET,
+        pupils: Optional[str] = _PUPILS,
+        pupil_offset: Optional[Tuple[float, float]] = _PUPIL_OFFSET,
         pupil_diameter: Optional[float] = _PUPIL_DIAMETER,
         pupil_samples: int = _PUPIL_SAMPLES,
         relaxation: float = _RELAXATION,
@@ -69,20 +88,20 @@ def register(app: typer.Typer) -> None:
         opset: int = typer.Option(17, help="ONNX opset."),
         projection_out: Optional[Path] = typer.Option(None, "--projection-out",
                                                       help="Also write the model r = P m here."),
-        out: Path = typer.Option(..., "--out", help="Output model, e.g. sart.onnx."),
+        model_out: Path = typer.Option(..., "--out", help="Output model, e.g. sart.onnx."),
     ):
         """Export K SART iterations for one panel (P, P^T, weights and defect mask inside) to ONNX."""
-        from ..cli import out as console
-        from ..export import export_sart
+        from ..deploy import export_sart
 
         geometry, defects = _geometry_and_defects(geometry_file, defects_file)
-        result = export_sart(geometry, defects, out, iterations=iterations, pupil_offset_mm=pupil_offset,
+        result = export_sart(geometry, defects, model_out, iterations=iterations,
+                             pupils=_pupil(pupils, pupil_offset),
                              pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
                              relaxation=relaxation, weights=weights.value, target=target.value,
                              opset=opset, projection_path=projection_out)
         P = result.projection.matrix
         sizes = ", ".join(f"{p} ({p.stat().st_size / 1e6:.1f} MB)" for p in result.files)
-        console.print(f"wrote {sizes}: {iterations} SART iteration(s), P {P.shape[0]} x {P.shape[1]} "
+        out.print(f"wrote {sizes}: {iterations} SART iteration(s), P {P.shape[0]} x {P.shape[1]} "
                       f"with {P.nnz} nonzeros, opset {opset}, geometry sha256 "
                       f"{result.metadata['geometry_sha256'][:12]}, defects sha256 "
                       f"{result.metadata['defects_sha256'][:12]}")
@@ -92,22 +111,23 @@ def register(app: typer.Typer) -> None:
         geometry_file: Optional[Path] = _GEOMETRY,
         defects_file: Path = _DEFECTS,
         iterations: int = typer.Option(5, "--iterations", min=1, help="SART iterations per frame."),
-        pupil_offset: Tuple[float, float] = _PUPIL_OFFSET,
+        pupils: Optional[str] = _PUPILS,
+        pupil_offset: Optional[Tuple[float, float]] = _PUPIL_OFFSET,
         pupil_diameter: Optional[float] = _PUPIL_DIAMETER,
         pupil_samples: int = _PUPIL_SAMPLES,
         relaxation: float = _RELAXATION,
         weights: Weights = _WEIGHTS,
-        out: Path = typer.Option(..., "--out", help="Bundle folder."),
+        bundle_out: Path = typer.Option(..., "--out", help="Bundle folder."),
     ):
         """Write a runtime bundle: sart.onnx, project.onnx, shaders, uniforms.json and a README."""
-        from ..cli import out as console
-        from ..export import write_bundle
+        from ..deploy import write_bundle
 
         geometry, defects = _geometry_and_defects(geometry_file, defects_file)
-        paths = write_bundle(geometry, defects, out, iterations=iterations, pupil_offset_mm=pupil_offset,
+        paths = write_bundle(geometry, defects, bundle_out, iterations=iterations,
+                             pupils=_pupil(pupils, pupil_offset),
                              pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
                              relaxation=relaxation, weights=weights.value)
-        console.print(f"wrote bundle {out}: {', '.join(sorted(paths))}")
+        out.print(f"wrote bundle {bundle_out}: {', '.join(sorted(paths))}")
 
     @app.command("runtime")
     def runtime(
@@ -128,15 +148,14 @@ def register(app: typer.Typer) -> None:
         """Run the per-frame loop (GLSL resample -> ONNX SART, warm-started) and report time and PSNR."""
         from rich.table import Table
 
-        from ..cli import out as console
+        from ..deploy import run_runtime
         from ..report import json_safe
-        from ..runtime import run_runtime
 
         report = run_runtime(bundle_dir, frames, antialias=antialias.value, warm_start=warm_start.value,
                              max_frames=max_frames, out_dir=out_dir, measure=not no_measure, model=model)
         summary = report.summary()
         if as_json:
-            console.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
+            out.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
             return
         table = Table(title=f"defectfix runtime: {report.iterations} SART iteration(s) per frame, "
                             f"antialias {report.antialias}, warm start {report.warm_start}")
@@ -147,7 +166,7 @@ def register(app: typer.Typer) -> None:
             table.add_column(name.replace("_", " "), justify="right")
         for row in report.frames:
             table.add_row(*(str(row[c]) if c == "frame" else f"{row[c]:.2f}" for c in columns))
-        console.print(table)
-        console.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
+        out.print(table)
+        out.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
                       f"resample {summary['resample_ms']:.1f} ms, SART {summary['sart_ms']:.1f} ms; "
                       "first frame left out)")

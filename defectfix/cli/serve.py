@@ -71,4 +71,5 @@ def serve(
 
 
 def register(app: typer.Typer) -> None:
+    """Add ``serve`` to ``app``."""
     app.command()(serve)

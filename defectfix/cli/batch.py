@@ -1,11 +1,23 @@
 """``defectfix batch``: correct a lot of panels, resumably, locally or on a Dask cluster."""
 
+from __future__ import annotations
+
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-__all__ = ["register"]
+from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_geometry, out, progress
+
+__all__ = ["register", "default_test_images"]
+
+
+def default_test_images() -> tuple:
+    """The views of a batch given neither ``--image`` nor ``--test-images``: every bundled test
+    image (:data:`defectfix.images.TEST_IMAGES`, the set ``defectfix demo --image`` draws from)."""
+    from ..images import TEST_IMAGES
+
+    return tuple(TEST_IMAGES)
 
 
 def batch(
@@ -13,13 +25,13 @@ def batch(
     out_dir: Path = typer.Option(..., "--out", help="Output directory (rerun with the same one to resume)."),
     image: Optional[Path] = typer.Option(None, "--image", help="One view image for every panel."),
     test_images: Optional[str] = typer.Option(
-        None, "--test-images", help="Bundled test images, comma separated, or 'all' (each panel x each image)."),
-    geometry_file: Optional[Path] = typer.Option(None, "--geometry", help="TOML geometry (default: prototype)."),
+        None, "--test-images", help="Bundled test images, comma separated, or 'all' (each panel x each image). "
+                                    "Default, when --image is not given either: all bundled test images."),
+    geometry_file: Optional[Path] = typer.Option(None, "--geometry", help=GEOMETRY_HELP),
     solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
     iterations: int = typer.Option(30, min=1),
-    target: str = typer.Option("panel", help="panel | ideal"),
-    pupils: str = typer.Option("center", help="Pupil positions solved for: 'center', 'grid:3x3' "
-                               "(eye-box robust) or offsets 'x,y;x,y' in mm."),
+    target: str = typer.Option("panel", help="What the corrected retina should match: 'panel' or 'ideal'."),
+    pupils: str = typer.Option("center", help=PUPILS_HELP),
     workers: Optional[int] = typer.Option(None, min=1, help="Local process pool size (default: the cores)."),
     serial: bool = typer.Option(False, "--serial", help="Run in this process (no pool)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, tcp://HOST:PORT."),
@@ -34,9 +46,10 @@ def batch(
     summary.md and report.html (yield before/after, PSNR histogram, worst panels)."""
     from rich.table import Table
 
-    from ..batch import BatchSettings, YieldRule, run_batch, load_views
-    from ..cli import _load_geometry, _progress, console, out
+    from ..batch import BatchSettings, YieldRule, load_views, run_batch
     from ..errors import DefectfixError
+    from ..pipeline import check_solver, check_target
+    from ..pupils import parse_pupils
 
     chosen = [name for name, on in (("--serial", serial), ("--scheduler", scheduler),
                                     ("--dask-local", dask_local)) if on]
@@ -44,17 +57,24 @@ def batch(
         raise DefectfixError(f"choose one backend; got {' and '.join(chosen)}")
     if workers and chosen:
         raise DefectfixError(f"--workers sizes the local pool; it cannot go with {chosen[0]}")
+    check_solver(solver)
+    check_target(target)
+    parse_pupils(pupils)  # a malformed spec fails here, before any map is read
     backend = "serial" if serial else "dask" if (scheduler or dask_local) else "local"
-    geometry = _load_geometry(geometry_file)
+    geometry = load_geometry(geometry_file)
+    if image is None and test_images is None:
+        names = default_test_images()
+        test_images = ",".join(names)
+        console.print(f"no --image or --test-images: correcting for the bundled test images {', '.join(names)}")
     views = load_views(image=image, test_images=test_images, geometry=geometry)
     settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target,
                              pupils=pupils)
 
-    with _progress() as progress:
-        task = progress.add_task(f"batch ({backend})", total=None)
+    with progress() as display:
+        task = display.add_task(f"batch ({backend})", total=None)
 
         def on_job(done, total, record):
-            progress.update(task, completed=done, total=total)
+            display.update(task, completed=done, total=total)
 
         summary = run_batch(maps, views, out_dir, settings, backend=backend, workers=workers,
                             scheduler=scheduler, dask_local=dask_local, rule=YieldRule(pass_psnr),
@@ -65,7 +85,7 @@ def batch(
     def percent(share):
         return "-" if share is None else f"{100 * share:.1f} %"
 
-    table = Table(title=f"batch: {c['panels']} panels, {c['jobs']} jobs")
+    table = Table(title=f"batch: {c['panels']} panels, {c['jobs']} jobs, views {', '.join(views)}")
     table.add_column("")
     table.add_column("value", justify="right")
     table.add_row("ran / resumed / failed", f"{c['ran']} / {c['resumed']} / {c['errors']}")
@@ -79,4 +99,5 @@ def batch(
 
 
 def register(app: typer.Typer) -> None:
+    """Add ``batch`` to ``app``."""
     app.command("batch")(batch)

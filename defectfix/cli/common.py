@@ -1,0 +1,40 @@
+"""What every command module shares: the consoles, the progress display and geometry loading.
+
+Command modules import from here, never from each other or from :mod:`.app`, so the CLI has no
+import circle. Keep this module light: every CLI call imports it.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+__all__ = ["console", "out", "progress", "load_geometry", "GEOMETRY_HELP", "PUPILS_HELP"]
+
+console = Console(stderr=True)
+"""Messages and progress (stderr)."""
+out = Console()
+"""Results: tables, JSON, the paths written (stdout)."""
+
+GEOMETRY_HELP = "TOML geometry (default: prototype)."
+PUPILS_HELP = ("Pupil positions solved for: 'center', 'grid:NxN' (e.g. 'grid:3x3', eye-box robust), "
+               "a square number K, or offsets 'x,y;x,y' in mm.")
+
+
+@contextmanager
+def progress():
+    """A rich progress display on stderr (quiet when stderr is not a terminal)."""
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True) as display:
+        yield display
+
+
+def load_geometry(path: Optional[Path]):
+    """The geometry of a TOML file, or the prototype's when ``path`` is None."""
+    from ..optics import DisplayGeometry
+
+    return DisplayGeometry.from_file(path) if path else DisplayGeometry.prototype()

@@ -1,0 +1,163 @@
+"""``defectfix demo``, ``defectfix correct`` and ``defectfix geometry``: one panel at a time."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_geometry, out, progress
+
+__all__ = ["register"]
+
+
+def _run_correction(view, defects, geometry, *, solver, iterations, target, pupils="center",
+                    localize_radius_ei=None):
+    """Build P for ``pupils`` with a progress bar, then solve with one."""
+    from ..pipeline import correct_panel
+    from ..pupils import parse_pupils, projection_for
+
+    spec = parse_pupils(pupils)
+    with progress() as display:
+        task = display.add_task(f"projection P (ray trace, {len(spec)} pupil(s))", total=None)
+
+        def on_rows(done, total):
+            display.update(task, completed=done, total=total)
+
+        projection = projection_for(geometry, spec, progress=on_rows)
+        display.update(task, visible=False)
+        solve_task = display.add_task(f"{solver} iterations", total=iterations)
+
+        def on_iteration(info):
+            display.advance(solve_task)
+            return False
+
+        return correct_panel(view, defects, geometry, projection=projection, solver=solver,
+                             iterations=iterations, target=target, callback=on_iteration,
+                             localize_radius_ei=localize_radius_ei)
+
+
+def _print_metrics(result, title: str):
+    from ..report import summary_rows
+
+    table = Table(title=title)
+    table.add_column("retinal image")
+    table.add_column("vs defect-free panel (PSNR / SSIM)", justify="right")
+    table.add_column("vs ideal retina (PSNR / SSIM)", justify="right")
+    for row in summary_rows(result):
+        table.add_row(*row)
+    out.print(table)
+    per_pupil = result.retinal_metrics_per_pupil
+    if len(per_pupil) > 1:
+        worst_before = min(m.against_panel.defective.psnr_db for m in per_pupil)
+        worst_after = min(m.against_panel.corrected.psnr_db for m in per_pupil)
+        out.print(f"{len(per_pupil)} pupils: worst-pupil PSNR vs defect-free {worst_before:.2f} dB "
+                  f"uncorrected, {worst_after:.2f} dB corrected (table: centre pupil)")
+    projection, solve, t = result.projection, result.solver_result, result.timings_s
+    matrix = projection.matrix
+    built = "cached" if projection.from_cache else f"built in {projection.build_seconds:.2f} s"
+    iterations = int(solve.iterations)
+    each_ms = 1000 * t["iterations"] / max(1, iterations)
+    out.print(
+        f"P: {matrix.shape[0]} x {matrix.shape[1]}, {matrix.nnz} nonzeros ({built});"
+        f" {solve.method}: {iterations} iterations in {t['iterations']:.2f} s ({each_ms:.1f} ms each),"
+        f" after {t['kernel_setup']:.2f} s of one-time kernel setup, KKT residual {solve.kkt_residual:.2e}"
+    )
+
+
+def demo(
+    out_dir: Path = typer.Option(Path("defectfix-demo"), "--out", help="Output directory."),
+    density_multiplier: float = typer.Option(10.0, help="Defect density as a multiple of ISO class IV."),
+    image: str = typer.Option("astronaut", help="Bundled test image."),
+    seed: int = typer.Option(0, help="Seed of the simulated defect map."),
+    iterations: int = typer.Option(30, min=1, help="SART iterations."),
+):
+    """Correct the prototype panel showing a bundled image under a simulated defect map."""
+    from ..defects import DefectMap
+    from ..images import test_image
+    from ..optics import DisplayGeometry
+    from ..report import write_correction
+
+    geometry = DisplayGeometry.prototype()
+    view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
+    defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
+                                 density_multiplier=density_multiplier, seed=seed)
+    counts = defects.counts()
+    console.print(f"prototype {geometry.display_width_px} x {geometry.display_height_px}, image '{image}', "
+                  f"{density_multiplier:g}x class IV: {counts['type1']} hot, {counts['type2']} dead, "
+                  f"{counts['type3']} stuck sub-pixels")
+    result = _run_correction(view, defects, geometry, solver="sart", iterations=iterations, target="panel")
+    title = f"defectfix demo: {density_multiplier:g}x ISO class IV defects, image '{image}'"
+    paths = write_correction(result, out_dir, title=title)
+    _print_metrics(result, title)
+    out.print(f"wrote {', '.join(str(p) for p in paths.values())}")
+
+
+def geometry(
+    geometry_file: Optional[Path] = typer.Option(None, "--geometry", help=GEOMETRY_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+):
+    """Print the geometry's derived quantities beside the published prototype figures."""
+    from ..optics import PUBLISHED_PERCEIVED_RESOLUTION
+
+    geom = load_geometry(geometry_file)
+    derived = geom.derived()
+    res = derived["perceived_resolution"]
+    published = PUBLISHED_PERCEIVED_RESOLUTION
+    deviation = [100.0 * (r - p) / p for r, p in zip(res, published)]
+    if as_json:
+        out.print_json(json.dumps({"geometry": geom.to_dict(), "derived": derived,
+                                   "published_perceived_resolution": list(published),
+                                   "perceived_resolution_deviation_percent": deviation}))
+        return
+    table = Table(title=f"geometry: {geom.name}")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    for key, value in derived.items():
+        text = " x ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else f"{value:.4g}"
+        table.add_row(key, text)
+    table.add_row("published perceived resolution", f"{published[0]} x {published[1]}")
+    table.add_row("deviation from published", f"{deviation[0]:+.1f} % x {deviation[1]:+.1f} %")
+    out.print(table)
+
+
+def correct(
+    image: Path = typer.Option(..., "--image", help="View image (PNG, JPEG, ...)."),
+    defects_file: Path = typer.Option(..., "--defects", help="Defect map (.json, .csv or .png)."),
+    geometry_file: Optional[Path] = typer.Option(None, "--geometry", help=GEOMETRY_HELP),
+    solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
+    iterations: int = typer.Option(30, min=1),
+    target: str = typer.Option("panel", help="What the corrected retina should match: 'panel' (what a "
+                               "defect-free panel shows the eye) or 'ideal' (the view itself)."),
+    pupils: str = typer.Option("center", help=PUPILS_HELP),
+    localize_radius: Optional[float] = typer.Option(None, help="Localized correction: only pixels within "
+                                                    "this many elemental images of a defect change."),
+    out_dir: Path = typer.Option(..., "--out", help="Output directory."),
+):
+    """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
+    from ..defects import DefectMap
+    from ..images import load_image
+    from ..pipeline import check_solver, check_target
+    from ..pupils import parse_pupils
+    from ..report import write_correction
+
+    check_solver(solver)
+    check_target(target)
+    spec = parse_pupils(pupils)
+    geom = load_geometry(geometry_file)
+    view = load_image(image)
+    defects = DefectMap.read(defects_file, width=geom.display_width_px, height=geom.display_height_px)
+    result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target,
+                             pupils=spec, localize_radius_ei=localize_radius)
+    write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}")
+    _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``demo``, ``geometry`` and ``correct`` to ``app``."""
+    app.command()(demo)
+    app.command()(geometry)
+    app.command()(correct)
