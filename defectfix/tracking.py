@@ -394,8 +394,9 @@ class FixationSolver:
         m0, the resampled view (the 'panel' target P m0 of the new pupil).
     defects : DefectMap
     geometry : DisplayGeometry
-    fallback : ndarray, shape (H, W, 3)
-        The eye-box-robust correction: the warm start, and what is shown while solving.
+    fallback : ndarray, shape (H, W, 3), or PanelBank
+        What is shown while solving and the warm start: the eye-box-robust correction, or a
+        :class:`PanelBank` (its blend at the pupil; both designs at once).
     iterations : int
         SART iterations per solve (5 recover most of the single-pupil gain from the robust start).
     solver : str
@@ -409,11 +410,12 @@ class FixationSolver:
     def __init__(self, panel, defects, geometry, *, fallback, iterations: int = 5, solver: str = "sart",
                  projection_options: dict | None = None, cache_panels: int = 8):
         self.panel = np.asarray(panel, dtype=np.float32)
-        self.fallback = np.asarray(fallback, dtype=np.float32)
+        self.fallback = fallback if isinstance(fallback, PanelBank) else np.asarray(fallback, dtype=np.float32)
         expected = (geometry.display_height_px, geometry.display_width_px, 3)
-        for name, image in (("panel", self.panel), ("fallback", self.fallback)):
-            if image.shape != expected:
-                raise DefectfixError(f"{name} must have shape {expected}, got {image.shape}")
+        fallback_shape = fallback.panels.shape[1:] if isinstance(fallback, PanelBank) else self.fallback.shape
+        for name, shape in (("panel", self.panel.shape), ("fallback", fallback_shape)):
+            if shape != expected:
+                raise DefectfixError(f"{name} must have shape {expected}, got {shape}")
         if not isinstance(iterations, (int, np.integer)) or iterations < 1:
             raise DefectfixError(f"iterations must be an integer >= 1, got {iterations!r}")
         self.defects, self.geometry = defects, geometry
@@ -452,7 +454,7 @@ class FixationSolver:
         values = self.defects.fixed_values.reshape(H * W, 3)
         goal = projection.matrix @ self.panel.reshape(H * W, 3)
         problem = solvers.Problem(operator, goal, mask, values)
-        corrected = self._iterate(problem, self.fallback.reshape(H * W, 3)).reshape(H, W, 3)
+        corrected = self._iterate(problem, self.fallback_panel(point[0]).reshape(H * W, 3)).reshape(H, W, 3)
         done = time.perf_counter()
         self.timings.append(SolveTiming(built - start, ready - built, done - ready))
         matrix = projection.matrix
@@ -463,6 +465,16 @@ class FixationSolver:
             while len(self._cache) > self._capacity:
                 self._cache.popitem(last=False)
         return corrected
+
+    def fallback_panel(self, pupil_mm) -> np.ndarray:
+        """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
+        robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
+        if not isinstance(self.fallback, PanelBank):
+            return self.fallback
+        bank = self.fallback
+        if bank._axes is None:
+            return bank.panels[bank.nearest(pupil_mm)]
+        return bank.blended_panel(pupil_mm)
 
     def _iterate(self, problem, x0) -> np.ndarray:
         """``self.iterations`` solver iterations from ``x0``: SART through the fused in-place kernel
@@ -486,6 +498,7 @@ class FixationSolver:
 
     @property
     def state_nbytes(self) -> int:
-        """Memory the tracked runtime holds: fallback, current panel, its P and the panel cache."""
-        panel = self.fallback.nbytes
-        return int(2 * panel + self.last_projection_nbytes + len(self._cache) * panel)
+        """Memory the tracked runtime holds: fallback (panel or bank), current panel, its P and the
+        panel cache."""
+        panel = self.panel.nbytes
+        return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel)

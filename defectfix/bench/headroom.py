@@ -19,6 +19,9 @@ import typer
 
 __all__ = ["register", "run_headroom"]
 
+# Smallest improvement of the gain (dB) worth giving up brightness for.
+_WORTH_DB = 0.25
+
 
 def run_headroom(out_dir: Path, *, densities=(10.0, 100.0), headrooms=(0.0, 0.02, 0.05, 0.10), iterations: int = 30,
                  retina_oversample: float = 2.0, images=("astronaut", "coffee")) -> dict:
@@ -55,7 +58,7 @@ def run_headroom(out_dir: Path, *, densities=(10.0, 100.0), headrooms=(0.0, 0.02
                     "psnr_db_corrected": against["corrected"]["psnr_db"],
                     "gain_db": against["corrected"]["psnr_db"] - against["defective"]["psnr_db"],
                     "ssim_corrected": against["corrected"]["ssim"],
-                    "at_full_percent": 100 * float(np.mean(result.corrected_panel[free] >= 1.0 - 1e-6)),
+                    **_bound_shares(result.corrected_panel, result.panel, free),
                     "seconds": seconds,
                 })
     with open(out_dir / "headroom.csv", "w", newline="") as fh:
@@ -67,27 +70,42 @@ def run_headroom(out_dir: Path, *, densities=(10.0, 100.0), headrooms=(0.0, 0.02
     return {"rows": rows}
 
 
+def _bound_shares(corrected, m0, free) -> dict:
+    """Of the free sub-pixels the correction changed, the shares (%) it left at 1 and at 0."""
+    changed = free & (np.abs(corrected - m0) > 1e-3)
+    count = max(1, int(changed.sum()))
+    return {"changed_percent": 100 * float(changed.sum()) / max(1, int(free.sum())),
+            "at_full_percent": 100 * float(np.sum(changed & (corrected >= 1.0 - 1e-6))) / count,
+            "at_zero_percent": 100 * float(np.sum(changed & (corrected <= 1e-6))) / count}
+
+
 def _recommendation(rows) -> list[str]:
-    """The smallest H that captures most of the gain the largest H measured gives, per density."""
+    """Per density: the headroom with the largest mean gain over the images, and whether it pays.
+
+    A headroom pays when it adds at least ``_WORTH_DB`` to the gain of H = 0; the smallest H
+    within 0.05 dB of the best gain is named (brightness is the price).
+    """
     lines = []
     for density in dict.fromkeys(r["density"] for r in rows):
-        picked = [r for r in rows if r["density"] == density]
         by_h = {}
+        picked = [r for r in rows if r["density"] == density]
         for r in picked:
             by_h.setdefault(r["headroom_percent"], []).append(r["gain_db"])
+        at_h0 = [r for r in picked if r["headroom_percent"] == min(by_h)]
+        top = float(np.mean([r["at_full_percent"] for r in at_h0]))
+        bottom = float(np.mean([r["at_zero_percent"] for r in at_h0]))
         mean_gain = {h: float(np.mean(g)) for h, g in sorted(by_h.items())}
-        base, top = mean_gain[min(mean_gain)], mean_gain[max(mean_gain)]
-        extra = top - base
-        choice = max(mean_gain)
-        for h, gain in mean_gain.items():
-            if extra <= 0 or gain - base >= 0.8 * extra:
-                choice = h
-                break
+        base = mean_gain[min(mean_gain)]
+        best = max(mean_gain.values())
+        choice = min(h for h, g in mean_gain.items() if g >= best - 0.05)
         steps = ", ".join(f"H = {h:g} %: {g:+.2f} dB" for h, g in mean_gain.items())
-        lines.append(f"- {density} (mean gain over the images; {steps}): "
-                     + (f"H = {choice:g} % gives {mean_gain[choice] - base:+.2f} dB of the "
-                        f"{extra:+.2f} dB that {max(mean_gain):g} % adds over H = 0"
-                        if extra > 0.05 else "headroom adds no measurable gain"))
+        if best - base >= _WORTH_DB:
+            verdict = f"H = {choice:g} % adds {mean_gain[choice] - base:+.2f} dB for {choice:g} % of peak brightness"
+        else:
+            verdict = (f"no headroom adds {_WORTH_DB} dB (best {best - base:+.2f} dB): keep H = 0, full brightness")
+        verdict += (f"; at H = 0 the correction leaves {top:.2f} % of the sub-pixels it moves at 1 (the bound "
+                    f"headroom relaxes) and {bottom:.2f} % at 0")
+        lines.append(f"- {density} (mean gain over the images; {steps}): {verdict}")
     return lines
 
 
@@ -99,17 +117,20 @@ def _markdown(rows, iterations, retina_shape, oversample) -> str:
         f"Prototype, centred pupil, SART {iterations} iterations, retina {retina_shape[0]} x {retina_shape[1]} "
         f"({oversample:g}x the perceived resolution). Content mapped into [0, 1 - H] before correction "
         "(`defectfix.headroom.correct_with_headroom`); PSNR (dB) of the retinal image against the dimmed "
-        "defect-free panel's, over the lit field; 'at full' is the share of free sub-pixels the correction drives "
-        f"to 1 (where the box binds). `defectfix bench headroom{quick}`.",
+        "defect-free panel's, over the lit field; 'changed' is the share of free sub-pixels the correction moves "
+        "(by more than 1e-3), 'at full' / 'at zero' the shares of those it leaves at 1 / at 0 (where the box "
+        f"binds). `defectfix bench headroom{quick}`.",
         "",
-        "| image | density | H | peak | uncorrected | corrected | gain | SSIM corrected | at full | solve (s) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| image | density | H | peak | uncorrected | corrected | gain | SSIM corrected | changed | at full | at zero "
+        "| solve (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(f"| {r['image']} | {r['density']} | {r['headroom_percent']:g} % | "
                      f"{r['peak_brightness_percent']:g} % | {r['psnr_db_uncorrected']:.2f} | "
                      f"{r['psnr_db_corrected']:.2f} | {r['gain_db']:+.2f} | {r['ssim_corrected']:.4f} | "
-                     f"{r['at_full_percent']:.2f} % | {r['seconds']:.1f} |")
+                     f"{r['changed_percent']:.1f} % | {r['at_full_percent']:.2f} % | {r['at_zero_percent']:.2f} % | "
+                     f"{r['seconds']:.1f} |")
     lines += ["", "## Recommendation", "", *_recommendation(rows), ""]
     return "\n".join(lines)
 
