@@ -429,6 +429,8 @@ class NativeCSR:
                 raise OperatorError(f"target of {what} must have shape {(a.rows, c) if not flat else (a.rows,)}, "
                                     f"got {np.shape(r)}")
         y = _output(out, (a.rows, c), flat, what)
+        if out is not None and (np.may_share_memory(y, x2) or (r2 is not None and np.may_share_memory(y, r2))):
+            raise OperatorError(f"out of {what} must not overlap its input")
         result = out if out is not None else (y[:, 0] if flat else y)
         sq = 0.0
         if c <= 4:

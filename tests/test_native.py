@@ -218,6 +218,10 @@ def test_out_argument(random_P):
                 np.empty((3, random_P.shape[0]), np.float32).T, [[0.0] * 3] * random_P.shape[0]):
         with pytest.raises(OperatorError, match="out of matvec"):
             op.matvec(x, out=bad)
+    square = native.NativeCSR(sp.eye_array(4, format="csr"))
+    v = np.ones((4, 2), np.float32)
+    with pytest.raises(OperatorError, match="must not overlap"):
+        square.matvec(v, out=v)
 
 
 def test_row_and_column_sums_in_float64(random_P):
