@@ -20,6 +20,7 @@ from .base import (
     IterativeSolver,
     check_dtype,
     check_number,
+    read_only,
     sqnorm,
     typed_operator,
 )
@@ -33,11 +34,6 @@ __all__ = ["SART", "SARTKernel", "SARTState", "sart_weights"]
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
 
 
 def _reciprocal(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -97,8 +93,8 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     cached = per_op.get(dtype)
     if cached is None:
         rows, cols = _row_col_sums(operator, dtype)
-        cached = (_readonly(_reciprocal(rows, dtype)[:, None]),
-                  _readonly(_reciprocal(cols, dtype)[:, None]))
+        cached = (read_only(_reciprocal(rows, dtype)[:, None]),
+                  read_only(_reciprocal(cols, dtype)[:, None]))
         per_op[dtype] = cached
     w, v = cached
     if free_mask is None:
@@ -107,7 +103,7 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     if free.ndim == 1:
         free = free[:, None]
     free_rows = np.asarray(operator.matvec(free), dtype=np.float64)
-    return _readonly(_reciprocal(free_rows, dtype)), v
+    return read_only(_reciprocal(free_rows, dtype)), v
 
 
 @dataclass(kw_only=True)
@@ -240,7 +236,7 @@ class SART(IterativeSolver):
         # row sums of P and of its reached columns are the same.
         w, v = sart_weights(source.operator, dtype=dt,
                             free_mask=source.free_mask if self.weights == "free" else None)
-        step = _readonly((dt.type(self.relaxation) * subproblem.restrict(v)).astype(dt))
+        step = read_only((dt.type(self.relaxation) * subproblem.restrict(v)).astype(dt))
         target = p.target.astype(dt)
         x = np.array(subproblem.restrict(subproblem.template), dtype=dt)
         residual = self._matvec(op, x) - target
