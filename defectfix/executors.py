@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 
@@ -52,8 +53,9 @@ log = logging.getLogger(__name__)
 
 #: Start methods that never fork the calling process (see the module notes).
 SAFE_START_METHODS = ("forkserver", "spawn")
-#: Thread-count variables a pool process sets to its share of the cores (OpenMP, MKL, OpenBLAS).
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+#: Thread-count variables a pool process sets to its share of the cores (OpenMP, MKL, OpenBLAS,
+#: and the solvers' native kernels).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "SOLVERS_NATIVE_THREADS")
 
 
 def start_method(method: str | None = None) -> str:
@@ -114,11 +116,15 @@ def _initialize(threads: int | None, initializer, initargs) -> None:
 
     The thread counts are set before the caller's initializer and every job, so libraries that
     read them when first loaded later (torch, an OpenMP runtime) see them; an existing setting
-    in the environment wins.
+    in the environment wins. The solvers' native kernels read theirs at import, which may have
+    happened already while this process unpickled its initializer: they are told directly.
     """
     if threads:
         for name in THREAD_VARIABLES:
             os.environ.setdefault(name, str(threads))
+        native = sys.modules.get("solvers.native")
+        if native is not None and native.available():
+            native.set_threads(native.default_threads())
     if initializer is not None:
         initializer(*initargs)
 

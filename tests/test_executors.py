@@ -6,6 +6,7 @@ fresh process sees) and the process ids of the workers against this process's id
 
 import os
 
+import numpy as np
 import pytest
 
 from defectfix.errors import DefectfixError
@@ -30,6 +31,12 @@ def _square_plus(item, offset):
 
 def _process_facts(_item, names):
     return os.getpid(), {n: os.environ.get(n) for n in names}
+
+
+def _native_facts(_item, matrix, x):
+    from solvers import native
+
+    return native.threads(), native.default_threads(), native.NativeCSR(matrix).matvec(x)
 
 
 def _results(executor, items, *args, **kwargs):
@@ -94,6 +101,25 @@ def test_process_pool_uses_a_safe_start_method_and_shares_the_cores():
     assert worker_count(pool) == 2
     with pytest.raises(ValueError, match="at least one worker"):
         process_pool(0)
+
+
+def test_pool_workers_keep_their_openmp_threads_after_the_parent_used_them():
+    """A worker forked after the parent ran OpenMP threads would be held to one thread (GNU
+    OpenMP is not fork-safe); started safely it gets its share and the same products."""
+    import scipy.sparse as sp
+
+    native = pytest.importorskip("solvers.native")
+    if not native.available():
+        pytest.skip(native.unavailable_reason())
+    matrix = sp.random_array((4000, 3000), density=0.01, rng=0, format="csr", dtype=np.float32)
+    x = np.random.default_rng(1).random((3000, 3)).astype(np.float32)
+    parent = native.NativeCSR(matrix).matvec(x)  # the parent's OpenMP pool has run
+    for share in (None, 1):
+        with process_pool(2, threads_per_worker=share) as pool:
+            facts = [f.result() for _, f in as_completed_bounded(pool, _native_facts, range(2), matrix, x)]
+        for threads, default, product in facts:
+            assert threads == default == (share or default)
+            assert np.array_equal(product, parent)  # bit-identical for any thread count
 
 
 def test_a_refused_submission_is_a_failed_job():
