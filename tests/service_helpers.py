@@ -267,3 +267,99 @@ def chromium(binary: str, profile: Path, url: str, *args: str, timeout: float = 
     if done.returncode != 0:
         raise RuntimeError(f"chromium exited {done.returncode}: {done.stderr[-2000:]}")
     return done.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# One raw keep-alive connection (to see whether the server keeps it open)
+# --------------------------------------------------------------------------------------------
+
+
+class RawConnection:
+    """HTTP/1.1 over one plain socket to 127.0.0.1: every request reuses it, nothing reconnects.
+
+    ``request`` returns ``(status, headers, body)``; :attr:`closed_by_server` turns true when the
+    server answered ``Connection: close`` or hung up, which is what a keep-alive client sees.
+    """
+
+    def __init__(self, port: int, timeout: float = 30.0):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.buffer = b""
+        self.closed_by_server = False
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def send(self, method: str, path: str, body: bytes = b"", headers: dict | None = None,
+             content_length: int | None = None) -> None:
+        """Send a request head and `body` (fewer bytes than `content_length` to leave it unfinished)."""
+        head = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1",
+                f"Content-Length: {len(body) if content_length is None else content_length}"]
+        head += [f"{k}: {v}" for k, v in (headers or {}).items()]
+        self.sock.sendall(("\r\n".join(head) + "\r\n\r\n").encode() + body)
+
+    def _fill(self) -> None:
+        chunk = self.sock.recv(65536)
+        if not chunk:
+            self.closed_by_server = True
+            raise ConnectionError("the server closed the connection")
+        self.buffer += chunk
+
+    def read_response(self) -> tuple[int, dict, bytes]:
+        while b"\r\n\r\n" not in self.buffer:
+            self._fill()
+        head, self.buffer = self.buffer.split(b"\r\n\r\n", 1)
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split()[1])
+        headers = {}
+        for line in lines[1:]:
+            name, _, value = line.partition(":")
+            headers[name.strip().lower()] = value.strip()
+        if headers.get("transfer-encoding") == "chunked":
+            body = b""
+            while True:
+                while b"\r\n" not in self.buffer:
+                    self._fill()
+                size_line, self.buffer = self.buffer.split(b"\r\n", 1)
+                size = int(size_line.split(b";")[0], 16)
+                while len(self.buffer) < size + 2:
+                    self._fill()
+                body, self.buffer = body + self.buffer[:size], self.buffer[size + 2:]
+                if size == 0:
+                    break
+        else:
+            length = int(headers.get("content-length", "0"))
+            while len(self.buffer) < length:
+                self._fill()
+            body, self.buffer = self.buffer[:length], self.buffer[length:]
+        if headers.get("connection", "").lower() == "close":
+            self.closed_by_server = True
+        return status, headers, body
+
+    def request(self, method: str, path: str, body: bytes = b"", headers: dict | None = None):
+        self.send(method, path, body, headers)
+        return self.read_response()
+
+
+def process_memory_kib(pid: int) -> dict[str, int]:
+    """``VmRSS`` (now) and ``VmHWM`` (peak so far) of a process, in KiB (Linux /proc)."""
+    values = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        name, _, rest = line.partition(":")
+        if name in ("VmRSS", "VmHWM"):
+            values[name] = int(rest.split()[0])
+    return values
+
+
+def reset_peak_memory(pid: int) -> bool:
+    """Reset a process's VmHWM to its current RSS (``clear_refs`` 5); False where not allowed."""
+    try:
+        Path(f"/proc/{pid}/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True

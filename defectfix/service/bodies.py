@@ -143,6 +143,12 @@ async def parse_multipart(request: Request, data: bytes, *, max_fields: int = 8)
     if not media.lower().startswith("multipart/form-data"):
         raise MalformedBody(f"expected a multipart/form-data body, got content-type {media or '(none)'!r}")
 
+    boundary = _boundary(media)
+    if boundary is None:
+        raise MalformedBody("broken multipart body: the content-type names no boundary")
+    if b"--" + boundary + b"--" not in data:  # the parser would take a truncated body as complete
+        raise MalformedBody("broken multipart body: it does not end with its closing boundary (truncated?)")
+
     async def stream():
         yield data
         yield b""
@@ -155,3 +161,11 @@ async def parse_multipart(request: Request, data: bytes, *, max_fields: int = 8)
     except Exception as exc:  # python-multipart's own errors on broken framing
         raise MalformedBody(f"broken multipart body: {exc}") from None
     return form
+
+
+def _boundary(media_type: str) -> bytes | None:
+    from starlette.formparsers import parse_options_header
+
+    _, options = parse_options_header(media_type)
+    value = options.get(b"boundary")
+    return value or None

@@ -20,8 +20,7 @@ from ..defects import DefectMap
 from ..images import save_png16, test_image
 from ..optics import DisplayGeometry
 from ..pipeline import correct_panel, pupil_metrics
-from ..eyebox import parse_pupils
-from ..projection import build_eyebox_projection, build_projection
+from ..pupils import parse_pupils, projection_for
 from ..report import json_safe
 from .artifacts import ArtifactStore
 
@@ -33,16 +32,16 @@ _VIEWS: dict = {}
 
 
 def _projection(geometry: DisplayGeometry, pupils, cache_dir):
-    """P for one pupil, or stacked over several (eye-box robust), kept per worker process."""
-    pupils = tuple(tuple(float(v) for v in p) for p in pupils)
-    key = (geometry.key(), pupils, cache_dir)
+    """P for one pupil, or stacked over several (eye-box robust), kept per worker process.
+
+    ``pupils`` is anything :func:`defectfix.pupils.parse_pupils` accepts.
+    """
+    spec = parse_pupils(pupils)
+    key = (geometry.key(), tuple(map(tuple, spec.offsets_mm(geometry).tolist())), cache_dir)
     if key in _PROJECTIONS:
         _PROJECTIONS.move_to_end(key)
         return _PROJECTIONS[key]
-    if len(pupils) == 1:
-        projection = build_projection(geometry, pupil_offset_mm=pupils[0], cache_dir=cache_dir)
-    else:
-        projection = build_eyebox_projection(geometry, pupils=np.asarray(pupils), cache_dir=cache_dir)
+    projection = projection_for(geometry, spec, cache_dir=cache_dir)
     _PROJECTIONS[key] = projection
     while len(_PROJECTIONS) > _PROJECTIONS_KEPT:
         _PROJECTIONS.popitem(last=False)
@@ -112,7 +111,7 @@ def run_correction(job_id: int, spec: dict) -> dict:
     options = spec["correction"]
     offsets = [tuple(p) for p in options["pupil_offsets_mm"]]
     solve_for = options.get("solve_pupils", "configured")
-    solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for, geometry)
+    solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for)
     projection = _projection(geometry, solve_offsets, spec["cache_dir"])
     cases, first = [], None
     for image in options["test_images"]:

@@ -91,7 +91,7 @@ def _check_document(data: dict, width: int, height: int, limit: int) -> None:
 
 def _check_csv(data: bytes, width: int, height: int, limit: int) -> None:
     """Line count and length, and any '# width=' / '# height=' line, of a CSV map (bytes scans in C)."""
-    lines = data.count(b"\n") + 1
+    lines = data.count(b"\n") + (not data.endswith(b"\n"))
     if lines > limit + MAX_CSV_OTHER_LINES:
         raise DefectMapError(f"the file has {lines} lines: a map of a {width} x {height} panel has at most "
                              f"{limit} defect rows and {MAX_CSV_OTHER_LINES} other lines")
