@@ -360,8 +360,15 @@ class NativeCSR:
     ----------
     matrix : scipy sparse array or matrix, shape (M, N)
         Real floating-point values, converted to float32 (rounded once); any format, converted to
-        canonical CSR (duplicates summed; the caller's arrays are never modified). ``P^T`` is
-        built once here (a full CSR copy).
+        canonical CSR (duplicates summed; the caller's arrays are never modified). A canonical
+        float32 CSR with int32 indices is used without copying its values and indices (only the
+        row pointers become int64).
+    transpose : bool or scipy sparse array or matrix, shape (N, M), optional
+        ``P^T`` for :meth:`rmatvec`, :meth:`gradient`, :meth:`col_sums` and :meth:`sart`.
+        True (default): built here, once (a full CSR copy). False: not stored (products with
+        ``P`` only, e.g. one matrix of an operator that keeps ``P`` and ``P^T`` itself). A sparse
+        matrix: that one, as ``P^T`` (the caller vouches that it is; only its shape is checked),
+        so an operator that already holds ``P^T`` shares it.
 
     Attributes
     ----------
@@ -393,7 +400,7 @@ class NativeCSR:
 
     dtype = np.dtype(np.float32)
 
-    def __init__(self, matrix):
+    def __init__(self, matrix, *, transpose=True):
         _require()
         csr = _canonical_csr(matrix)
         _check_structure(csr)
@@ -401,8 +408,28 @@ class NativeCSR:
         self.shape = (m, n)
         self.matrix = csr
         self._p = _CSR(csr.indptr, csr.indices, csr.data, m, n)
-        transposed = sp.csr_array(csr.T)  # CSR of P^T: rmatvec is a row pass too
+        self._pt = None
+        if transpose is True:
+            transposed = sp.csr_array(csr.T)  # CSR of P^T: rmatvec is a row pass too
+        elif transpose is False:
+            return
+        else:
+            transposed = _canonical_csr(transpose)
+            if transposed.shape != (n, m):
+                raise OperatorError(f"transpose of a ({m}, {n}) matrix must have shape ({n}, {m}), got "
+                                    f"{transposed.shape}")
+            _check_structure(transposed)
         self._pt = _CSR(transposed.indptr, transposed.indices, transposed.data, n, m)
+
+    @property
+    def has_transpose(self) -> bool:
+        """Whether ``P^T`` is stored (see the ``transpose`` parameter)."""
+        return self._pt is not None
+
+    def _transposed(self, what: str) -> _CSR:
+        if self._pt is None:
+            raise OperatorError(f"{what} needs P^T: this NativeCSR was built with transpose=False")
+        return self._pt
 
     def __repr__(self) -> str:
         return f"<NativeCSR shape={self.shape} nnz={self.nnz} isa={isa()} threads={threads()}>"
@@ -415,7 +442,7 @@ class NativeCSR:
     @property
     def nbytes(self) -> int:
         """Bytes of the stored ``P`` and ``P^T`` (values, int32 indices, int64 row pointers)."""
-        return self._p.nbytes + self._pt.nbytes
+        return self._p.nbytes + (self._pt.nbytes if self._pt is not None else 0)
 
     # ------------------------------------------------------------------ products
 
@@ -476,7 +503,7 @@ class NativeCSR:
         -------
         ndarray of float32, shape (N, C) or (N,)
         """
-        return self._product(self._pt, y, out, "rmatvec")[0]
+        return self._product(self._transposed("rmatvec"), y, out, "rmatvec")[0]
 
     def residual(self, x, target, *, out=None) -> tuple[np.ndarray, float]:
         """``P x - r`` and its squared norm, in one pass.
@@ -511,6 +538,7 @@ class NativeCSR:
         objective : float
             ``0.5 ||P x - r||_F^2`` (float64 accumulation).
         """
+        self._transposed("gradient")
         residual, sq = self.residual(x, target)
         return self.rmatvec(residual, out=out), 0.5 * sq
 
@@ -520,7 +548,7 @@ class NativeCSR:
 
     def col_sums(self) -> np.ndarray:
         """``sum_m P_mn`` of every column, float64, shape (N,) (0 for an empty column)."""
-        return self._pt.segment_sums()
+        return self._transposed("col_sums").segment_sums()
 
     def sart(self, target, *, row_weights, step, lower=0.0, upper=1.0, fixed_mask=None,
              fixed_values=None, store_residual: bool = False) -> "SARTPlan":
@@ -582,6 +610,7 @@ class SARTPlan:
                  fixed_mask=None, fixed_values=None, store_residual: bool = False):
         if not isinstance(operator, NativeCSR):
             raise OperatorError(f"SARTPlan needs a NativeCSR, got {type(operator).__name__}")
+        operator._transposed("SARTPlan")
         self.operator = operator
         m, n = operator.shape
         r, _ = _float_block(target, m, "SART target")
@@ -660,7 +689,7 @@ class SARTPlan:
         self.objective = 0.5 * sq
 
     def _column_pass(self) -> float:
-        pt = self.operator._pt
+        pt = self.operator._transposed("SARTPlan")
         ld = self._ld
         diff_sq, old_sq = _kernels.colpass(
             pt.indptr, pt.indices, pt.data, pt.rows, self.n_channels, self._y, pt.cols, ld, self._x, ld,

@@ -224,6 +224,24 @@ def test_out_argument(random_P):
         square.matvec(v, out=v)
 
 
+def test_a_given_transpose_or_none(random_P):
+    PT = sp.csr_array(random_P.T, dtype=np.float32)
+    op = native.NativeCSR(random_P.astype(np.float32), transpose=PT)
+    assert op.has_transpose and np.shares_memory(op._transposed("test").data, PT.data)  # shared, not copied
+    y = np.random.default_rng(4).random((random_P.shape[0], 3), dtype=np.float32)
+    _assert_close(op.rmatvec(y), _ref_product(random_P.T, y), random_P.T, y)
+    only_p = native.NativeCSR(random_P, transpose=False)
+    assert not only_p.has_transpose and only_p.nbytes == random_P.nnz * 8 + (random_P.shape[0] + 1) * 8
+    x = np.ones((random_P.shape[1], 2), np.float32)
+    _assert_close(only_p.matvec(x), _ref_product(random_P, x), random_P, x)
+    for call in (lambda: only_p.rmatvec(y), lambda: only_p.gradient(x, y[:, :2]), only_p.col_sums,
+                 lambda: only_p.sart(y, row_weights=np.ones(len(y)), step=np.ones(len(x)))):
+        with pytest.raises(OperatorError, match="transpose=False"):
+            call()
+    with pytest.raises(OperatorError, match="must have shape"):
+        native.NativeCSR(random_P, transpose=random_P)
+
+
 def test_row_and_column_sums_in_float64(random_P):
     op = native.NativeCSR(random_P)
     dense = random_P.toarray().astype(np.float32).astype(np.float64)  # exact float64 sums of float32 values
