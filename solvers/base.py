@@ -27,9 +27,10 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from .compaction import Subproblem, coupled_columns  # noqa: F401  (old import path)
+from .compaction import Subproblem, coupled_columns  # noqa: F401  (coupled_columns: old path)
 from .constraints import project
 from .errors import OptionError, ProblemError
+from .operators import sparse_matrix  # noqa: F401  (old import path)
 from .problem import Problem
 from .result import SolverResult
 
