@@ -88,14 +88,10 @@ def defects_sha256(fixed_mask, fixed_values) -> str:
     return digest.hexdigest()
 
 
-def _single_pupil(pupils, pupil_offset_mm):
-    """The pupil spec of a bundle (one position), from ``pupils`` or ``pupil_offset_mm``."""
+def _single_pupil(pupils):
+    """The pupil spec of a bundle: :func:`defectfix.pupils.parse_pupils`, one position only."""
     from ..pupils import parse_pupils
 
-    if pupil_offset_mm is not None:
-        if not (isinstance(pupils, str) and pupils.strip().lower() in ("center", "centre")):
-            raise ExportError("give the pupil as pupils= or as pupil_offset_mm=, not both")
-        pupils = [tuple(pupil_offset_mm)]
     spec = parse_pupils(pupils)
     if not spec.is_single:
         raise ExportError(
@@ -130,7 +126,7 @@ class ExportResult:
     projection: object
 
 
-def export_sart(geometry, defects, path, *, iterations: int = 1, pupils="center", pupil_offset_mm=None,
+def export_sart(geometry, defects, path, *, iterations: int = 1, pupils="center",
                 pupil_diameter_mm: float | None = None, pupil_samples: int = 64,
                 accommodation_mm: float | None = None, relaxation: float = 1.0,
                 weights: str = "full", target: str = "retina", opset: int = DEFAULT_OPSET,
@@ -150,8 +146,6 @@ def export_sart(geometry, defects, path, *, iterations: int = 1, pupils="center"
     pupils : str, int, array_like or PupilSpec
         The pupil position P is built for, in any form :func:`defectfix.pupils.parse_pupils`
         accepts; it must name one position (see the module notes). Default the eye-box centre.
-    pupil_offset_mm : (float, float), optional
-        The same as ``pupils=[(x, y)]`` (the CLI's ``--pupil-offset``); not with ``pupils``.
     pupil_diameter_mm, pupil_samples, accommodation_mm :
         Options of P (:func:`defectfix.pupils.projection_for`).
     projection : Projection, optional
@@ -184,7 +178,7 @@ def export_sart(geometry, defects, path, *, iterations: int = 1, pupils="center"
             f"display is {geometry.display_width_px} x {geometry.display_height_px}"
         )
     if projection is None:
-        spec = _single_pupil(pupils, pupil_offset_mm)
+        spec = _single_pupil(pupils)
         projection = projection_for(geometry, spec, pupil_diameter_mm=pupil_diameter_mm,
                                     pupil_samples=pupil_samples, accommodation_mm=accommodation_mm)
     elif getattr(projection, "sampling", None) is None:
@@ -267,7 +261,7 @@ and the runtime refuses a bundle whose files disagree.
 """
 
 
-def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="center", pupil_offset_mm=None,
+def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="center",
                  pupil_diameter_mm: float | None = None, pupil_samples: int = 64,
                  relaxation: float = 1.0, weights: str = "full", opset: int = DEFAULT_OPSET,
                  projection=None,
@@ -288,7 +282,7 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
     out = Path(out_dir)
     (out / "shaders").mkdir(parents=True, exist_ok=True)
     result = export_sart(geometry, defects, out / "sart.onnx", iterations=iterations,
-                         pupils=pupils, pupil_offset_mm=pupil_offset_mm, pupil_diameter_mm=pupil_diameter_mm,
+                         pupils=pupils, pupil_diameter_mm=pupil_diameter_mm,
                          pupil_samples=pupil_samples, relaxation=relaxation, weights=weights,
                          target="panel", opset=opset, projection=projection,
                          projection_path=out / "project.onnx",
