@@ -14,6 +14,9 @@ __all__ = [
     "resample_view",
     "ideal_retina",
     "DefectMap",
+    "PupilSpec",
+    "parse_pupils",
+    "projection_for",
     "correct_panel",
     "errors",
 ]
@@ -28,6 +31,9 @@ _LOCATION = {
     "ideal_retina": "defectfix.projection",
     "resample_view": "defectfix.resample",
     "DefectMap": "defectfix.defects",
+    "PupilSpec": "defectfix.pupils",
+    "parse_pupils": "defectfix.pupils",
+    "projection_for": "defectfix.pupils",
     "correct_panel": "defectfix.pipeline",
     "errors": "defectfix.errors",
 }

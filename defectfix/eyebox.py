@@ -1,8 +1,9 @@
-"""Eye-box robustness: pupil position specs and per-pupil evaluation of a corrected panel.
+"""Eye-box robustness: per-pupil evaluation of a corrected panel over a grid of pupil positions.
 
 The seed's correction (Appendix E) is optimised for one known pupil position. A factory cannot
 assume eye tracking, so defectfix can solve over P stacked for a grid of pupil positions
-(:func:`defectfix.projection.build_eyebox_projection`) and evaluates any panel on a finer grid.
+(:func:`defectfix.pupils.projection_for`) and evaluates any panel on a finer grid. Pupil specs
+are read by :mod:`defectfix.pupils`; :func:`parse_pupils` here is the old name.
 """
 
 from __future__ import annotations

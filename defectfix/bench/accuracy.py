@@ -108,7 +108,7 @@ class _Scene:
         import solvers
 
         from ..metrics import compare
-        from ..pipeline import lit_region
+        from ..pipeline import lit_region, solver_operator
 
         self.projection = projection
         self.box = lit_region(projection)
@@ -125,7 +125,7 @@ class _Scene:
                            "ideal": np.asarray(ideal, dtype=np.float64)}
         goal = self.references[target].reshape(-1, 3)
         self.goal = goal
-        self.problem = solvers.Problem(projection.operator, goal, mask, values)
+        self.problem = solvers.Problem(solver_operator(projection), goal, mask, values)
         self.crops = {k: v[self.box] for k, v in self.references.items()}
         self.compare = compare
         residual = self.problem.residual(self.x0)
@@ -149,8 +149,8 @@ class _Scene:
         crop = retina.reshape(*self.shape, 3)[self.box]
         panel = self.compare(self.crops["panel"], crop)
         ideal = self.compare(self.crops["ideal"], crop)
-        return {"psnr_panel_db": panel["psnr_db"], "ssim_panel": panel["ssim"],
-                "psnr_ideal_db": ideal["psnr_db"], "ssim_ideal": ideal["ssim"]}
+        return {"psnr_panel_db": panel.psnr_db, "ssim_panel": panel.ssim,
+                "psnr_ideal_db": ideal.psnr_db, "ssim_ideal": ideal.ssim}
 
     def ssim(self, retina) -> tuple[float, float]:
         from ..metrics import ssim
@@ -257,7 +257,8 @@ def run_accuracy(out_dir, config: AccuracyConfig | None = None, *, progress=None
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..pipeline import magnifier_view
-    from ..projection import build_projection, ideal_retina
+    from ..projection import ideal_retina
+    from ..pupils import projection_for
     from ..resample import resample_view
 
     config = config or AccuracyConfig()
@@ -268,7 +269,7 @@ def run_accuracy(out_dir, config: AccuracyConfig | None = None, *, progress=None
         geometry = geometry.replace(display_width_px=int(width), display_height_px=int(height),
                                     name=f"prototype optics, {width} x {height} panel")
     names = list(config.solvers or [n for n in solvers.available() if n != "reference"])
-    projection = build_projection(geometry)
+    projection = projection_for(geometry)
     aspect = geometry.display_width_mm / geometry.display_height_mm
     W, H = geometry.display_width_px, geometry.display_height_px
 
@@ -328,7 +329,7 @@ def _baselines(scene: _Scene, view, defects, magnifier_view, base: dict) -> list
                        objective=scene.problem.objective(scene.x0))
     clean, broken = magnifier_view(view, defects)
     m = scene.compare(clean, broken)
-    magnifier = dict(base, solver="magnifier", psnr_panel_db=m["psnr_db"], ssim_panel=m["ssim"])
+    magnifier = dict(base, solver="magnifier", psnr_panel_db=m.psnr_db, ssim_panel=m.ssim)
     return [uncorrected, magnifier]
 
 

@@ -31,7 +31,7 @@ def run_defocus(out_dir: Path, *, dioptres=_FULL_DIOPTRES, images=None, retina_o
     from ..metrics import psnr
     from ..optics import DisplayGeometry
     from ..pipeline import lit_region
-    from ..projection import build_projection
+    from ..pupils import projection_for
     from ..resample import resample_view
 
     geometry = DisplayGeometry.prototype()
@@ -40,8 +40,8 @@ def run_defocus(out_dir: Path, *, dioptres=_FULL_DIOPTRES, images=None, retina_o
     views = {name: test_image(name, aspect=aspect) for name in images}
     distances_mm = [1000.0 / d for d in dioptres]
     start = time.perf_counter()
-    projections = [build_projection(geometry, accommodation_mm=d_a, retina_oversample=retina_oversample,
-                                    pupil_samples=pupil_samples) for d_a in distances_mm]
+    projections = [projection_for(geometry, "center", accommodation_mm=d_a, retina_oversample=retina_oversample,
+                                  pupil_samples=pupil_samples) for d_a in distances_mm]
     table = np.zeros((len(dioptres), len(dioptres)))  # [object, accommodation]
     rows = []
     for i, d_o in enumerate(distances_mm):

@@ -25,14 +25,14 @@ def run_eyebox(out_dir: Path, *, densities=("III", 10.0, 100.0), solve_pupils=9,
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..pipeline import correct_panel
-    from ..projection import build_eyebox_projection, build_projection
+    from ..pupils import projection_for
 
     geometry = DisplayGeometry.prototype()
     view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
     options = {"retina_oversample": retina_oversample}
-    single_P = build_projection(geometry, **options)
-    stacked_P = build_eyebox_projection(geometry, pupils=solve_pupils, **options)
-    eval_P = build_eyebox_projection(geometry, pupils=eval_pupils, **options)
+    single_P = projection_for(geometry, "center", **options)
+    stacked_P = projection_for(geometry, solve_pupils, **options)
+    eval_P = projection_for(geometry, eval_pupils, **options)  # stacked: eval_pupils > 1
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
