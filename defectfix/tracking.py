@@ -188,7 +188,8 @@ class PupilFollower:
         """
         point = np.asarray(pupil_mm, dtype=np.float64)
         if point.shape != (2,) or not np.all(np.isfinite(point)) or not math.isfinite(time_s):
-            raise GazeTraceError(f"a tracker sample is a finite time and two finite numbers, got {time_s!r}, {pupil_mm!r}")
+            raise GazeTraceError(
+                f"a tracker sample is a finite time and two finite numbers, got {time_s!r}, {pupil_mm!r}")
         if self._last is not None and time_s <= self._last[0]:
             raise GazeTraceError(f"tracker sample times must increase: {time_s} s after {self._last[0]} s")
         self._frame += 1

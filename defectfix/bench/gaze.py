@@ -207,7 +207,8 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "timings": fixation_timings, "measured_latency_s": measured_latency_s,
         "nearest_ms": nearest_ms, "blend_ms": blend_ms, "panel_mib": panel_bytes / _MiB,
         "bank_mib": bank.nbytes / _MiB, "projection_mib": projection_nbytes / _MiB,
-        "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank, "error_rows": error_rows,
+        "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank,
+        "error_rows": error_rows,
         "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
     }
     (out_dir / "gaze.md").write_text(_markdown(rows, info))
@@ -225,7 +226,8 @@ def _markdown(rows, info) -> str:
         "# Eye-tracked correction along a simulated gaze trace",
         "",
         f"Prototype, image '{info['image']}', {info['label']} defects, retina {info['retina_shape'][0]} x "
-        f"{info['retina_shape'][1]} ({info['retina_oversample']:g}x the perceived resolution). A {info['duration_s']:g} s "
+        f"{info['retina_shape'][1]} ({info['retina_oversample']:g}x the perceived resolution). "
+        f"A {info['duration_s']:g} s "
         f"gaze trace (seed {info['seed']}, {info['frames']} frames at {info['frame_rate_hz']:g} Hz: "
         f"{info['fixations']} fixations, {info['saccades']} saccades, {info['saccade_percent']:.0f} % of frames in a "
         f"saccade) from `defectfix.gaze.GazeModel()`: fixations Gamma(mean {1e3 * m.fixation_duration_mean_s:.0f} ms, "
@@ -277,7 +279,8 @@ def _markdown(rows, info) -> str:
         "",
         "| design | per-frame work | time | memory |",
         "|---|---|---:|---:|",
-        f"| bank of panels, nearest ({info['bank_pupils']} entries) | pick an index | {1e3 * info['nearest_ms']:.1f} us "
+        f"| bank of panels, nearest ({info['bank_pupils']} entries) | pick an index | "
+        f"{1e3 * info['nearest_ms']:.1f} us "
         f"per frame | {info['bank_mib']:.0f} MiB ({info['panel_mib']:.1f} MiB per panel) |",
         f"| bank of panels, blended | 4 weighted panel sums | {info['blend_ms']:.1f} ms per frame | "
         f"{info['bank_mib']:.0f} MiB |",
@@ -285,7 +288,8 @@ def _markdown(rows, info) -> str:
         f"{info['fine_bank'] * info['panel_mib'] / 1024:.1f} GiB of panels, or "
         f"{info['fine_bank'] * info['projection_mib'] / 1024:.1f} GiB of P |",
         f"| re-solve per fixation | build P + operator + {info['fixation_iterations']} SART iterations, once per "
-        f"fixation ({requests_per_s:.1f} per s) | {med('total_s'):.0f} ms per solve (median: build {med('build_s'):.0f}, "
+        f"fixation ({requests_per_s:.1f} per s) | {med('total_s'):.0f} ms per solve "
+        f"(median: build {med('build_s'):.0f}, "
         f"setup {med('setup_s'):.0f}, solve {med('solve_s'):.0f}); {1e3 * total / info['frames']:.0f} ms per frame "
         f"amortized | {info['state_mib']:.0f} MiB state (robust + current panel, P {info['projection_mib']:.1f} MiB, "
         "panel cache) |",
