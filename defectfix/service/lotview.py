@@ -225,7 +225,7 @@ def histogram_svg(psnr: dict, *, width: int = 560, height: int = 220) -> str:
     def x_of(db):
         return left + plot_w * (db - low) / (high - low)
 
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+    parts = [f'<svg width="{width}" height="{height}" '
              f'viewBox="0 0 {width} {height}" role="img" aria-label="PSNR histogram" id="psnr-histogram">',
              f'<rect x="{left}" y="{top}" width="{plot_w}" height="{plot_h}" fill="#fafbfd" stroke="#ccd"/>']
     bar = plot_w / n
