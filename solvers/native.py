@@ -598,7 +598,7 @@ class SARTPlan:
 
     the second pass over ``P^T`` (column-parallel: gather, step, clip and fix, and the float64
     norms of the change), then the row pass over ``P`` that the next step starts from (and that
-    gives this iterate's objective). Exactly :class:`~solvers.SART`'s update (``tests/
+    gives this iterate's objective), both in one OpenMP region (the threads wake once per step). Exactly :class:`~solvers.SART`'s update (``tests/
     test_native.py`` compares both with a dense transcription), in float32 with float64 norms;
     on AVX2 the step is one fused multiply-add. Channels are padded to 4 floats when C >= 3.
 
@@ -661,6 +661,13 @@ class SARTPlan:
         self._x = np.zeros((n, ld), dtype=np.float32)
         self._y = np.zeros((m, ld), dtype=np.float32)
         self._res = np.zeros((m, ld), dtype=np.float32) if store_residual else None
+        # The two passes' arguments, fixed for the plan's life (the buffers are updated in place).
+        p, pt = operator._p, operator._transposed("SARTPlan")
+        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r, ld, self._res, ld,
+                          self._w, self._wmode, ld, self._y, ld, True)
+        self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x, ld, self._step,
+                          self._lo, self._lower, ld, self._hi, self._upper, ld, self._fixed_lanes,
+                          self._fixed_values, ld)
         self.iteration = 0
         self.objective: float | None = None
         self.change = math.inf
@@ -682,20 +689,7 @@ class SARTPlan:
     # ------------------------------------------------------------------ passes
 
     def _row_pass(self) -> None:
-        p = self.operator._p
-        ld = self._ld
-        sq = p.rowpass(self.n_channels, self._x, ld, self._r, ld, self._res, ld, self._w, self._wmode, ld,
-                       self._y, ld, True)
-        self.objective = 0.5 * sq
-
-    def _column_pass(self) -> float:
-        pt = self.operator._transposed("SARTPlan")
-        ld = self._ld
-        diff_sq, old_sq = _kernels.colpass(
-            pt.indptr, pt.indices, pt.data, pt.rows, self.n_channels, self._y, pt.cols, ld, self._x, ld,
-            self._step, self._lo, self._lower, ld, self._hi, self._upper, ld, self._fixed_lanes,
-            self._fixed_values, ld)
-        return math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
+        self.objective = 0.5 * _kernels.rowpass(*self._row_args)
 
     # ------------------------------------------------------------------ API
 
@@ -739,8 +733,10 @@ class SARTPlan:
         """
         if self.objective is None:
             raise OperatorError("SARTPlan.step needs start(x) first")
-        self.change = self._column_pass()
-        self._row_pass()
+        # the column pass, then the row pass the next step starts from: one parallel region
+        diff_sq, old_sq, sq = _kernels.sart_step(self._col_args, self._row_args)
+        self.change = math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
+        self.objective = 0.5 * sq
         self.iteration += 1
         return self.objective, self.change
 

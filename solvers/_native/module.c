@@ -130,36 +130,6 @@ typedef struct {
     int want_sq;
 } rowpass_args;
 
-static double drive_rowpass(const rowpass_args *a, int threads) {
-    const int64_t nblocks = (a->rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK;
-    if (nblocks == 0) return 0.0;
-    double *part = (double *)malloc((size_t)nblocks * sizeof(double));
-    if (!part) return -1.0;
-#ifdef _OPENMP
-    if (threads > 1 && nblocks > 1) {
-        g_omp_used = 1;
-#pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
-        for (int64_t b = 0; b < nblocks; b++) {
-            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
-            part[b] = a->table->rowpass(&a->A, r0, r1, a->nc, a->x, a->ldx, a->r, a->ldr, a->res, a->ldres,
-                                        a->w, a->wmode, a->ldw, a->y, a->ldy, a->want_sq);
-        }
-    } else
-#endif
-    {
-        (void)threads;
-        for (int64_t b = 0; b < nblocks; b++) {
-            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
-            part[b] = a->table->rowpass(&a->A, r0, r1, a->nc, a->x, a->ldx, a->r, a->ldr, a->res, a->ldres,
-                                        a->w, a->wmode, a->ldw, a->y, a->ldy, a->want_sq);
-        }
-    }
-    double sum = 0.0;
-    for (int64_t b = 0; b < nblocks; b++) sum += part[b];
-    free(part);
-    return sum;
-}
-
 typedef struct {
     const native_isa_table *table;
     native_csr A;
@@ -181,38 +151,54 @@ typedef struct {
     int64_t ldfv;
 } colpass_args;
 
-static int drive_colpass(const colpass_args *a, int threads, double sums[2]) {
-    const int64_t nblocks = (a->rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK;
-    sums[0] = sums[1] = 0.0;
-    if (nblocks == 0) return 0;
-    double *part = (double *)calloc((size_t)nblocks * 2, sizeof(double));
-    if (!part) return -1;
+static int64_t n_blocks(int64_t rows) { return (rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK; }
+
+static double rowpass_block(const rowpass_args *a, int64_t b) {
+    const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+    return a->table->rowpass(&a->A, r0, r1, a->nc, a->x, a->ldx, a->r, a->ldr, a->res, a->ldres, a->w, a->wmode,
+                             a->ldw, a->y, a->ldy, a->want_sq);
+}
+
+static void colpass_block(const colpass_args *a, int64_t b, double *part) {
+    const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
+    a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower, a->ldlo, a->hi,
+                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, part);
+}
+
+/* Run a column pass (cp, may be NULL) and then a row pass (rp, may be NULL) -- one SART step when
+ * both are given -- in a single parallel region: the worker threads wake once per step, and the
+ * implicit barrier of the first loop orders the passes. Each block's partial sums go to their own
+ * slot and are added in block order: the result does not depend on the thread count.
+ * out[0], out[1]: the column pass's sums; out[2]: the row pass's. Returns -1 when out of memory. */
+static int drive(const colpass_args *cp, const rowpass_args *rp, int threads, double out[3]) {
+    const int64_t nc_blocks = cp ? n_blocks(cp->rows) : 0, nr_blocks = rp ? n_blocks(rp->rows) : 0;
+    double *cpart = (double *)calloc((size_t)(2 * nc_blocks + nr_blocks + 1), sizeof(double));
+    if (!cpart) return -1;
+    double *rpart = cpart + 2 * nc_blocks;
 #ifdef _OPENMP
-    if (threads > 1 && nblocks > 1) {
+    if (threads > 1 && nc_blocks + nr_blocks > 1) {
         g_omp_used = 1;
-#pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
-        for (int64_t b = 0; b < nblocks; b++) {
-            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
-            a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower,
-                              a->ldlo, a->hi, a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv,
-                              part + 2 * b);
+#pragma omp parallel num_threads(threads)
+        {
+#pragma omp for schedule(dynamic, 4)
+            for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
+#pragma omp for schedule(dynamic, 4)
+            for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
         }
     } else
 #endif
     {
-        (void)threads;
-        for (int64_t b = 0; b < nblocks; b++) {
-            const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
-            a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower,
-                              a->ldlo, a->hi, a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv,
-                              part + 2 * b);
-        }
+        (void)threads; /* one thread: no OpenMP region at all (fork safety, see native.py) */
+        for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
+        for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
     }
-    for (int64_t b = 0; b < nblocks; b++) {
-        sums[0] += part[2 * b];
-        sums[1] += part[2 * b + 1];
+    out[0] = out[1] = out[2] = 0.0;
+    for (int64_t b = 0; b < nc_blocks; b++) {
+        out[0] += cpart[2 * b];
+        out[1] += cpart[2 * b + 1];
     }
-    free(part);
+    for (int64_t b = 0; b < nr_blocks; b++) out[2] += rpart[b];
+    free(cpart);
     return 0;
 }
 
@@ -238,58 +224,114 @@ static int check_same_ld(int64_t ld, int64_t other, int present, const char *wha
     return 0;
 }
 
+#define ROWPASS_BUFFERS 8
+#define COLPASS_BUFFERS 10
+
+/* Parse rowpass's argument tuple into `a`, holding its buffers in v (released by the caller,
+ * also on error). */
+static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BUFFERS]) {
+    PyObject *o_indptr, *o_indices, *o_data, *o_x, *o_r, *o_res, *o_w, *o_y;
+    long long rows, n_x, ldx, ldr, ldres, ldw, ldy;
+    int nc, wmode, want_sq;
+    memset(v, 0, ROWPASS_BUFFERS * sizeof(Py_buffer));
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOLOiLOLp", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_x, &n_x,
+                          &ldx, &o_r, &ldr, &o_res, &ldres, &o_w, &wmode, &ldw, &o_y, &ldy, &want_sq))
+        return -1;
+    if (rows < 0 || n_x < 0) {
+        PyErr_SetString(PyExc_ValueError, "negative size");
+        return -1;
+    }
+    if (check_lanes(nc, ldx, "x") < 0) return -1;
+    if (wmode < 0 || wmode > 2) {
+        PyErr_Format(PyExc_ValueError, "wmode must be 0, 1 or 2, got %d", wmode);
+        return -1;
+    }
+    if (check_same_ld(ldx, ldr, o_r != Py_None, "r") < 0 || check_same_ld(ldx, ldres, o_res != Py_None, "res") < 0 ||
+        check_same_ld(ldx, ldy, o_y != Py_None, "y") < 0 ||
+        check_same_ld(ldx, ldw, o_w != Py_None && wmode == 2, "w") < 0)
+        return -1;
+    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
+        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
+        get_buffer(o_x, &v[3], 0, 0, "x", block_bytes(n_x, ldx, nc, 1)) < 0 ||
+        get_buffer(o_r, &v[4], 0, 1, "r", block_bytes(rows, ldr, nc, 0)) < 0 ||
+        get_buffer(o_res, &v[5], 1, 1, "res", block_bytes(rows, ldres, nc, 0)) < 0 ||
+        get_buffer(o_w, &v[6], 0, 1, "w", wmode == 2 ? block_bytes(rows, ldw, nc, 0) : (Py_ssize_t)(rows * 4)) < 0 ||
+        get_buffer(o_y, &v[7], 1, 1, "y", block_bytes(rows, ldy, nc, 0)) < 0 ||
+        check_csr(&v[0], &v[1], &v[2], rows) < 0)
+        return -1;
+    if (v[7].buf && wmode != 0 && !v[6].buf) {
+        PyErr_Format(PyExc_ValueError, "wmode %d needs w", wmode);
+        return -1;
+    }
+    rowpass_args parsed = {g_table,
+                           {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
+                           rows, nc, (const float *)v[3].buf, ldx, (const float *)v[4].buf, ldr, (float *)v[5].buf,
+                           ldres, (const float *)v[6].buf, v[6].buf ? wmode : 0, ldw, (float *)v[7].buf, ldy,
+                           want_sq};
+    *a = parsed;
+    return 0;
+}
+
+static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BUFFERS]) {
+    PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv;
+    long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
+    int nc;
+    double lo, hi;
+    memset(v, 0, COLPASS_BUFFERS * sizeof(Py_buffer));
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y, &ldy,
+                          &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv))
+        return -1;
+    if (rows < 0 || n_y < 0) {
+        PyErr_SetString(PyExc_ValueError, "negative size");
+        return -1;
+    }
+    if (check_lanes(nc, ldy, "y") < 0 || check_same_ld(ldy, ldx, 1, "x") < 0 ||
+        check_same_ld(ldy, ldlo, o_lower != Py_None, "lower") < 0 ||
+        check_same_ld(ldy, ldhi, o_upper != Py_None, "upper") < 0 ||
+        check_same_ld(ldy, ldfv, o_fl != Py_None, "fixed_values") < 0)
+        return -1;
+    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
+        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
+        get_buffer(o_y, &v[3], 0, 0, "y", block_bytes(n_y, ldy, nc, 1)) < 0 ||
+        get_buffer(o_x, &v[4], 1, 0, "x", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        get_buffer(o_step, &v[5], 0, 0, "step", (Py_ssize_t)(rows * 4)) < 0 ||
+        get_buffer(o_lower, &v[6], 0, 1, "lower", block_bytes(rows, ldlo, nc, 0)) < 0 ||
+        get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
+        get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
+        (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
+        check_csr(&v[0], &v[1], &v[2], rows) < 0)
+        return -1;
+    colpass_args parsed = {g_table,
+                           {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
+                           rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
+                           (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
+                           (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv};
+    *a = parsed;
+    return 0;
+}
+
 PyDoc_STRVAR(rowpass_doc,
              "rowpass(indptr, indices, data, rows, nc, x, n_x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, "
              "want_sq) -> float\n\n"
              "t = A x (- r); res = t; y = w o t; returns sum(t**2) in float64 (0 unless want_sq).");
 
 static PyObject *py_rowpass(PyObject *self, PyObject *args) {
-    PyObject *o_indptr, *o_indices, *o_data, *o_x, *o_r, *o_res, *o_w, *o_y;
-    long long rows, n_x, ldx, ldr, ldres, ldw, ldy;
-    int nc, wmode, want_sq;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOLOiLOLp", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_x, &n_x,
-                          &ldx, &o_r, &ldr, &o_res, &ldres, &o_w, &wmode, &ldw, &o_y, &ldy, &want_sq))
-        return NULL;
-    if (rows < 0 || n_x < 0 || check_lanes(nc, ldx, "x") < 0) return NULL;
-    if (wmode < 0 || wmode > 2) return PyErr_Format(PyExc_ValueError, "wmode must be 0, 1 or 2, got %d", wmode);
-    if (check_same_ld(ldx, ldr, o_r != Py_None, "r") < 0 || check_same_ld(ldx, ldres, o_res != Py_None, "res") < 0 ||
-        check_same_ld(ldx, ldy, o_y != Py_None, "y") < 0 ||
-        check_same_ld(ldx, ldw, o_w != Py_None && wmode == 2, "w") < 0)
-        return NULL;
-    Py_buffer v[8];
-    memset(v, 0, sizeof v);
-    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
-        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
-        get_buffer(o_x, &v[3], 0, 0, "x", block_bytes(n_x, ldx, nc, 1)) < 0 ||
-        (o_r != Py_None && check_lanes(nc, ldr, "r") < 0) ||
-        get_buffer(o_r, &v[4], 0, 1, "r", block_bytes(rows, ldr, nc, 0)) < 0 ||
-        (o_res != Py_None && check_lanes(nc, ldres, "res") < 0) ||
-        get_buffer(o_res, &v[5], 1, 1, "res", block_bytes(rows, ldres, nc, 0)) < 0 ||
-        (o_w != Py_None && wmode == 2 && check_lanes(nc, ldw, "w") < 0) ||
-        get_buffer(o_w, &v[6], 0, 1, "w", wmode == 2 ? block_bytes(rows, ldw, nc, 0) : (Py_ssize_t)(rows * 4)) < 0 ||
-        (o_y != Py_None && check_lanes(nc, ldy, "y") < 0) ||
-        get_buffer(o_y, &v[7], 1, 1, "y", block_bytes(rows, ldy, nc, 0)) < 0 ||
-        check_csr(&v[0], &v[1], &v[2], rows) < 0) {
-        release(v, 8);
+    Py_buffer v[ROWPASS_BUFFERS];
+    rowpass_args a;
+    if (parse_rowpass(args, &a, v) < 0) {
+        release(v, ROWPASS_BUFFERS);
         return NULL;
     }
-    if (v[7].buf && wmode != 0 && !v[6].buf) {
-        release(v, 8);
-        return PyErr_Format(PyExc_ValueError, "wmode %d needs w", wmode);
-    }
-    rowpass_args a = {g_table,
-                      {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
-                      rows, nc, (const float *)v[3].buf, ldx, (const float *)v[4].buf, ldr, (float *)v[5].buf,
-                      ldres, (const float *)v[6].buf, v[6].buf ? wmode : 0, ldw, (float *)v[7].buf, ldy, want_sq};
     const int threads = g_threads;
-    double sum;
+    double out[3];
+    int rc;
     Py_BEGIN_ALLOW_THREADS
-    sum = drive_rowpass(&a, threads);
+    rc = drive(NULL, &a, threads, out);
     Py_END_ALLOW_THREADS
-    release(v, 8);
-    if (sum < 0.0) return PyErr_NoMemory();
-    return PyFloat_FromDouble(sum);
+    release(v, ROWPASS_BUFFERS);
+    if (rc < 0) return PyErr_NoMemory();
+    return PyFloat_FromDouble(out[2]);
 }
 
 PyDoc_STRVAR(colpass_doc,
@@ -298,57 +340,51 @@ PyDoc_STRVAR(colpass_doc,
              "SART's second pass on A = P^T, in place on x.");
 
 static PyObject *py_colpass(PyObject *self, PyObject *args) {
-    PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv;
-    long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
-    int nc;
-    double lo, hi;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y, &ldy,
-                          &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv))
-        return NULL;
-    if (rows < 0 || n_y < 0 || check_lanes(nc, ldy, "y") < 0 || check_same_ld(ldy, ldx, 1, "x") < 0 ||
-        check_same_ld(ldy, ldlo, o_lower != Py_None, "lower") < 0 ||
-        check_same_ld(ldy, ldhi, o_upper != Py_None, "upper") < 0 ||
-        check_same_ld(ldy, ldfv, o_fl != Py_None, "fixed_values") < 0)
-        return NULL;
-    Py_buffer v[9];
-    memset(v, 0, sizeof v);
-    if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
-        get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
-        get_buffer(o_y, &v[3], 0, 0, "y", block_bytes(n_y, ldy, nc, 1)) < 0 ||
-        get_buffer(o_x, &v[4], 1, 0, "x", block_bytes(rows, ldx, nc, 0)) < 0 ||
-        get_buffer(o_step, &v[5], 0, 0, "step", (Py_ssize_t)(rows * 4)) < 0 ||
-        (o_lower != Py_None && check_lanes(nc, ldlo, "lower") < 0) ||
-        get_buffer(o_lower, &v[6], 0, 1, "lower", block_bytes(rows, ldlo, nc, 0)) < 0 ||
-        (o_upper != Py_None && check_lanes(nc, ldhi, "upper") < 0) ||
-        get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
-        get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
-        check_csr(&v[0], &v[1], &v[2], rows) < 0) {
-        release(v, 9);
+    Py_buffer v[COLPASS_BUFFERS];
+    colpass_args a;
+    if (parse_colpass(args, &a, v) < 0) {
+        release(v, COLPASS_BUFFERS);
         return NULL;
     }
-    Py_buffer fv;
-    memset(&fv, 0, sizeof fv);
-    if (v[8].buf && ((o_fv != Py_None && check_lanes(nc, ldfv, "fixed_values") < 0) ||
-                     get_buffer(o_fv, &fv, 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0)) {
-        release(v, 9);
-        return NULL;
-    }
-    colpass_args a = {g_table,
-                      {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
-                      rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
-                      (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
-                      (const uint8_t *)v[8].buf, (const float *)fv.buf, ldfv};
     const int threads = g_threads;
-    double sums[2];
+    double out[3];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive_colpass(&a, threads, sums);
+    rc = drive(&a, NULL, threads, out);
     Py_END_ALLOW_THREADS
-    release(v, 9);
-    if (fv.obj) PyBuffer_Release(&fv);
+    release(v, COLPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
-    return Py_BuildValue("(dd)", sums[0], sums[1]);
+    return Py_BuildValue("(dd)", out[0], out[1]);
+}
+
+PyDoc_STRVAR(sart_step_doc,
+             "sart_step(colpass_args, rowpass_args) -> (diff_sq, old_sq, sq)\n\n"
+             "colpass(*colpass_args) then rowpass(*rowpass_args) in one parallel region (one SART step).");
+
+static PyObject *py_sart_step(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *c_args, *r_args;
+    if (!PyArg_ParseTuple(args, "O!O!", &PyTuple_Type, &c_args, &PyTuple_Type, &r_args)) return NULL;
+    Py_buffer cv[COLPASS_BUFFERS], rv[ROWPASS_BUFFERS];
+    colpass_args ca;
+    rowpass_args ra;
+    memset(rv, 0, sizeof rv);
+    if (parse_colpass(c_args, &ca, cv) < 0 || parse_rowpass(r_args, &ra, rv) < 0) {
+        release(cv, COLPASS_BUFFERS);
+        release(rv, ROWPASS_BUFFERS);
+        return NULL;
+    }
+    const int threads = g_threads;
+    double out[3];
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = drive(&ca, &ra, threads, out);
+    Py_END_ALLOW_THREADS
+    release(cv, COLPASS_BUFFERS);
+    release(rv, ROWPASS_BUFFERS);
+    if (rc < 0) return PyErr_NoMemory();
+    return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
 
 static PyObject *py_set_threads(PyObject *self, PyObject *arg) {
@@ -401,6 +437,7 @@ static PyObject *py_omp_used(PyObject *self, PyObject *unused) {
 static PyMethodDef methods[] = {
     {"rowpass", py_rowpass, METH_VARARGS, rowpass_doc},
     {"colpass", py_colpass, METH_VARARGS, colpass_doc},
+    {"sart_step", py_sart_step, METH_VARARGS, sart_step_doc},
     {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
     {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
     {"set_isa", py_set_isa, METH_O, "set_isa(name) -> name; ValueError if this CPU lacks it"},
