@@ -275,6 +275,19 @@ def test_results_are_bit_identical_across_thread_counts(defectfix_P, isa, restor
             assert np.array_equal(a, b)
 
 
+def test_products_from_several_python_threads(defectfix_P, restore_settings):
+    from concurrent.futures import ThreadPoolExecutor
+
+    native.set_threads(2)
+    op = native.NativeCSR(defectfix_P)
+    xs = [np.random.default_rng(k).random((defectfix_P.shape[1], 3), dtype=np.float32) for k in range(4)]
+    expected = [op.matvec(x) for x in xs]
+    with ThreadPoolExecutor(4) as pool:  # the GIL is released: the calls overlap
+        results = list(pool.map(lambda k: [op.matvec(xs[k]) for _ in range(10)], range(4)))
+    for k, runs in enumerate(results):
+        assert all(np.array_equal(run, expected[k]) for run in runs)
+
+
 # ------------------------------------------------------------------------------------------- SART
 
 
