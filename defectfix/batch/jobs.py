@@ -32,6 +32,7 @@ __all__ = [
     "load_views",
     "plan_jobs",
     "finished_record",
+    "split_finished",
     "remove_partial",
     "stable_metrics",
     "manifest",
@@ -293,6 +294,18 @@ def finished_record(out_dir: Path, job: Job) -> dict | None:
         return {**done["record"], "map": job.map_path}  # the same content may have moved
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
+
+
+def split_finished(out_dir: Path, jobs) -> tuple[list[Job], list[dict]]:
+    """The jobs still to run, and the records of those already done (same key, intact files)."""
+    pending, finished = [], []
+    for job in jobs:
+        record = finished_record(out_dir, job)
+        if record is None:
+            pending.append(job)
+        else:
+            finished.append(record)
+    return pending, finished
 
 
 def remove_partial(out_dir: Path) -> int:

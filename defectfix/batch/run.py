@@ -14,11 +14,11 @@ from .jobs import (
     BatchSettings,
     MapSource,
     discover_maps,
-    finished_record,
     manifest,
     plan_jobs,
     remove_partial,
     safe_name,
+    split_finished,
 )
 from .report import BatchSummary, YieldRule, summarise, write_reports
 
@@ -115,15 +115,10 @@ def run_batch(
     out_dir.mkdir(parents=True, exist_ok=True)
     removed = remove_partial(out_dir)
 
-    pending, resumed = [], set()
-    for job in jobs:
-        record = finished_record(out_dir, job) if resume else None
-        if record is None:
-            pending.append(job)
-        else:
-            records.append(record)
-            resumed.add((job.panel, job.view))
-    total = len(jobs) + len(records) - len(resumed)
+    pending, finished = split_finished(out_dir, jobs) if resume else (jobs, [])
+    records += finished
+    resumed = {(r["panel"], r["view"]) for r in finished}
+    total = len(records) + len(pending)
     if progress:
         progress(len(records), total, None)
 
