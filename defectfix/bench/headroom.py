@@ -99,10 +99,16 @@ def _recommendation(rows) -> list[str]:
         best = max(mean_gain.values())
         choice = min(h for h, g in mean_gain.items() if g >= best - 0.05)
         steps = ", ".join(f"H = {h:g} %: {g:+.2f} dB" for h, g in mean_gain.items())
+        largest = max(mean_gain)
         if best - base >= _WORTH_DB:
             verdict = f"H = {choice:g} % adds {mean_gain[choice] - base:+.2f} dB for {choice:g} % of peak brightness"
         else:
-            verdict = (f"no headroom adds {_WORTH_DB} dB (best {best - base:+.2f} dB): keep H = 0, full brightness")
+            verdict = (f"no headroom adds {_WORTH_DB} dB (best: H = {choice:g} %, {best - base:+.2f} dB): keep H = 0, "
+                       "full brightness")
+        if choice < largest and mean_gain[largest] < best:
+            verdict += (f"; beyond H = {choice:g} % the gain falls ({mean_gain[largest] - base:+.2f} dB at "
+                        f"{largest:g} %), likely because hot sub-pixels stand out more on dimmed content (the share "
+                        "left at 0 rises with H)")
         verdict += (f"; at H = 0 the correction leaves {top:.2f} % of the sub-pixels it moves at 1 (the bound "
                     f"headroom relaxes) and {bottom:.2f} % at 0")
         lines.append(f"- {density} (mean gain over the images; {steps}): {verdict}")
