@@ -28,18 +28,25 @@ from defectfix.projection import build_eyebox_projection, build_projection
 # ---------------------------------------------------------------------------- the oracle
 
 def dense_sart(matrix, m0, mask, values, iterations, *, relaxation=1.0, weights="full", clip=False, start=None):
-    """SART transcribed densely from eq. S.5/S.6 (float64): panel (H, W, 3) after ``iterations``."""
+    """SART transcribed from eq. S.5/S.6 (float64): panel (H, W, 3) after ``iterations``.
+
+    Dense NumPy for small matrices; a float64 scipy copy of P for the ray-traced ones (the same
+    transcription, only the storage differs).
+    """
     H, W = m0.shape[:2]
-    A = np.asarray(matrix.toarray(), dtype=np.float64)
+    if matrix.shape[0] * matrix.shape[1] <= 4_000_000:
+        A = np.asarray(matrix.toarray(), dtype=np.float64)
+    else:
+        A = sp.csr_array(matrix, dtype=np.float64)
     fm = mask.reshape(H * W, 3)
     fv = np.asarray(values, dtype=np.float64).reshape(H * W, 3)
-    col = A.sum(axis=0)
+    col = np.asarray(A.sum(axis=0)).reshape(-1)
     v = np.divide(1.0, col, out=np.zeros_like(col), where=col > 0)[:, None]
     if weights == "full":
-        row = A.sum(axis=1)
+        row = np.asarray(A.sum(axis=1)).reshape(-1)
         w = np.divide(1.0, row, out=np.zeros_like(row), where=row > 0)[:, None]
     else:  # 'free': row sums over the free columns, per channel
-        row = A @ (~fm).astype(np.float64)
+        row = np.asarray(A @ (~fm).astype(np.float64))
         w = np.divide(1.0, row, out=np.zeros_like(row), where=row > 0)
     target = A @ np.asarray(m0, dtype=np.float64).reshape(H * W, 3)
     if start is None:
