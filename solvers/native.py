@@ -102,7 +102,8 @@ _forked_child = False
 
 
 def available() -> bool:
-    """Whether the compiled extension imported (``pip install -e .`` with a C compiler builds it)."""
+    """Whether the compiled extension imported (``pip install -e .`` builds it with a C
+    compiler)."""
     return _kernels is not None
 
 
@@ -214,8 +215,9 @@ def set_threads(n: int | None = None) -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise OptionError(f"threads must be a positive integer, got {n!r}")
     if _forked_child and n > 1:
-        logger.warning("native kernels: this process was forked after OpenMP threads ran; staying on "
-                       "1 thread (GNU OpenMP is not fork-safe; start workers with 'spawn' or 'forkserver')")
+        logger.warning("native kernels: this process was forked after OpenMP threads ran; "
+                       "staying on 1 thread (GNU OpenMP is not fork-safe; start workers with "
+                       "'spawn' or 'forkserver')")
         n = 1
     return int(_kernels.set_threads(int(n)))
 
@@ -263,8 +265,9 @@ def _float_block(a, rows: int, what: str) -> tuple[np.ndarray, bool]:
     if arr.ndim not in (1, 2) or arr.shape[0] != rows:
         raise OperatorError(f"{what} must have shape ({rows}, C) or ({rows},), got {arr.shape}")
     if arr.dtype.kind != "f":
-        raise OperatorError(f"{what} must be a real floating-point array (float32 is used as it is, "
-                            f"other float dtypes are converted to float32), got dtype {arr.dtype}")
+        raise OperatorError(f"{what} must be a real floating-point array (float32 is used as "
+                            f"it is, other float dtypes are converted to float32), got dtype "
+                            f"{arr.dtype}")
     flat = arr.ndim == 1
     arr = np.ascontiguousarray(arr[:, None] if flat else arr, dtype=np.float32)
     return arr, flat
@@ -278,8 +281,8 @@ def _output(out, shape: tuple[int, int], flat: bool, what: str) -> np.ndarray:
     if (not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != want
             or not out.flags.c_contiguous or not out.flags.writeable):
         got = f"{type(out).__name__} {getattr(out, 'dtype', '')} {getattr(out, 'shape', '')}"
-        raise OperatorError(f"out of {what} must be a writeable C-contiguous float32 array of shape "
-                            f"{want}, got {got.strip()}")
+        raise OperatorError(f"out of {what} must be a writeable C-contiguous float32 array of "
+                            f"shape {want}, got {got.strip()}")
     return out.reshape(shape)
 
 
@@ -309,8 +312,8 @@ class _CSR:
 
     def rowpass(self, nc, x, ldx, r=None, ldr=0, res=None, ldres=0, w=None, wmode=0, ldw=0, y=None,
                 ldy=0, want_sq=False) -> float:
-        return _kernels.rowpass(self.indptr, self.indices, self.data, self.rows, nc, x, self.cols, ldx,
-                                r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq)
+        return _kernels.rowpass(self.indptr, self.indices, self.data, self.rows, nc, x, self.cols,
+                                ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq)
 
     def segment_sums(self) -> np.ndarray:
         """Sum of every row in float64, shape (rows,); 0 for an empty row."""
@@ -318,18 +321,20 @@ class _CSR:
         counts = np.diff(self.indptr)
         nonempty = counts > 0
         if self.data.size:
-            out[nonempty] = np.add.reduceat(self.data.astype(np.float64), self.indptr[:-1][nonempty])
+            starts = self.indptr[:-1][nonempty]
+            out[nonempty] = np.add.reduceat(self.data.astype(np.float64), starts)
         return out
 
 
 def _canonical_csr(matrix) -> sp.csr_array:
     if not sp.issparse(matrix):
-        raise OperatorError(f"NativeCSR needs a scipy sparse array or matrix, got {type(matrix).__name__}")
+        raise OperatorError("NativeCSR needs a scipy sparse array or matrix, got "
+                            f"{type(matrix).__name__}")
     if matrix.ndim != 2:
         raise OperatorError(f"NativeCSR needs a 2-D matrix, got shape {matrix.shape}")
     if np.dtype(matrix.dtype).kind != "f":
-        raise OperatorError(f"NativeCSR needs real floating-point values (converted to float32), got "
-                            f"dtype {matrix.dtype}")
+        raise OperatorError("NativeCSR needs real floating-point values (converted to float32), "
+                            f"got dtype {matrix.dtype}")
     m, n = matrix.shape
     if m > _INT32_MAX or n > _INT32_MAX:
         raise OperatorError(f"NativeCSR stores int32 indices: shape {matrix.shape} is too large")
@@ -344,7 +349,8 @@ def _check_structure(csr: sp.csr_array) -> None:
     """Row pointers monotone from 0 to nnz and column indices in range: the C side trusts both."""
     m, n = csr.shape
     indptr, indices = csr.indptr, csr.indices
-    if indptr.shape != (m + 1,) or indptr[0] != 0 or indptr[-1] != indices.size or np.any(np.diff(indptr) < 0):
+    if (indptr.shape != (m + 1,) or indptr[0] != 0 or indptr[-1] != indices.size
+            or np.any(np.diff(indptr) < 0)):
         raise OperatorError("malformed CSR matrix: row pointers are not monotone from 0 to nnz")
     if indices.size and (indices.min() < 0 or indices.max() >= n):
         raise OperatorError(f"malformed CSR matrix: column indices outside [0, {n})")
@@ -416,8 +422,8 @@ class NativeCSR:
         else:
             transposed = _canonical_csr(transpose)
             if transposed.shape != (n, m):
-                raise OperatorError(f"transpose of a ({m}, {n}) matrix must have shape ({n}, {m}), got "
-                                    f"{transposed.shape}")
+                raise OperatorError(f"transpose of a ({m}, {n}) matrix must have shape ({n}, {m}), "
+                                    f"got {transposed.shape}")
             _check_structure(transposed)
         self._pt = _CSR(transposed.indptr, transposed.indices, transposed.data, n, m)
 
@@ -453,10 +459,11 @@ class NativeCSR:
         if r is not None:
             r2, r_flat = _float_block(r, a.rows, f"target of {what}")
             if r2.shape[1] != c or r_flat != flat:
-                raise OperatorError(f"target of {what} must have shape {(a.rows, c) if not flat else (a.rows,)}, "
-                                    f"got {np.shape(r)}")
+                want = (a.rows,) if flat else (a.rows, c)
+                raise OperatorError(f"target of {what} must have shape {want}, got {np.shape(r)}")
         y = _output(out, (a.rows, c), flat, what)
-        if out is not None and (np.may_share_memory(y, x2) or (r2 is not None and np.may_share_memory(y, r2))):
+        if out is not None and (np.may_share_memory(y, x2)
+                                or (r2 is not None and np.may_share_memory(y, r2))):
             raise OperatorError(f"out of {what} must not overlap its input")
         result = out if out is not None else (y[:, 0] if flat else y)
         sq = 0.0
@@ -553,8 +560,9 @@ class NativeCSR:
     def sart(self, target, *, row_weights, step, lower=0.0, upper=1.0, fixed_mask=None,
              fixed_values=None, store_residual: bool = False) -> "SARTPlan":
         """A :class:`SARTPlan` on this operator (see there for the parameters)."""
-        return SARTPlan(self, target, row_weights=row_weights, step=step, lower=lower, upper=upper,
-                        fixed_mask=fixed_mask, fixed_values=fixed_values, store_residual=store_residual)
+        return SARTPlan(self, target, row_weights=row_weights, step=step, lower=lower,
+                        upper=upper, fixed_mask=fixed_mask, fixed_values=fixed_values,
+                        store_residual=store_residual)
 
 
 # -------------------------------------------------------------------------------------- SART plan
@@ -584,6 +592,19 @@ class SARTPlan:
         Keep ``P x - r`` of the current iterate (:attr:`residual`); costs one more write of an
         (M, C) array per iteration (default False).
 
+    Attributes
+    ----------
+    shape : tuple of int
+        (N, C), the iterate's shape.
+    n_channels : int
+        C.
+    iteration : int
+        Steps since the last :meth:`start`.
+    objective : float or None
+        ``0.5 ||P x - r||_F^2`` of the current iterate (None before :meth:`start`).
+    change : float
+        Relative change of the last step (inf after :meth:`start`).
+
     Raises
     ------
     OperatorError
@@ -598,9 +619,10 @@ class SARTPlan:
 
     the second pass over ``P^T`` (column-parallel: gather, step, clip and fix, and the float64
     norms of the change), then the row pass over ``P`` that the next step starts from (and that
-    gives this iterate's objective), both in one OpenMP region (the threads wake once per step). Exactly :class:`~solvers.SART`'s update (``tests/
-    test_native.py`` compares both with a dense transcription), in float32 with float64 norms;
-    on AVX2 the step is one fused multiply-add. Channels are padded to 4 floats when C >= 3.
+    gives this iterate's objective), both in one OpenMP region (the threads wake once per
+    step). Exactly :class:`~solvers.SART`'s update (``tests/test_native.py`` compares both, and
+    a dense transcription), in float32 with float64 norms; on AVX2 the step is one fused
+    multiply-add. Channels are padded to 4 floats when C >= 3.
 
     The iterate is taken as given by :meth:`start` (:class:`~solvers.SART` projects its start
     first). A plan is not thread-safe.
@@ -616,7 +638,8 @@ class SARTPlan:
         r, _ = _float_block(target, m, "SART target")
         c = r.shape[1]
         if not 1 <= c <= 4:
-            raise OperatorError(f"SARTPlan handles 1 to 4 channels, got a target of shape {np.shape(target)}")
+            raise OperatorError("SARTPlan handles 1 to 4 channels, got a target of shape "
+                                f"{np.shape(target)}")
         self.shape = (n, c)
         self.n_channels = c
         self._ld = ld = 4 if c >= 3 else c
@@ -630,7 +653,8 @@ class SARTPlan:
         elif w.shape == (m, c):
             self._w, self._wmode = _padded(w.astype(np.float32, copy=False), ld), 2
         else:
-            raise OperatorError(f"row_weights must have shape ({m},), ({m}, 1) or ({m}, {c}), got {w.shape}")
+            raise OperatorError(f"row_weights must have shape ({m},), ({m}, 1) or ({m}, {c}), "
+                                f"got {w.shape}")
 
         s = np.asarray(step)
         if s.dtype.kind != "f" or s.shape not in ((n,), (n, 1)):
@@ -652,9 +676,10 @@ class SARTPlan:
                     raise OperatorError("fixed_mask needs fixed_values")
                 values = np.asarray(fixed_values)
                 if values.dtype.kind not in "fiub" or values.shape != (n, c):
-                    raise OperatorError(f"fixed_values must be a real array of shape ({n}, {c}), got "
-                                        f"{values.dtype} {values.shape}")
-                bits = (mask.astype(np.uint8) << np.arange(c, dtype=np.uint8)).sum(axis=1, dtype=np.uint8)
+                    raise OperatorError(f"fixed_values must be a real array of shape ({n}, {c}), "
+                                        f"got {values.dtype} {values.shape}")
+                lane_bits = mask.astype(np.uint8) << np.arange(c, dtype=np.uint8)  # bit c: lane c
+                bits = lane_bits.sum(axis=1, dtype=np.uint8)
                 self._fixed_lanes = np.ascontiguousarray(bits)
                 self._fixed_values = _padded(np.where(mask, values, 0).astype(np.float32), ld)
 
@@ -663,11 +688,11 @@ class SARTPlan:
         self._res = np.zeros((m, ld), dtype=np.float32) if store_residual else None
         # The two passes' arguments, fixed for the plan's life (the buffers are updated in place).
         p, pt = operator._p, operator._transposed("SARTPlan")
-        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r, ld, self._res, ld,
-                          self._w, self._wmode, ld, self._y, ld, True)
-        self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x, ld, self._step,
-                          self._lo, self._lower, ld, self._hi, self._upper, ld, self._fixed_lanes,
-                          self._fixed_values, ld)
+        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r, ld,
+                          self._res, ld, self._w, self._wmode, ld, self._y, ld, True)
+        self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x,
+                          ld, self._step, self._lo, self._lower, ld, self._hi, self._upper, ld,
+                          self._fixed_lanes, self._fixed_values, ld)
         self.iteration = 0
         self.objective: float | None = None
         self.change = math.inf
@@ -683,7 +708,8 @@ class SARTPlan:
         try:
             full = np.broadcast_to(b, (n, c))
         except ValueError:
-            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape {b.shape}") from None
+            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape "
+                                f"{b.shape}") from None
         return 0.0, _padded(full.astype(np.float32), self._ld)
 
     # ------------------------------------------------------------------ passes
@@ -748,7 +774,8 @@ class SARTPlan:
         objectives, changes : ndarray of float64, shape (K,)
             Per iteration done (K <= ``iterations``).
         """
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        if (isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer))
+                or iterations < 0):
             raise OptionError(f"iterations must be a non-negative integer, got {iterations!r}")
         objectives, changes = [], []
         for _ in range(int(iterations)):
