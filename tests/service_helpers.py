@@ -6,6 +6,7 @@ Every server listens on 127.0.0.1 only, and every request has a timeout.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -254,7 +255,7 @@ def require_chromium() -> str:
         path = shutil.which(name)
         if path:
             return path
-    message = "no chromium (apt-get install -y chromium)"
+    message = "no chromium: install it with apt-get update && apt-get install -y chromium"
     if os.environ.get("CI"):
         pytest.fail(message + "; .ci/run must install it")
     pytest.skip(message)
@@ -363,3 +364,111 @@ def reset_peak_memory(pid: int) -> bool:
     except OSError:
         return False
     return True
+
+
+class Browser:
+    """Headless Chromium driven over the DevTools protocol: one page, real navigation and forms.
+
+    Parameters
+    ----------
+    binary : str
+        From :func:`require_chromium`.
+    profile : Path
+        A fresh user-data folder (Chromium writes its DevTools port there).
+    """
+
+    def __init__(self, binary: str, profile: Path, *, width: int = 1280, height: int = 900, timeout: float = 60.0):
+        from websockets.sync.client import connect
+
+        self.timeout = timeout
+        profile.mkdir(parents=True, exist_ok=True)
+        self.process = subprocess.Popen(
+            [binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0",
+             "--remote-allow-origins=*", f"--window-size={width},{height}", "about:blank"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + timeout
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                self.close()
+                raise RuntimeError("chromium did not open its DevTools port")
+            time.sleep(0.05)
+        port = int(port_file.read_text().split()[0])
+        pages = [t for t in httpx.get(f"http://127.0.0.1:{port}/json/list", timeout=10).json() if t["type"] == "page"]
+        self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=None, open_timeout=timeout).__enter__()
+        self._id = 0
+        self.events: list[dict] = []
+        for domain in ("Page.enable", "Runtime.enable", "Log.enable"):
+            self.call(domain)
+
+    def call(self, method: str, **params):
+        self._id += 1
+        self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            message = json.loads(self.ws.recv(timeout=self.timeout))
+            if message.get("id") == self._id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message.get("result", {})
+            self.events.append(message)
+
+    def wait_for(self, event: str) -> dict:
+        """The next `event` (e.g. 'Page.loadEventFired'), including one already received."""
+        for i, message in enumerate(self.events):
+            if message.get("method") == event:
+                return self.events.pop(i)
+        deadline = time.monotonic() + self.timeout
+        while time.monotonic() < deadline:
+            message = json.loads(self.ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if message.get("method") == event:
+                return message
+            self.events.append(message)
+        raise TimeoutError(f"no {event} in {self.timeout} s")
+
+    def _forget(self, event: str) -> None:
+        self.events = [m for m in self.events if m.get("method") != event]
+
+    def open(self, url: str) -> None:
+        self._forget("Page.loadEventFired")
+        self.call("Page.navigate", url=url)
+        self.wait_for("Page.loadEventFired")
+
+    def evaluate(self, expression: str):
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        if "exceptionDetails" in result:
+            raise RuntimeError(f"{expression}: {result['exceptionDetails']}")
+        return result["result"].get("value")
+
+    def act(self, expression: str) -> None:
+        """Run `expression` (a click, a form submit) and wait for the page it loads."""
+        self._forget("Page.loadEventFired")
+        self.evaluate(expression)
+        self.wait_for("Page.loadEventFired")
+
+    def console(self) -> list[str]:
+        """Texts of the browser log entries so far (CSP violations show up here)."""
+        return [m["params"]["entry"].get("text", "") for m in self.events if m.get("method") == "Log.entryAdded"]
+
+    def screenshot(self, path: Path, *, full_page: bool = True) -> None:
+        import base64
+
+        params = {"format": "png"}
+        if full_page:
+            size = self.call("Page.getLayoutMetrics")["cssContentSize"]
+            params.update(captureBeyondViewport=True,
+                          clip={"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1})
+        path.write_bytes(base64.b64decode(self.call("Page.captureScreenshot", **params)["data"]))
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.ws.close()
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=10)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

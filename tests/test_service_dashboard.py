@@ -1,13 +1,19 @@
-"""The dashboard in headless Chromium: the yield it shows is the API's; screenshots for the docs."""
+"""The dashboard in headless Chromium: the yield it shows is the API's; login, lot view; screenshots.
+
+The second test drives Chromium over the DevTools protocol like a yield engineer: reads are
+private, so it logs in on the form, opens a lot whose panels share a dead driver column, checks
+that the heat maps and the histogram are drawn (and that the browser logged no CSP violation),
+saves ``benchmarks/results/service_lot.png`` (with DEFECTFIX_RECORD_RESULTS=1) and logs out.
+"""
 
 from html.parser import HTMLParser
 
 import numpy as np
 import pytest
 
-from defectfix.defects import DefectMap
-from service_helpers import RESULTS, WRITE, chromium, register, require_chromium, running_service, small_map, \
-    wait_job
+from defectfix.defects import Defect, DefectMap
+from service_helpers import READ_KEY, RESULTS, WRITE, Browser, chromium, register, require_chromium, \
+    running_service, small_map, wait_job
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -97,3 +103,66 @@ def test_dashboard_shows_the_api_yield_and_the_panel_images(tmp_path):
     for name in shots:
         image = iio.imread(RESULTS / name)
         assert image.shape[:2] == (900, 1280) and np.ptp(image) > 100  # a page, not a blank
+
+
+def test_browser_logs_in_opens_a_lot_with_its_heat_map_and_logs_out(tmp_path):
+    binary = require_chromium()
+    lot = "LOT-COLUMN"
+    with running_service(tmp_path / "svc", env={"DEFECTFIX_PUBLIC_READ": "false"}) as server, \
+            server.client(headers={"X-API-Key": READ_KEY}) as client:
+        ids = []
+        for i in range(8):  # a dead driver column at x=120 on every panel, random defects around it
+            spread = [d for d in small_map(10, seed=700 + i).defects if d.x != 120]
+            defects = DefectMap(160, 90, [*spread, *(Defect.dead(120, y) for y in range(90))])
+            ids.append(register(client, f"COL-{i}", lot, defects).json()["id"])
+        for panel_id in ids[:3]:
+            job = client.post(f"/v1/panels/{panel_id}/corrections", headers=WRITE).json()
+            assert wait_job(client, job["id"], timeout=180)["status"] == "succeeded"
+        expected = client.get(f"/v1/lots/{lot}").json()
+
+        with Browser(binary, tmp_path / "cdp-profile") as browser:
+            browser.open(f"{server.url}/dashboard")
+            assert browser.evaluate("location.pathname") == "/dashboard/login"
+            browser.act(f"document.getElementById('api_key').value = {READ_KEY!r};"
+                        "document.querySelector('form.login').submit()")
+            assert browser.evaluate("location.pathname") == "/dashboard"
+            assert browser.evaluate("document.cookie") == ""  # HttpOnly: no script can read the session
+            assert browser.evaluate("document.getElementById('signed-in').textContent") == "signed in (read)"
+            browser.act(f"document.querySelector('a[href=\"/dashboard/lots/{lot}\"]').click()")
+            assert browser.evaluate("location.pathname") == f"/dashboard/lots/{lot}"
+            shown = browser.evaluate("Object.fromEntries([...document.querySelectorAll('#lot td[data-field]')]"
+                                     ".map(td => [td.dataset.field, td.textContent.trim()]))")
+            for field in ("panels", "iso_pass", "corrected_pass", "pending"):
+                assert int(shown[field]) == expected[field], field
+            images = browser.evaluate("[...document.querySelectorAll('#heatmaps img')].map(i => "
+                                      "({id: i.id, ok: i.complete && i.naturalWidth > 0, w: i.naturalWidth}))")
+            assert [i["id"] for i in images] == ["heatmap-hot", "heatmap-dead", "heatmap-stuck"]
+            assert all(i["ok"] for i in images), images
+            # the dead column is the brightest column of the dead-pixel map, as the browser decoded it
+            brightest = browser.evaluate("""(() => {
+                const img = document.getElementById('heatmap-dead');
+                const canvas = document.createElement('canvas');
+                canvas.width = img.naturalWidth; canvas.height = img.naturalHeight;
+                const ctx = canvas.getContext('2d'); ctx.drawImage(img, 0, 0);
+                const data = ctx.getImageData(0, 0, canvas.width, canvas.height).data;
+                const sums = new Array(canvas.width).fill(0);
+                for (let y = 0; y < canvas.height; y++)
+                  for (let x = 0; x < canvas.width; x++) sums[x] += data[4 * (y * canvas.width + x)];
+                return sums.indexOf(Math.max(...sums)) / canvas.width;
+            })()""")
+            assert abs(brightest - 120 / 160) < 1 / 80 + 1e-9, brightest
+            bars = browser.evaluate("document.querySelectorAll('#psnr-histogram rect.after').length")
+            assert bars >= 1
+            violations = [t for t in browser.console() if "Content Security Policy" in t or "Refused to" in t]
+            assert not violations, violations
+            RESULTS.mkdir(parents=True, exist_ok=True)
+            browser.screenshot(RESULTS / "service_lot.png")
+            browser.act("document.getElementById('logout').click()")
+            assert browser.evaluate("location.pathname") == "/dashboard/login"
+            browser.open(f"{server.url}/dashboard/lots/{lot}")
+            assert browser.evaluate("location.pathname") == "/dashboard/login"  # the session is gone
+    import imageio.v3 as iio
+
+    shot = iio.imread(RESULTS / "service_lot.png")
+    assert shot.shape[1] == 1280 and shot.shape[0] > 900 and np.ptp(shot) > 100
+    print(f"\nlot view screenshot: {RESULTS / 'service_lot.png'}")

@@ -91,11 +91,15 @@ DOCS_CSP = ("default-src 'none'; script-src 'unsafe-inline' https://cdn.jsdelivr
             "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'")
 """The interactive docs page (Swagger UI) alone loads its script and style from the CDN."""
 SECURITY_HEADERS = {"x-content-type-options": "nosniff", "x-frame-options": "DENY",
-                    "referrer-policy": "no-referrer", "cross-origin-opener-policy": "same-origin"}
+                    "referrer-policy": "same-origin", "cross-origin-opener-policy": "same-origin"}
 
 
 class _SecurityHeaders:
-    """ASGI middleware: CSP, X-Frame-Options, nosniff and no referrer on every answer, errors included."""
+    """ASGI middleware: CSP, X-Frame-Options, nosniff and a same-origin referrer on every answer, errors included.
+
+    ``same-origin``, not ``no-referrer``: with no referrer a browser posts the login form with
+    ``Origin: null``, and the same-origin check of the dashboard forms needs the real origin.
+    """
 
     def __init__(self, app, docs_path: str):
         self.app, self.docs_path = app, docs_path
