@@ -121,6 +121,8 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     bank.blended_panel(measured[0])
     blend_ms = 1e3 * (time.perf_counter() - start)
 
+    compiled = _compiled_cost(projection_for(geometry, "center", **options), defects, m0, hops=fixation_iterations)
+
     latencies = {"measured here": measured_latency_s, **{f"{ms:g} ms": ms / 1e3 for ms in latencies_ms}}
     shown = {name: shown_panels(plan, int(math.ceil(seconds * rate - 1e-9))) for name, seconds in latencies.items()}
 
@@ -210,12 +212,30 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank,
         "error_rows": error_rows,
         "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
+        "compiled": compiled,
     }
     (out_dir / "gaze.md").write_text(_markdown(rows, info))
     plotted = [*names[:3], names[4], *(n for n in names if n.startswith("re-solve") and
                                         (n.endswith("(measured here)") or n.endswith(f"({latencies_ms[2]:g} ms)")))]
     _plot(gaze, scores, plotted, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
     return {"rows": rows, "info": info}
+
+
+def _compiled_cost(projection, defects, m0, *, hops: int):
+    """Cost of one entry of a bank of compiled corrections (:mod:`defectfix.compiled`): compile
+    seconds, MiB, and ms per frame to apply; None when that package is not available."""
+    try:
+        from ..compiled import compile_correction
+    except ImportError:
+        return None
+    start = time.perf_counter()
+    compiled = compile_correction(projection, defects, hops=hops)
+    seconds = time.perf_counter() - start
+    compiled.apply(m0)  # warm
+    start = time.perf_counter()
+    compiled.apply(m0)
+    return {"compile_s": seconds, "mib": compiled.nbytes / _MiB, "apply_ms": 1e3 * (time.perf_counter() - start),
+            "hops": hops}
 
 
 def _markdown(rows, info) -> str:
@@ -293,6 +313,10 @@ def _markdown(rows, info) -> str:
         f"setup {med('setup_s'):.0f}, solve {med('solve_s'):.0f}); {1e3 * total / info['frames']:.0f} ms per frame "
         f"amortized | {info['state_mib']:.0f} MiB state (robust + current panel, P {info['projection_mib']:.1f} MiB, "
         "panel cache) |",
+        *([f"| bank of compiled corrections (`defectfix.compiled`, {c['hops']} hops; serves video) | gather, one "
+           f"sparse product, clamp | {c['apply_ms']:.0f} ms per frame; {c['compile_s']:.1f} s to compile an entry | "
+           f"{c['mib']:.1f} MiB per entry; {info['fine_bank'] * c['mib'] / 1024:.1f} GiB at 0.1 mm spacing |"]
+          if (c := info["compiled"]) else []),
         f"| re-solve + bank fallback | as above, and the bank's blend on fallback frames | as above, plus the blend "
         f"on fallback frames | {info['both_state_mib']:.0f} MiB state (bank, current panel, P, panel cache) |",
         "",
@@ -315,7 +339,8 @@ def _plot(gaze, scores, names, path, *, title: str) -> None:
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, constrained_layout=True,
                                       gridspec_kw={"height_ratios": [3, 1]})
     for name in names:
-        top.plot(times, scores[name], lw=1.0, label=name)
+        style = ":" if name.endswith("(measured here)") else "-"
+        top.plot(times, scores[name], style, lw=1.2 if style == ":" else 1.0, label=name)
     edges = np.flatnonzero(np.diff(np.r_[0, gaze.in_saccade.astype(int), 0]))
     for a, b in zip(edges[::2], edges[1::2]):
         for ax in (top, bottom):
