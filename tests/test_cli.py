@@ -157,3 +157,16 @@ def test_bad_pupils_solver_or_target_give_one_line(tmp_path, args, message):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("defectfix: error:") and message in lines[0], proc.stderr
+
+
+def test_every_benchmark_module_has_a_bench_command():
+    import pkgutil
+
+    import typer.main
+
+    import defectfix.bench
+    from defectfix.cli import app
+
+    modules = {info.name for info in pkgutil.iter_modules(defectfix.bench.__path__)}
+    commands = typer.main.get_command(app).commands["bench"].commands
+    assert set(commands) == modules

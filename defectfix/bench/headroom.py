@@ -15,9 +15,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import typer
 
-__all__ = ["register", "run_headroom"]
+__all__ = ["run_headroom"]
 
 # Smallest improvement of the gain (dB) worth giving up brightness for.
 _WORTH_DB = 0.25
@@ -158,18 +157,3 @@ def _plot(rows, path) -> None:
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def register(bench_app: typer.Typer) -> None:
-    @bench_app.command("headroom")
-    def headroom(
-        quick: bool = typer.Option(False, "--quick", help="One image, 1x retina, 15 iterations (about a minute)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """PSNR gain of the correction against the brightness headroom H (0, 2, 5, 10 %)."""
-        from . import results_dir
-
-        out_dir = out or results_dir()
-        kwargs = {"images": ("astronaut",), "retina_oversample": 1.0, "iterations": 15} if quick else {}
-        run_headroom(out_dir, **kwargs)
-        typer.echo((Path(out_dir) / "headroom.md").read_text())

@@ -125,6 +125,19 @@ def gaze(
     typer.echo((Path(out_dir) / "gaze.md").read_text())
 
 
+def headroom(
+    quick: bool = typer.Option(False, "--quick", help="One image, 1x retina, 15 iterations (about a minute)."),
+    out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+):
+    """PSNR gain of the correction against the brightness headroom H (0, 2, 5, 10 %)."""
+    from ..bench.headroom import run_headroom
+
+    out_dir = _results_dir(out)
+    kwargs = {"images": ("astronaut",), "retina_oversample": 1.0, "iterations": 15} if quick else {}
+    run_headroom(out_dir, **kwargs)
+    typer.echo((Path(out_dir) / "headroom.md").read_text())
+
+
 def runtime(
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default benchmarks/results)."),
     frames: int = typer.Option(30, min=2, help="Frames of the panning clip."),
@@ -168,7 +181,7 @@ def speed(
 
 
 BENCHMARKS = {"accuracy": accuracy, "batch": batch, "defocus": defocus, "eyebox": eyebox, "gaze": gaze,
-              "runtime": runtime, "speed": speed}
+              "headroom": headroom, "runtime": runtime, "speed": speed}
 """Command of each benchmark, by name."""
 
 
