@@ -1,0 +1,395 @@
+"""``defectfix bench compiled``: the compiled correction against per-frame SART.
+
+For each pupil set (the seed's single centred pupil, an eye-box stack), density and seed, the
+prototype panel's C_K is compiled once; then for each image the frame is corrected by SART 5,
+SART 30 (from the defective panel, clipped), optionally the reference optimum, and the compiled
+operator followed by 0, 1 or 2 clipped SART iterations. Recorded: retinal PSNR against the
+defect-free panel over each pupil's lit field (mean and worst over the pupils), per-frame time
+(scipy products, all methods timed the same way), compile time, and the operator's size against
+the bytes of P. A second table trades the drop tolerance against size, bound and PSNR.
+
+Writes ``compiled.csv``, ``compiled_tradeoff.csv``, ``compiled.md`` and ``compiled.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_compiled_bench", "register"]
+
+log = logging.getLogger(__name__)
+
+_FULL = dict(images=("astronaut", "coffee", "chelsea"), seeds=(0, 1), densities=("IV", 10.0, 100.0),
+             pupils=("center", "grid:3x3"), eyebox_densities=("IV", 10.0), reference=True,
+             tolerances=(0.0, 1e-5, 1e-4, 1e-3, 1e-2), radii=(2, 4, 8, 12))
+_QUICK = dict(images=("astronaut", "coffee"), seeds=(0,), densities=(10.0,), pupils=("center",),
+              eyebox_densities=(), reference=False, tolerances=(0.0, 1e-4, 1e-3, 1e-2), radii=(4, 8))
+
+SART_BUDGETS = (5, 30)
+COMPILED_ITERATIONS = (0, 1, 2)
+
+
+def _label(density) -> str:
+    return f"class {density}" if isinstance(density, str) else f"{density:g}x class IV"
+
+
+def _simulate(geometry, density, seed):
+    from ..defects import DefectMap
+
+    kwargs = {"iso_class": density} if isinstance(density, str) else {"density_multiplier": float(density)}
+    return DefectMap.simulate(geometry.display_width_px, geometry.display_height_px, seed=seed, **kwargs)
+
+
+class _Scorer:
+    """Retinal PSNR of panels against the frame's defect-free panel, per pupil over its lit field."""
+
+    def __init__(self, projection, m0):
+        from ..pipeline import lit_region
+
+        self.blocks = list(projection.blocks) if hasattr(projection, "blocks") else [projection]
+        self.boxes = [lit_region(b) for b in self.blocks]
+        self.references = [b.retina_image(m0)[box] for b, box in zip(self.blocks, self.boxes)]
+
+    def __call__(self, panel) -> tuple[float, float]:
+        from ..metrics import psnr
+
+        values = [psnr(ref, b.retina_image(panel)[box])
+                  for ref, b, box in zip(self.references, self.blocks, self.boxes)]
+        return float(np.mean(values)), float(np.min(values))
+
+
+def _timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None, densities=None,
+                       pupils=None, eyebox_densities=None, reference=None, tolerances=None, radii=None,
+                       hops: int = 30, echo=print) -> dict:
+    """Run the benchmark, write CSV + Markdown + PNG under ``out_dir`` and print the table.
+
+    Parameters
+    ----------
+    out_dir : path
+    quick : bool
+        The two-minute version (single pupil, 10x class IV, seed 0, two images, no reference).
+    images, seeds, densities, pupils : sequences, optional
+        Override the grid (densities: an ISO class name or a class IV multiplier; pupils: pupil
+        specs of :func:`defectfix.pupils.parse_pupils`).
+    eyebox_densities : sequence, optional
+        The densities run for the multi-pupil specs (compiling a 3 x 3 stack costs about nine
+        single-pupil compiles; 100x is left out of the default for time).
+    reference : bool, optional
+        Also solve to the reference optimum (``solvers.solve(..., method='reference')``;
+        single pupil only, several seconds per frame).
+    tolerances, radii : sequences, optional
+        The trade-off table's drop tolerances and window radii (single pupil, first density).
+    hops : int
+        K of the compiled operator and the SART budget it stands for (default 30).
+    echo : callable or None
+        Where the Markdown goes (default ``print``; None: nowhere).
+
+    Returns
+    -------
+    dict
+        ``rows``, ``tradeoff``, ``summary`` and ``seconds``.
+    """
+    import solvers
+
+    from ..compiled import clipped_sart, compile_correction
+    from ..images import test_image
+    from ..optics import DisplayGeometry
+    from ..pipeline import solver_operator
+    from ..pupils import projection_for
+    from ..resample import resample_view
+
+    config = dict(_QUICK if quick else _FULL)
+    for key, value in dict(images=images, seeds=seeds, densities=densities, pupils=pupils,
+                           eyebox_densities=eyebox_densities, reference=reference,
+                           tolerances=tolerances, radii=radii).items():
+        if value is not None:
+            config[key] = value
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    geometry = DisplayGeometry.prototype()
+    aspect = geometry.display_width_mm / geometry.display_height_mm
+    frames = {name: resample_view(test_image(name, aspect=aspect), geometry) for name in config["images"]}
+
+    rows, compiles = [], []
+    for spec in config["pupils"]:
+        projection = projection_for(geometry, spec)
+        operator = solver_operator(projection)
+        config["kernel"] = type(operator).__name__
+        p_bytes = sum(a.nbytes for a in (projection.matrix.data, projection.matrix.indices,
+                                         projection.matrix.indptr))
+        single = not hasattr(projection, "blocks")
+        scorers = {name: _Scorer(projection, m0) for name, m0 in frames.items()}
+        spec_densities = config["densities"] if single else config["eyebox_densities"]
+        for density in spec_densities:
+            for seed in config["seeds"]:
+                defects = _simulate(geometry, density, seed)
+                mask, values = defects.fixed_mask, defects.fixed_values
+                compiled, compile_s = _timed(lambda: compile_correction(projection, defects, hops=hops))
+                compiles.append({"pupils": spec, "density": _label(density), "seed": seed,
+                                 "defective_subpixels": compiled.n_defects, "compile_s": compile_s,
+                                 "colours": max(compiled.info["colours_per_channel"]),
+                                 "nnz": compiled.nnz, "megabytes": compiled.nbytes / 1e6,
+                                 "p_megabytes": p_bytes / 1e6})
+                log.info("%s %s seed %d: compiled in %.1f s", spec, _label(density), seed, compile_s)
+                for name, m0 in frames.items():
+                    score = scorers[name]
+                    base = {"pupils": spec, "density": _label(density), "seed": seed, "image": name}
+                    defective = np.where(mask, values, m0).astype(np.float32)
+
+                    def record(method, panel, seconds):
+                        mean, worst = score(panel)
+                        rows.append(dict(base, method=method, psnr_db_mean=mean, psnr_db_worst=worst,
+                                         frame_ms=1e3 * seconds))
+
+                    record("uncorrected", defective, 0.0)
+                    for k in SART_BUDGETS:
+                        panel, seconds = _timed(lambda: clipped_sart(operator, projection.matrix, m0, defective,
+                                                                      mask, values, iterations=k))
+                        record(f"SART {k}", panel, seconds)
+                    if config["reference"] and single:
+                        N = m0.shape[0] * m0.shape[1]
+                        problem = solvers.Problem(operator, projection.matrix @ m0.reshape(N, 3),
+                                                  mask.reshape(N, 3), values.reshape(N, 3))
+                        result, seconds = _timed(lambda: solvers.solve(
+                            problem, method="reference", x0=defective.reshape(N, 3), max_iter=1500,
+                            kkt_tol=1e-5))
+                        record("reference", np.asarray(result.x, np.float32).reshape(m0.shape), seconds)
+                    compiled.apply(m0, iterations=1)  # first use attaches and checks P: not per frame
+                    for k in COMPILED_ITERATIONS:
+                        panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k))
+                        record(f"compiled + {k}", panel, seconds)
+
+    tradeoff = _tradeoff(geometry, config, frames, hops)
+    summary = _summary(rows)
+    seconds = time.perf_counter() - t_start
+    _write_csv(out_dir / "compiled.csv", rows)
+    _write_csv(out_dir / "compiled_tradeoff.csv", tradeoff)
+    markdown = _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds)
+    (out_dir / "compiled.md").write_text(markdown)
+    _plot(out_dir / "compiled.png", rows, tradeoff)
+    if echo is not None:
+        echo(markdown)
+    return {"rows": rows, "compiles": compiles, "tradeoff": tradeoff, "summary": summary, "seconds": seconds}
+
+
+def _tradeoff(geometry, config, frames, hops) -> list:
+    """Window radius and drop tolerance against size, bound and PSNR (single pupil, first density)."""
+    from ..compiled import compile_correction
+    from ..pupils import projection_for
+
+    projection = projection_for(geometry, "center")
+    density = config["densities"][0]
+    defects = _simulate(geometry, density, config["seeds"][0])
+    scorers = {name: _Scorer(projection, m0) for name, m0 in frames.items()}
+    out = []
+
+    def measure(kind, value, compiled, compile_s):
+        for name, m0 in frames.items():
+            entry = {"vary": kind, "value": value, "density": _label(density), "image": name,
+                     "compile_s": compile_s, "nnz": compiled.nnz, "megabytes": compiled.nbytes / 1e6,
+                     "error_bound": compiled.error_bound(m0)}
+            for k in (0, 2):
+                entry[f"psnr_db_compiled_{k}"] = scorers[name](compiled.apply(m0, iterations=k))[0]
+            out.append(entry)
+
+    for radius in config["radii"]:
+        start = time.perf_counter()
+        compiled = compile_correction(projection, defects, hops=hops, radius=radius)
+        measure("radius", radius, compiled, time.perf_counter() - start)
+    start = time.perf_counter()
+    full = compile_correction(projection, defects, hops=hops, tolerance=min(config["tolerances"]))
+    seconds = time.perf_counter() - start
+    for tolerance in config["tolerances"]:
+        measure("tolerance", tolerance, full.truncated(tolerance) if tolerance > full.tolerance else full,
+                seconds)
+    return out
+
+
+def _summary(rows) -> dict:
+    """Per pupil set: medians over frames, and the worst margin of compiled + 2 over SART 5."""
+    out = {}
+    keyed = {}
+    for r in rows:
+        keyed.setdefault((r["pupils"], r["density"], r["seed"], r["image"]), {})[r["method"]] = r
+    for spec in dict.fromkeys(r["pupils"] for r in rows):
+        frames = [m for (s, *_), m in keyed.items() if s == spec]
+        gap30 = [f["SART 30"]["psnr_db_mean"] - f["compiled + 2"]["psnr_db_mean"] for f in frames]
+        over5 = [f["compiled + 2"]["psnr_db_mean"] - f["SART 5"]["psnr_db_mean"] for f in frames]
+        over5_worst = [f["compiled + 2"]["psnr_db_worst"] - f["SART 5"]["psnr_db_worst"] for f in frames]
+        time_ratio = [f["compiled + 2"]["frame_ms"] / (0.8 * f["SART 5"]["frame_ms"]) for f in frames]
+        out[spec] = {"frames": len(frames), "median_gap_to_sart30_db": statistics.median(gap30),
+                     "max_gap_to_sart30_db": max(gap30), "min_margin_over_sart5_db": min(over5),
+                     "min_worst_pupil_margin_over_sart5_db": min(over5_worst),
+                     "median_time_vs_4_sart_iterations": statistics.median(time_ratio)}
+    return out
+
+
+def _write_csv(path, rows):
+    if not rows:
+        path.write_text("")
+        return
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds) -> str:
+    methods = ["uncorrected", *(f"SART {k}" for k in SART_BUDGETS), "reference",
+               *(f"compiled + {k}" for k in COMPILED_ITERATIONS)]
+    present = [m for m in methods if any(r["method"] == m for r in rows)]
+    command = "defectfix bench compiled" + (" --quick" if quick else "")
+    lines = [
+        "# Compiled correction vs per-frame SART",
+        "",
+        f"`{command}` (or `python benchmarks/compiled.py{' --quick' if quick else ''}`): prototype "
+        f"(1280 x 720), 2x retina, C_{hops} (default window radius and tolerance), images "
+        f"{', '.join(config['images'])}, seeds {', '.join(map(str, config['seeds']))}. Retinal PSNR (dB) "
+        "against the defect-free panel over each pupil's lit field; for an eye-box stack the mean "
+        "over its pupils (worst pupil in the CSV). SART starts from the defective panel and clamps "
+        "every iteration; 'compiled + k' is the compiled step (clamped) then k clipped SART "
+        "iterations. Frame times: the compiled product in scipy, SART iterations in the pipeline's "
+        f"solver operator ({config.get('kernel', '?')}), every method through the same SART loop "
+        f"(`defectfix.compiled.clipped_sart`), on {platform.machine()} shared with other work (compare within this table). Total "
+        f"{seconds / 60:.1f} min.",
+        "",
+        "## PSNR (median over images and seeds) and frame time",
+        "",
+        "| pupils | density | " + " | ".join(present) + " |",
+        "|---|---|" + "---|" * len(present),
+    ]
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["pupils"], r["density"]), {}).setdefault(r["method"], []).append(r)
+    for (spec, density), by_method in groups.items():
+        cells = []
+        for m in present:
+            entries = by_method.get(m)
+            if not entries:
+                cells.append("-")
+                continue
+            psnr = statistics.median(e["psnr_db_mean"] for e in entries)
+            ms = statistics.median(e["frame_ms"] for e in entries)
+            cells.append(f"{psnr:.2f}" + (f" ({ms:.0f} ms)" if m != "uncorrected" else ""))
+        lines.append(f"| {spec} | {density} | " + " | ".join(cells) + " |")
+    if not config["reference"]:
+        lines += ["", "Reference optimum: not run in this version (several seconds per frame; "
+                  "`defectfix bench accuracy` has it)."]
+    elif any(spec != "center" for spec in config["pupils"]):
+        lines += ["", "Reference optimum: single pupil only (the eye-box stack is nine times larger)."]
+    lines += ["", "## Targets", ""]
+    for spec, s in summary.items():
+        lines.append(
+            f"- {spec} ({s['frames']} frames): compiled + 2 is {s['median_gap_to_sart30_db']:.2f} dB below "
+            f"SART {SART_BUDGETS[1]} in the median (worst {s['max_gap_to_sart30_db']:.2f} dB; target <= 0.5: "
+            f"{'met' if s['median_gap_to_sart30_db'] <= 0.5 else 'not met'}); at least "
+            f"{s['min_margin_over_sart5_db']:+.2f} dB over SART 5 on every frame (worst pupil "
+            f"{s['min_worst_pupil_margin_over_sart5_db']:+.2f} dB; target >= 0: "
+            f"{'met' if min(s['min_margin_over_sart5_db'], s['min_worst_pupil_margin_over_sart5_db']) >= 0 else 'not met'}); "
+            f"frame time {s['median_time_vs_4_sart_iterations']:.2f}x that of 4 SART iterations "
+            "(4/5 of SART 5; target <= 1).")
+    lines += ["", "## Compile", "",
+              "| pupils | density | seed | defective sub-pixels | colours | compile (s) | entries | MB | P (MB) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for c in compiles:
+        lines.append(f"| {c['pupils']} | {c['density']} | {c['seed']} | {c['defective_subpixels']} | "
+                     f"{c['colours']} | {c['compile_s']:.1f} | {c['nnz']:,} | {c['megabytes']:.1f} | "
+                     f"{c['p_megabytes']:.1f} |")
+    ten = [c for c in compiles if c["pupils"] == "center" and c["density"] == "10x class IV"]
+    if ten:
+        worst = max(c["compile_s"] for c in ten)
+        lines += ["", f"Compile time at 10x class IV, single pupil: {worst:.1f} s at most (target < 30 s: "
+                  f"{'met' if worst < 30 else 'not met'})."]
+    lines += ["", "## Trade-off: window radius and drop tolerance (single pupil, "
+              f"{tradeoff[0]['density'] if tradeoff else ''}, seed {config['seeds'][0]}; medians over images)", "",
+              "| vary | value | compile (s) | entries | MB | error bound (V-norm) | compiled + 0 | compiled + 2 |",
+              "|---|---|---|---|---|---|---|---|"]
+    grouped = {}
+    for t in tradeoff:
+        grouped.setdefault((t["vary"], t["value"]), []).append(t)
+    for (kind, value), entries in grouped.items():
+        first = entries[0]
+        p0 = statistics.median(e["psnr_db_compiled_0"] for e in entries)
+        p2 = statistics.median(e["psnr_db_compiled_2"] for e in entries)
+        bound = statistics.median(e["error_bound"] for e in entries)
+        lines.append(f"| {kind} | {value:g} | {first['compile_s']:.1f} | {first['nnz']:,} | "
+                     f"{first['megabytes']:.1f} | {bound:.3g} | {p0:.2f} | {p2:.2f} |")
+    lines += ["", "The tolerance rows truncate one compile (tolerance 0) with "
+              "`CompiledCorrection.truncated`; their compile time is that one compile's. The error bound "
+              "is `CompiledCorrection.error_bound(m0)`, on `||apply(m0, clip=False) - m_K||_V` "
+              "(docs/compiled.md).", ""]
+    return "\n".join(lines)
+
+
+def _plot(path, rows, tradeoff):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["pupils"], r["density"]), {}).setdefault(r["method"], []).append(r["psnr_db_mean"])
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    width = 0.8 / max(1, len(methods))
+    for i, m in enumerate(methods):
+        values = [statistics.median(g.get(m, [math.nan])) for g in groups.values()]
+        axes[0].bar(np.arange(len(groups)) + i * width, values, width, label=m)
+    axes[0].set_xticks(np.arange(len(groups)) + 0.4 - width / 2)
+    axes[0].set_xticklabels([f"{s}\n{d}" for s, d in groups], fontsize=8)
+    finite = [r["psnr_db_mean"] for r in rows if math.isfinite(r["psnr_db_mean"])]
+    if finite:
+        axes[0].set_ylim(min(finite) - 1, max(finite) + 1)
+    axes[0].set_ylabel("retinal PSNR vs defect-free panel (dB)")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title("median over images and seeds")
+    tol = {}
+    for t in tradeoff:
+        if t["vary"] == "tolerance":
+            tol.setdefault(t["value"], []).append(t)
+    if tol:
+        mb = [entries[0]["megabytes"] for entries in tol.values()]
+        for k, marker in ((0, "o"), (2, "s")):
+            psnr = [statistics.median(e[f"psnr_db_compiled_{k}"] for e in entries) for entries in tol.values()]
+            axes[1].plot(mb, psnr, marker=marker, label=f"compiled + {k}")
+            for x, y, value in zip(mb, psnr, tol):
+                axes[1].annotate(f"{value:g}", (x, y), fontsize=7)
+        axes[1].set_xscale("log")
+        axes[1].set_xlabel("operator size (MB)")
+        axes[1].set_ylabel("PSNR (dB)")
+        axes[1].legend(fontsize=7)
+        axes[1].set_title("drop tolerance: size vs PSNR")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def register(bench_app) -> None:
+    """Add ``compiled`` to the ``defectfix bench`` group."""
+    import typer
+
+    @bench_app.command("compiled")
+    def compiled(
+        quick: bool = typer.Option(False, "--quick", help="Single pupil, 10x class IV, two images (about two minutes)."),
+        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+    ):
+        """Compiled correction (C_K + 0/1/2 SART iterations) vs SART 5 / 30 / the reference optimum."""
+        from . import results_dir
+
+        run_compiled_bench(out or results_dir(), quick=quick, echo=typer.echo)
