@@ -101,3 +101,17 @@ def test_apply_headroom():
     image = np.array([[0.0, 0.5, 1.0]], dtype=np.float32)
     assert apply_headroom(image, 0) is image
     np.testing.assert_array_equal(apply_headroom(image, 0.25), np.array([[0.0, 0.375, 0.75]], dtype=np.float32))
+
+
+def _rows(gains_by_h, density="10x class IV"):
+    return [{"density": density, "headroom_percent": h, "gain_db": g, "at_full_percent": 1.0,
+             "at_zero_percent": 2.0} for h, g in gains_by_h.items()]
+
+
+def test_bench_recommendation_follows_the_data():
+    from defectfix.bench.headroom import _recommendation
+
+    pays = _recommendation(_rows({0: 5.0, 2: 5.3, 5: 5.6, 10: 5.62}))[0]
+    assert "H = 5 % adds +0.60 dB" in pays  # the smallest H within 0.05 dB of the best
+    flat = _recommendation(_rows({0: 5.0, 2: 5.1, 5: 5.05, 10: 4.8}))[0]
+    assert "keep H = 0" in flat and "beyond H = 2 % the gain falls" in flat
