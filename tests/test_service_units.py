@@ -108,7 +108,7 @@ def test_csv_without_size_takes_the_geometry_and_with_another_size_is_refused():
     bare = b"x,y,type,channel,state\n1,1,1,,\n"
     assert read_defect_map(bare, "csv", SMALL) == defects
     other = DefectMap(200, 90, [Defect.hot(1, 1)]).to_bytes("csv")
-    with pytest.raises(DefectMapError, match="200 x 90 panel but geometry 'small' has a 160 x 90"):
+    with pytest.raises(DefectMapError, match="width=200 but geometry 'small' has a 160 x 90"):
         read_defect_map(other, "csv", SMALL)
 
 
@@ -211,6 +211,7 @@ def test_worker_runs_jobs_on_a_dask_cluster(tmp_path):
     from defectfix.service.core.config import Settings
     from defectfix.service.core.db import Database
     from defectfix.service.core.state import ServiceState
+    from defectfix.service.api.sessions import SessionSigner
     from defectfix.service.worker import Worker, queue_correction
 
     with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=1,
@@ -223,7 +224,8 @@ def test_worker_runs_jobs_on_a_dask_cluster(tmp_path):
         artifacts = ArtifactStore(settings.resolved_artifacts_dir)
         worker = Worker(settings, db, artifacts)
         state = ServiceState(settings=settings, db=db, geometries=GeometryRegistry(), artifacts=artifacts,
-                             policy=crud.ensure_policy(db, settings.policy), worker=worker)
+                             policy=crud.ensure_policy(db, settings.policy), worker=worker,
+                             sessions=SessionSigner(None, 3600))
         panel, _ = crud.register_panel(db, serial="D1", lot="L", geometry="small",
                                        defects=DefectMap(160, 90, [Defect.dead(5, 5)]), policy=state.policy)
         worker.start()
@@ -265,7 +267,8 @@ def test_private_reads_and_no_write_key(tmp_path):
     private = Settings(data_dir=tmp_path / "a", worker_backend="none", public_read=False, read_api_keys=["r"])
     with TestClient(create_app(private)) as client:
         assert client.get("/v1/lots").status_code == 401
-        assert client.get("/dashboard").status_code == 401
+        page = client.get("/dashboard", follow_redirects=False)  # a browser goes to the login form
+        assert page.status_code == 303 and page.headers["location"] == "/dashboard/login?next=/dashboard"
         assert client.get("/v1/lots", headers={"X-API-Key": "r"}).status_code == 200
         assert client.get("/v1/health").status_code == 200  # liveness needs no key
         refused = client.post("/v1/panels", headers={"X-API-Key": "r"}, json={})
@@ -296,3 +299,130 @@ def test_run_correction_corrects_one_panel_seen_from_every_pupil(tmp_path):
     # the same panel seen from the second pupil: its PSNR is the stacked result's second pupil
     assert out["cases"][1]["psnr_db"]["panel"] == pytest.approx(
         expected.metrics["pupils"][1]["against_panel"]["corrected"]["psnr_db"])
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 14: the stream guard, intake limits, sessions, migration 0002
+# --------------------------------------------------------------------------------------------
+
+@FAST
+@given(st.integers(0, 400), st.integers(0, 2**32 - 1), st.sampled_from(["json", "csv", "png", "body"]))
+def test_stream_guard_never_trips_on_a_map_within_the_limit(count, seed, fmt):
+    from defectfix.service.bodies import StreamGuard
+
+    rng = np.random.default_rng(seed)
+    cells = rng.choice(160 * 90, size=count, replace=False)
+    kinds = rng.integers(1, 4, size=count)
+    defects = DefectMap(160, 90, [Defect(int(c % 160), int(c // 160), int(k), 0 if k == 3 else None,
+                                         int(rng.integers(0, 2)) if k == 3 else None) for c, k in zip(cells, kinds)])
+    if fmt == "body":
+        data = json.dumps({"serial": "S", "lot": "L", "geometry": "small", "defect_map": defects.to_json_dict()})
+        data = data.encode()
+    else:
+        data = defects.to_bytes(fmt)
+    guard = StreamGuard(max(count, 1))
+    for start in range(0, len(data), 997):  # any chunking
+        guard.feed(data[start:start + 997])
+    assert guard.tripped is None
+
+
+@pytest.mark.parametrize("fmt", ["json", "csv"])
+def test_stream_guard_trips_on_more_entries_than_the_limit(fmt):
+    from defectfix.service.bodies import StreamGuard
+
+    entries = [Defect.hot(i % 160, i // 160) for i in range(1000)]
+    data = DefectMap(160, 90, entries).to_bytes(fmt)
+    guard = StreamGuard(500)
+    guard.feed(data)
+    assert guard.tripped and "500 defects" in guard.tripped
+
+
+def test_intake_refuses_more_defects_than_the_panel_has_sub_pixels_before_building_the_map():
+    from defectfix.service.intake import defect_limit
+
+    tiny = SMALL.replace(display_width_px=4, display_height_px=2)
+    assert defect_limit(tiny) == 24 and defect_limit(tiny, 10) == 10 and defect_limit(SMALL) == 43_200
+    document = {"width": 4, "height": 2, "defects": [{"x": 0, "y": 0, "type": 1}] * 25}
+    with pytest.raises(DefectMapError, match="lists 25 defects, more than the 24"):
+        read_defect_map(document, "json", tiny)
+    with pytest.raises(DefectMapError, match="lists 11 defects, more than the 10"):
+        read_defect_map({**document, "defects": document["defects"][:11]}, "json", tiny, max_defects=10)
+    csv_text = b"x,y,type,channel,state\n" + b"0,0,1,,\n" * 1100
+    with pytest.raises(DefectMapError, match="1101 lines"):
+        read_defect_map(csv_text, "csv", tiny)
+    with pytest.raises(DefectMapError, match="is 300 bytes long"):
+        read_defect_map(b"x,y,type,channel,state\n" + b"1" * 300 + b"\n", "csv", SMALL)
+    for header in (b"# width=100000000000000000000\n", b"#WIDTH: 161\n", b"# height = 0\n"):
+        with pytest.raises(DefectMapError, match="but geometry .small. has a 160 x 90 panel"):
+            read_defect_map(header + b"x,y,type,channel,state\n1,1,1,,\n", "csv", SMALL)
+    assert read_defect_map(b"# width=160\n# height=90\nx,y,type,channel,state\n1,1,1,,\n", "csv", SMALL) == \
+        DefectMap(160, 90, [Defect.hot(1, 1)])
+
+
+@pytest.mark.parametrize("data,match", [
+    (b"[" * 100_000, "nests JSON too deeply"), (b'{"width": NaN}', "NaN is not a JSON number"),
+    (b'{"width": 1e400}', "1e400 is out of range"), (b'{"width": ' + b"9" * 5000 + b"}", "4300 digits"),
+    (b"\xff{}", "not UTF-8"), (b'{"width": 160,', "malformed JSON"),
+])
+def test_uploaded_json_that_cannot_be_a_map_is_a_named_error(data, match):
+    with pytest.raises(DefectMapError, match=match):
+        read_defect_map(data, "json", SMALL)
+
+
+def test_session_cookies_are_signed_expire_and_end_with_their_key():
+    from defectfix.service.api.sessions import SessionSigner
+
+    signer = SessionSigner("s" * 32, max_age_s=60)
+    roles = {"k-read": "read", "k-write": "write"}
+    value = signer.issue("k-read", "read", now=1000.0)
+    assert "k-read" not in value
+    assert signer.role(value, roles, now=1059.0) == "read"
+    assert signer.role(value, roles, now=1061.0) is None  # expired
+    assert signer.role(value, {"k-write": "write"}, now=1001.0) is None  # its key was removed
+    assert signer.role(value, {"k-read": "write"}, now=1001.0) is None  # the key's role changed
+    role, expires, key_id, signature = value.split(".")
+    assert signer.role(f"write.{expires}.{key_id}.{signature}", roles, now=1001.0) is None
+    assert signer.role(f"read.{int(expires) + 999}.{key_id}.{signature}", roles, now=1001.0) is None
+    assert SessionSigner("t" * 32, 60).role(value, roles, now=1001.0) is None  # another server's secret
+    for junk in (None, "", "a.b.c", "read.x.y.z.w", "read.notanumber.k.s"):
+        assert signer.role(junk, roles) is None
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_migration_0002_keeps_one_active_job_per_panel_of_existing_data(tmp_path, backend):
+    import contextlib
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    from defectfix.service.core.db import Database, alembic_config
+    from service_helpers import postgres_database, require_postgres
+
+    with contextlib.ExitStack() as stack:
+        url = (f"sqlite:///{tmp_path / 'x.db'}" if backend == "sqlite"
+               else stack.enter_context(postgres_database(require_postgres())))
+        db = Database(url)
+        stack.callback(db.dispose)
+        with db.engine.begin() as connection:
+            command.upgrade(alembic_config(url, connection), "0001")
+        now = "2026-01-01 00:00:00"
+        with db.engine.begin() as c:  # what PostgreSQL could store before: several active jobs per panel
+            c.execute(sa.text(f"INSERT INTO policies (id, digest, rule, created_at) VALUES (1, 'd', '{{}}', '{now}')"))
+            for panel in (1, 2):
+                c.execute(sa.text(
+                    "INSERT INTO panels (id, serial, revision, lot, geometry, width, height, map_digest, defect_map, "
+                    "iso_class, classification, iso_pass, iso_policy_id, created_at) VALUES "
+                    f"({panel}, 'S{panel}', 1, 'L', 'small', 160, 90, 'm', '{{}}', 'I', '{{}}', true, 1, '{now}')"))
+            for job, panel, status in ((1, 1, "queued"), (2, 1, "running"), (3, 1, "queued"), (4, 1, "succeeded"),
+                                       (5, 2, "queued")):
+                c.execute(sa.text("INSERT INTO jobs (id, panel_id, status, attempts, spec, policy_id, created_at) "
+                                  f"VALUES ({job}, {panel}, '{status}', 0, '{{}}', 1, '{now}')"))
+        db.upgrade()
+        with db.engine.connect() as c:
+            rows = {r.id: (r.status, r.error) for r in c.execute(sa.text("SELECT id, status, error FROM jobs"))}
+        assert rows[1] == ("queued", None) and rows[4] == ("succeeded", None) and rows[5] == ("queued", None)
+        for duplicate in (2, 3):
+            assert rows[duplicate][0] == "failed" and "duplicate of job 1" in rows[duplicate][1]
+        with pytest.raises(sa.exc.IntegrityError), db.engine.begin() as c:
+            c.execute(sa.text("INSERT INTO jobs (panel_id, status, attempts, spec, policy_id, created_at) "
+                              f"VALUES (2, 'running', 0, '{{}}', 1, '{now}')"))

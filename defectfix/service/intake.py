@@ -74,23 +74,24 @@ def _too_many(count: int, limit: int, width: int, height: int) -> DefectMapError
                           f"may have (one per sub-pixel, or the service's max_defects limit)")
 
 
-def _size_mismatch(width, height, panel_width: int, panel_height: int) -> DefectMapError:
-    return DefectMapError(f"the map is for a {width} x {height} panel but the geometry has a "
-                          f"{panel_width} x {panel_height} panel")
+def _geometry_text(geometry: DisplayGeometry) -> str:
+    return f"geometry {geometry.name!r} has a {geometry.display_width_px} x {geometry.display_height_px} panel"
 
 
-def _check_document(data: dict, width: int, height: int, limit: int) -> None:
+def _check_document(data: dict, geometry: DisplayGeometry, limit: int) -> None:
     """Size and entry count of a decoded JSON map, before the defect model sees it."""
+    width, height = geometry.display_width_px, geometry.display_height_px
     declared = (data.get("width"), data.get("height"))
     if all(type(v) is int for v in declared) and declared != (width, height):
-        raise _size_mismatch(*declared, width, height)
+        raise DefectMapError(f"the map is for a {declared[0]} x {declared[1]} panel but {_geometry_text(geometry)}")
     entries = data.get("defects")
     if isinstance(entries, list) and len(entries) > limit:
         raise _too_many(len(entries), limit, width, height)
 
 
-def _check_csv(data: bytes, width: int, height: int, limit: int) -> None:
+def _check_csv(data: bytes, geometry: DisplayGeometry, limit: int) -> None:
     """Line count and length, and any '# width=' / '# height=' line, of a CSV map (bytes scans in C)."""
+    width, height = geometry.display_width_px, geometry.display_height_px
     lines = data.count(b"\n") + (not data.endswith(b"\n"))
     if lines > limit + MAX_CSV_OTHER_LINES:
         raise DefectMapError(f"the file has {lines} lines: a map of a {width} x {height} panel has at most "
@@ -103,13 +104,13 @@ def _check_csv(data: bytes, width: int, height: int, limit: int) -> None:
         key, value = match.group(1).lower(), match.group(2)
         if value.strip() != str(expected[key]).encode():
             shown = value.decode("utf-8", "replace")[:40]
-            raise DefectMapError(f"the file says {key.decode()}={shown} but the geometry has a {width} x {height} "
-                                 f"panel")
+            raise DefectMapError(f"the file says {key.decode()}={shown} but {_geometry_text(geometry)}")
 
 
-def _parse(data, fmt: str, width: int, height: int, limit: int) -> DefectMap:
+def _parse(data, fmt: str, geometry: DisplayGeometry, limit: int) -> DefectMap:
+    width, height = geometry.display_width_px, geometry.display_height_px
     if isinstance(data, dict):
-        _check_document(data, width, height, limit)
+        _check_document(data, geometry, limit)
         return DefectMap.from_json_dict(data)
     if isinstance(data, str):
         data = data.encode()
@@ -117,7 +118,7 @@ def _parse(data, fmt: str, width: int, height: int, limit: int) -> DefectMap:
         _check_png_header(data, width, height)
         return DefectMap.from_bytes(data, fmt)
     if fmt == "csv":
-        _check_csv(data, width, height, limit)
+        _check_csv(data, geometry, limit)
         return DefectMap.from_bytes(data, fmt, width=width, height=height)
     from .bodies import decode_json
 
@@ -127,7 +128,7 @@ def _parse(data, fmt: str, width: int, height: int, limit: int) -> DefectMap:
         raise DefectMapError(f"malformed JSON: {exc}") from None
     if not isinstance(document, dict):
         raise DefectMapError(f"a defect map must be a JSON object, got {type(document).__name__}")
-    _check_document(document, width, height, limit)
+    _check_document(document, geometry, limit)
     return DefectMap.from_json_dict(document)
 
 
@@ -151,7 +152,7 @@ def read_defect_map(data, fmt: str, geometry: DisplayGeometry, *, max_defects: i
     """
     width, height = geometry.display_width_px, geometry.display_height_px
     try:
-        defects = _parse(data, fmt, width, height, defect_limit(geometry, max_defects))
+        defects = _parse(data, fmt, geometry, defect_limit(geometry, max_defects))
     except DefectMapError as error:
         message = str(error)
         for source in ("'<bytes>' ", "<bytes>: "):
