@@ -282,3 +282,16 @@ def test_eye_box_robust_batch_solves_over_the_pupil_grid(lot, views, tmp_path):
     with pytest.raises(DefectfixError, match="grid"):
         run_batch(sources, views, tmp_path / "bad", BatchSettings(geometry=lot["geometry"], pupils="grid:2x3"),
                   backend="serial")
+
+
+def test_batch_settings_take_pupils_in_every_form_and_key_them_by_meaning(lot):
+    from defectfix.errors import ProjectionError
+    from defectfix.pupils import parse_pupils
+
+    grid = [BatchSettings(geometry=lot["geometry"], pupils=p) for p in ("grid:2x2", 4, parse_pupils("grid:2x2"))]
+    assert len({s.key_text() for s in grid}) == 1 and str(grid[0].pupils) == "grid:2x2"
+    points = [BatchSettings(geometry=lot["geometry"], pupils=p) for p in ("0.5,0;-0.5,0", [(0.5, 0), (-0.5, 0)])]
+    assert points[0].key_text() == points[1].key_text() != grid[0].key_text()
+    assert BatchSettings(geometry=lot["geometry"]).key_text() != grid[0].key_text()
+    with pytest.raises(ProjectionError):
+        BatchSettings(geometry=lot["geometry"], pupils=5)
