@@ -17,7 +17,8 @@ from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
 from .metrics import ImageQuality, RetinalComparison, RetinalMetrics, compare
 from .optics import DisplayGeometry
-from .projection import EyeboxProjection, Projection, build_projection, ideal_retina
+from .projection import EyeboxProjection, Projection, ideal_retina
+from .pupils import projection_for
 from .resample import resample_view
 from .texture import as_image
 
@@ -301,8 +302,10 @@ def correct_panel(
         Default the prototype.
     projection : Projection or EyeboxProjection, optional
         A prebuilt P (reuse it across panels that share a geometry); built (or loaded from the
-        cache) with ``projection_options`` otherwise. An :class:`EyeboxProjection` (P stacked
-        over pupil positions) makes the correction eye-box robust: one panel for every pupil.
+        cache) for the centre pupil by :func:`defectfix.pupils.projection_for` with
+        ``projection_options`` otherwise (``pupil_offset_mm`` among them moves the pupil). An
+        :class:`EyeboxProjection` (P stacked over pupil positions) makes the correction eye-box
+        robust: one panel for every pupil.
     solver : str
         A name from ``solvers.available()``.
     iterations, tol : int, float
@@ -346,7 +349,10 @@ def correct_panel(
 
     start = time.perf_counter()
     if projection is None:
-        projection = build_projection(geometry, **(projection_options or {}))
+        options = dict(projection_options or {})
+        # the one builder of P for pupils; a pupil given the old way, as an offset, is one pupil
+        offset = options.pop("pupil_offset_mm", None)
+        projection = projection_for(geometry, "center" if offset is None else [offset], **options)
     timings["projection"] = time.perf_counter() - start
     blocks = _pupil_blocks(projection)
 
