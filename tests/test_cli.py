@@ -170,3 +170,41 @@ def test_every_benchmark_module_has_a_bench_command():
     modules = {info.name for info in pkgutil.iter_modules(defectfix.bench.__path__)}
     commands = typer.main.get_command(app).commands["bench"].commands
     assert set(commands) == modules
+
+
+@pytest.mark.parametrize("package", ["defectfix.cli", "defectfix.defects"])
+def test_package_modules_import_no_circle(package):
+    """Within the package, the import graph (module- and function-level imports) is acyclic and no
+    command module imports a private name of another module."""
+    import ast
+    import importlib
+    import pkgutil
+    from pathlib import Path
+
+    root = importlib.import_module(package)
+    names = [info.name for info in pkgutil.iter_modules(root.__path__)]
+    graph = {}
+    for name in names:
+        tree = ast.parse(Path(root.__path__[0], f"{name}.py").read_text())
+        edges = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                targets = [node.module] if node.module else [a.name for a in node.names]
+                edges |= {t.split(".")[0] for t in targets if t.split(".")[0] in names}
+                if node.module:
+                    assert not [a.name for a in node.names if a.name.startswith("_")], (name, node.module)
+        graph[name] = edges
+    done, visiting = set(), []
+
+    def visit(name):
+        assert name not in visiting, f"import circle: {' -> '.join(visiting + [name])}"
+        if name in done:
+            return
+        visiting.append(name)
+        for other in graph[name]:
+            visit(other)
+        visiting.pop()
+        done.add(name)
+
+    for name in names:
+        visit(name)
