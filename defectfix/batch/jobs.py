@@ -73,7 +73,7 @@ class BatchSettings:
     tol: float = 1e-5
     target: str = "panel"
     projection_options: dict = field(default_factory=dict)
-    pupils: PupilSpec = "center"
+    pupils: PupilSpec = field(default_factory=PupilSpec.center)
 
     def __post_init__(self):
         object.__setattr__(self, "pupils", parse_pupils(self.pupils))
