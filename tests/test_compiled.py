@@ -395,3 +395,49 @@ def test_zero_hops_is_the_defective_panel(small_projection, small_defects, small
     expected = np.where(small_defects.fixed_mask, small_defects.fixed_values, small_frame)
     np.testing.assert_array_equal(compiled.apply(small_frame), expected)
     assert not np.shares_memory(compiled.apply(small_frame), small_frame)
+
+
+# ---------------------------------------------------------------------------- ONNX
+
+@pytest.mark.parametrize("iterations", [0, 1, 2])
+def test_onnx_model_matches_apply(small_projection, small_defects, small_frame, iterations, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    from defectfix.compiled.onnx_graph import compiled_model
+
+    compiled = compile_correction(small_projection, small_defects, hops=10)
+    # The NumPy reference: the compiled step (checked against dense SART above), then clamped
+    # SART by the dense transcription.
+    expected = dense_sart(small_projection.matrix, small_frame, small_defects.fixed_mask,
+                          small_defects.fixed_values, iterations, clip=True, start=compiled.apply(small_frame))
+    loaded = CompiledCorrection.load(compiled.save(tmp_path / "c.npz"))
+    model = compiled_model(loaded, iterations=iterations, projection=small_projection)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["frame"]
+    (out,) = session.run(None, {"frame": small_frame})
+    np.testing.assert_allclose(out, expected, atol=2e-5, rtol=0)
+    meta = session.get_modelmeta().custom_metadata_map
+    assert meta["defectfix.model"] == "compiled" and meta["defectfix.iterations"] == str(iterations)
+
+
+def test_onnx_model_refuses_bad_iterations(small_projection, small_defects):
+    pytest.importorskip("onnx")
+    from defectfix.compiled.onnx_graph import compiled_model
+
+    compiled = compile_correction(small_projection, small_defects, hops=3)
+    with pytest.raises(CompiledCorrectionError, match="iterations"):
+        compiled_model(compiled, iterations=3)
+    with pytest.raises(CompiledCorrectionError, match="projection="):
+        compiled_model(CompiledCorrection._from_parts(*_parts(compiled)), iterations=1)
+
+
+def _parts(compiled):
+    import json
+
+    meta = {"panel_shape": list(compiled.panel_shape), "hops": compiled.hops, "relaxation": compiled.relaxation,
+            "weights": compiled.weights, "tolerance": compiled.tolerance, "radius": compiled.radius,
+            "operator_shape": list(compiled.operator_shape), "operator_fingerprint": compiled.operator_fingerprint}
+    m = compiled.matrix
+    arrays = {"defect_index": compiled.defect_index, "defect_values": compiled.defect_values, "rows": compiled.rows,
+              "indptr": m.indptr.astype(np.int64), "indices": m.indices, "data": m.data,
+              "column_bounds": compiled.column_bounds}
+    return json.loads(json.dumps(meta)), arrays
