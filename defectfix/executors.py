@@ -86,7 +86,7 @@ class SerialExecutor(Executor):
     """An executor that runs every job at once, in this process, and returns its done future.
 
     The job's exception, if any, is stored in the future (as a pool would do), not raised by
-    :meth:`submit`.
+    :meth:`submit`; ``KeyboardInterrupt`` and ``SystemExit`` are not caught.
     """
 
     workers = 1
@@ -103,7 +103,7 @@ class SerialExecutor(Executor):
         future.set_running_or_notify_cancel()
         try:
             future.set_result(fn(*args, **kwargs))
-        except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
+        except Exception as exc:  # handed to the caller through the future; Ctrl-C still stops
             future.set_exception(exc)
         return future
 
