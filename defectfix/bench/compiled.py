@@ -8,7 +8,9 @@ defect-free panel over each pupil's lit field (mean and worst over the pupils), 
 (scipy products, all methods timed the same way), compile time, and the operator's size against
 the bytes of P. A second table trades the drop tolerance against size, bound and PSNR.
 
-Writes ``compiled.csv``, ``compiled_tradeoff.csv``, ``compiled.md`` and ``compiled.png``.
+Writes ``compiled.csv``, ``compiled_tradeoff.csv``, ``compiled_onnx.csv`` (onnxruntime frame times
+of the compiled and the 5-iteration SART models, when onnxruntime is installed), ``compiled.md``
+and ``compiled.png``.
 """
 
 from __future__ import annotations
@@ -126,6 +128,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
     frames = {name: resample_view(test_image(name, aspect=aspect), geometry) for name in config["images"]}
 
     rows, compiles = [], []
+    onnx_case = None  # the first single-pupil panel: also timed in onnxruntime
     for spec in config["pupils"]:
         projection = projection_for(geometry, spec)
         operator = solver_operator(projection)
@@ -146,6 +149,8 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                                  "nnz": compiled.nnz, "megabytes": compiled.nbytes / 1e6,
                                  "p_megabytes": p_bytes / 1e6})
                 log.info("%s %s seed %d: compiled in %.1f s", spec, _label(density), seed, compile_s)
+                if single and onnx_case is None:
+                    onnx_case = (projection, defects, compiled, _label(density), seed)
                 for name, m0 in frames.items():
                     score = scorers[name]
                     base = {"pupils": spec, "density": _label(density), "seed": seed, "image": name}
@@ -174,12 +179,14 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                         panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k))
                         record(f"compiled + {k}", panel, seconds)
 
+    onnx_rows = _onnx_timing(onnx_case, frames, repeats=3 if quick else 7) if onnx_case else []
+    _write_csv(out_dir / "compiled_onnx.csv", onnx_rows)
     tradeoff = _tradeoff(geometry, config, frames, hops)
     summary = _summary(rows)
     seconds = time.perf_counter() - t_start
     _write_csv(out_dir / "compiled.csv", rows)
     _write_csv(out_dir / "compiled_tradeoff.csv", tradeoff)
-    markdown = _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds)
+    markdown = _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, onnx_rows)
     (out_dir / "compiled.md").write_text(markdown)
     _plot(out_dir / "compiled.png", rows, tradeoff)
     if echo is not None:
@@ -220,6 +227,46 @@ def _tradeoff(geometry, config, frames, hops) -> list:
     return out
 
 
+def _onnx_timing(case, frames, *, repeats) -> list:
+    """The compiled model (+ 0 / 1 / 2 iterations) and the 5-iteration SART model in onnxruntime."""
+    try:
+        import onnxruntime as ort
+
+        from ..compiled.onnx_graph import compiled_model
+        from ..deploy.onnx_graph import sart_model
+    except ImportError as exc:  # onnx / onnxruntime not installed: say so in the log only
+        log.warning("onnxruntime timing skipped: %s", exc)
+        return []
+    projection, defects, compiled, density, seed = case
+    name, m0 = next(iter(frames.items()))
+    score = _Scorer(projection, m0)
+    mask, values = defects.fixed_mask, defects.fixed_values
+    defective = np.where(mask, values, m0).astype(np.float32)
+    H, W = m0.shape[:2]
+    models = {"SART 5": (sart_model(projection.matrix, panel_shape=(H, W),
+                                    retina_shape=projection.retina_shape, fixed_mask=mask,
+                                    fixed_values=values, iterations=5, target="panel"),
+                         {"panel": defective, "target": m0})}
+    for k in COMPILED_ITERATIONS:
+        models[f"compiled + {k}"] = (compiled_model(compiled, iterations=k), {"frame": m0})
+    out = []
+    for method, (model, feeds) in models.items():
+        blob = model.SerializeToString()
+        session = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+        (panel,) = session.run(None, feeds)  # warm-up (allocations), not timed
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            session.run(None, feeds)
+            times.append(time.perf_counter() - start)
+        mean, worst = score(panel)
+        out.append({"pupils": "center", "density": density, "seed": seed, "image": name, "method": method,
+                    "psnr_db_mean": mean, "frame_ms": 1e3 * statistics.median(times),
+                    "model_megabytes": len(blob) / 1e6, "repeats": repeats,
+                    "threads": session.get_session_options().intra_op_num_threads or "default"})
+    return out
+
+
 def _summary(rows) -> dict:
     """Per pupil set: medians over frames, and the worst margin of compiled + 2 over SART 5."""
     out = {}
@@ -249,7 +296,7 @@ def _write_csv(path, rows):
         writer.writerows(rows)
 
 
-def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds) -> str:
+def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, onnx_rows=()) -> str:
     methods = ["uncorrected", *(f"SART {k}" for k in SART_BUDGETS), "reference",
                *(f"compiled + {k}" for k in COMPILED_ITERATIONS)]
     present = [m for m in methods if any(r["method"] == m for r in rows)]
@@ -315,6 +362,21 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds) -
         worst = max(c["compile_s"] for c in ten)
         lines += ["", f"Compile time at 10x class IV, single pupil: {worst:.1f} s at most (target < 30 s: "
                   f"{'met' if worst < 30 else 'not met'})."]
+    if onnx_rows:
+        first = onnx_rows[0]
+        lines += ["", f"## onnxruntime ({first['pupils']}, {first['density']}, seed {first['seed']}, "
+                  f"image {first['image']}; median of {first['repeats']} frames, {first['threads']} threads)", "",
+                  "| model | PSNR (dB) | frame (ms) | model (MB) |", "|---|---|---|---|"]
+        for r in onnx_rows:
+            lines.append(f"| {r['method']} | {r['psnr_db_mean']:.2f} | {r['frame_ms']:.1f} | {r['model_megabytes']:.1f} |")
+        by = {r["method"]: r for r in onnx_rows}
+        sart5, comp2 = by.get("SART 5"), by.get("compiled + 2")
+        if sart5 and comp2:
+            speedup = sart5["frame_ms"] / comp2["frame_ms"]
+            ok = speedup >= 2 and comp2["psnr_db_mean"] >= sart5["psnr_db_mean"]
+            lines += ["", f"compiled + 2 is {speedup:.2f}x faster per frame than the 5-iteration SART model at "
+                      f"{comp2['psnr_db_mean'] - sart5['psnr_db_mean']:+.2f} dB (target >= 2x at equal or better "
+                      f"PSNR: {'met' if ok else 'not met'})."]
     lines += ["", "## Trade-off: window radius and drop tolerance (single pupil, "
               f"{tradeoff[0]['density'] if tradeoff else ''}, seed {config['seeds'][0]}; medians over images)", "",
               "| vary | value | compile (s) | entries | MB | error bound (V-norm) | compiled + 0 | compiled + 2 |",
