@@ -1,4 +1,7 @@
-"""ISO 13406-2 pixel defect maps: model, classification, simulation and file formats.
+"""The defect map model: :class:`Defect` and :class:`DefectMap` (validation, arrays, entry points).
+
+Classification, simulation and the file formats live in :mod:`.iso`, :mod:`.simulate` and
+:mod:`.io`; the :class:`DefectMap` methods are their public entry points.
 
 A :class:`DefectMap` lists the defective pixels of a ``width`` x ``height`` panel. Pixel
 ``(x, y)`` is column ``x`` (0 .. W-1) of row ``y`` (0 .. H-1, row 0 at the top); channels 0, 1,
