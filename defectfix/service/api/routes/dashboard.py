@@ -29,6 +29,7 @@ auth_router = APIRouter(prefix="/dashboard", tags=["dashboard"], include_in_sche
                         default_response_class=HTMLResponse)
 templates = Jinja2Templates(directory=TEMPLATES)
 _LOGIN_BODY_BYTES = 4096
+_HEATMAP_PX = 480
 _LAYER_TITLES = {"hot": "type 1, hot pixels", "dead": "type 2, dead pixels", "stuck": "type 3, stuck sub-pixels"}
 
 
@@ -67,8 +68,8 @@ def lot_page(request: Request, lot: Name, session: SessionDep,
     report = report_of(session, lot)
     heatmaps = {}
     for name, counts in report.heatmap["counts"].items():
-        uri, peak = lotview.heatmap_png(counts, report.heatmap["panels"])
-        width = 480 - 480 % counts.shape[1] if counts.shape[1] <= 480 else counts.shape[1]
+        uri, peak = lotview.heatmap_png(counts, report.heatmap["panels"], width_px=_HEATMAP_PX)
+        width = counts.shape[1] * max(1, _HEATMAP_PX // counts.shape[1])  # the PNG's own width
         heatmaps[name] = {"uri": uri, "peak": peak, "total": int(counts.sum()), "title": _LAYER_TITLES[name],
                           "width": width}
     return _page(request, "lot.html", {

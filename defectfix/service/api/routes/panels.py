@@ -8,7 +8,7 @@ loop. Their request bodies are described in the OpenAPI document by ``openapi_ex
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, Request, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -67,6 +67,10 @@ def _media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
+def _unsupported(media: str, expected: str) -> HTTPException:
+    return HTTPException(415, f"the body must be {expected}, got content-type {media or '(none)'!r}")
+
+
 def _register_json(state, body: bytes, response: Response) -> PanelPublic:
     try:
         document = decode_json(body)
@@ -90,12 +94,6 @@ async def register_panel(request: Request, state: StateDep, response: Response):
         raise _unsupported(media, "application/json")
     body = await read_body(request, StreamGuard(state.settings.max_defects))
     return await run_in_threadpool(_register_json, state, body, response)
-
-
-def _unsupported(media: str, expected: str):
-    from fastapi import HTTPException
-
-    return HTTPException(415, f"the body must be {expected}, got content-type {media or '(none)'!r}")
 
 
 def _register_upload(state, fields: PanelUploadFields, upload: UploadFile, response: Response) -> PanelPublic:
