@@ -214,7 +214,8 @@ class DefectMap:
     Parameters
     ----------
     width, height : int
-        Panel size in pixels (W columns, H rows).
+        Panel size in pixels (W columns, H rows), each from 1 to :data:`MAX_PANEL_SIDE`
+        (2^20 = 1,048,576).
     defects : sequence of Defect
         The defects; stored as a tuple in raster order (by ``y``, ``x``, then ``channel``), so
         two maps with the same defects compare equal whatever order they were given in.
@@ -222,7 +223,7 @@ class DefectMap:
     Raises
     ------
     DefectMapError
-        If the size is not positive, or an entry is out of range, of an unknown type, has a
+        If the size is not positive or exceeds :data:`MAX_PANEL_SIDE`, or an entry is out of range, of an unknown type, has a
         bad channel or state, or takes a sub-pixel an earlier entry already holds (a type 1 or
         2 defect holds all three). The message names the entry's index in the input, e.g.
         ``"defect #17: x=1280 out of range 0..1279 for a 1280 x 720 panel"``.
