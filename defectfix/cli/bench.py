@@ -13,6 +13,7 @@ from typing import Optional
 
 import typer
 
+from ..bench.accuracy import DENSITIES
 from .common import console
 
 __all__ = ["register", "BENCHMARKS"]
@@ -33,16 +34,17 @@ def accuracy(
     quick: bool = typer.Option(False, "--quick", help="A 320 x 180 panel, one image, one seed (about a minute)."),
     out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
     images: str = typer.Option(None, help="Comma-separated bundled images."),
-    densities: str = typer.Option(None, help="Comma-separated density names (see defectfix.bench.accuracy.DENSITIES)."),
+    densities: str = typer.Option(None, help=f"Comma-separated, of: {', '.join(DENSITIES)}."),
     seeds: str = typer.Option(None, help="Comma-separated defect-map seeds."),
-    solver: str = typer.Option(None, "--solvers", help="Comma-separated solver names (default: every registered one)."),
+    solver: str = typer.Option(None, "--solvers",
+                               help="Comma-separated solver names (default: every registered one)."),
     time_limit: float = typer.Option(None, help="Seconds of solver time per run."),
     max_iter: int = typer.Option(None, help="Iterations per run."),
     redraw: bool = typer.Option(False, "--replot", help="Only draw the PNGs again from the CSVs in the output "
                                                         "directory."),
 ):
     """Every solver vs the reference optimum: PSNR / SSIM / objective vs iteration and time."""
-    from ..bench.accuracy import DENSITIES, AccuracyConfig, replot, run_accuracy
+    from ..bench.accuracy import AccuracyConfig, replot, run_accuracy
     from ..errors import DefectfixError
 
     if redraw:

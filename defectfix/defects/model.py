@@ -225,7 +225,8 @@ class DefectMap:
     DefectMapError
         If the size is not positive or exceeds :data:`MAX_PANEL_SIDE`, or an entry is out of
         range, of an unknown type, has a bad channel or state, or takes a sub-pixel an earlier
-        entry already holds (a type 1 or 2 defect holds all three). The message names the entry's index in the input, e.g.
+        entry already holds (a type 1 or 2 defect holds all three). The message names the
+        entry's index in the input, e.g.
         ``"defect #17: x=1280 out of range 0..1279 for a 1280 x 720 panel"``.
 
     See Also
