@@ -9,7 +9,7 @@ corrections) takes its pupils through :func:`parse_pupils` and its projection th
 ``'grid:NxN'``         an N x N grid over every position where the whole pupil stays in
                        the eye box (:func:`defectfix.projection.eyebox_pupil_grid`)
 ``'x,y;x,y;...'``      explicit pupil centres in mm
-``K`` (int)            a K-point eye-box grid, K a square number (9 = ``'grid:3x3'``)
+``K`` or ``'K'``       a K-point eye-box grid, K a square number (9 = ``'grid:3x3'``)
 ``(K, 2)`` array-like  explicit pupil centres in mm (also a list of (x, y) tuples, or a
                        single (x, y) pair)
 =====================  ================================================================
