@@ -36,6 +36,8 @@ _QUICK = dict(images=("astronaut", "coffee"), seeds=(0,), densities=(10.0,), pup
               eyebox_densities=(), reference=False, tolerances=(0.0, 1e-4, 1e-3, 1e-2), radii=(4, 8))
 
 SART_BUDGETS = (5, 30)
+#: Not in the PSNR table: timed for the target 'compiled + 2 no slower than 4 SART iterations'.
+SART_TIME_REFERENCE = 4
 COMPILED_ITERATIONS = (0, 1, 2)
 
 
@@ -68,15 +70,19 @@ class _Scorer:
         return float(np.mean(values)), float(np.min(values))
 
 
-def _timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - start
+def _timed(fn, repeats: int = 1):
+    """``fn()`` and the median of ``repeats`` timings of it."""
+    times = []
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return out, statistics.median(times)
 
 
 def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None, densities=None,
                        pupils=None, eyebox_densities=None, reference=None, tolerances=None, radii=None,
-                       hops: int = 30, echo=print) -> dict:
+                       hops: int = 30, repeats: int | None = None, echo=print) -> dict:
     """Run the benchmark, write CSV + Markdown + PNG under ``out_dir`` and print the table.
 
     Parameters
@@ -97,6 +103,9 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
         The trade-off table's drop tolerances and window radii (single pupil, first density).
     hops : int
         K of the compiled operator and the SART budget it stands for (default 30).
+    repeats : int, optional
+        Timed runs per frame and method, the median reported (default 3; SART 30 and the
+        reference run once).
     echo : callable or None
         Where the Markdown goes (default ``print``; None: nowhere).
 
@@ -120,6 +129,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                            tolerances=tolerances, radii=radii).items():
         if value is not None:
             config[key] = value
+    repeats = 3 if repeats is None else int(repeats)
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -162,9 +172,10 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                                          frame_ms=1e3 * seconds))
 
                     record("uncorrected", defective, 0.0)
-                    for k in SART_BUDGETS:
+                    for k in (SART_TIME_REFERENCE, *SART_BUDGETS):
                         panel, seconds = _timed(lambda: clipped_sart(operator, projection.matrix, m0, defective,
-                                                                      mask, values, iterations=k))
+                                                                      mask, values, iterations=k),
+                                                repeats if k < 10 else 1)
                         record(f"SART {k}", panel, seconds)
                     if config["reference"] and single:
                         N = m0.shape[0] * m0.shape[1]
@@ -176,7 +187,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                         record("reference", np.asarray(result.x, np.float32).reshape(m0.shape), seconds)
                     compiled.apply(m0, iterations=1)  # first use attaches and checks P: not per frame
                     for k in COMPILED_ITERATIONS:
-                        panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k))
+                        panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k), repeats)
                         record(f"compiled + {k}", panel, seconds)
 
     onnx_rows = _onnx_timing(onnx_case, frames, repeats=3 if quick else 7) if onnx_case else []
@@ -278,7 +289,7 @@ def _summary(rows) -> dict:
         gap30 = [f["SART 30"]["psnr_db_mean"] - f["compiled + 2"]["psnr_db_mean"] for f in frames]
         over5 = [f["compiled + 2"]["psnr_db_mean"] - f["SART 5"]["psnr_db_mean"] for f in frames]
         over5_worst = [f["compiled + 2"]["psnr_db_worst"] - f["SART 5"]["psnr_db_worst"] for f in frames]
-        time_ratio = [f["compiled + 2"]["frame_ms"] / (0.8 * f["SART 5"]["frame_ms"]) for f in frames]
+        time_ratio = [f["compiled + 2"]["frame_ms"] / f[f"SART {SART_TIME_REFERENCE}"]["frame_ms"] for f in frames]
         out[spec] = {"frames": len(frames), "median_gap_to_sart30_db": statistics.median(gap30),
                      "max_gap_to_sart30_db": max(gap30), "min_margin_over_sart5_db": min(over5),
                      "min_worst_pupil_margin_over_sart5_db": min(over5_worst),
@@ -310,7 +321,7 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, o
         "against the defect-free panel over each pupil's lit field; for an eye-box stack the mean "
         "over its pupils (worst pupil in the CSV). SART starts from the defective panel and clamps "
         "every iteration; 'compiled + k' is the compiled step (clamped) then k clipped SART "
-        "iterations. Frame times: the compiled product in scipy, SART iterations in the pipeline's "
+        "iterations. Frame times (median of the timed runs; SART 30 and the reference once): the compiled product in scipy, SART iterations in the pipeline's "
         f"solver operator ({config.get('kernel', '?')}), every method through the same SART loop "
         f"(`defectfix.compiled.clipped_sart`), on {platform.machine()} shared with other work (compare within this table). Total "
         f"{seconds / 60:.1f} min.",
@@ -348,8 +359,9 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, o
             f"{s['min_margin_over_sart5_db']:+.2f} dB over SART 5 on every frame (worst pupil "
             f"{s['min_worst_pupil_margin_over_sart5_db']:+.2f} dB; target >= 0: "
             f"{'met' if min(s['min_margin_over_sart5_db'], s['min_worst_pupil_margin_over_sart5_db']) >= 0 else 'not met'}); "
-            f"frame time {s['median_time_vs_4_sart_iterations']:.2f}x that of 4 SART iterations "
-            "(4/5 of SART 5; target <= 1).")
+            f"frame time {s['median_time_vs_4_sart_iterations']:.2f}x that of {SART_TIME_REFERENCE} SART "
+            f"iterations in the same kernel (median; target <= 1: "
+            f"{'met' if s['median_time_vs_4_sart_iterations'] <= 1 else 'not met'}).")
     lines += ["", "## Compile", "",
               "| pupils | density | seed | defective sub-pixels | colours | compile (s) | entries | MB | P (MB) |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -408,7 +420,7 @@ def _plot(path, rows, tradeoff):
     groups = {}
     for r in rows:
         groups.setdefault((r["pupils"], r["density"]), {}).setdefault(r["method"], []).append(r["psnr_db_mean"])
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    methods = [m for m in dict.fromkeys(r["method"] for r in rows) if m != f"SART {SART_TIME_REFERENCE}"]
     width = 0.8 / max(1, len(methods))
     for i, m in enumerate(methods):
         values = [statistics.median(g.get(m, [math.nan])) for g in groups.values()]
