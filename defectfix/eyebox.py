@@ -3,7 +3,7 @@
 The seed's correction (Appendix E) is optimised for one known pupil position. A factory cannot
 assume eye tracking, so defectfix can solve over P stacked for a grid of pupil positions
 (:func:`defectfix.pupils.projection_for`) and evaluates any panel on a finer grid. Pupil specs
-are read by :mod:`defectfix.pupils`; :func:`parse_pupils` here is the old name.
+are read by :func:`defectfix.pupils.parse_pupils`.
 """
 
 from __future__ import annotations
@@ -12,25 +12,9 @@ import numpy as np
 
 from .errors import ProjectionError
 from .metrics import psnr
-from .optics import DisplayGeometry
 from .projection import EyeboxProjection
-from .pupils import parse_pupils as _parse_spec
 
-__all__ = ["parse_pupils", "eyebox_psnr", "plot_eyebox_psnr"]
-
-
-def parse_pupils(spec, geometry: DisplayGeometry) -> np.ndarray:
-    """Pupil centres (K, 2) in mm of a pupil spec: ``parse_pupils(spec).offsets_mm(geometry)``.
-
-    Kept for callers of the old name; the parser is :func:`defectfix.pupils.parse_pupils`
-    (which accepts every form listed there).
-
-    Raises
-    ------
-    ProjectionError
-        For a malformed spec or a non-square grid.
-    """
-    return _parse_spec(spec).offsets_mm(geometry)
+__all__ = ["eyebox_psnr", "plot_eyebox_psnr"]
 
 
 def eyebox_psnr(panels: dict, reference: np.ndarray, projection: EyeboxProjection) -> dict:

@@ -7,9 +7,10 @@ import scipy.sparse as sp
 import solvers
 from defectfix.defects import Defect, DefectMap
 from defectfix.errors import DefectfixError, ProjectionError
-from defectfix.eyebox import eyebox_psnr, parse_pupils
+from defectfix.eyebox import eyebox_psnr
 from defectfix.pipeline import correct_panel, localized_pixels
 from defectfix.projection import build_eyebox_projection, build_projection
+from defectfix.pupils import parse_pupils as parse_spec
 from defectfix.resample import resample_view
 
 from conftest import smooth_view
@@ -81,6 +82,11 @@ def test_eyebox_psnr_of_the_reference_is_infinite_and_of_defects_finite(small_ge
     scores = eyebox_psnr({"reference": m0, "broken": broken}, m0, evaluation)
     assert np.all(np.isinf(scores["reference"]))
     assert np.all(np.isfinite(scores["broken"])) and scores["broken"].shape == (4,)
+
+
+def parse_pupils(spec, geometry):
+    """Pupil centres (K, 2) of a spec, as the eye-box code uses them."""
+    return parse_spec(spec).offsets_mm(geometry)
 
 
 def test_parse_pupils(small_geometry):

@@ -9,7 +9,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from defectfix.errors import DefectfixError, ProjectionError
-from defectfix.eyebox import parse_pupils as eyebox_parse_pupils
 from defectfix.projection import EyeboxProjection, Projection, build_projection
 from defectfix.pupils import PupilSpec, parse_pupils, projection_for
 
@@ -61,9 +60,6 @@ def test_offsets_of_each_form(small_geometry):
                                grid_by_hand(g, 3, diameter=2.0), rtol=1e-6)
     assert parse_pupils("0,0; 1.5,-0.5").offsets_mm(g).tolist() == [[0, 0], [1.5, -0.5]]
     assert parse_pupils((0.5, -0.25)).offsets_mm(g).tolist() == [[0.5, -0.25]]
-    # the old name in eyebox gives the offsets of the new spec
-    for value in ("center", "grid:3x3", "0,0;1.5,-0.5"):
-        np.testing.assert_array_equal(eyebox_parse_pupils(value, g), parse_pupils(value).offsets_mm(g))
 
 
 def test_text_forms():
