@@ -49,6 +49,7 @@ __all__ = [
     "shown_panels",
     "PanelBank",
     "FixationSolver",
+    "ProgressiveCorrection",
     "SolveTiming",
     "FALLBACK",
 ]
@@ -375,7 +376,7 @@ class PanelBank:
 
 @dataclass(frozen=True)
 class SolveTiming:
-    """Wall time of one fixation solve (seconds): build P, operator setup, SART iterations."""
+    """Wall time of one fixation solve (seconds): build P, problem and SART setup, iterations."""
 
     build_s: float
     setup_s: float
@@ -386,7 +387,87 @@ class SolveTiming:
         return self.build_s + self.setup_s + self.solve_s
 
 
-class FixationSolver:
+class _SartStepper:
+    """SART iterations one at a time on one problem: the fused kernel when the operator allows
+    (torch), else :class:`solvers.SART`'s ``init_state`` / ``update`` stepping API (no per-run
+    bookkeeping or final KKT evaluation, what a runtime needs)."""
+
+    def __init__(self, problem, x0):
+        import solvers
+        from solvers.kernels import SARTKernel
+
+        self.shape = problem.x_shape
+        try:
+            self._kernel = SARTKernel(problem)
+        except solvers.OperatorError:
+            self._kernel = None  # not the torch backend: the generic stepping API
+        if self._kernel is not None:
+            self._x = self._kernel.start(x0)
+        else:
+            self._problem, self._sart = problem, solvers.SART()
+            self._state = self._sart.init_state(problem, x0)
+
+    def step(self, count: int = 1) -> None:
+        for _ in range(count):
+            if self._kernel is not None:
+                self._kernel.step(self._x)
+            else:
+                _, self._state = self._sart.update(self._state.x, self._state, self._problem)
+
+    def solution(self) -> np.ndarray:
+        """The current iterate, float32 of the problem's shape (N, C) (a new array)."""
+        if self._kernel is not None:
+            return np.asarray(self._kernel.solution(self._x), dtype=np.float32)
+        return np.array(self._state.full_x(), dtype=np.float32)
+
+
+class _PupilCorrection:
+    """What both tracked solvers share: m0, the defects, the fallback, and eq. S.4 for a pupil."""
+
+    def __init__(self, panel, defects, geometry, *, fallback, projection_options: dict | None):
+        self.panel = np.asarray(panel, dtype=np.float32)
+        self.fallback = fallback if isinstance(fallback, PanelBank) else np.asarray(fallback, dtype=np.float32)
+        expected = (geometry.display_height_px, geometry.display_width_px, 3)
+        fallback_shape = fallback.panels.shape[1:] if isinstance(fallback, PanelBank) else self.fallback.shape
+        for name, shape in (("panel", self.panel.shape), ("fallback", fallback_shape)):
+            if shape != expected:
+                raise DefectfixError(f"{name} must have shape {expected}, got {shape}")
+        self.defects, self.geometry = defects, geometry
+        self.projection_options = {"cache": False, **(projection_options or {})}
+        self.last_projection_nbytes = 0
+
+    def fallback_panel(self, pupil_mm) -> np.ndarray:
+        """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
+        robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
+        if not isinstance(self.fallback, PanelBank):
+            return self.fallback
+        bank = self.fallback
+        if bank._axes is None:
+            return bank.panels[bank.nearest(pupil_mm)]
+        return bank.blended_panel(pupil_mm)
+
+    def _problem(self, pupil_mm):
+        """(eq. S.4 for ``pupil_mm`` with target ``P m0``, seconds to build P, seconds to set up)."""
+        import solvers
+
+        from .pipeline import solver_operator
+        from .pupils import projection_for
+
+        point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
+        check_pupils_in_eyebox(point, self.geometry)
+        start = time.perf_counter()
+        projection = projection_for(self.geometry, point, **self.projection_options)
+        built = time.perf_counter()
+        H, W = self.panel.shape[:2]
+        problem = solvers.Problem(solver_operator(projection), projection.matrix @ self.panel.reshape(H * W, 3),
+                                  self.defects.fixed_mask.reshape(H * W, 3),
+                                  self.defects.fixed_values.reshape(H * W, 3))
+        matrix = projection.matrix
+        self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
+        return problem, built - start, time.perf_counter() - built
+
+
+class FixationSolver(_PupilCorrection):
     """Solve the panel for one pupil, warm-started from the fallback panel.
 
     Parameters
@@ -399,8 +480,8 @@ class FixationSolver:
         What is shown while solving and the warm start: the eye-box-robust correction, or a
         :class:`PanelBank` (its blend at the pupil; both designs at once).
     iterations : int
-        SART iterations per solve (5 recover most of the single-pupil gain from the robust start).
-    solver : str
+        SART iterations per solve (from the robust start a few recover most of the single-pupil
+        gain).
     projection_options : dict, optional
         Keywords of :func:`defectfix.pupils.projection_for` (``retina_oversample``, ...). The
         disk cache is off by default (every fixation is a new pupil).
@@ -408,24 +489,15 @@ class FixationSolver:
         Recently solved panels kept in memory by quantized pupil (revisits are free).
     """
 
-    def __init__(self, panel, defects, geometry, *, fallback, iterations: int = 5, solver: str = "sart",
+    def __init__(self, panel, defects, geometry, *, fallback, iterations: int = 10,
                  projection_options: dict | None = None, cache_panels: int = 8):
-        self.panel = np.asarray(panel, dtype=np.float32)
-        self.fallback = fallback if isinstance(fallback, PanelBank) else np.asarray(fallback, dtype=np.float32)
-        expected = (geometry.display_height_px, geometry.display_width_px, 3)
-        fallback_shape = fallback.panels.shape[1:] if isinstance(fallback, PanelBank) else self.fallback.shape
-        for name, shape in (("panel", self.panel.shape), ("fallback", fallback_shape)):
-            if shape != expected:
-                raise DefectfixError(f"{name} must have shape {expected}, got {shape}")
+        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options)
         if not isinstance(iterations, (int, np.integer)) or iterations < 1:
             raise DefectfixError(f"iterations must be an integer >= 1, got {iterations!r}")
-        self.defects, self.geometry = defects, geometry
-        self.iterations, self.solver = int(iterations), solver
-        self.projection_options = {"cache": False, **(projection_options or {})}
+        self.iterations = int(iterations)
         self._cache: OrderedDict = OrderedDict()
         self._capacity = max(0, int(cache_panels))
         self.timings: list[SolveTiming] = []
-        self.last_projection_nbytes = 0
 
     def solve(self, pupil_mm, *, key=None) -> np.ndarray:
         """The corrected panel for ``pupil_mm`` (from the cache when ``key`` was solved before).
@@ -438,64 +510,21 @@ class FixationSolver:
         if key is not None and key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
-        import solvers
-
-        from .pipeline import solver_operator
-        from .pupils import projection_for
-
-        point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
-        check_pupils_in_eyebox(point, self.geometry)
+        problem, build_s, setup_s = self._problem(pupil_mm)
         start = time.perf_counter()
-        projection = projection_for(self.geometry, point, **self.projection_options)
-        built = time.perf_counter()
-        operator = solver_operator(projection)
-        ready = time.perf_counter()
         H, W = self.panel.shape[:2]
-        mask = self.defects.fixed_mask.reshape(H * W, 3)
-        values = self.defects.fixed_values.reshape(H * W, 3)
-        goal = projection.matrix @ self.panel.reshape(H * W, 3)
-        problem = solvers.Problem(operator, goal, mask, values)
-        corrected = self._iterate(problem, self.fallback_panel(point[0]).reshape(H * W, 3)).reshape(H, W, 3)
+        stepper = _SartStepper(problem, self.fallback_panel(pupil_mm).reshape(H * W, 3))
+        begun = time.perf_counter()
+        stepper.step(self.iterations)
+        corrected = stepper.solution().reshape(H, W, 3)
         done = time.perf_counter()
-        self.timings.append(SolveTiming(built - start, ready - built, done - ready))
-        matrix = projection.matrix
-        self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
-        log.debug("fixation solve at %s: %.3f s", tuple(point[0]), done - start)
+        self.timings.append(SolveTiming(build_s, setup_s + begun - start, done - begun))
+        log.debug("fixation solve at %s: %.3f s", tuple(pupil_mm), build_s + setup_s + done - start)
         if key is not None and self._capacity:
             self._cache[key] = corrected
             while len(self._cache) > self._capacity:
                 self._cache.popitem(last=False)
         return corrected
-
-    def fallback_panel(self, pupil_mm) -> np.ndarray:
-        """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
-        robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
-        if not isinstance(self.fallback, PanelBank):
-            return self.fallback
-        bank = self.fallback
-        if bank._axes is None:
-            return bank.panels[bank.nearest(pupil_mm)]
-        return bank.blended_panel(pupil_mm)
-
-    def _iterate(self, problem, x0) -> np.ndarray:
-        """``self.iterations`` solver iterations from ``x0``: SART through the fused in-place kernel
-        (what a runtime runs: no per-run bookkeeping or final KKT evaluation) when the operator
-        allows it, else ``solvers.solve``."""
-        import solvers
-        from solvers.kernels import SARTKernel
-
-        if self.solver == "sart":
-            try:
-                kernel = SARTKernel(problem)
-            except solvers.OperatorError:
-                kernel = None  # not the torch backend: the generic path below
-            if kernel is not None:
-                x = kernel.start(x0)
-                for _ in range(self.iterations):
-                    kernel.step(x)
-                return np.asarray(kernel.solution(x), dtype=np.float32)
-        result = solvers.solve(problem, method=self.solver, x0=x0, max_iter=self.iterations, tol=0.0)
-        return np.asarray(result.x, dtype=np.float32)
 
     @property
     def state_nbytes(self) -> int:
@@ -503,3 +532,63 @@ class FixationSolver:
         panel cache."""
         panel = self.panel.nbytes
         return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel)
+
+
+class ProgressiveCorrection(_PupilCorrection):
+    """Re-solving spread over frames: a few SART iterations per frame on P of the current fixation.
+
+    The per-frame form of the re-solve design, the way the runtime already iterates per frame
+    (warm starts, [runtime.md]): when a fixation is confirmed, P is built for its pupil and every
+    following frame shows the iterate after ``iterations_per_frame`` more SART iterations, so the
+    panel improves from the first frame P is ready instead of after a whole solve. A new request
+    within the same fixation continues from the panel shown (:meth:`start` with ``x0``).
+
+    Parameters
+    ----------
+    panel, defects, geometry, fallback, projection_options
+        As :class:`FixationSolver`.
+    iterations_per_frame : int
+    """
+
+    def __init__(self, panel, defects, geometry, *, fallback, iterations_per_frame: int = 1,
+                 projection_options: dict | None = None):
+        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options)
+        if not isinstance(iterations_per_frame, (int, np.integer)) or iterations_per_frame < 1:
+            raise DefectfixError(f"iterations_per_frame must be an integer >= 1, got {iterations_per_frame!r}")
+        self.iterations_per_frame = int(iterations_per_frame)
+        self._stepper = None
+        self.start_timings: list[SolveTiming] = []
+        self.step_seconds: list[float] = []
+
+    def start(self, pupil_mm, x0=None) -> None:
+        """Build P for ``pupil_mm`` and start iterating from ``x0`` (default the fallback there)."""
+        problem, build_s, setup_s = self._problem(pupil_mm)
+        H, W = self.panel.shape[:2]
+        x0 = self.fallback_panel(pupil_mm) if x0 is None else np.asarray(x0, dtype=np.float32)
+        begin = time.perf_counter()
+        self._stepper = _SartStepper(problem, x0.reshape(H * W, 3))
+        self.start_timings.append(SolveTiming(build_s, setup_s + time.perf_counter() - begin, 0.0))
+
+    def stop(self) -> None:
+        """Forget the current fixation (a saccade): the fallback is shown until the next start."""
+        self._stepper = None
+
+    @property
+    def active(self) -> bool:
+        return self._stepper is not None
+
+    def frame(self) -> np.ndarray:
+        """One frame: ``iterations_per_frame`` iterations, and the panel to show, shape (H, W, 3).
+
+        Raises
+        ------
+        DefectfixError
+            Before :meth:`start` (or after :meth:`stop`).
+        """
+        if self._stepper is None:
+            raise DefectfixError("no fixation is being corrected: call start(pupil) first")
+        begin = time.perf_counter()
+        self._stepper.step(self.iterations_per_frame)
+        panel = self._stepper.solution().reshape(self.panel.shape)
+        self.step_seconds.append(time.perf_counter() - begin)
+        return panel

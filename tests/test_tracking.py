@@ -175,3 +175,29 @@ def test_follower_refuses_bad_samples():
         follower.update(0.0, (0.0, 0.0))
     with pytest.raises(GazeTraceError, match="two finite numbers"):
         follower.update(0.1, (np.nan, 0.0))
+
+
+def test_progressive_frames_are_sart_iterations(small_geometry, small_problem):
+    from defectfix.tracking import ProgressiveCorrection
+
+    panel, defects, defective = small_problem
+    options = {"retina_shape": (30, 50)}
+    progressive = ProgressiveCorrection(panel, defects, small_geometry, fallback=defective, iterations_per_frame=2,
+                                        projection_options=options)
+    with pytest.raises(DefectfixError, match="start"):
+        progressive.frame()
+    pupil = (-0.5, 0.2)
+    progressive.start(pupil)
+    frames = [progressive.frame() for _ in range(3)]
+    P = build_projection(small_geometry, pupil_offset_mm=pupil, cache=False, **options)
+    n = panel.shape[0] * panel.shape[1]
+    problem = solvers.Problem(P.matrix, P.matrix @ panel.reshape(n, 3), defects.fixed_mask.reshape(n, 3),
+                              defects.fixed_values.reshape(n, 3))
+    for count, shown in zip((2, 4, 6), frames):  # frame j shows the iterate after 2 j iterations
+        by_hand = solvers.solve(problem, method="sart", x0=defective.reshape(n, 3), max_iter=count, tol=0).x
+        np.testing.assert_allclose(shown.reshape(n, 3), by_hand, atol=2e-5)
+    # a re-solve in the same fixation continues from the panel shown
+    progressive.start((-0.45, 0.2), frames[-1])
+    assert progressive.active
+    progressive.stop()
+    assert not progressive.active

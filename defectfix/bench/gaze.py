@@ -39,7 +39,8 @@ def _percent(values) -> float:
 def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, seed: int = 0,
              retina_oversample: float = 2.0, iterations: int = 30, fixation_iterations: int = 10,
              robust_pupils: int = 9, bank_pupils: int = 25, latencies_ms=(0.0, 10.0, 20.0, 50.0, 100.0, 200.0),
-             image: str = "astronaut", offsets_mm=(0.0, 0.05, 0.1, 0.2, 0.5)) -> dict:
+             image: str = "astronaut", offsets_mm=(0.0, 0.05, 0.1, 0.2, 0.5),
+             progressive=((1, None), (3, None), (1, 1))) -> dict:
     """Run the comparison and write CSV, Markdown and the plot under ``out_dir``.
 
     Parameters
@@ -60,6 +61,9 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         Solve latencies to evaluate the re-solve design at, besides the one measured here.
     offsets_mm : sequence of float
         Pupil errors for the 'gain against pupil error' table (centre-only panel).
+    progressive : sequence of (int, int or None)
+        Per-frame designs to run: (SART iterations per frame, frames until P is ready; None =
+        this machine's median build time).
     """
     from ..defects import DefectMap
     from ..gaze import GazeModel, simulate_gaze
@@ -69,7 +73,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     from ..pipeline import correct_panel, lit_region
     from ..projection import eyebox_pupil_grid
     from ..pupils import projection_for
-    from ..tracking import FALLBACK, FixationSolver, PanelBank, plan_fixations, shown_panels
+    from ..tracking import FALLBACK, FixationSolver, PanelBank, ProgressiveCorrection, plan_fixations, shown_panels
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -126,11 +130,25 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     latencies = {"measured here": measured_latency_s, **{f"{ms:g} ms": ms / 1e3 for ms in latencies_ms}}
     shown = {name: shown_panels(plan, int(math.ceil(seconds * rate - 1e-9))) for name, seconds in latencies.items()}
 
+    # Per-frame iterations: P built and the iteration set up when a fixation is confirmed (this
+    # machine's median for the bank-started solves, or the given frames), then k SART iterations
+    # per frame from the bank's blend.
+    starts = [t.build_s + t.setup_s for t in both_solver.timings]
+    build_frames = max(1, int(math.ceil(float(np.median(starts)) * rate))) if starts else 1
+    progressive_runs = {}
+    for per_frame, frames in progressive:
+        frames = build_frames if frames is None else int(frames)
+        name = f"per-frame iterations ({per_frame}/frame, first after {frames} frames)"
+        progressive_runs[name] = {
+            "corrector": ProgressiveCorrection(m0, defects, geometry, fallback=bank, iterations_per_frame=per_frame,
+                                               projection_options=options),
+            "shown": shown_panels(plan, frames), "latency_s": frames / rate, "session": None, "panel": None}
+
     # Score every frame from the true pupil; each distinct panel once per frame.
     names = ["uncorrected", "centre-only", f"eye-box robust ({robust_pupils} pupils)",
              f"bank nearest ({bank_pupils})", f"bank blended ({bank_pupils})",
              *[f"re-solve per fixation ({name})" for name in latencies],
-             *[f"re-solve + bank fallback ({name})" for name in latencies]]
+             *[f"re-solve + bank fallback ({name})" for name in latencies], *progressive_runs]
     scores = {name: np.zeros(len(gaze.true)) for name in names}
     start = time.perf_counter()
     for i, pupil in enumerate(gaze.true.pupil_mm):
@@ -154,6 +172,18 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
             scores[f"re-solve per fixation ({name})"][i] = score(k, robust if k == FALLBACK else fixation_panels[k])
             scores[f"re-solve + bank fallback ({name})"][i] = (scores[names[4]][i] if k == FALLBACK
                                                                else score(("both", k), both_panels[k]))
+        for name, run in progressive_runs.items():
+            k = int(run["shown"][i])
+            if k == FALLBACK:
+                run["corrector"].stop()
+                run["session"] = run["panel"] = None
+                scores[name][i] = scores[names[4]][i]
+                continue
+            if run["session"] != k:  # a new fixation, or a re-solve continuing from the panel shown
+                run["corrector"].start(plan.requests[k].pupil_mm, run["panel"])
+                run["session"] = k
+            run["panel"] = run["corrector"].frame()
+            scores[name][i] = psnr(reference, P.retina_image(run["panel"])[box])
     scoring_seconds = time.perf_counter() - start
 
     # Gain of a single-pupil panel against the pupil error (why a bank needs a fine grid).
@@ -180,6 +210,9 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
             key = name[name.index("(") + 1:-1]
             row["fallback_frames_percent"] = _percent(shown[key] == FALLBACK)
             row["latency_ms"] = 1e3 * latencies[key]
+        elif name in progressive_runs:
+            row["fallback_frames_percent"] = _percent(progressive_runs[name]["shown"] == FALLBACK)
+            row["latency_ms"] = 1e3 * progressive_runs[name]["latency_s"]
         rows.append(row)
     fields = ["density", "method", "latency_ms", "psnr_db_mean", "psnr_db_p5", "psnr_db_worst", "gain_db_mean",
               "p5_minus_robust_p5_db", "fallback_frames_percent"]
@@ -213,10 +246,16 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "error_rows": error_rows,
         "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
         "compiled": compiled,
+        "progressive": {name: {"per_frame": run["corrector"].iterations_per_frame,
+                               "step_ms": 1e3 * float(np.median(run["corrector"].step_seconds or [0.0])),
+                               "start_ms": 1e3 * float(np.median([t.total_s for t in run["corrector"].start_timings]
+                                                                 or [0.0]))}
+                        for name, run in progressive_runs.items()},
     }
     (out_dir / "gaze.md").write_text(_markdown(rows, info))
     plotted = [*names[:3], names[4], *(n for n in names if n.startswith("re-solve") and
-                                        (n.endswith("(measured here)") or n.endswith(f"({latencies_ms[2]:g} ms)")))]
+                                        (n.endswith("(measured here)") or n.endswith(f"({latencies_ms[2]:g} ms)"))),
+               *list(progressive_runs)[:1]]
     _plot(gaze, scores, plotted, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
     return {"rows": rows, "info": info}
 
@@ -258,7 +297,10 @@ def _markdown(rows, info) -> str:
         "",
         f"Centre-only and robust ({info['robust_pupils']} pupils): SART {info['iterations']} iterations from the "
         f"defective panel. Every tracked panel (bank entries, fixations): SART {info['fixation_iterations']} "
-        "iterations warm-started from the robust panel, for P of that pupil.",
+        "iterations warm-started from the robust panel, for P of that pupil. Per-frame iterations: P is built when "
+        "a fixation is confirmed (its 'solve latency' is the time until P is built and the iteration set up), then "
+        "every frame shows the "
+        "iterate after k more SART iterations, started from the bank's blend; the bank's blend on fallback frames.",
         "",
         "| method | solve latency | mean | 5th percentile | worst frame | mean gain vs uncorrected | "
         "5th pct vs robust | frames on fallback |",
@@ -270,9 +312,10 @@ def _markdown(rows, info) -> str:
         lines.append(f"| {r['method']} | {latency} | {r['psnr_db_mean']:.2f} | {r['psnr_db_p5']:.2f} | "
                      f"{r['psnr_db_worst']:.2f} | {r['gain_db_mean']:+.2f} | {r['p5_minus_robust_p5_db']:+.2f} | "
                      f"{fallback} |")
-    lines += ["", "## Targets (tracked = re-solve per fixation, with the robust panel or the bank as fallback)", ""]
+    lines += ["", "## Targets (tracked: re-solve per fixation with the robust panel or the bank as fallback; "
+              "per-frame iterations with the bank as fallback)", ""]
     for r in rows:
-        if not r["method"].startswith("re-solve"):
+        if not (r["method"].startswith("re-solve") or r["method"].startswith("per-frame")):
             continue
         gain_ok = r["gain_db_mean"] >= 6.0
         p5_ok = r["p5_minus_robust_p5_db"] >= 0.0
@@ -317,6 +360,10 @@ def _markdown(rows, info) -> str:
            f"sparse product, clamp | {c['apply_ms']:.0f} ms per frame; {c['compile_s']:.1f} s to compile an entry | "
            f"{c['mib']:.1f} MiB per entry; {info['fine_bank'] * c['mib'] / 1024:.1f} GiB at 0.1 mm spacing |"]
           if (c := info["compiled"]) else []),
+        *[f"| {name} | build P and set up once per fixation ({p['start_ms']:.0f} ms here), then {p['per_frame']} SART "
+          f"iteration(s) every frame | {p['step_ms']:.0f} ms per frame here (a frame is "
+          f"{1e3 / info['frame_rate_hz']:.1f} ms) | as re-solve + bank fallback |"
+          for name, p in info["progressive"].items()],
         f"| re-solve + bank fallback | as above, and the bank's blend on fallback frames | as above, plus the blend "
         f"on fallback frames | {info['both_state_mib']:.0f} MiB state (bank, current panel, P, panel cache) |",
         "",
