@@ -228,6 +228,15 @@ def test_same_colour_windows_never_interact(seed, radius, grid_rows, blocks):
                         assert not (set(np.flatnonzero(A[:, active[p]])) & rows_b)
 
 
+def test_greedy_colouring_past_64_colours():
+    """70 windows on one shared cell need 70 colours (two occupancy words); disjoint ones share 0."""
+    clashing = [np.array([5, 6 + i]) for i in range(70)]
+    colours = greedy_colouring(clashing, 100)
+    assert sorted(colours.tolist()) == list(range(70))
+    disjoint = [np.array([i]) for i in range(10)] + [np.array([], dtype=np.int64)]
+    assert greedy_colouring(disjoint, 100).tolist() == [0] * 11
+
+
 def test_dilated_cells_are_squares_clipped_at_the_edge():
     grid = (5, 6)
     got = dilated_cells(np.array([0, 14]), grid, 1)
