@@ -450,3 +450,28 @@ def _parts(compiled):
               "indptr": m.indptr.astype(np.int64), "indices": m.indices, "data": m.data,
               "column_bounds": compiled.column_bounds}
     return json.loads(json.dumps(meta)), arrays
+
+
+# ---------------------------------------------------------------------------- artifact
+
+def test_artifact_writes_the_operator_and_its_summary(tmp_path, small_geometry, small_defects):
+    import json
+
+    from defectfix.compiled import compile_panel, write_compiled_artifact
+    from conftest import smooth_view
+
+    compiled, projection = compile_panel(small_geometry, small_defects, pupils="grid:2x2", hops=8,
+                                         retina_shape=(30, 50))
+    assert projection.matrix.shape[0] == 4 * 30 * 50
+    summary = write_compiled_artifact(compiled, tmp_path / "panel.npz", projection=projection,
+                                      geometry=small_geometry, views={"smooth": smooth_view()})
+    on_disk = json.loads((tmp_path / "panel.npz.json").read_text())
+    assert on_disk["nnz"] == compiled.nnz == summary["nnz"]
+    assert on_disk["file_bytes"] == (tmp_path / "panel.npz").stat().st_size
+    scores = on_disk["psnr_db"]["smooth"]
+    # The compiled step improves on the defective panel at every pupil, and SART after it more.
+    assert scores["compiled + 0"] > scores["defective"] + 3
+    assert scores["compiled + 2"] >= scores["compiled + 0"] - 0.05
+    assert on_disk["worst_pupil_psnr_db"]["smooth"]["compiled + 0"] > on_disk["worst_pupil_psnr_db"]["smooth"]["defective"]
+    loaded = CompiledCorrection.load(tmp_path / "panel.npz", panel_shape=(90, 160))
+    assert loaded.nnz == compiled.nnz

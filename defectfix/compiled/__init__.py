@@ -14,6 +14,7 @@ Examples
 >>> compiled.save("panel-0042.dfc.npz")  # doctest: +SKIP
 """
 
+from .artifact import compile_panel, evaluate_compiled, write_compiled_artifact
 from .compile import DEFAULT_RADIUS, DEFAULT_TOLERANCE, compile_correction
 from .correction import (FORMAT, FORMAT_VERSION, CompiledCorrection, CompiledCorrectionError,
                          clipped_sart, operator_fingerprint)
@@ -23,6 +24,9 @@ __all__ = [
     "CompiledCorrection",
     "CompiledCorrectionError",
     "clipped_sart",
+    "compile_panel",
+    "evaluate_compiled",
+    "write_compiled_artifact",
     "operator_fingerprint",
     "FORMAT",
     "FORMAT_VERSION",

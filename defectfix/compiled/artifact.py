@@ -1,0 +1,155 @@
+"""The compiled correction as a per-panel artifact: compile from a geometry, evaluate, write.
+
+What a headset's firmware would be flashed with: one file per panel, beside a JSON summary of
+its size and the PSNR it reaches on test images. The CLI (``defectfix compile``), batch and the
+service call these three functions; none of them holds logic of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .compile import DEFAULT_RADIUS, DEFAULT_TOLERANCE, compile_correction
+from .correction import CompiledCorrection
+
+__all__ = ["compile_panel", "evaluate_compiled", "write_compiled_artifact"]
+
+log = logging.getLogger(__name__)
+
+
+def compile_panel(geometry, defects, *, pupils="center", hops: int = 30,
+                  tolerance: float = DEFAULT_TOLERANCE, radius: int | None = DEFAULT_RADIUS,
+                  relaxation: float = 1.0, weights: str = "full", projection=None, cache_dir=None,
+                  progress=None, **projection_options):
+    """Build (or reuse) P for a pupil spec and compile one panel's correction.
+
+    Parameters
+    ----------
+    geometry : DisplayGeometry
+    defects : DefectMap
+        Must fit the geometry's panel.
+    pupils : str, int, array_like or PupilSpec, optional
+        Anything :func:`defectfix.pupils.parse_pupils` accepts (default the centre); several
+        pupils compile one eye-box-robust operator over the stack.
+    hops, tolerance, radius, relaxation, weights
+        See :func:`defectfix.compiled.compile_correction`.
+    projection : Projection or EyeboxProjection, optional
+        A prebuilt P (a batch reuses one for every panel); built from ``pupils`` otherwise.
+    cache_dir, progress, **projection_options
+        Passed to :func:`defectfix.pupils.projection_for` (``retina_oversample``, ...).
+
+    Returns
+    -------
+    compiled : CompiledCorrection
+    projection : Projection or EyeboxProjection
+        The P it was compiled for (for :func:`evaluate_compiled` and SART after it).
+
+    Raises
+    ------
+    DefectMapError
+        For a map of another panel size.
+    """
+    if projection is None:
+        from ..pupils import projection_for
+
+        projection = projection_for(geometry, pupils, cache_dir=cache_dir, progress=progress,
+                                    **projection_options)
+    compiled = compile_correction(projection, defects, hops=hops, tolerance=tolerance, radius=radius,
+                                  relaxation=relaxation, weights=weights)
+    return compiled, projection
+
+
+def evaluate_compiled(compiled: CompiledCorrection, projection, geometry, views: dict, *,
+                      iterations=(0, 2)) -> dict:
+    """Retinal PSNR the compiled operator reaches on views, against the defect-free panel.
+
+    Parameters
+    ----------
+    compiled : CompiledCorrection
+    projection : Projection or EyeboxProjection
+        The P it was compiled for.
+    geometry : DisplayGeometry
+    views : dict of str to ndarray (H_v, W_v, 3)
+        Images by name (e.g. :func:`defectfix.images.test_image`).
+    iterations : sequence of int
+        SART iterations after the compiled step to evaluate (default 0 and 2).
+
+    Returns
+    -------
+    dict
+        ``{image: {'defective': psnr, 'compiled + k': psnr, ...}}`` with, per entry, the mean
+        over the projection's pupils; and ``worst_pupil`` the same per pupil minimum.
+    """
+    from ..pipeline import pupil_metrics
+    from ..resample import resample_view
+
+    blocks = list(projection.blocks) if hasattr(projection, "blocks") else [projection]
+    mask, values = compiled.fixed_mask, compiled.fixed_values
+    out, worst = {}, {}
+    for name, view in views.items():
+        m0 = resample_view(view, geometry)
+        defective = np.where(mask, values, m0).astype(np.float32)
+        scores, lows = {}, {}
+        variants = {"defective": defective}
+        variants.update({f"compiled + {k}": compiled.apply(m0, iterations=k, projection=projection)
+                         for k in iterations})
+        for label, panel in variants.items():
+            per_pupil = [pupil_metrics(view, geometry, block,
+                                       {"defect_free": m0, "defective": defective, "corrected": panel})
+                         .against_panel.corrected["psnr_db"] for block in blocks]
+            scores[label] = float(np.mean(per_pupil))
+            lows[label] = float(np.min(per_pupil))
+        out[name], worst[name] = scores, lows
+    return {"psnr_db": out, "worst_pupil_psnr_db": worst}
+
+
+def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=None, geometry=None,
+                            views: dict | None = None, iterations=(0, 2)) -> dict:
+    """Save the operator to ``path`` and its summary to ``path`` + ``.json``.
+
+    Parameters
+    ----------
+    compiled : CompiledCorrection
+    path : path
+        The operator file (``.npz``).
+    projection, geometry : optional
+        Needed with ``views``, to evaluate the PSNR.
+    views : dict of str to ndarray, optional
+        Test images to evaluate on (:func:`evaluate_compiled`); none: size only.
+    iterations : sequence of int
+
+    Returns
+    -------
+    dict
+        The summary: file, bytes, entries, defects, options, compile statistics, PSNR.
+    """
+    path = Path(path)
+    start = time.perf_counter()
+    compiled.save(path)
+    summary = {
+        "file": path.name, "file_bytes": path.stat().st_size, "nbytes": compiled.nbytes,
+        "nnz": compiled.nnz, "defective_subpixels": compiled.n_defects,
+        "panel_shape": list(compiled.panel_shape), "hops": compiled.hops,
+        "tolerance": compiled.tolerance, "radius": compiled.radius,
+        "relaxation": compiled.relaxation, "weights": compiled.weights,
+        "operator_fingerprint": compiled.operator_fingerprint, "compile": compiled.info,
+    }
+    if views:
+        if projection is None or geometry is None:
+            from .correction import CompiledCorrectionError
+
+            raise CompiledCorrectionError("evaluating an artifact on views needs projection= and geometry=")
+        summary.update(evaluate_compiled(compiled, projection, geometry, views, iterations=iterations))
+    summary["write_seconds"] = time.perf_counter() - start
+    meta = path.with_name(path.name + ".json")
+    tmp = meta.with_name(meta.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(summary, indent=2, default=float))
+    os.replace(tmp, meta)
+    log.info("wrote compiled correction %s (%d entries, %.1f MB)", path, compiled.nnz, compiled.nbytes / 1e6)
+    return summary
