@@ -49,7 +49,7 @@ def gl_context():
     except GLUnavailableError as exc:
         if egl_libraries_present() or os.environ.get("DEFECTFIX_REQUIRE_GL") == "1":
             pytest.fail(f"EGL libraries are installed but no headless context: {exc}")
-        pytest.skip(f"no headless OpenGL here (moderngl or libEGL missing): {exc}")
+        pytest.skip(f"no headless OpenGL here: {exc} (install Mesa EGL: apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri)")
     yield ctx
     ctx.release()
 
