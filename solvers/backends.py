@@ -5,14 +5,18 @@ one with ``P^T``; everything else is elementwise work on short vectors. A
 :class:`~solvers.SparseOperator` keeps ``P`` and ``P^T`` as canonical CSR and hands the products
 to a backend:
 
-- ``'scipy'``: scipy's sparse-dense product (one thread; always there);
+- ``'native'``: the package's own C/OpenMP row-parallel CSR kernels (:mod:`solvers.native`,
+  compiled by ``pip install -e .`` where a C compiler exists), float32, 1-4 channels per pass,
+  float64 norms; SART's fused two-pass step (:class:`~solvers.SART`) runs on it too;
 - ``'torch'``: torch's CSR product (MKL on x86, all cores, one pass over ``P`` for all
-  channels), float32 only, writing straight into NumPy arrays (the optional ``fast`` extra).
+  channels), float32 only, writing straight into NumPy arrays (the optional ``fast`` extra);
+- ``'scipy'``: scipy's sparse-dense product (one thread; always there).
 
 **The seam.** :func:`select_backend` is the one place that picks a backend: an explicit name,
 else the one set with :func:`set_backend`, else the environment variable ``SOLVERS_BACKEND``,
 else the first of :data:`PREFERENCE` that is installed. When it has to fall back from the
-preferred backend it logs once, at INFO, that products will be slower. A new backend is a class
+preferred backend it logs once, at INFO, which one is missing and why, and that products will be
+slower. A new backend is a class
 with ``available``, ``name``, ``dtypes``, ``prepare`` and ``matmul`` (see :class:`ScipyBackend`),
 an entry in :data:`_FACTORIES` and a place in :data:`PREFERENCE`; nothing else changes.
 
@@ -40,12 +44,14 @@ from .errors import OperatorError
 __all__ = [
     "ENV_VARIABLE",
     "PREFERENCE",
+    "NativeBackend",
     "ScipyBackend",
     "TorchBackend",
     "available_backends",
     "get_backend",
     "select_backend",
     "set_backend",
+    "native_available",
     "torch_available",
 ]
 
@@ -58,7 +64,7 @@ if "torch" not in sys.modules:  # read once, when torch's OpenMP runtime loads (
 ENV_VARIABLE = "SOLVERS_BACKEND"
 
 #: Backends in the order :func:`select_backend` tries them; the last one is always available.
-PREFERENCE = ("torch", "scipy")
+PREFERENCE = ("native", "torch", "scipy")
 
 _F32 = np.dtype(np.float32)
 _F64 = np.dtype(np.float64)
@@ -71,6 +77,13 @@ def torch_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def native_available() -> bool:
+    """Whether the compiled native kernels imported (:func:`solvers.native.available`)."""
+    from . import native
+
+    return native.available()
 
 
 class ScipyBackend:
@@ -143,8 +156,50 @@ class TorchBackend:
         return out
 
 
+class NativeBackend:
+    """Products with the native C kernels (:class:`solvers.native.NativeCSR`), float32.
+
+    ``prepare`` wraps the canonical CSR as a :class:`~solvers.native.NativeCSR` without ``P^T``
+    (values and column indices shared, int64 row pointers); ``matmul`` is its row pass.
+    :meth:`solvers.SparseOperator.native_operator` joins the prepared ``P`` and ``P^T`` into the
+    one object SART's fused step runs on.
+    """
+
+    name = "native"
+    dtypes = frozenset({_F32})  # float32 values and products; float64 goes to scipy
+
+    @staticmethod
+    def available() -> bool:
+        return native_available()
+
+    def prepare(self, csr: sp.csr_array):
+        from . import native
+
+        return native.NativeCSR(csr, transpose=False)
+
+    def matmul(self, handle, csr: sp.csr_array, a: np.ndarray) -> np.ndarray:
+        return handle.matvec(a)
+
+
+_HINTS = {
+    "native": "the native kernels are not built ({reason}; reinstall with a C compiler: "
+              "pip install -e .)",
+    "torch": "torch is not installed (pip install 'defectfix[fast]')",
+}
+
+
+def _missing_hint(name: str) -> str:
+    reason = ""
+    if name == "native":
+        from . import native
+
+        reason = native.unavailable_reason() or "not importable"
+    return _HINTS.get(name, f"{name} is not installed").format(reason=reason)
+
+
 #: name -> backend class (its ``available()`` says whether it can run here).
 _FACTORIES: dict[str, Callable[[], Any]] = {
+    "native": NativeBackend,
     "torch": TorchBackend,
     "scipy": ScipyBackend,
 }
@@ -175,7 +230,8 @@ def get_backend(name: str):
     if factory is None:
         raise OperatorError(f"backend must be one of {('auto',) + tuple(_FACTORIES)}, got {name!r}")
     if not factory.available():  # asked every time: an install or a test may change it
-        raise OperatorError(getattr(factory, "missing", f"the {name!r} backend is not installed"))
+        raise OperatorError(getattr(factory, "missing", None) or
+                            f"the {name!r} backend is unavailable: {_missing_hint(name)}")
     with _LOCK:
         backend = _INSTANCES.get(name)
         if backend is None:
@@ -227,8 +283,8 @@ def select_backend(name: str | None = None) -> str:
 
     Notes
     -----
-    When the automatic choice is not the first of :data:`PREFERENCE`, it is logged once at INFO
-    (products are slower).
+    When the automatic choice is not the first of :data:`PREFERENCE`, it is logged once per
+    process at INFO, naming what is missing (products are slower).
     """
     global _FALLBACK_LOGGED
     if name is None or name == "auto":
@@ -239,9 +295,10 @@ def select_backend(name: str | None = None) -> str:
     for candidate in PREFERENCE:
         if _installed(candidate):
             if candidate != PREFERENCE[0] and not _FALLBACK_LOGGED:
-                missing = ", ".join(n for n in PREFERENCE[:PREFERENCE.index(candidate)])
-                logger.info("%s is not installed: using the %s sparse kernel, which is slower "
-                            "(pip install 'defectfix[fast]' for the fast one)", missing, candidate)
+                skipped = PREFERENCE[:PREFERENCE.index(candidate)]
+                missing = "; ".join(_missing_hint(n) for n in skipped)
+                logger.info("%s: sparse products use the %s backend, which is slower", missing,
+                            candidate)
                 _FALLBACK_LOGGED = True
             return candidate
     raise OperatorError("no product backend is available")  # pragma: no cover - scipy always is

@@ -44,7 +44,9 @@ __all__ = [
     "check_number",
     "check_positive_int",
     "lipschitz_constant",
+    "native_of",
     "read_only",
+    "residual_and_objective",
     "sqnorm",
     "start_point",
     "typed_operator",
@@ -146,6 +148,31 @@ def sqnorm(a: np.ndarray) -> float:
     return float(np.sum(np.square(a, dtype=np.float64)))
 
 
+def native_of(op, dtype):
+    """The :class:`~solvers.native.NativeCSR` of ``op`` (``P`` with ``P^T``) when ``op`` is a
+    float32 operator on the native backend and the products are wanted in float32; else None.
+    """
+    getter = getattr(op, "native_operator", None)
+    if np.dtype(dtype) != np.float32 or not callable(getter):
+        return None
+    return getter()
+
+
+def residual_and_objective(op, x: np.ndarray, target: np.ndarray,
+                           dtype) -> tuple[np.ndarray, float]:
+    """``P x - r`` in ``dtype`` and ``0.5 ||P x - r||_F^2`` (float64 accumulation).
+
+    One fused native pass where :func:`native_of` gives a kernel, else a product, a
+    subtraction and a norm.
+    """
+    native = native_of(op, dtype)
+    if native is not None:
+        residual, sq = native.residual(x, target)
+        return residual, 0.5 * sq
+    residual = np.asarray(op.matvec(x), dtype=dtype) - target
+    return residual, 0.5 * sqnorm(residual)
+
+
 def typed_operator(op, dtype):
     """``op`` with coefficients of ``dtype``, for products in that dtype (cached per operator).
 
@@ -222,19 +249,23 @@ def lipschitz_constant(operator, *, iterations: int = 50, seed: int = 0) -> floa
 
     Notes
     -----
-    Accumulated in float64 (a float32 operator applied to float64 vectors returns float64).
+    The products run in the operator's dtype (on its backend: the native kernels for a float32
+    operator), the normalisation in float64; float32 rounding moves the estimate by about
+    1e-7 relative, far inside the solvers' safety factor.
     """
     per_op = _LIPSCHITZ_CACHE.get(operator) if _weakable(operator) else None
     key = (iterations, seed)
     if per_op is not None and key in per_op:
         return per_op[key]
     n = operator.shape[1]
+    dtype = np.dtype(getattr(operator, "dtype", np.float64))
+    dtype = dtype if dtype in _FLOATS else np.dtype(np.float64)
     v = np.random.default_rng(seed).standard_normal((n, 1))
     v /= max(np.linalg.norm(v), np.finfo(np.float64).tiny)
     estimate = 0.0
     for _ in range(iterations):
-        w = np.asarray(operator.rmatvec(np.asarray(operator.matvec(v), dtype=np.float64)),
-                       dtype=np.float64)
+        pv = np.asarray(operator.matvec(v.astype(dtype)), dtype=dtype)
+        w = np.asarray(operator.rmatvec(pv), dtype=np.float64)
         estimate = float(np.linalg.norm(w))
         if estimate == 0.0:
             break
@@ -275,8 +306,9 @@ class IterateState:
         The subproblem iterate this state describes, feasible: in :meth:`IterativeSolver.run`
         ``n`` is the number of coupled columns; a state from :meth:`IterativeSolver.init_state`
         covers all N columns.
-    residual : ndarray, shape (M, C)
-        ``P x - r`` (the same for the subproblem and the full problem).
+    residual : ndarray, shape (M, C), or None
+        ``P x - r`` (the same for the subproblem and the full problem); None where the solver
+        does not keep it (SART's fused native step): :meth:`current_residual` computes it.
     objective : float or None
         ``0.5 ||P x - r||_F^2`` (float64 accumulation); None where the solver does not need it
         and ``record_objective`` is False.
@@ -301,6 +333,15 @@ class IterateState:
     def full_x(self) -> np.ndarray:
         """The full iterate (N, C), a new array."""
         return self.subproblem.expand(self.x)
+
+    def current_residual(self) -> np.ndarray:
+        """``P x - r`` of this state (:attr:`residual`, computed once when the solver did not
+        keep it)."""
+        if self.residual is None:
+            problem = self.subproblem.problem
+            self.residual = (np.asarray(problem.operator.matvec(self.x), dtype=self.x.dtype)
+                             - problem.target.astype(self.x.dtype))
+        return self.residual
 
     def extras(self) -> dict:
         """Solver-specific values for the history entry of this state (none by default)."""
@@ -358,7 +399,8 @@ class RunMonitor:
         self.history.append(entry)
         stop_requested = False
         if self.callback is not None:
-            info = dict(entry, x=read_only(state.full_x()), residual=read_only(state.residual),
+            info = dict(entry, x=read_only(state.full_x()),
+                        residual=read_only(state.current_residual()),
                         state=state)
             stop_requested = bool(self.callback(info))
         if state.halt == "non_finite":

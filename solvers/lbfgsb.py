@@ -3,7 +3,9 @@
 The variables are the free entries of the coupled columns of ``P``, all channels together in one
 float64 vector; fixed entries are constants of the objective, not ``lower == upper`` bounds.
 The objective ``0.5 ||P m - r||^2`` and its gradient ``P^T (P m - r)`` are evaluated in float64
-with a float64 copy of ``P``.
+with a float64 copy of ``P`` (default), or with ``dtype=float32`` in float32 products (the
+native kernels' fused residual pass and ``P^T`` pass on a native operator; objective accumulated
+in float64) while scipy keeps the variables in float64.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from .base import (
     IterativeSolver,
     RunMonitor,
     check_positive_int,
-    sqnorm,
+    native_of,
+    residual_and_objective,
     typed_operator,
 )
 from .compaction import Subproblem
@@ -60,6 +63,12 @@ class LBFGSBState(IterateState):
     def extras(self) -> dict:
         return {"evaluations": self.evaluations}
 
+    def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """``P x - r`` (in the target's dtype) and the objective, for a float64 iterate ``x``."""
+        dtype = self.target.dtype
+        return residual_and_objective(self.operator, x.astype(dtype, copy=False), self.target,
+                                      dtype)
+
 
 class _Objective:
     """``z -> (f, g)`` on the variables, remembering the last point it was evaluated at."""
@@ -78,9 +87,11 @@ class _Objective:
 
     def __call__(self, z: np.ndarray):
         s = self.state
-        residual = np.asarray(s.operator.matvec(self.iterate(z)), dtype=_F64) - s.target
-        gradient = np.asarray(s.operator.rmatvec(residual), dtype=_F64)[s.free]
-        value = 0.5 * sqnorm(residual)
+        residual, value = s.evaluate(self.iterate(z))
+        native = native_of(s.operator, residual.dtype)
+        transposed = (native.rmatvec(residual) if native is not None
+                      else s.operator.rmatvec(residual))
+        gradient = np.asarray(transposed, dtype=_F64)[s.free]
         self.evaluations += 1
         self.last_z, self.last_residual, self.last_value = z.copy(), residual, value
         return value, gradient
@@ -91,9 +102,7 @@ class _Objective:
         if self.last_z is not None and np.array_equal(z, self.last_z):
             residual, value = self.last_residual, self.last_value
         else:
-            residual = (np.asarray(previous.operator.matvec(self.iterate(z)), dtype=_F64)
-                        - previous.target)
-            value = 0.5 * sqnorm(residual)
+            residual, value = previous.evaluate(self.iterate(z))
         x = self.iterate(z)
         return replace(
             previous, iteration=previous.iteration + 1, x=x, residual=residual,
@@ -123,6 +132,13 @@ class LBFGSB(IterativeSolver):
     maxfun : int, optional
         Maximum evaluations of the objective in a run, restarts included; default
         ``50 * max_iter + 100``. Reaching it ends the run with ``stop_reason='stalled'``.
+    dtype : {numpy.float64, numpy.float32}, optional
+        Dtype of the products with ``P`` (default float64, a float64 copy of ``P``). float32
+        evaluates the objective and gradient with float32 products (on a native operator the
+        fused residual pass and the ``P^T`` pass of the native kernels), the objective
+        accumulated in float64; the variables, the memory and the line search stay float64
+        in scipy. Faster and lighter, but the gradient carries float32 rounding, so runs
+        stall (``stop_reason='stalled'``) earlier near the optimum.
     record_objective, record_kkt : bool, optional
         Record the objective (default True) and the projected-gradient residual (default
         False) of every iterate in the history.
@@ -133,7 +149,7 @@ class LBFGSB(IterativeSolver):
     channels in one float64 vector (solving the channels together measured about twice as fast
     as three separate runs on the prototype, for the same objective); fixed entries are held at
     their values inside the objective, and the other columns keep their start values.
-    ``dtype`` is float64 throughout.
+    With the default ``dtype`` everything is float64.
 
     scipy stops on its own only when an iteration cannot lower the objective (a failed line
     search: near the optimum, at the limits of float64, or after a poor quasi-Newton
@@ -159,8 +175,7 @@ class LBFGSB(IterativeSolver):
     maxcor: int = 10
     maxls: int = 20
     maxfun: int | None = None
-
-    dtype: ClassVar[np.dtype] = _F64
+    dtype: Any = _F64
 
     def __post_init__(self):
         super().__post_init__()
@@ -179,14 +194,15 @@ class LBFGSB(IterativeSolver):
         shape = x.shape
         lower = np.broadcast_to(p.lower, shape)[free].astype(_F64)
         upper = np.broadcast_to(p.upper, shape)[free].astype(_F64)
-        op = typed_operator(p.operator, _F64)
-        target = p.target  # float64 already
-        residual = np.asarray(op.matvec(x), dtype=_F64) - target
-        return LBFGSBState(
-            iteration=0, x=x, residual=residual, objective=0.5 * sqnorm(residual),
+        op = typed_operator(p.operator, self.dtype)
+        target = p.target.astype(self.dtype, copy=False)  # float64 already
+        state = LBFGSBState(
+            iteration=0, x=x, residual=None, objective=math.nan,
             change=math.inf, subproblem=subproblem, free=free, lower=lower, upper=upper,
             operator=op, target=target,
         )
+        state.residual, state.objective = state.evaluate(x)
+        return state
 
     def update(self, x, state: LBFGSBState, problem: Problem) -> tuple[np.ndarray, LBFGSBState]:
         """One L-BFGS-B iteration from ``x`` with an empty memory (see the class Notes).
@@ -200,8 +216,8 @@ class LBFGSB(IterativeSolver):
         """
         if x is not state.x:
             x = np.asarray(x, dtype=_F64)
-            residual = np.asarray(state.operator.matvec(x), dtype=_F64) - state.target
-            state = replace(state, x=x, residual=residual, objective=0.5 * sqnorm(residual))
+            residual, objective = state.evaluate(x)
+            state = replace(state, x=x, residual=residual, objective=objective)
         objective = _Objective(state)
         result = self._minimize(objective, state, max_iter=1, callback=None)
         new_state = objective.state_at(result.x, state, str(result.message))

@@ -427,6 +427,31 @@ class NativeCSR:
             _check_structure(transposed)
         self._pt = _CSR(transposed.indptr, transposed.indices, transposed.data, n, m)
 
+    @classmethod
+    def combine(cls, p: "NativeCSR", pt: "NativeCSR") -> "NativeCSR":
+        """One operator from two stored matrices, ``P`` and ``P^T``, sharing their arrays.
+
+        Parameters
+        ----------
+        p : NativeCSR, shape (M, N)
+        pt : NativeCSR, shape (N, M)
+            Its transpose (the caller vouches that it is; only the shapes are checked), e.g. the
+            two matrices a product backend prepared one at a time.
+
+        Returns
+        -------
+        NativeCSR
+            With :attr:`has_transpose`; no array is copied.
+        """
+        if not (isinstance(p, NativeCSR) and isinstance(pt, NativeCSR)):
+            raise OperatorError("NativeCSR.combine needs two NativeCSR")
+        if pt.shape != p.shape[::-1]:
+            raise OperatorError(f"transpose of a {p.shape} matrix must have shape "
+                                f"{p.shape[::-1]}, got {pt.shape}")
+        out = cls.__new__(cls)
+        out.shape, out.matrix, out._p, out._pt = p.shape, p.matrix, p._p, pt._p
+        return out
+
     @property
     def has_transpose(self) -> bool:
         """Whether ``P^T`` is stored (see the ``transpose`` parameter)."""
@@ -604,6 +629,12 @@ class SARTPlan:
         ``0.5 ||P x - r||_F^2`` of the current iterate (None before :meth:`start`).
     change : float
         Relative change of the last step (inf after :meth:`start`).
+    sums : tuple of float
+        ``(||x_k - x_{k-1}||_F^2, ||x_{k-1}||_F^2)`` of the last step in float64 (zeros after
+        :meth:`start`), for callers that measure the change against a larger vector.
+    generation : int
+        Counts every :meth:`start` and :meth:`step` of this plan: a caller that keeps the
+        value it saw can tell whether the buffers still hold that iterate.
 
     Raises
     ------
@@ -696,6 +727,8 @@ class SARTPlan:
         self.iteration = 0
         self.objective: float | None = None
         self.change = math.inf
+        self.sums = (0.0, 0.0)
+        self.generation = 0
 
     def _bound(self, value, what: str):
         """(scalar, None) for a scalar bound, (0, padded (N, ld) float32) for an array."""
@@ -738,6 +771,8 @@ class SARTPlan:
         self._x[:, : self.n_channels] = x2
         self.iteration = 0
         self.change = math.inf
+        self.sums = (0.0, 0.0)
+        self.generation += 1
         self._row_pass()
         return self.objective
 
@@ -761,6 +796,8 @@ class SARTPlan:
             raise OperatorError("SARTPlan.step needs start(x) first")
         # the column pass, then the row pass the next step starts from: one parallel region
         diff_sq, old_sq, sq = _kernels.sart_step(self._col_args, self._row_args)
+        self.sums = (diff_sq, old_sq)
+        self.generation += 1
         self.change = math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
         self.objective = 0.5 * sq
         self.iteration += 1

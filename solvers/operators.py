@@ -9,6 +9,8 @@ The design follows PyLops (``pylops/linearoperator.py``, ``MatrixMult``,
 
 from __future__ import annotations
 
+import threading
+import weakref
 from typing import Any
 
 import numpy as np
@@ -141,8 +143,10 @@ class SparseOperator(LinearOperator):
     dtype : {numpy.float32, numpy.float64}, optional
         Dtype of the stored coefficients (default float32).
     backend : str, optional
-        Product backend; default the class's (:attr:`default_backend`: 'scipy'). Use
-        :func:`fast_operator` for the fastest one installed.
+        Product backend; default the class's :attr:`default_backend`, which for
+        :class:`SparseOperator` is None: :func:`solvers.backends.select_backend` picks (the
+        native kernels when built, else torch, else scipy; ``SOLVERS_BACKEND`` or
+        :func:`solvers.set_backend` choose explicitly).
     compact : bool, optional
         Whether :meth:`compacted` may drop the columns no row reaches (default True).
 
@@ -171,8 +175,8 @@ class SparseOperator(LinearOperator):
     (3, 2)
     """
 
-    #: Backend used when none is given.
-    default_backend: str = "scipy"
+    #: Backend used when none is given (None: :func:`~solvers.backends.select_backend`).
+    default_backend: str | None = None
 
     def __init__(self, matrix, *, dtype=np.float32, backend: str | None = None,
                  compact: bool = True):
@@ -184,7 +188,7 @@ class SparseOperator(LinearOperator):
         if matrix.ndim != 2:
             raise OperatorError(f"{name} needs a 2-D matrix, got shape {matrix.shape}")
         dtype = _float_dtype(dtype)
-        backend = self.default_backend if backend is None else backend
+        backend = select_backend(self.default_backend if backend is None else backend)
         self._setup(canonical_csr(matrix, dtype), None, dtype, backend,
                     None if compact else ColumnCompaction.identity(matrix.shape[1]), {})
 
@@ -197,6 +201,7 @@ class SparseOperator(LinearOperator):
         self._compaction = compaction
         self._compacted = None
         self._handles: dict[bool, Any] = {}  # transpose? -> the backend's prepared matrix
+        self._native = None  # NativeCSR of P and P^T (native backend, float32), on first use
         self._astype_cache = astype_cache
         astype_cache.setdefault(dtype, self)
 
@@ -255,11 +260,25 @@ class SparseOperator(LinearOperator):
     def __getstate__(self) -> dict:
         # Pickled (to a worker process) as the matrices and the backend's name; the backend's
         # prepared matrices are made again there on first use.
-        state = dict(self.__dict__, _handles={}, _backend=self._backend.name)
+        state = dict(self.__dict__, _handles={}, _native=None, _backend=self._backend.name)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state, _backend=get_backend(state["_backend"]))
+
+    def native_operator(self):
+        """``P`` with ``P^T`` as one :class:`~solvers.native.NativeCSR` (cached), for the fused
+        native SART step; None unless this operator is float32 on the 'native' backend.
+
+        Shares the arrays of the backend's prepared matrices (nothing is copied).
+        """
+        if self._backend.name != "native" or self.dtype != np.float32:
+            return None
+        if self._native is None:
+            from .native import NativeCSR
+
+            self._native = NativeCSR.combine(self._handle(False), self._handle(True))
+        return self._native
 
     def product_handles(self) -> tuple[Any, Any]:
         """The backend's prepared ``P`` and ``P^T`` (e.g. torch CSR tensors), for fused kernels
@@ -372,13 +391,14 @@ def fast_operator(matrix, *, dtype=np.float32, backend: str | None = None) -> Sp
     matrix : scipy sparse array or matrix, shape (M, N)
     dtype : {numpy.float32, numpy.float64}, optional
     backend : str, optional
-        None or 'auto' (default): :func:`solvers.backends.select_backend` decides (torch when
-        installed, else scipy, logged once); a name forces that backend.
+        None or 'auto' (default): :func:`solvers.backends.select_backend` decides (native when
+        built, else torch, else scipy, logged once); a name forces that backend.
 
     Returns
     -------
     SparseOperator
-        A :class:`TorchCSROperator` on the torch backend.
+        On the native backend when the kernels are built (a :class:`TorchCSROperator` on the
+        torch backend).
 
     Raises
     ------
@@ -448,7 +468,60 @@ def aslinearoperator(obj, *, dtype=None) -> LinearOperator:
         )
     if dtype is None:
         dtype = matrix.dtype if np.dtype(matrix.dtype) in _FLOAT_DTYPES else np.float32
+    if matrix is obj:
+        return _wrapped(matrix, np.dtype(dtype))
     return SparseOperator(matrix, dtype=dtype)
+
+
+# id(matrix) -> (weak reference to it, its fingerprint, {(dtype, backend): operator})
+_WRAPPED: dict[int, tuple] = {}
+_WRAPPED_LOCK = threading.Lock()
+
+
+def _fingerprint(matrix) -> tuple | None:
+    """What must not change for a wrapped scipy matrix to still be the same one (a cheap check
+    against arrays replaced since; values edited in place are the caller's promise)."""
+    arrays = tuple(getattr(matrix, name, None)
+                   for name in ("data", "indices", "indptr", "row", "col"))
+    if not isinstance(arrays[0], np.ndarray):
+        return None  # lil, dok: no stable arrays to recognise it by
+    return (matrix.format, matrix.shape, matrix.nnz) + tuple(
+        a.__array_interface__["data"][0] if isinstance(a, np.ndarray) else None for a in arrays)
+
+
+def _wrapped(matrix, dtype: np.dtype) -> "SparseOperator":
+    """The :class:`SparseOperator` of a caller's scipy matrix, one per matrix, dtype and backend
+    (kept while the matrix lives), so that every :class:`~solvers.Problem` made on the same
+    matrix shares its set-up: ``P^T``, compaction, the native layout, SART's weights."""
+    backend = select_backend()
+    fingerprint = _fingerprint(matrix)
+    if fingerprint is None:
+        return SparseOperator(matrix, dtype=dtype, backend=backend)
+    key = id(matrix)
+    with _WRAPPED_LOCK:
+        entry = _WRAPPED.get(key)
+        if entry is not None and entry[0]() is matrix and entry[1] == fingerprint:
+            op = entry[2].get((dtype, backend))
+            if op is not None:
+                return op
+    op = SparseOperator(matrix, dtype=dtype, backend=backend)  # outside the lock: may take a while
+    with _WRAPPED_LOCK:
+        entry = _WRAPPED.get(key)
+        if entry is None or entry[0]() is not matrix or entry[1] != fingerprint:
+            try:
+                ref = weakref.ref(matrix)
+            except TypeError:
+                return op
+            entry = _WRAPPED[key] = (ref, fingerprint, {})
+            weakref.finalize(matrix, _forget, key, ref)
+        return entry[2].setdefault((dtype, backend), op)
+
+
+def _forget(key: int, ref) -> None:
+    with _WRAPPED_LOCK:
+        entry = _WRAPPED.get(key)
+        if entry is not None and entry[0] is ref:
+            del _WRAPPED[key]
 
 
 def dottest(op, *, channels: int = 3, rtol: float | None = None, rng=None,

@@ -20,7 +20,8 @@ from .base import (
     check_number,
     check_positive_int,
     lipschitz_constant,
-    sqnorm,
+    native_of,
+    residual_and_objective,
     typed_operator,
 )
 from .compaction import Subproblem
@@ -166,9 +167,9 @@ class ProjectedGradient(IterativeSolver):
         op = typed_operator(p.operator, dt)
         target = p.target.astype(dt)
         x = subproblem.restrict(subproblem.template).astype(dt, copy=True)
-        residual = np.asarray(op.matvec(x), dtype=dt) - target
+        residual, objective = residual_and_objective(op, x, target, dt)
         return PGState(
-            iteration=0, x=x, residual=residual, objective=0.5 * sqnorm(residual),
+            iteration=0, x=x, residual=residual, objective=objective,
             change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
             step=self.step_size(p.operator), restarts=0, operator=op, target=target,
             constraints=Constraints.of(p, dt),
@@ -196,9 +197,9 @@ class ProjectedGradient(IterativeSolver):
         op = state.operator
         if x is not state.x:  # not the iterate the state was made for: restart there
             x = np.asarray(x, dtype=dt)
-            residual = np.asarray(op.matvec(x), dtype=dt) - state.target
+            residual, objective = residual_and_objective(op, x, state.target, dt)
             state = replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual,
-                            t=1.0, objective=0.5 * sqnorm(residual))
+                            t=1.0, objective=objective)
         t = state.t
         if self.acceleration:
             t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
@@ -211,11 +212,12 @@ class ProjectedGradient(IterativeSolver):
             residual_y = state.residual + b * (state.residual - state.residual_prev)
         else:
             y, residual_y = x, state.residual
-        gradient = np.asarray(op.rmatvec(residual_y), dtype=dt)
+        native = native_of(op, dt)  # the native kernels' P^T pass and fused residual pass
+        gradient = (native.rmatvec(residual_y) if native is not None
+                    else np.asarray(op.rmatvec(residual_y), dtype=dt))
         x_new = y - dt.type(state.step) * gradient
         project(x_new, state.constraints, out=x_new)
-        residual_new = np.asarray(op.matvec(x_new), dtype=dt) - state.target
-        objective = 0.5 * sqnorm(residual_new)
+        residual_new, objective = residual_and_objective(op, x_new, state.target, dt)
 
         restarts = state.restarts
         if self.acceleration and self.restart is not None:

@@ -1,12 +1,16 @@
 """SART, the simultaneous algebraic reconstruction technique (eq. S.5, S.6).
 
 :class:`SART` is an :class:`~solvers.base.IterativeSolver` like every other solver: same options,
-stop rules, warm starts and result. :class:`SARTKernel` is the same iteration fused in place on
-torch's threads, for callers that run a fixed number of iterations.
+stop rules, warm starts and result. On a float32 operator on the native backend (the default
+where the kernels are built) each of its iterations is the fused two-pass native step
+(:class:`solvers.native.SARTPlan`); elsewhere it is products plus NumPy vector work.
+:class:`SARTKernel` is the same iteration without the solver's bookkeeping, in place, for
+callers that run a fixed number of iterations.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import weakref
 from dataclasses import dataclass, field, replace
@@ -30,7 +34,11 @@ from .errors import OperatorError, OptionError
 from .operators import SparseOperator
 from .problem import Problem
 
-__all__ = ["SART", "SARTKernel", "SARTState", "sart_weights"]
+__all__ = ["SART", "SARTKernel", "SARTState", "sart_weights", "fused_plan_operator"]
+
+logger = logging.getLogger(__name__)
+_FUSED_FALLBACK_LOGGED: set = set()
+_TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -55,6 +63,29 @@ def _row_col_sums(op, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
     rows = np.asarray(op.matvec(np.ones((n, 1))), dtype=np.float64).reshape(-1)
     cols = np.asarray(op.rmatvec(np.ones((m, 1))), dtype=np.float64).reshape(-1)
     return rows, cols
+
+
+def fused_plan_operator(op, dtype, channels: int):
+    """The :class:`~solvers.native.NativeCSR` SART's fused native step runs on, or None.
+
+    ``op`` must be a :class:`~solvers.SparseOperator` on the 'native' backend; the step handles
+    float32 and 1 to 4 channels. Outside that (float64, more channels) SART runs on products
+    and NumPy vector work, which is said once per reason in a log line (INFO).
+    """
+    if not isinstance(op, SparseOperator) or op.backend != "native":
+        return None
+    reason = None
+    if np.dtype(dtype) != np.float32:
+        reason = f"dtype {np.dtype(dtype)}"
+    elif not 1 <= channels <= 4:
+        reason = f"{channels} channels"
+    if reason is not None:
+        if reason not in _FUSED_FALLBACK_LOGGED:
+            _FUSED_FALLBACK_LOGGED.add(reason)
+            logger.info("SART: the fused native step handles float32 and 1-4 channels; %s runs "
+                        "on native products and NumPy vector work instead (slower)", reason)
+        return None
+    return op.native_operator()
 
 
 def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndarray, np.ndarray]:
@@ -122,6 +153,11 @@ class SARTState(IterateState):
         ``r`` in the solver's dtype.
     constraints : Constraints
         Bounds and fixed values in the solver's dtype.
+    plan : solvers.native.SARTPlan or None
+        The fused native step's buffers (None on the NumPy path); then ``residual`` is None
+        (see :meth:`~solvers.base.IterateState.current_residual`).
+    generation : int
+        ``plan.generation`` when the plan's buffers held this state's iterate.
     """
 
     row_weights: np.ndarray
@@ -129,6 +165,15 @@ class SARTState(IterateState):
     operator: Any = field(repr=False)
     target: np.ndarray = field(repr=False)
     constraints: Constraints = field(repr=False)
+    plan: Any = field(default=None, repr=False)
+    generation: int = -1
+
+    def __getstate__(self) -> dict:
+        # The plan's buffers stay in this process; an unpickled state continues on NumPy.
+        state = dict(self.__dict__, plan=None, generation=-1)
+        if state["residual"] is None:
+            state["residual"] = self.current_residual()
+        return state
 
 
 @dataclass
@@ -185,6 +230,12 @@ class SART(IterativeSolver):
     iteration k is exactly that of ``m_k`` (the iterate after the update) for one extra
     reduction. Weights 'full' are cached per operator (see :func:`sart_weights`).
 
+    On a float32 operator on the native backend (:func:`fused_plan_operator`) an iteration is
+    the fused native step: one pass over ``P^T`` (gather, step, clip, fix and the norms of the
+    change) and one over ``P`` (``w o (P m - r)`` and the objective), in one OpenMP region, on
+    padded float32 buffers; the same iteration to float32 rounding (FMA where the CPU has it).
+    ``P m - r`` itself is then not kept; a callback's ``residual`` is computed on demand.
+
     Only the columns of ``P`` that some row reaches are iterated
     (:class:`~solvers.compaction.Subproblem`): a column that no row reaches has ``v_n = 0`` and
     never changes, so the iterates are the same.
@@ -239,11 +290,23 @@ class SART(IterativeSolver):
         step = read_only((dt.type(self.relaxation) * subproblem.restrict(v)).astype(dt))
         target = p.target.astype(dt)
         x = np.array(subproblem.restrict(subproblem.template), dtype=dt)
+        constraints = Constraints.of(p, dt)
+        fused = fused_plan_operator(op, dt, p.n_channels)
+        if fused is not None:
+            plan = fused.sart(target, row_weights=w, step=step, lower=constraints.lower,
+                              upper=constraints.upper, fixed_mask=constraints.fixed_mask,
+                              fixed_values=constraints.fixed_values)
+            objective = plan.start(x)
+            return SARTState(
+                iteration=0, x=x, residual=None, objective=objective, change=math.inf,
+                subproblem=subproblem, row_weights=w, step=step, operator=op, target=target,
+                constraints=constraints, plan=plan, generation=plan.generation,
+            )
         residual = self._matvec(op, x) - target
         return SARTState(
             iteration=0, x=x, residual=residual, objective=self._objective(residual),
             change=math.inf, subproblem=subproblem, row_weights=w, step=step, operator=op,
-            target=target, constraints=Constraints.of(p, dt),
+            target=target, constraints=constraints,
         )
 
     def update(self, x, state: SARTState, problem: Problem) -> tuple[np.ndarray, SARTState]:
@@ -266,13 +329,15 @@ class SART(IterativeSolver):
         state : SARTState
             Describing ``x_new``.
         """
+        if state.plan is not None:
+            return self._fused_update(x, state)
         dt = self.dtype
         op = state.operator
         if x is not state.x:  # not the iterate the state was made for: recompute P x - r
             x = np.asarray(x, dtype=dt)
             residual = self._matvec(op, x) - state.target
         else:
-            residual = state.residual
+            residual = state.current_residual()
         correction = self._rmatvec(op, state.row_weights * residual)
         correction *= state.step
         x_new = x - correction
@@ -282,6 +347,26 @@ class SART(IterativeSolver):
             state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
             objective=self._objective(residual_new),
             change=state.subproblem.relative_change(x_new, x),
+        )
+        return x_new, new_state
+
+    def _fused_update(self, x, state: SARTState) -> tuple[np.ndarray, SARTState]:
+        """:meth:`update` as the fused native step (:class:`~solvers.native.SARTPlan`)."""
+        plan = state.plan
+        if x is not state.x or plan.generation != state.generation:
+            # another iterate, or the plan moved on since this state (a second warm start from
+            # one result): load x; the row pass recomputes exactly what the step left there
+            plan.start(np.asarray(x, dtype=self.dtype))
+        objective, _ = plan.step()
+        diff_sq, old_sq = plan.sums
+        # the change of the full iterate: dropped columns count in the denominator
+        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
+                                          _TINY32)
+        x_new = plan.get_x()
+        new_state = replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=None,
+            objective=objective if self.record_objective else None, change=change,
+            generation=plan.generation,
         )
         return x_new, new_state
 
@@ -304,20 +389,22 @@ class SART(IterativeSolver):
 
 
 class SARTKernel:
-    """SART iterations (eq. S.5, S.6) fused in place on torch's threads; and the gradient.
+    """SART iterations (eq. S.5, S.6) fused in place, without the solver's bookkeeping; and the
+    gradient.
 
-    What :class:`SART` does per iteration with ``weights='full'``, without its
-    bookkeeping (history, objective, change, copies): one product with ``P``, one with ``P^T``
-    and four elementwise passes, all in place on preallocated float32 buffers. For benchmarks and
-    for callers that run a fixed number of iterations; the solver API stays :class:`SART`.
+    What :class:`SART` does per iteration with ``weights='full'``, without its history,
+    objective, change or copies: on the native backend the fused two-pass step of
+    :class:`solvers.native.SARTPlan` (the iterate lives in the plan's padded buffer); on the
+    torch backend one product with ``P``, one with ``P^T`` and four elementwise passes, in
+    place on preallocated float32 buffers. For benchmarks and for callers that run a fixed
+    number of iterations; the solver API stays :class:`SART`.
 
     Parameters
     ----------
     problem : Problem
-        Its operator must be a float32 :class:`~solvers.TorchCSROperator` (a
-        :class:`~solvers.SparseOperator` on the torch backend). A full-width problem is
-        compacted first (:func:`~solvers.compaction.compact_problem`); the kernel works on the
-        reached columns.
+        Its operator must be a float32 :class:`~solvers.SparseOperator` on the 'native' or the
+        'torch' backend (1-4 channels on 'native'). A full-width problem is compacted first
+        (:func:`~solvers.compaction.compact_problem`); the kernel works on the reached columns.
     relaxation : float, optional
         ``lambda`` in (0, 2) (default 1, the seed's eq. S.5).
 
@@ -327,12 +414,14 @@ class SARTKernel:
         The compact problem the kernel iterates on, shape (M, N_used).
     compaction : ColumnCompaction
         Maps its columns back to the original problem.
+    backend : str
+        'native' or 'torch'.
 
     Raises
     ------
     OperatorError
-        If the operator is not a float32 operator on the torch backend, or ``relaxation`` is out
-        of range.
+        If the operator is not a float32 operator on the native or torch backend, or
+        ``relaxation`` is out of range.
 
     Notes
     -----
@@ -341,7 +430,9 @@ class SARTKernel:
         y = w o (P x - r);  x -= lambda v o (P^T y);  x = clip(x, lower, upper);  x[D] = d
 
     with the cached weights of :func:`sart_weights`. The iterates equal those of :class:`SART`
-    to float32 rounding (``tests/test_kernels.py``).
+    to float32 rounding (``tests/test_kernels.py``). On 'native', :meth:`start` returns a view
+    of the plan's buffer and :meth:`step` advances it in place; stepping another array loads it
+    first.
 
     Examples
     --------
@@ -356,24 +447,38 @@ class SARTKernel:
         if not 0.0 < float(relaxation) < 2.0:
             raise OperatorError(f"relaxation must lie in (0, 2), got {relaxation!r}")
         op = problem.operator
-        if not (isinstance(op, SparseOperator) and op.backend == "torch"
-                and op.dtype == np.float32):
-            raise OperatorError("SARTKernel needs a float32 TorchCSROperator (a SparseOperator "
-                                f"on the torch backend), got {op!r}")
+        ok = (isinstance(op, SparseOperator) and op.dtype == np.float32
+              and (op.backend == "torch"
+                   or (op.backend == "native" and 1 <= problem.n_channels <= 4)))
+        if not ok:
+            raise OperatorError("SARTKernel needs a float32 SparseOperator on the native backend "
+                                "(1-4 channels) or the torch backend (a TorchCSROperator), got "
+                                f"{op!r}")
+        self.backend = op.backend
         self._full_problem = problem
         if op.compaction.is_identity:
             self.problem, self.compaction = problem, op.compaction
         else:
             self.problem, self.compaction = compact_problem(problem)
-        torch = _torch()
         op = self.problem.operator
+        w, v = sart_weights(op, dtype=np.float32)
+        step = np.array(float(relaxation) * v, dtype=np.float32)
+        target = self.problem.target.astype(np.float32)
+        if self.backend == "native":
+            self._native = op.native_operator()
+            self._target = target
+            self._plan = self._native.sart(
+                target, row_weights=w, step=step, lower=self.problem.lower,
+                upper=self.problem.upper, fixed_mask=self.problem.fixed_mask,
+                fixed_values=self.problem.fixed_values)
+            return
+        torch = _torch()
         m, n = op.shape
         c = self.problem.n_channels
-        w, v = sart_weights(op, dtype=np.float32)
         self._P, self._PT = op.product_handles()
         self._w = torch.from_numpy(np.array(w))
-        self._step = torch.from_numpy(np.array(float(relaxation) * v, dtype=np.float32))
-        self._r = torch.from_numpy(self.problem.target.astype(np.float32))
+        self._step = torch.from_numpy(step)
+        self._r = torch.from_numpy(target)
         self._neg_wr = -(self._w * self._r)  # w o (P x - r) = (P x) o w + (-w o r): one pass
         self._y = torch.empty((m, c), dtype=torch.float32)
         self._g = torch.empty((n, c), dtype=torch.float32)
@@ -390,11 +495,16 @@ class SARTKernel:
     def start(self, x0=None) -> np.ndarray:
         """A feasible float32 start (N_used, C): ``x0`` (N, C) of the original problem (default
         zeros), clamped and fixed as :func:`~solvers.base.start_point` does, restricted to the
-        kernel's columns. The projected full start is kept for :meth:`solution`."""
+        kernel's columns. The projected full start is kept for :meth:`solution`. On 'native'
+        the returned array is a view of the plan's buffer (pass it to :meth:`step`)."""
         n, c = self._full_problem.x_shape
         x0 = np.zeros((n, c), np.float32) if x0 is None else np.asarray(x0).reshape(n, c)
         self._x0 = project(np.array(x0, dtype=np.float32), self._full_problem)
-        return np.ascontiguousarray(self.compaction.restrict(self._x0))
+        x = np.ascontiguousarray(self.compaction.restrict(self._x0))
+        if self.backend == "native":
+            self._plan.start(x)
+            return self._plan._x[:, :c]
+        return x
 
     def _project(self, xt) -> None:
         torch = _torch()
@@ -402,7 +512,18 @@ class SARTKernel:
         xt.view(-1).index_copy_(0, self._fixed, self._fixed_values)
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        """One iteration in place on ``x`` (float32, C-contiguous, (N_used, C)); returns ``x``."""
+        """One iteration in place on ``x`` (float32 (N_used, C): on 'native' the array
+        :meth:`start` returned, any other is loaded first; on 'torch' C-contiguous); returns
+        ``x``."""
+        if self.backend == "native":
+            buffer = self._plan._x[:, : x.shape[1]]
+            if not (x.base is self._plan._x or x is self._plan._x):
+                self._plan.start(x)
+                self._plan.step()
+                x[...] = buffer
+                return x
+            self._plan.step()
+            return x
         torch = _torch()
         xt = torch.from_numpy(x)
         y, g = self._y, self._g
@@ -415,6 +536,8 @@ class SARTKernel:
 
     def gradient(self, x: np.ndarray) -> np.ndarray:
         """``P^T (P x - r)`` of the compact problem, shape (N_used, C), float32 (a new array)."""
+        if self.backend == "native":
+            return self._native.gradient(x, self._target)[0]
         torch = _torch()
         y = torch.mm(self._P, torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)))
         out = np.empty(self._g.shape, dtype=np.float32)

@@ -153,12 +153,14 @@ def test_padded_layout_reproduces_the_matrix():
 def test_fast_operator_falls_back_to_scipy_without_torch(monkeypatch, caplog):
     import solvers.backends as backends
 
+    monkeypatch.setattr(backends, "native_available", lambda: False)
     monkeypatch.setattr(backends, "torch_available", lambda: False)
     monkeypatch.setattr(backends, "_FALLBACK_LOGGED", False)
+    monkeypatch.setattr(backends, "_CHOSEN", None)
     monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
     with caplog.at_level(logging.INFO, logger="solvers.backends"):
         op = fast_operator(sp.eye_array(4, format="csr"))
-    assert type(op) is SparseOperator
+    assert type(op) is SparseOperator and op.backend == "scipy"
     assert "torch is not installed" in caplog.text
     with pytest.raises(OperatorError, match="needs torch"):
         TorchCSROperator(sp.eye_array(4, format="csr"))
@@ -217,16 +219,19 @@ def _sart_case(rng, m, n, fixed_fraction=0.05):
     return coo, sp.csr_array(coo) @ m0, mask, values, np.where(mask, values, m0)
 
 
-@needs_torch
-def test_sart_kernel_equals_sart_on_a_random_problem():
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_sart_kernel_equals_sart_on_a_random_problem(backend):
+    if backend not in solvers.available_backends():
+        pytest.skip(f"the {backend} backend is not available here")
     rng = np.random.default_rng(8)
     coo, target, mask, values, x0 = _sart_case(rng, 80, 120)
-    problem = Problem(TorchCSROperator(coo), target, mask, values)
+    problem = Problem(SparseOperator(coo, backend=backend), target, mask, values)
     kernel = SARTKernel(problem, relaxation=1.3)
     x = kernel.start(x0)
     for _ in range(12):
         kernel.step(x)
-    reference = SART(max_iter=12, tol=0, relaxation=1.3).run(problem, x0=x0).x
+    on_scipy = Problem(SparseOperator(coo, backend="scipy"), target, mask, values)
+    reference = SART(max_iter=12, tol=0, relaxation=1.3).run(on_scipy, x0=x0).x
     assert_allclose(kernel.solution(x), reference, rtol=0, atol=2e-6)
     gradient = kernel.gradient(x)
     expected = kernel.problem.gradient(x)
@@ -242,26 +247,32 @@ def test_sart_kernel_rejects_other_operators():
         SARTKernel(Problem(TorchCSROperator(sp.eye_array(3, format="csr")), np.ones((3, 1))), relaxation=2.0)
 
 
-@needs_torch
-def test_fast_kernel_equals_scipy_on_the_prototype(prototype_projection):
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_fast_kernel_equals_scipy_on_the_prototype(prototype_projection, backend):
+    if backend not in solvers.available_backends():
+        pytest.skip(f"the {backend} backend is not available here")
     P = prototype_projection.matrix
-    op = prototype_projection.operator
-    assert isinstance(op, TorchCSROperator)
-    assert prototype_projection.operator is op  # built once per projection
+    default = prototype_projection.operator
+    assert default.backend == solvers.available_backends()[0]  # the fastest installed: native
+    assert prototype_projection.operator is default  # built once per projection
+    op = default.with_backend(backend)
     rng = np.random.default_rng(9)
     panel = rng.random((P.shape[1], 3), dtype=np.float32)
     retina = rng.random((P.shape[0], 3), dtype=np.float32)
     P64 = P.astype(np.float64)
     _assert_close_f32(op.matvec(panel), P64 @ panel, P64 @ panel)
     _assert_close_f32(op.rmatvec(retina), P64.T @ retina, P64.T @ retina)
-    # one SART iteration of the fused kernel equals SART's on the full prototype problem
+    # two iterations of the fused kernel equal SART's on scipy (the NumPy path) on the full
+    # prototype problem
     mask = rng.random(panel.shape) < 0.002
     values = np.where(rng.random(panel.shape) < 0.5, 0.0, 1.0).astype(np.float32)
     problem = Problem(op, P @ panel, mask, values)
     kernel = SARTKernel(problem)
+    assert kernel.backend == backend
     x = kernel.start(panel)
     kernel.step(kernel.step(x))
-    reference = SART(max_iter=2, tol=0).run(problem, x0=panel).x
+    on_scipy = Problem(SparseOperator(P, backend="scipy"), P @ panel, mask, values)
+    reference = SART(max_iter=2, tol=0).run(on_scipy, x0=panel).x
     assert_allclose(kernel.solution(x), reference, rtol=0, atol=2e-6)
 
 
@@ -375,12 +386,11 @@ def test_eyebox_grid_build_and_errors(small_geometry):
         eyebox.row_slice(9)
 
 
-@needs_torch
 def test_eyebox_operator_is_the_fast_kernel(small_geometry):
     eyebox = build_eyebox_projection(small_geometry, pupils=4, retina_shape=(6, 8), pupil_samples=4,
                                      weights=[0.25] * 4, cache=False)
     op = eyebox.operator
-    assert isinstance(op, TorchCSROperator) and eyebox.operator is op
+    assert op.backend == solvers.available_backends()[0] and eyebox.operator is op
     x = np.random.default_rng(11).random((160 * 90, 3), dtype=np.float32)
     assert_allclose(op.matvec(x), eyebox.matrix @ x, rtol=1e-5, atol=1e-6)
 
@@ -388,6 +398,10 @@ def test_eyebox_operator_is_the_fast_kernel(small_geometry):
 def test_projection_operator_without_torch_is_scipy(small_geometry, monkeypatch):
     import solvers.backends as backends
 
+    monkeypatch.setattr(backends, "native_available", lambda: False)
     monkeypatch.setattr(backends, "torch_available", lambda: False)
+    monkeypatch.setattr(backends, "_CHOSEN", None)
+    monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
     projection = build_projection(small_geometry, retina_shape=(5, 5), cache=False)
     assert isinstance(projection.operator, solvers.SparseOperator)
+    assert projection.operator.backend == "scipy"

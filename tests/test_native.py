@@ -499,9 +499,11 @@ def test_environment_overrides():
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_a_forked_child_runs_single_threaded_and_does_not_hang(random_P, restore_settings):
-    op = native.NativeCSR(random_P)
-    x = np.ones((random_P.shape[1], 3), np.float32)
+def test_a_forked_child_runs_single_threaded_and_does_not_hang(restore_settings):
+    # large enough for a 2-thread pass (small calls run on one thread, see module.c)
+    big = _random_matrix(3000, 2000, 0.03, 7)
+    op = native.NativeCSR(big)
+    x = np.ones((big.shape[1], 3), np.float32)
     native.set_threads(2)
     expected = op.matvec(x)  # the parent has run a 2-thread pass
     pid = os.fork()

@@ -462,7 +462,7 @@ def test_option_errors_name_the_option():
     with pytest.raises(OptionError, match="strategy must be one of"):
         Reference(strategy="magic")
     with pytest.raises(OptionError, match="invalid options for solver 'lbfgsb'"):
-        solvers.solve(_make(0)[1], method="lbfgsb", dtype=np.float32)
+        solvers.solve(_make(0)[1], method="lbfgsb", relaxation=1.0)
 
 
 # ---------------------------------------------------------------------------------------------

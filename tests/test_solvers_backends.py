@@ -89,17 +89,52 @@ def test_explicit_choice_environment_and_set_backend(counting, monkeypatch):
     assert backends.available_backends()[0] == "counting"
 
 
-def test_fallback_is_logged_once(monkeypatch, caplog):
-    monkeypatch.setattr(backends, "torch_available", lambda: False)
+@pytest.mark.parametrize("torch_there", [True, False])
+def test_fallback_is_logged_once(monkeypatch, caplog, torch_there):
+    monkeypatch.setattr(backends, "native_available", lambda: False)
+    if not torch_there:
+        monkeypatch.setattr(backends, "torch_available", lambda: False)
+    elif not backends.torch_available():
+        pytest.skip("torch not installed")
     monkeypatch.setattr(backends, "_FALLBACK_LOGGED", False)
     monkeypatch.setattr(backends, "_CHOSEN", None)
     monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
+    expected = "torch" if torch_there else "scipy"
     with caplog.at_level(logging.INFO, logger="solvers.backends"):
-        assert backends.select_backend() == "scipy"
-        assert backends.select_backend() == "scipy"
-    assert caplog.text.count("slower") == 1 and "torch is not installed" in caplog.text
-    with pytest.raises(OperatorError, match="needs torch"):
-        backends.select_backend("torch")
+        assert backends.select_backend() == expected
+        assert backends.select_backend() == expected
+        assert fast_operator(_matrix()).backend == expected
+    assert caplog.text.count("slower") == 1, caplog.text
+    assert "native kernels are not built" in caplog.text
+    assert ("torch is not installed" in caplog.text) is (not torch_there)
+    assert f"use the {expected} backend" in caplog.text
+    with pytest.raises(OperatorError, match="native kernels are not built"):
+        backends.select_backend("native")
+    if not torch_there:
+        with pytest.raises(OperatorError, match="needs torch"):
+            backends.select_backend("torch")
+
+
+def test_native_is_the_default_where_it_is_built(monkeypatch):
+    if not backends.native_available():
+        pytest.skip("native kernels not built")
+    monkeypatch.setattr(backends, "_CHOSEN", None)
+    monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
+    assert backends.PREFERENCE == ("native", "torch", "scipy")
+    assert backends.select_backend() == "native"
+    matrix = _matrix()
+    assert fast_operator(matrix).backend == "native"
+    # a plain scipy P handed to a Problem gets the native backend, once per matrix
+    first, second = solvers.Problem(matrix, np.ones((30, 3))), solvers.Problem(matrix, np.ones((30, 1)))
+    assert first.operator.backend == "native" and first.operator is second.operator
+    # the explicit settings win: environment, then set_backend
+    monkeypatch.setenv(backends.ENV_VARIABLE, "scipy")
+    assert solvers.Problem(matrix, np.ones((30, 3))).operator.backend == "scipy"
+    backends.set_backend("native")
+    try:
+        assert solvers.Problem(matrix, np.ones((30, 3))).operator is first.operator
+    finally:
+        backends.set_backend(None)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -26,6 +26,10 @@
 #include "kernels.h"
 
 #define NATIVE_BLOCK 256
+/* Below this many stored entries in one call, waking the other threads costs more than they
+ * save (measured: a 300 x 200 SART step took 4x longer on 2 threads than on 1 on a loaded
+ * machine): run on one thread. Results do not depend on it (fixed blocks, see drive()). */
+#define NATIVE_MIN_PARALLEL_NNZ 65536
 
 static const native_isa_table *g_table = &native_table_baseline;
 static int g_threads = 1;
@@ -175,6 +179,8 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, int threads, do
     double *cpart = (double *)calloc((size_t)(2 * nc_blocks + nr_blocks + 1), sizeof(double));
     if (!cpart) return -1;
     double *rpart = cpart + 2 * nc_blocks;
+    const int64_t work = (cp ? cp->A.indptr[cp->rows] : 0) + (rp ? rp->A.indptr[rp->rows] : 0);
+    if (work < NATIVE_MIN_PARALLEL_NNZ) threads = 1;
 #ifdef _OPENMP
     if (threads > 1 && nc_blocks + nr_blocks > 1) {
         g_omp_used = 1;
