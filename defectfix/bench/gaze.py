@@ -2,7 +2,7 @@
 
 Simulates a gaze trace (:func:`defectfix.gaze.simulate_gaze`: fixations, saccades, drift,
 tracker noise and latency), and shows the prototype panel at 10x the class IV defect density,
-frame by frame, corrected five ways:
+frame by frame, corrected these ways:
 
 - uncorrected; centre-only (the seed's single centred pupil); eye-box robust (P stacked over a
   grid of pupils);
@@ -11,7 +11,9 @@ frame by frame, corrected five ways:
 - tracked, re-solve per fixation (:mod:`defectfix.tracking`): the robust panel during saccades
   and until the fixation's panel is ready, for several solve latencies (the measured one of
   this machine among them); and the same with the bank's blend as the fallback and warm start
-  (both designs at once).
+  (both designs at once);
+- tracked, per-frame iterations (:class:`defectfix.tracking.ProgressiveCorrection`): P built
+  when a fixation is confirmed, then k SART iterations per frame, the iterate shown.
 
 Every frame is scored from the TRUE pupil: P is built for where the eye really is, and the PSNR
 of ``P_true m`` against ``P_true m0`` over that pupil's lit field. Writes ``gaze.csv`` (one row
