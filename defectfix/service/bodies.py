@@ -12,8 +12,11 @@ for JSON, a line break for CSV) and refuses the request as soon as they show mor
 
 A refused body is read to its end (and dropped) so that the connection stays usable.
 
-Errors: :class:`MalformedBody` (400: the body is not decodable JSON or multipart) and
-:class:`TooManyDefects` (413: more defects than any map may hold).
+Errors: :class:`MalformedBody` (400: the body is not decodable JSON or multipart),
+:class:`TooManyDefects` (413: more defects than any map may hold), :class:`UnsupportedMedia`
+(415), and FastAPI's ``RequestValidationError`` (422) for fields that do not match the schema.
+
+:func:`read_panel_json` and :func:`read_panel_upload` are what the two registering routes call.
 """
 
 from __future__ import annotations
@@ -22,8 +25,11 @@ import json
 import math
 
 from fastapi import HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
-__all__ = ["MalformedBody", "TooManyDefects", "StreamGuard", "read_body", "decode_json", "parse_multipart"]
+__all__ = ["MalformedBody", "TooManyDefects", "UnsupportedMedia", "StreamGuard", "read_body", "decode_json",
+           "parse_multipart", "read_panel_json", "read_panel_upload", "read_small_form"]
 _SLACK = 64  # structural bytes of a legitimate document besides its entries (keys, headers, form parts)
 _COMMAS_PER_ENTRY = 5  # {"x":1,"y":2,"type":3,"channel":"r","state":1}, and the one between entries
 _LINES_BESIDES_ROWS = 1024 + _SLACK  # CSV header and comment lines, multipart headers
@@ -41,6 +47,13 @@ class TooManyDefects(HTTPException):
 
     def __init__(self, detail: str):
         super().__init__(413, detail)
+
+
+class UnsupportedMedia(HTTPException):
+    """The body's content-type is not the one the operation reads (415)."""
+
+    def __init__(self, media: str, expected: str):
+        super().__init__(415, f"the body must be {expected}, got content-type {media or '(none)'!r}")
 
 
 class StreamGuard:
@@ -169,3 +182,100 @@ def _boundary(media_type: str) -> bytes | None:
     _, options = parse_options_header(media_type)
     value = options.get(b"boundary")
     return value or None
+
+
+# --------------------------------------------------------------------------------------------
+# The registering routes' bodies, and small forms
+# --------------------------------------------------------------------------------------------
+
+
+def _media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+def _validation_error(error: ValidationError) -> RequestValidationError:
+    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in error.errors()])
+
+
+async def read_panel_json(request: Request, max_defects: int):
+    """The body of ``POST /v1/panels`` as a validated :class:`~defectfix.service.schemas.PanelCreate`.
+
+    Decoding and validation run off the event loop (a large body takes a moment).
+
+    Raises
+    ------
+    UnsupportedMedia, TooManyDefects, MalformedBody, RequestValidationError
+    """
+    from fastapi.concurrency import run_in_threadpool
+
+    from .schemas import PanelCreate
+
+    media = _media_type(request)
+    if media != "application/json" and not media.endswith("+json"):
+        raise UnsupportedMedia(media, "application/json")
+    body = await read_body(request, StreamGuard(max_defects))
+
+    def parse():
+        try:
+            document = decode_json(body)
+        except ValueError as exc:
+            raise MalformedBody(str(exc)) from None
+        try:
+            return PanelCreate.model_validate(document)
+        except ValidationError as exc:
+            raise _validation_error(exc) from None
+
+    return await run_in_threadpool(parse)
+
+
+async def read_panel_upload(request: Request, max_defects: int):
+    """The form of ``POST /v1/panels/upload``: ``(PanelUploadFields, file bytes, filename, media type)``.
+
+    Raises
+    ------
+    UnsupportedMedia, TooManyDefects, MalformedBody, RequestValidationError
+        The last for a missing or repeated part, a file where text belongs, or a field that
+        does not match the schema (an unknown field included).
+    """
+    from .schemas import PanelUploadFields
+    from starlette.datastructures import UploadFile
+
+    media = _media_type(request)
+    if media != "multipart/form-data":
+        raise UnsupportedMedia(media, "multipart/form-data")
+    body = await read_body(request, StreamGuard(max_defects))
+    form = await parse_multipart(request, body)
+    try:
+        items = form.multi_items()
+        files = [v for k, v in items if k == "defect_map" and isinstance(v, UploadFile)]
+        texts = [(k, v) for k, v in items if k != "defect_map"]
+        issues = [{"loc": ("body", k), "type": "string_type", "msg": "must be a text field, not a file"}
+                  for k, v in texts if not isinstance(v, str)]
+        if len(files) != 1 or len(files) != sum(k == "defect_map" for k, _ in items):
+            issues.append({"loc": ("body", "defect_map"), "type": "missing",
+                           "msg": "exactly one file part named defect_map is required"})
+        if len({k for k, _ in texts}) != len(texts):
+            issues.append({"loc": ("body",), "type": "duplicate", "msg": "each form field may be given once"})
+        if issues:
+            raise RequestValidationError(issues)
+        try:
+            fields = PanelUploadFields.model_validate(dict(texts))
+        except ValidationError as exc:
+            raise _validation_error(exc) from None
+        upload = files[0]
+        return fields, await upload.read(), upload.filename, upload.content_type
+    finally:
+        await form.close()
+
+
+async def read_small_form(request: Request, limit: int) -> dict[str, str]:
+    """An ``application/x-www-form-urlencoded`` body of at most `limit` bytes: first value per name."""
+    from urllib.parse import parse_qs
+
+    body = b""
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > limit:
+            raise HTTPException(413, f"this form is at most {limit} bytes")
+    fields = parse_qs(body.decode("utf-8", "replace"), max_num_fields=8)
+    return {name: values[0] for name, values in fields.items()}

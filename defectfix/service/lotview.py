@@ -30,7 +30,7 @@ import numpy as np
 
 from ..defects import ISO_CLASSES, TYPE_DEAD, TYPE_HOT, TYPE_STUCK, WORSE_THAN_IV
 
-__all__ = ["DEFECT_TYPES", "LotReport", "lot_report", "heatmap_counts", "csv_export", "heatmap_png",
+__all__ = ["DEFECT_TYPES", "LotReport", "lot_report", "report_of_lot", "heatmap_counts", "csv_export", "heatmap_png",
            "histogram_svg", "HEATMAP_MAX_BINS"]
 
 DEFECT_TYPES = {"hot": TYPE_HOT, "dead": TYPE_DEAD, "stuck": TYPE_STUCK}
@@ -171,6 +171,23 @@ def lot_report(lot: str, panels, jobs: dict, *, bins_x: int | None = None, bins_
                "counts": heatmap_counts(maps, bx, by)}
     psnr = {**_histogram(before, after), "panels": len(before), "thresholds_db": sorted(thresholds)}
     return LotReport(lot=lot, panels=len(panels), by_class=by_class, psnr=psnr, heatmap=heatmap, rows=rows)
+
+
+def report_of_lot(session, lot: str, *, bins_x: int | None = None, bins_y: int | None = None) -> LotReport:
+    """:func:`lot_report` of a stored lot (each serial's newest revision).
+
+    Raises
+    ------
+    NotFoundError
+        When no panel is registered in the lot.
+    """
+    from . import crud
+    from .errors import NotFoundError
+
+    panels, _ = crud.list_panels(session, lot=lot, limit=None)
+    if not panels:
+        raise NotFoundError(f"no panel is registered in lot {lot!r}")
+    return lot_report(lot, panels, crud.latest_jobs(session, [p.id for p in panels]), bins_x=bins_x, bins_y=bins_y)
 
 
 def csv_export(report: LotReport) -> str:

@@ -28,7 +28,7 @@ from .api.deps import LoginRequired
 from .api.routes import dashboard, geometries, health, jobs, lots, panels, policy
 from .api.sessions import SessionSigner
 from .artifacts import ArtifactStore
-from .bodies import MalformedBody, TooManyDefects
+from .bodies import MalformedBody, TooManyDefects, UnsupportedMedia
 from .core.config import Settings
 from .core.db import Database
 from .core.state import ServiceState
@@ -179,7 +179,7 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
-        named = isinstance(exc, (BodyTooLarge, MalformedBody, TooManyDefects))
+        named = isinstance(exc, (BodyTooLarge, MalformedBody, TooManyDefects, UnsupportedMedia))
         kind = type(exc).__name__ if named else HTTPStatus(exc.status_code).phrase
         headers = getattr(exc, "headers", None)
         if exc.status_code == 405:  # Starlette names only the first matching route's methods
@@ -204,8 +204,7 @@ def _openapi(app: FastAPI) -> dict:
     """FastAPI's document plus the bodies the panel routes read themselves (see panels.py)."""
     if app.openapi_schema:
         return app.openapi_schema
-    from .api.routes.panels import PanelUploadFields
-    from .schemas import PanelCreate
+    from .schemas import PanelCreate, PanelUploadFields
 
     document = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     components = document.setdefault("components", {}).setdefault("schemas", {})

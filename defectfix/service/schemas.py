@@ -17,7 +17,7 @@ from .policy import Decision, PassFailPolicy
 
 __all__ = [
     "Name", "ErrorPublic", "ValidationIssue", "ValidationErrorPublic", "HealthPublic", "ReadyPublic",
-    "DefectEntry", "DefectMapDocument", "PanelBase", "PanelCreate", "PanelPublic", "PanelsPublic",
+    "DefectEntry", "DefectMapDocument", "PanelBase", "PanelCreate", "PanelUploadFields", "PanelPublic", "PanelsPublic",
     "ClassificationPublic", "PolicyPublic", "CaseMetrics", "CorrectionResultPublic",
     "JobPublic", "JobsPublic", "LotYieldPublic", "LotsPublic", "GeometryPublic", "GeometriesPublic",
     "ClassYieldPublic", "PsnrHistogramPublic", "HeatmapPublic", "LotReportPublic",
@@ -127,6 +127,15 @@ class PanelCreate(PanelBase):
                                    {"x": 20, "y": 80, "type": 3, "channel": "b", "state": 1}]}}]})
 
     defect_map: DefectMapDocument
+
+
+class PanelUploadFields(PanelBase):
+    """The text fields of ``POST /v1/panels/upload`` (the file part is ``defect_map``). Unknown fields are refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["json", "csv", "png"] | None = Field(
+        None, description="The file's format; default from its name, media type or content.")
 
 
 class ClassificationPublic(BaseModel):

@@ -7,7 +7,6 @@ Everything a page shows is drawn here or served by this service (the CSP allows 
 
 from pathlib import Path as FilePath
 from typing import Annotated
-from urllib.parse import parse_qs
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
@@ -15,11 +14,10 @@ from fastapi.templating import Jinja2Templates
 from markupsafe import Markup
 
 from ... import crud, lotview
+from ...bodies import read_small_form
 from ...schemas import MAX_ID, MAX_PAGE, LotYieldPublic, Name, PanelPublic
 from ..deps import PageAccess, SessionDep, StateDep, key_role
 from ..sessions import COOKIE
-from .lots import report_of
-
 __all__ = ["router", "auth_router"]
 
 TEMPLATES = FilePath(__file__).resolve().parents[2] / "templates"
@@ -65,7 +63,7 @@ def lot_page(request: Request, lot: Name, session: SessionDep,
         return _page(request, "lot.html", {"lot": None, "name": lot}, status_code=404)
     panels, count = crud.list_panels(session, lot=lot, skip=skip, limit=MAX_PAGE)
     jobs = crud.latest_jobs(session, [p.id for p in panels])
-    report = report_of(session, lot)
+    report = lotview.report_of_lot(session, lot)
     heatmaps = {}
     for name, counts in report.heatmap["counts"].items():
         uri, peak = lotview.heatmap_png(counts, report.heatmap["panels"], width_px=_HEATMAP_PX)
@@ -114,14 +112,9 @@ def login_form(request: Request, state: StateDep, next: Annotated[str | None, Qu
 @auth_router.post("/login")
 async def login(request: Request, state: StateDep):
     _same_origin(request)
-    body = b""
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > _LOGIN_BODY_BYTES:
-            raise HTTPException(413, f"a login form is at most {_LOGIN_BODY_BYTES} bytes")
-    fields = parse_qs(body.decode("utf-8", "replace"), max_num_fields=4)
-    key = (fields.get("api_key") or [""])[0].strip()
-    next_path = _local_next((fields.get("next") or [None])[0])
+    fields = await read_small_form(request, _LOGIN_BODY_BYTES)
+    key = fields.get("api_key", "").strip()
+    next_path = _local_next(fields.get("next"))
     role = key_role(state.settings, key)
     if role not in ("read", "write"):
         context = {"next": next_path, "error": "That is not a configured API key.",

@@ -34,15 +34,6 @@ def read_lot(lot: Name, session: SessionDep):
     return lots[0]
 
 
-def report_of(session, lot: str, *, bins_x: int | None = None, bins_y: int | None = None) -> lotview.LotReport:
-    """The lot's :class:`~defectfix.service.lotview.LotReport`; NotFoundError for an empty lot."""
-    panels, _ = crud.list_panels(session, lot=lot, limit=None)
-    if not panels:
-        raise NotFoundError(f"no panel is registered in lot {lot!r}")
-    return lotview.lot_report(lot, panels, crud.latest_jobs(session, [p.id for p in panels]),
-                              bins_x=bins_x, bins_y=bins_y)
-
-
 @router.get("/{lot}/report", response_model=LotReportPublic, responses=errors(404),
             summary="A lot's PSNR histogram before/after, yield by ISO class and defect heat maps")
 def read_lot_report(
@@ -51,13 +42,13 @@ def read_lot_report(
     bins_x: Annotated[int | None, Query(ge=1, le=512, description="Heat map columns (default <= 80).")] = None,
     bins_y: Annotated[int | None, Query(ge=1, le=512, description="Heat map rows (default: the aspect).")] = None,
 ):
-    return report_of(session, lot, bins_x=bins_x, bins_y=bins_y).to_dict()
+    return lotview.report_of_lot(session, lot, bins_x=bins_x, bins_y=bins_y).to_dict()
 
 
 @router.get("/{lot}/panels.csv", response_class=Response, summary="A lot's panels as CSV (one row per serial)",
             responses={**errors(404), 200: {"content": {"text/csv": {"schema": {"type": "string"}}},
                                             "description": "One row per panel, newest first."}})
 def export_lot(lot: Name, session: SessionDep):
-    text = lotview.csv_export(report_of(session, lot, bins_x=1, bins_y=1))
+    text = lotview.csv_export(lotview.report_of_lot(session, lot, bins_x=1, bins_y=1))
     return Response(text, media_type="text/csv; charset=utf-8",
                     headers={"Content-Disposition": f'attachment; filename="lot-{lot}.csv"'})

@@ -8,15 +8,12 @@ loop. Their request bodies are described in the OpenAPI document by ``openapi_ex
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
+from fastapi import APIRouter, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
-from fastapi.exceptions import RequestValidationError
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.datastructures import UploadFile
 
 from ... import crud, intake
-from ...bodies import MalformedBody, StreamGuard, decode_json, parse_multipart, read_body
-from ...schemas import MAX_ID, MAX_PAGE, JobPublic, Name, PanelCreate, PanelPublic, PanelsPublic
+from ...bodies import read_panel_json, read_panel_upload
+from ...schemas import MAX_ID, MAX_PAGE, JobPublic, Name, PanelPublic, PanelsPublic
 from ...worker import queue_correction
 from ..deps import ReadAccess, SessionDep, StateDep, WriteAccess
 from ..responses import READ_ERRORS, WRITE_ERRORS, errors
@@ -29,19 +26,6 @@ _REPEAT = {200: {"model": PanelPublic, "description": "The same serial and map w
                                                       "the stored record."}}
 _MAP_MEDIA = {"json": "application/json", "csv": "text/csv", "png": "image/png"}
 
-
-class PanelUploadFields(BaseModel):
-    """The text fields of ``POST /v1/panels/upload`` (the file is ``defect_map``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    serial: Name = Field(description="The panel's serial number.")
-    lot: Name = Field(description="The production lot.")
-    geometry: Name = Field("prototype", description="A geometry name from GET /v1/geometries.")
-    format: Literal["json", "csv", "png"] | None = Field(
-        None, description="The file's format; default from its name, media type or content.")
-
-
 JSON_BODY = {"requestBody": {"required": True, "content": {"application/json": {
     "schema": {"$ref": "#/components/schemas/PanelCreate"}}}}}
 UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {
@@ -51,11 +35,8 @@ UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-dat
 """The request bodies the routes read themselves; main.py adds the referenced schemas."""
 
 
-def _validation_error(error: ValidationError, prefix=("body",)) -> RequestValidationError:
-    return RequestValidationError([{**e, "loc": (*prefix, *e["loc"])} for e in error.errors()])
-
-
-def _panel_answer(state, response: Response, panel, created: bool) -> PanelPublic:
+def _register(state, response: Response, **submission) -> PanelPublic:
+    panel, created = intake.submit_panel(state, **submission)
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     if created:
         return PanelPublic.of(panel, {})
@@ -63,76 +44,24 @@ def _panel_answer(state, response: Response, panel, created: bool) -> PanelPubli
         return PanelPublic.of(panel, crud.latest_jobs(session, [panel.id])[panel.id])
 
 
-def _media_type(request: Request) -> str:
-    return request.headers.get("content-type", "").split(";")[0].strip().lower()
-
-
-def _unsupported(media: str, expected: str) -> HTTPException:
-    return HTTPException(415, f"the body must be {expected}, got content-type {media or '(none)'!r}")
-
-
-def _register_json(state, body: bytes, response: Response) -> PanelPublic:
-    try:
-        document = decode_json(body)
-    except ValueError as exc:
-        raise MalformedBody(str(exc)) from None
-    try:
-        panel = PanelCreate.model_validate(document)
-    except ValidationError as exc:
-        raise _validation_error(exc) from None
-    record, created = intake.submit_panel(state, serial=panel.serial, lot=panel.lot, geometry=panel.geometry,
-                                          data=panel.defect_map.model_dump(exclude_none=True), fmt="json")
-    return _panel_answer(state, response, record, created)
-
-
 @router.post("", response_model=PanelPublic, status_code=status.HTTP_201_CREATED, dependencies=[WriteAccess],
              summary="Register a panel's defect map (JSON)", openapi_extra=JSON_BODY,
              responses={**_REPEAT, **_REGISTER_ERRORS})
 async def register_panel(request: Request, state: StateDep, response: Response):
-    media = _media_type(request)
-    if media != "application/json" and not media.endswith("+json"):
-        raise _unsupported(media, "application/json")
-    body = await read_body(request, StreamGuard(state.settings.max_defects))
-    return await run_in_threadpool(_register_json, state, body, response)
-
-
-def _register_upload(state, fields: PanelUploadFields, upload: UploadFile, response: Response) -> PanelPublic:
-    data = upload.file.read()
-    fmt = intake.detect_format(data, declared=fields.format, filename=upload.filename,
-                               content_type=upload.content_type)
-    panel, created = intake.submit_panel(state, serial=fields.serial, lot=fields.lot, geometry=fields.geometry,
-                                         data=data, fmt=fmt)
-    return _panel_answer(state, response, panel, created)
+    body = await read_panel_json(request, state.settings.max_defects)
+    return await run_in_threadpool(_register, state, response, serial=body.serial, lot=body.lot,
+                                   geometry=body.geometry, data=body.defect_map.model_dump(exclude_none=True),
+                                   fmt="json")
 
 
 @router.post("/upload", response_model=PanelPublic, status_code=status.HTTP_201_CREATED,
              dependencies=[WriteAccess], summary="Register a panel's defect map (file: JSON, CSV or PNG mask)",
              openapi_extra=UPLOAD_BODY, responses={**_REPEAT, **_REGISTER_ERRORS})
 async def upload_panel(request: Request, state: StateDep, response: Response):
-    media = _media_type(request)
-    if media != "multipart/form-data":
-        raise _unsupported(media, "multipart/form-data")
-    body = await read_body(request, StreamGuard(state.settings.max_defects))
-    form = await parse_multipart(request, body)
-    try:
-        upload = form.get("defect_map")
-        if not isinstance(upload, UploadFile):
-            raise RequestValidationError([{"loc": ("body", "defect_map"), "type": "missing",
-                                           "msg": "a file part named defect_map is required"}])
-        texts = {k: v for k, v in form.multi_items() if k != "defect_map"}
-        if any(not isinstance(v, str) for v in texts.values()):
-            raise RequestValidationError([{"loc": ("body", k), "type": "string_type", "msg": "must be a text field"}
-                                          for k, v in texts.items() if not isinstance(v, str)])
-        if len(texts) != len(form.multi_items()) - 1:
-            raise RequestValidationError([{"loc": ("body",), "type": "duplicate",
-                                           "msg": "each form field may be given once"}])
-        try:
-            fields = PanelUploadFields.model_validate(texts)
-        except ValidationError as exc:
-            raise _validation_error(exc) from None
-        return await run_in_threadpool(_register_upload, state, fields, upload, response)
-    finally:
-        await form.close()
+    fields, data, filename, content_type = await read_panel_upload(request, state.settings.max_defects)
+    fmt = intake.detect_format(data, declared=fields.format, filename=filename, content_type=content_type)
+    return await run_in_threadpool(_register, state, response, serial=fields.serial, lot=fields.lot,
+                                   geometry=fields.geometry, data=data, fmt=fmt)
 
 
 @router.get("", response_model=PanelsPublic, summary="List panels (newest first), filtered and paginated")
