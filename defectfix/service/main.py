@@ -87,7 +87,7 @@ PAGE_CSP = ("default-src 'none'; img-src 'self' data:; style-src 'self'; form-ac
             "frame-ancestors 'none'; base-uri 'none'")
 """Content-Security-Policy of every answer: no script, no inline style, nothing from elsewhere."""
 DOCS_CSP = ("default-src 'none'; script-src 'unsafe-inline' https://cdn.jsdelivr.net; "
-            "style-src https://cdn.jsdelivr.net; img-src 'self' data: https://fastapi.tiangolo.com; "
+            "style-src 'unsafe-inline' https://cdn.jsdelivr.net; img-src 'self' data: https://fastapi.tiangolo.com; "
             "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'")
 """The interactive docs page (Swagger UI) alone loads its script and style from the CDN."""
 SECURITY_HEADERS = {"x-content-type-options": "nosniff", "x-frame-options": "DENY",

@@ -35,7 +35,9 @@ def _page(request: Request, name: str, context: dict, status_code: int = 200):
     signed_in = None
     if COOKIE in request.cookies and request.headers.get("X-API-Key") is None:
         signed_in = getattr(request.state, "role", None)
-    return templates.TemplateResponse(request, name, {**context, "signed_in": signed_in}, status_code=status_code)
+    response = templates.TemplateResponse(request, name, {**context, "signed_in": signed_in}, status_code=status_code)
+    response.headers["Cache-Control"] = "no-store"  # pages may be private: no shared or back-button copy
+    return response
 
 
 @auth_router.get("/static/dashboard.css", response_class=FileResponse)
