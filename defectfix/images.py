@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
 import numpy as np
 
 from .errors import ImageError
@@ -52,14 +55,37 @@ def load_image(path) -> np.ndarray:
     return as_image(image, name=str(path))
 
 
-def save_png16(path, image: np.ndarray) -> None:
-    """Write a float image (H, W, 3) in [0, 1] as a 16-bit RGB PNG (pypng; Pillow has no 16-bit RGB)."""
-    import png
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
+
+def save_png16(path, image: np.ndarray) -> None:
+    """Write a float image (H, W, 3) in [0, 1] as a 16-bit RGB PNG, values ``rint(65535 v)``.
+
+    The file is assembled here (Pillow has no 16-bit RGB; pypng packs rows in Python, about
+    ten times slower): rows unfiltered, deflated with zlib's run-length strategy, which
+    compresses a panel image as well as the default strategy at a third of its time (its low
+    bytes are noise that no match search finds). Any PNG reader decodes it.
+
+    Raises
+    ------
+    ImageError
+        If ``image`` is not (H, W, 3).
+    """
     image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+        raise ImageError(f"a 16-bit PNG needs an image of shape (H, W, 3), got {image.shape}")
     H, W = image.shape[:2]
-    data = np.rint(np.clip(image, 0, 1) * 65535).astype(np.uint16)
-    png.from_array(data.reshape(H, W * 3), "RGB;16").save(str(path))
+    rows = np.empty((H, 1 + 6 * W), dtype=np.uint8)
+    rows[:, 0] = 0  # filter type None on every row
+    samples = rows[:, 1:].view(">u2").reshape(H, W, 3)
+    np.rint(np.clip(image, 0, 1) * 65535, out=samples, casting="unsafe")
+    deflate = zlib.compressobj(6, zlib.DEFLATED, 15, 9, zlib.Z_RLE)
+    idat = deflate.compress(rows) + deflate.flush()
+    header = struct.pack(">IIBBBBB", W, H, 16, 2, 0, 0, 0)  # 16-bit, truecolour, no interlace
+    with open(path, "wb") as handle:
+        handle.write(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", header) + _png_chunk(b"IDAT", idat)
+                     + _png_chunk(b"IEND", b""))
 
 
 def read_png16(path) -> np.ndarray:

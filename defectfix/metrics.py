@@ -16,7 +16,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-__all__ = ["psnr", "ssim", "compare", "ImageQuality", "RetinalComparison", "RetinalMetrics"]
+__all__ = ["psnr", "ssim", "compare", "ReferenceImage", "ImageQuality", "RetinalComparison",
+           "RetinalMetrics"]
+
+# scikit-image's SSIM constants (its defaults, which :func:`ssim` uses): a 7 x 7 uniform window,
+# sample covariance, K1 = 0.01, K2 = 0.03 at data range 1.
+_WINDOW = 7
+_PAD = (_WINDOW - 1) // 2
+_COV_NORM = _WINDOW ** 2 / (_WINDOW ** 2 - 1)
+_C1 = 0.01 ** 2
+_C2 = 0.03 ** 2
 
 
 def psnr(image_true: np.ndarray, image_test: np.ndarray) -> float:
@@ -33,6 +42,95 @@ def ssim(image_true: np.ndarray, image_test: np.ndarray) -> float:
     a = np.asarray(image_true, dtype=np.float64)
     b = np.asarray(image_test, dtype=np.float64)
     return float(structural_similarity(a, b, data_range=1.0, channel_axis=-1))
+
+
+def _ssim_terms(ux, uy, uxx, uyy, uxy):
+    """scikit-image's SSIM map from the window means (the same expressions, in its order)."""
+    vx = _COV_NORM * (uxx - ux * ux)
+    vy = _COV_NORM * (uyy - uy * uy)
+    vxy = _COV_NORM * (uxy - ux * uy)
+    a1, a2 = 2 * ux * uy + _C1, 2 * vxy + _C2
+    b1, b2 = ux ** 2 + uy ** 2 + _C1, vx + vy + _C2
+    return (a1 * a2) / (b1 * b2)
+
+
+class ReferenceImage:
+    """A reference image whose PSNR and SSIM against many test images cost only where they differ.
+
+    A conventional magnifier's defective view (:func:`defectfix.pipeline.magnifier_view`) differs
+    from its clean view at the defective pixels only, a few percent of a panel, and the clean
+    view is the same for every panel shown the same image. The reference's window means are
+    computed once; for a test image ``y = x + e`` with a sparse difference ``e`` the SSIM window
+    sums of ``y``, ``y^2`` and ``x y`` are the reference's plus the window sums of ``e``,
+    ``2 x e + e^2`` and ``x e``, which are scattered from the nonzeros of ``e`` alone. Where no
+    window touches a difference the SSIM map is 1 (numerator and denominator are the same
+    expression), so the mean needs only the windows that do. The result is scikit-image's
+    (:func:`ssim`, :func:`psnr`) up to float64 rounding (about 1e-12; tested against it).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W, C)
+        The reference (``image_true`` of :func:`compare`), at least 7 x 7.
+    dense_fraction : float
+        When more than this fraction of the test image's values differ, :meth:`compare` falls
+        back to :func:`compare` (the scatter would cost more than the full filters).
+    """
+
+    def __init__(self, image: np.ndarray, *, dense_fraction: float = 0.1):
+        from scipy.ndimage import uniform_filter
+
+        self.image = np.asarray(image)
+        if self.image.ndim != 3 or min(self.image.shape[:2]) < _WINDOW:
+            raise ValueError(f"a reference image must have shape (H, W, C) with H, W >= {_WINDOW}, "
+                             f"got {self.image.shape}")
+        x = self.image.astype(np.float64)
+        size = (_WINDOW, _WINDOW, 1)  # per channel, as scikit-image's channel_axis does
+        self._ux = uniform_filter(x, size=size)
+        self._uxx = uniform_filter(x * x, size=size)
+        self.dense_fraction = float(dense_fraction)
+
+    def compare(self, image_test: np.ndarray) -> ImageQuality:
+        """PSNR and SSIM of ``image_test`` against the reference (:func:`compare`'s values)."""
+        y = np.asarray(image_test)
+        if y.shape != self.image.shape:
+            raise ValueError(f"test image has shape {y.shape}, the reference {self.image.shape}")
+        rows, cols, chans = np.nonzero(y != self.image)
+        if rows.size == 0:
+            return ImageQuality(math.inf, 1.0)
+        if rows.size > self.dense_fraction * y.size:
+            return compare(self.image, y)
+        x = self.image[rows, cols, chans].astype(np.float64)
+        e = y[rows, cols, chans].astype(np.float64) - x
+        mse = float(np.sum(e * e)) / y.size
+        return ImageQuality(10 * math.log10(1.0 / mse), self._ssim(rows, cols, chans, x, e))
+
+    def _ssim(self, rows, cols, chans, x, e) -> float:
+        H, W, C = self.image.shape
+        # window sums of e, x e and e^2 at every window centre a difference reaches
+        # (centres outside the image, or within the border scikit-image crops, are dropped)
+        sources = np.stack([e, x * e, e * e])
+        offsets = np.arange(-_PAD, _PAD + 1)
+        dy, dx = (a.reshape(-1) for a in np.meshgrid(offsets, offsets, indexing="ij"))
+        cy = (rows[None, :] + dy[:, None]).reshape(-1)
+        cx = (cols[None, :] + dx[:, None]).reshape(-1)
+        keep = (cy >= _PAD) & (cy < H - _PAD) & (cx >= _PAD) & (cx < W - _PAD)
+        flat = ((cy * W + cx) * C + np.tile(chans, _WINDOW ** 2))[keep]
+        centres, inverse = np.unique(flat, return_inverse=True)
+        values = np.tile(sources, (1, _WINDOW ** 2))[:, keep]
+        sums = np.stack([np.bincount(inverse, weights=v, minlength=centres.size) for v in values])
+        sums /= _WINDOW ** 2
+        ux = self._ux.reshape(-1)[centres]
+        uxx = self._uxx.reshape(-1)[centres]
+        uy = ux + sums[0]
+        uxy = uxx + sums[1]
+        uyy = uxx + 2 * sums[1] + sums[2]
+        s_map = _ssim_terms(ux, uy, uxx, uyy, uxy)
+        # per channel: (sum over the windows a difference reaches + 1 for every other) / windows
+        channel = centres % C
+        touched = np.bincount(channel, minlength=C)
+        total = np.bincount(channel, weights=s_map, minlength=C)
+        windows = (H - 2 * _PAD) * (W - 2 * _PAD)
+        return float(np.mean((total + (windows - touched)) / windows))
 
 
 class _Record(Mapping):

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,7 +17,7 @@ from solvers.kernels import fast_operator
 
 from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
-from .metrics import ImageQuality, RetinalComparison, RetinalMetrics, compare
+from .metrics import ImageQuality, ReferenceImage, RetinalComparison, RetinalMetrics, compare
 from .optics import DisplayGeometry
 from .projection import EyeboxProjection, Projection, ideal_retina
 from .pupils import projection_for
@@ -29,6 +31,8 @@ __all__ = [
     "lit_region",
     "localized_pixels",
     "pupil_metrics",
+    "centre_pupil",
+    "defective_panel",
     "solver_operator",
     "check_solver",
     "check_target",
@@ -41,6 +45,12 @@ TARGETS = ("panel", "ideal")
 # id() because a Projection (a frozen dataclass holding a sparse matrix) is not hashable.
 _OPERATORS: dict = {}
 _OPERATORS_LOCK = threading.Lock()
+
+# The conventional magnifier's clean view and its SSIM statistics per (view content, panel
+# size): the same for every panel of a batch shown that view, and costly at panel resolution.
+_MAGNIFIER_REFERENCES: OrderedDict = OrderedDict()
+_MAGNIFIER_LOCK = threading.Lock()
+_MAGNIFIER_CACHE_SIZE = 4
 
 
 def solver_operator(projection):
@@ -142,11 +152,33 @@ def magnifier_view(view, defects: DefectMap) -> tuple[np.ndarray, np.ndarray]:
     A simple magnifier maps each panel pixel to one retinal point, so a defect cannot be
     compensated: the retinal image is the defective panel itself.
     """
+    clean = _magnifier_reference(as_image(view, name="view"), defects.height, defects.width)[0]
+    return clean.copy(), defective_panel(defects, clean)  # the cached one stays read-only
+
+
+def defective_panel(defects: DefectMap, panel: np.ndarray) -> np.ndarray:
+    """``panel`` with the defects' fixed values in place, float32 (what the panel shows uncorrected)."""
+    return np.where(defects.fixed_mask, defects.fixed_values, panel).astype(np.float32)
+
+
+def _magnifier_reference(view: np.ndarray, height: int, width: int) -> tuple[np.ndarray, ReferenceImage]:
+    """The magnifier's clean view of ``view`` (float32 image) at ``height x width`` and its
+    :class:`~defectfix.metrics.ReferenceImage`, made once per view content and size."""
     from skimage.transform import resize
 
-    clean = resize(as_image(view, name="view"), (defects.height, defects.width, 3),
-                   anti_aliasing=True).astype(np.float32)
-    return clean, np.where(defects.fixed_mask, defects.fixed_values, clean).astype(np.float32)
+    key = (hashlib.sha1(np.ascontiguousarray(view).view(np.uint8)).hexdigest(), view.shape, height, width)
+    with _MAGNIFIER_LOCK:
+        if key in _MAGNIFIER_REFERENCES:
+            _MAGNIFIER_REFERENCES.move_to_end(key)
+            return _MAGNIFIER_REFERENCES[key]
+    clean = resize(view, (height, width, 3), anti_aliasing=True).astype(np.float32)
+    clean.flags.writeable = False  # shared by every later call
+    entry = (clean, ReferenceImage(clean))
+    with _MAGNIFIER_LOCK:
+        _MAGNIFIER_REFERENCES[key] = entry
+        while len(_MAGNIFIER_REFERENCES) > _MAGNIFIER_CACHE_SIZE:
+            _MAGNIFIER_REFERENCES.popitem(last=False)
+    return entry
 
 
 def lit_region(projection: Projection, *, threshold: float = 0.99) -> tuple[slice, slice]:
@@ -197,6 +229,12 @@ def _pupil_blocks(projection) -> list:
     if isinstance(projection, EyeboxProjection):
         return list(projection.blocks)
     return [projection]
+
+
+def centre_pupil(projection):
+    """The per-pupil projection nearest the eye-box centre (the one metrics and figures show)."""
+    blocks = _pupil_blocks(projection)
+    return blocks[int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))]
 
 
 def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol, callback, options):
@@ -359,7 +397,7 @@ def correct_panel(
     H, W = panel.shape[:2]
     mask = defects.fixed_mask
     values = defects.fixed_values
-    defective = np.where(mask, values, panel).astype(np.float32)
+    defective = defective_panel(defects, panel)
     if target == "panel":
         goal = projection.matrix @ panel.reshape(H * W, 3)
     else:
@@ -381,12 +419,12 @@ def correct_panel(
 
     panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
     per_pupil = tuple(pupil_metrics(view, geometry, block, panels) for block in blocks)
-    centre = int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))
-    seen = per_pupil[centre]
+    seen = per_pupil[next(i for i, b in enumerate(blocks) if b is centre_pupil(projection))]
     # timings_s (not metrics.json): the solve split into its iterations and the one-time set-up
     timings["iterations"] = _iteration_seconds(result, timings["solve"])
     timings["kernel_setup"] = timings["operator_setup"] + timings["solve"] - timings["iterations"]
-    magnifier = compare(*magnifier_view(view, defects))
+    clean_view, magnifier_reference = _magnifier_reference(view, defects.height, defects.width)
+    magnifier = magnifier_reference.compare(defective_panel(defects, clean_view))
     centre_dict = seen.to_dict()
     metrics = {
         "target": target,

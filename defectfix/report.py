@@ -38,17 +38,26 @@ def json_safe(value):
 
 
 def save_retina_figure(result, path, *, title: str | None = None) -> None:
-    """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel."""
+    """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel.
+
+    Parameters
+    ----------
+    result : CorrectionResult or RetinalMetrics
+        A correction (its centre pupil is drawn) or one pupil's metrics with their images.
+    path : path
+    title : str, optional
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.2), constrained_layout=True)
-    against = result.retinal_metrics.against_panel
+    seen = getattr(result, "retinal_metrics", None) or result
+    against = seen.against_panel
     scores = {"defective": against.defective, "corrected": against.corrected}
     for ax, key in zip(axes, _RETINA_TITLES):
-        ax.imshow(np.clip(result.retina[key], 0, 1))
+        ax.imshow(np.clip(seen.retina[key], 0, 1))
         label = _RETINA_TITLES[key]
         if key in scores:
             label += f"\n{scores[key].psnr_db:.2f} dB vs defect-free"
@@ -60,10 +69,26 @@ def save_retina_figure(result, path, *, title: str | None = None) -> None:
     plt.close(fig)
 
 
-def write_correction(result, out_dir, *, title: str | None = None) -> dict:
+def write_correction(result, out_dir, *, title: str | None = None, figure: bool = True) -> dict:
     """Write corrected.png (16-bit RGB), corrected.npy, metrics.json and retina.png to ``out_dir``.
 
-    Returns the paths written, by role.
+    Parameters
+    ----------
+    result : CorrectionResult
+    out_dir : path
+        Created if missing.
+    title : str, optional
+        The figure's title.
+    figure : bool
+        Draw retina.png (:func:`save_retina_figure`). A matplotlib figure costs more than the
+        rest of the files together, so a batch draws it only on request (``--figures``) and for
+        the panels its report shows; ``defectfix correct`` and ``demo`` always draw it.
+
+    Returns
+    -------
+    dict of str to Path
+        The paths written, by role ('corrected_png', 'corrected_npy', 'metrics' and, with
+        ``figure``, 'retina_png').
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,12 +96,13 @@ def write_correction(result, out_dir, *, title: str | None = None) -> dict:
         "corrected_png": out / "corrected.png",
         "corrected_npy": out / "corrected.npy",
         "metrics": out / "metrics.json",
-        "retina_png": out / "retina.png",
     }
     save_png16(paths["corrected_png"], result.corrected_panel)
-    np.save(paths["corrected_npy"], result.corrected_panel.astype(np.float32))
+    np.save(paths["corrected_npy"], np.asarray(result.corrected_panel, dtype=np.float32))
     paths["metrics"].write_text(json.dumps(json_safe(result.metrics), indent=2) + "\n")
-    save_retina_figure(result, paths["retina_png"], title=title)
+    if figure:
+        paths["retina_png"] = out / "retina.png"
+        save_retina_figure(result, paths["retina_png"], title=title)
     return paths
 
 

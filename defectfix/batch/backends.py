@@ -31,7 +31,7 @@ from .. import executors
 from ..errors import DefectfixError
 from .jobs import DONE_FILE, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_sha256
 
-__all__ = ["BACKENDS", "JobContext", "run_job", "run_jobs"]
+__all__ = ["BACKENDS", "JobContext", "figure_title", "run_job", "run_jobs"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,11 @@ class JobContext:
 
             self._panels[view] = resample_view(self.views[view], self.settings.geometry)
         return self._panels[view]
+
+
+def figure_title(panel: str, view: str) -> str:
+    """The title of a job's retina.png (drawn by the job, or later for the report's worst panels)."""
+    return f"{panel} / {view}"
 
 
 def _record(job: Job, metrics: dict) -> dict:
@@ -131,7 +136,7 @@ def run_job(job: Job, context: JobContext) -> dict:
     final = Path(context.out_dir) / job.relative_dir
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.parent / f".{final.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    written = write_correction(result, tmp, title=f"{job.panel} / {job.view}")
+    written = write_correction(result, tmp, title=figure_title(job.panel, job.view), figure=settings.figures)
     record = _record(job, json_safe(result.metrics))
     files = {path.name: file_sha256(path) for path in written.values()}
     done = {"format": FORMAT, "key": job.key, "files": files, "record": record}

@@ -60,6 +60,9 @@ class BatchSettings:
         Given in any form :func:`defectfix.pupils.parse_pupils` accepts ('center', 'grid:NxN'
         for the eye-box-robust correction, offsets 'x,y;x,y' in mm, a square number, (K, 2)
         centres) and kept as the parsed spec.
+    figures : bool
+        Draw every job's retina.png (a matplotlib figure, the costliest file of a job). Off by
+        default: the batch then draws it only for the worst panels its report shows.
 
     Raises
     ------
@@ -74,6 +77,7 @@ class BatchSettings:
     target: str = "panel"
     projection_options: dict = field(default_factory=dict)
     pupils: PupilSpec = field(default_factory=PupilSpec.center)
+    figures: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "pupils", parse_pupils(self.pupils))
@@ -81,7 +85,8 @@ class BatchSettings:
     def key_text(self) -> str:
         """Stable text of every setting that changes a job's outputs."""
         return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
-                     self.target, sorted(self.projection_options.items()), str(self.pupils)))
+                     self.target, sorted(self.projection_options.items()), str(self.pupils),
+                     bool(self.figures)))
 
     def build_projection(self, cache_dir):
         """P for :attr:`pupils`: one pupil's, or stacked over several (:func:`projection_for`)."""
@@ -338,7 +343,7 @@ def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: di
         "format": FORMAT,
         "settings": {"geometry": settings.geometry.to_dict(), "pupils": str(settings.pupils), "solver": settings.solver,
                      "iterations": settings.iterations, "tol": settings.tol, "target": settings.target,
-                     "projection_options": settings.projection_options},
+                     "projection_options": settings.projection_options, "figures": settings.figures},
         "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},
         "backend": backend, "workers": workers, "counts": counts, "timings": timings,
         "jobs": [{"panel": j.panel, "view": j.view, "map": j.map_path, "key": j.key,

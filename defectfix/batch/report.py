@@ -16,7 +16,7 @@ from ..errors import DefectfixError
 from ..report import json_safe
 from .jobs import atomic_write
 
-__all__ = ["YieldRule", "BatchSummary", "summarise", "write_reports"]
+__all__ = ["YieldRule", "BatchSummary", "summarise", "worst_records", "write_reports"]
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ def _csv_text(records) -> str:
     return buffer.getvalue()
 
 
-def _worst(records, count: int) -> list[dict]:
+def worst_records(records, count: int) -> list[dict]:
     """The ``count`` panels with the lowest corrected PSNR, each by its worst view's record."""
     def order(r):
         return (_psnr_value(r["psnr_corrected_db"]), r["panel"], r["view"])
@@ -303,7 +303,7 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}figure img{{max-w
 def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict) -> dict:
     """Write summary.csv, summary.md, report.html, psnr_histogram.png (if any job ran) and
     manifest.json into ``out_dir``; returns their paths by role."""
-    worst = _worst(summary.records, worst_count)
+    worst = worst_records(summary.records, worst_count)
     paths = {
         "summary_csv": out_dir / "summary.csv",
         "summary_md": out_dir / "summary.md",

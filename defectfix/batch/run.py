@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DefectfixError
-from .backends import BACKENDS, JobContext, run_jobs
+from .backends import BACKENDS, JobContext, figure_title, run_jobs
 from .jobs import (
+    TMP_MARK,
     BatchSettings,
     MapSource,
     discover_maps,
@@ -20,7 +22,7 @@ from .jobs import (
     safe_name,
     split_finished,
 )
-from .report import BatchSummary, YieldRule, summarise, write_reports
+from .report import BatchSummary, YieldRule, summarise, worst_records, write_reports
 
 __all__ = ["run_batch"]
 
@@ -123,6 +125,7 @@ def run_batch(
         progress(len(records), total, None)
 
     info, job_timings, build_seconds = {"workers": None, "ship_seconds": 0.0}, {}, 0.0
+    context = JobContext(settings, views, str(out_dir))
 
     def on_done(job, record):
         if "timings" in record:
@@ -135,9 +138,9 @@ def run_batch(
 
     if pending:
         start = time.perf_counter()
-        projection = settings.build_projection(cache_dir)
+        context.projection = settings.build_projection(cache_dir)
         build_seconds = time.perf_counter() - start
-        info = run_jobs(pending, JobContext(settings, views, str(out_dir), projection), on_done,
+        info = run_jobs(pending, context, on_done,
                         backend=backend, workers=workers, scheduler=scheduler, dask_local=dask_local,
                         cache_dir=cache_dir)
 
@@ -145,8 +148,46 @@ def run_batch(
                         removed_partial=removed, job_timings=job_timings, backend=backend,
                         workers=info["workers"],
                         timings={"projection_build_s": build_seconds, "ship_s": info["ship_seconds"]})
+    start = time.perf_counter()
+    figures = _draw_report_figures(worst_records(records, worst), jobs, context, out_dir, cache_dir)
+    summary.timings["report_figures"] = figures
+    summary.timings["report_figures_s"] = time.perf_counter() - start
     summary.timings["wall_s"] = time.perf_counter() - wall
     summary.paths = write_reports(summary, out_dir, worst, manifest(
         settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
         timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings))
     return summary
+
+
+def _draw_report_figures(worst: list, jobs: list, context: JobContext, out_dir: Path, cache_dir) -> int:
+    """Draw retina.png for the report's worst panels where their job did not (no ``figures``).
+
+    The figure is the one the job would have drawn: the centre pupil's retinal images of the
+    defect-free, defective and corrected panels (``corrected.npy``). It is not among the files
+    ``done.json`` lists, so drawing it does not disturb resume. Returns how many were drawn.
+    """
+    from ..defects import DefectMap
+    from ..pipeline import centre_pupil, defective_panel, pupil_metrics
+    from ..report import save_retina_figure
+
+    by_name = {(job.panel, job.view): job for job in jobs}
+    geometry, drawn = context.settings.geometry, 0
+    for record in worst:
+        job = by_name.get((record["panel"], record["view"]))
+        folder = out_dir / "panels" / record["panel"] / record["view"]
+        path = folder / "retina.png"
+        if job is None or path.exists() or not (folder / "corrected.npy").exists():
+            continue
+        if context.projection is None:  # every job was resumed: P from the cache
+            context.projection = context.settings.build_projection(cache_dir)
+        defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
+                                       height=geometry.display_height_px)
+        panel = context.panel(job.view)
+        panels = {"defect_free": panel, "defective": defective_panel(defects, panel),
+                  "corrected": np.load(folder / "corrected.npy")}
+        seen = pupil_metrics(context.views[job.view], geometry, centre_pupil(context.projection), panels)
+        tmp = folder / f".retina{TMP_MARK}{os.getpid()}.png"
+        save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view))
+        os.replace(tmp, path)
+        drawn += 1
+    return drawn

@@ -41,6 +41,8 @@ def batch(
                                     help="Yield rule: retinal PSNR vs the defect-free panel >= this (dB)."),
     worst: int = typer.Option(6, min=0, help="Worst panels whose retinal images the report shows."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip jobs already done (content hash)."),
+    figures: bool = typer.Option(False, "--figures/--no-figures",
+                                 help="Draw every job's retina.png (default: only the report's worst panels)."),
 ):
     """Correct every panel of a lot: per panel corrected.png/.npy + metrics, then summary.csv,
     summary.md and report.html (yield before/after, PSNR histogram, worst panels)."""
@@ -68,7 +70,7 @@ def batch(
         console.print(f"no --image or --test-images: correcting for the bundled test images {', '.join(names)}")
     views = load_views(image=image, test_images=test_images, geometry=geometry)
     settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target,
-                             pupils=pupils)
+                             pupils=pupils, figures=figures)
 
     with progress() as display:
         task = display.add_task(f"batch ({backend})", total=None)

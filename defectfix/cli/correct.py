@@ -136,6 +136,7 @@ def correct(
     localize_radius: Optional[float] = typer.Option(None, help="Localized correction: only pixels within "
                                                     "this many elemental images of a defect change."),
     out_dir: Path = typer.Option(..., "--out", help="Output directory."),
+    figures: bool = typer.Option(True, "--figures/--no-figures", help="Draw retina.png."),
 ):
     """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
     from ..defects import DefectMap
@@ -152,7 +153,7 @@ def correct(
     defects = DefectMap.read(defects_file, width=geom.display_width_px, height=geom.display_height_px)
     result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target,
                              pupils=spec, localize_radius_ei=localize_radius)
-    write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}")
+    write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}", figure=figures)
     _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
 
 
