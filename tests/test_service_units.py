@@ -330,11 +330,16 @@ def test_stream_guard_never_trips_on_a_map_within_the_limit(count, seed, fmt):
 def test_stream_guard_trips_on_more_entries_than_the_limit(fmt):
     from defectfix.service.bodies import StreamGuard
 
-    entries = [Defect.hot(i % 160, i // 160) for i in range(1000)]
+    entries = [Defect.hot(i % 160, i // 160) for i in range(14_000)]
     data = DefectMap(160, 90, entries).to_bytes(fmt)
-    guard = StreamGuard(500)
-    guard.feed(data)
-    assert guard.tripped and "500 defects" in guard.tripped
+    guard = StreamGuard(10_000)
+    guard.feed(data[: len(data) // 2])
+    assert guard.tripped is None  # 7,000 entries so far
+    guard.feed(data[len(data) // 2:])
+    assert guard.tripped and "10000 defects" in guard.tripped
+    small = StreamGuard(10)  # no limit below 8,192 of a byte: a small max_defects is enforced when parsing
+    small.feed(DefectMap(160, 90, entries[:1500]).to_bytes(fmt))
+    assert small.tripped is None
 
 
 def test_intake_refuses_more_defects_than_the_panel_has_sub_pixels_before_building_the_map():

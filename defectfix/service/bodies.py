@@ -33,6 +33,7 @@ __all__ = ["MalformedBody", "TooManyDefects", "UnsupportedMedia", "StreamGuard",
 _SLACK = 64  # structural bytes of a legitimate document besides its entries (keys, headers, form parts)
 _COMMAS_PER_ENTRY = 5  # {"x":1,"y":2,"type":3,"channel":"r","state":1}, and the one between entries
 _LINES_BESIDES_ROWS = 1024 + _SLACK  # CSV header and comment lines, multipart headers
+_FLOOR = 8192  # each count's lowest limit (see StreamGuard)
 
 
 class MalformedBody(HTTPException):
@@ -62,7 +63,8 @@ class StreamGuard:
     Each defect entry of a JSON map needs one ``{`` and at most five ``,``; each CSV row needs
     one line break. None of these bytes can hide in a legitimate document's strings (serials,
     lots and geometry names are plain names), so a document that trips the guard is too long or
-    not a defect map, and a PNG mask (compressed, one such byte in about 256) never trips it.
+    not a defect map. A PNG mask (compressed: each byte about once in 256) does not trip it,
+    since no limit is below 8,192 (a 2 MiB PNG; a mask of any panel here compresses to far less).
 
     Parameters
     ----------
@@ -73,6 +75,9 @@ class StreamGuard:
         self.max_defects = max_defects
         self.limits = {b"{": max_defects + _SLACK, b",": _COMMAS_PER_ENTRY * max_defects + _SLACK,
                        b"\n": max_defects + _LINES_BESIDES_ROWS}
+        # never below _FLOOR: a compressed PNG holds each byte about once in 256, so with a small
+        # max_defects a legitimate mask could trip the guard; the parse stage's exact limit still holds
+        self.limits = {byte: max(limit, _FLOOR) for byte, limit in self.limits.items()}
         self.counts = dict.fromkeys(self.limits, 0)
         self.tripped: str | None = None
 
@@ -82,7 +87,7 @@ class StreamGuard:
         for byte, limit in self.limits.items():
             self.counts[byte] += chunk.count(byte)
             if self.counts[byte] > limit:
-                what = {b"{": "JSON objects", b",": "JSON values", b"\n": "lines"}[byte]
+                what = {b"{": "JSON objects", b",": "comma-separated values", b"\n": "lines"}[byte]
                 self.tripped = (f"the body holds more {what} than a defect map of at most {self.max_defects} "
                                 f"defects can (the service's max_defects limit); refused before parsing")
                 return
