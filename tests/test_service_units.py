@@ -360,6 +360,10 @@ def test_intake_refuses_more_defects_than_the_panel_has_sub_pixels_before_buildi
     for header in (b"# width=100000000000000000000\n", b"#WIDTH: 161\n", b"# height = 0\n"):
         with pytest.raises(DefectMapError, match="but geometry .small. has a 160 x 90 panel"):
             read_defect_map(header + b"x,y,type,channel,state\n1,1,1,,\n", "csv", SMALL)
+    mask = DefectMap(4, 2, [Defect.hot(x, y) for x in range(4) for y in range(2)]).to_bytes("png")
+    assert len(read_defect_map(mask, "png", tiny).defects) == 8
+    with pytest.raises(DefectMapError, match="lists 8 defects, more than the 5"):
+        read_defect_map(mask, "png", tiny, max_defects=5)
     assert read_defect_map(b"# width=160\n# height=90\nx,y,type,channel,state\n1,1,1,,\n", "csv", SMALL) == \
         DefectMap(160, 90, [Defect.hot(1, 1)])
 

@@ -115,8 +115,11 @@ def _parse(data, fmt: str, geometry: DisplayGeometry, limit: int) -> DefectMap:
     if isinstance(data, str):
         data = data.encode()
     if fmt == "png":
-        _check_png_header(data, width, height)
-        return DefectMap.from_bytes(data, fmt)
+        _check_png_header(data, width, height)  # decoding is then bounded by the panel's size
+        defects = DefectMap.from_bytes(data, fmt)
+        if len(defects.defects) > limit:  # a mask can mark every sub-pixel; the policy limit still holds
+            raise _too_many(len(defects.defects), limit, width, height)
+        return defects
     if fmt == "csv":
         _check_csv(data, geometry, limit)
         return DefectMap.from_bytes(data, fmt, width=width, height=height)
