@@ -6,14 +6,47 @@ This is the NumPy reference that the GLSL shaders under ``defectfix/shaders`` mi
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 
 import numpy as np
 from scipy import ndimage
 
 from .optics import DisplayGeometry, pixel_centers_mm
-from .texture import as_image, sample_bilinear, screen_to_uv
+from .texture import BilinearLookup, as_image, screen_to_uv
 
 __all__ = ["resample_view", "antialias_view", "antialias_length", "antialias_samples"]
+
+
+# The panel's lookup into a view (eq. S.1 for every pixel) per (geometry, view size): the same
+# for every view a geometry shows, so a batch or a service resamples with four gathers.
+_LOOKUPS: OrderedDict = OrderedDict()
+_LOOKUPS_LOCK = threading.Lock()
+_LOOKUPS_SIZE = 4
+
+
+def _panel_lookup(geometry: DisplayGeometry, view_shape) -> tuple[BilinearLookup, np.ndarray]:
+    """Eq. S.1's lookup of every panel pixel in a view of ``view_shape`` (H_v, W_v), and the
+    pixels that see the virtual screen (and, with ``exclude_border``, a whole elemental image)."""
+    key = (geometry.key(), tuple(int(n) for n in view_shape))
+    with _LOOKUPS_LOCK:
+        if key in _LOOKUPS:
+            _LOOKUPS.move_to_end(key)
+            return _LOOKUPS[key]
+    x_s = pixel_centers_mm(geometry)
+    index = geometry.lens_index(x_s, plane="display")
+    x_l = geometry.lens_center(index)
+    scale = (geometry.screen_distance - geometry.eye_relief_mm) / geometry.microlens_gap_mm
+    x_v = x_l + scale * (x_s - x_l)
+    uv, inside = screen_to_uv(x_v, geometry.screen_size, geometry.screen_offset_mm)
+    if geometry.exclude_border:
+        inside &= geometry.elemental_image_inside(index)
+    entry = (BilinearLookup(uv, key[1]), inside)
+    with _LOOKUPS_LOCK:
+        _LOOKUPS[key] = entry
+        while len(_LOOKUPS) > _LOOKUPS_SIZE:
+            _LOOKUPS.popitem(last=False)
+    return entry
 
 
 def antialias_length(geometry: DisplayGeometry) -> tuple[float, float]:
@@ -103,19 +136,14 @@ def resample_view(view, geometry: DisplayGeometry, *, antialias: bool = True,
 
         x_v = x_l + ((d_v - d_e) / d_l) (x_s - x_l) - o_v,
 
-    which is looked up bilinearly in the view, the screen (size w_v) centred at o_v.
+    which is looked up bilinearly in the view, the screen (size w_v) centred at o_v. Those
+    lookups depend on the geometry and the view's size only: they are computed once for each
+    and kept (a few), so resampling another view of the same size is four gathers and a blend.
     """
     texture = as_image(view, name="view")
     if antialias:
         texture = antialias_view(texture, geometry, samples=antialias_samples)
-    x_s = pixel_centers_mm(geometry)
-    index = geometry.lens_index(x_s, plane="display")
-    x_l = geometry.lens_center(index)
-    scale = (geometry.screen_distance - geometry.eye_relief_mm) / geometry.microlens_gap_mm
-    x_v = x_l + scale * (x_s - x_l)
-    uv, inside = screen_to_uv(x_v, geometry.screen_size, geometry.screen_offset_mm)
-    if geometry.exclude_border:
-        inside &= geometry.elemental_image_inside(index)
-    panel = sample_bilinear(texture, uv)
+    lookup, inside = _panel_lookup(geometry, texture.shape[:2])  # made once per geometry and size
+    panel = lookup(texture)
     panel[~inside] = 0.0
     return panel

@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import ImageError
 
-__all__ = ["as_image", "sample_bilinear", "screen_to_uv"]
+__all__ = ["as_image", "sample_bilinear", "BilinearLookup", "screen_to_uv"]
 
 
 def as_image(image, *, name: str = "image") -> np.ndarray:
@@ -41,6 +41,53 @@ def as_image(image, *, name: str = "image") -> np.ndarray:
     return np.clip(array, 0.0, 1.0)
 
 
+class BilinearLookup:
+    """A bilinear lookup with clamp-to-edge at fixed coordinates, applied to many textures.
+
+    The texel indices and weights depend only on the coordinates and the texture size, so a
+    resampler that maps every view of one size through one geometry computes them once; each
+    lookup is then four gathers and the blend. The arithmetic is :func:`sample_bilinear`'s
+    (float32 weights, the same expressions), so the results are identical.
+
+    Parameters
+    ----------
+    uv : ndarray, shape (..., 2)
+        Normalized coordinates (u right, v down).
+    shape : (int, int)
+        The texture's (H, W).
+    """
+
+    def __init__(self, uv: np.ndarray, shape):
+        H, W = (int(n) for n in shape)
+        self.shape = (H, W)
+        self.out_shape = uv.shape[:-1]
+        s = uv[..., 0].reshape(-1) * W - 0.5
+        t = uv[..., 1].reshape(-1) * H - 0.5
+        s0 = np.floor(s)
+        t0 = np.floor(t)
+        self.fs = (s - s0)[:, None].astype(np.float32)
+        self.ft = (t - t0)[:, None].astype(np.float32)
+        index = np.int32 if H * W < 2 ** 31 else np.intp
+        x0 = np.clip(s0, 0, W - 1).astype(index)
+        x1 = np.clip(s0 + 1, 0, W - 1).astype(index)
+        y0 = np.clip(t0, 0, H - 1).astype(index) * W
+        y1 = np.clip(t0 + 1, 0, H - 1).astype(index) * W
+        # flat texel index of each tap: (y0, x0), (y0, x1), (y1, x0), (y1, x1)
+        self.taps = (y0 + x0, y0 + x1, y1 + x0, y1 + x1)
+
+    def __call__(self, texture: np.ndarray) -> np.ndarray:
+        """The lookup in ``texture`` (H, W, C), shape (..., C), float32."""
+        if texture.shape[:2] != self.shape:
+            raise ImageError(f"this lookup is for a {self.shape} texture, got {texture.shape[:2]}")
+        flat = texture.reshape(self.shape[0] * self.shape[1], -1)
+        a, b, c, d = (np.take(flat, tap, axis=0) for tap in self.taps)
+        fs, ft = self.fs, self.ft
+        top = a * (1 - fs) + b * fs
+        bottom = c * (1 - fs) + d * fs
+        out = (top * (1 - ft) + bottom * ft).astype(np.float32, copy=False)
+        return out.reshape(*self.out_shape, flat.shape[1])
+
+
 def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup with clamp-to-edge, as ``texture()`` with GL_LINEAR does.
 
@@ -54,20 +101,7 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (..., C), float32
     """
-    H, W = texture.shape[:2]
-    s = uv[..., 0] * W - 0.5
-    t = uv[..., 1] * H - 0.5
-    s0 = np.floor(s)
-    t0 = np.floor(t)
-    fs = (s - s0)[..., None].astype(np.float32)
-    ft = (t - t0)[..., None].astype(np.float32)
-    x0 = np.clip(s0, 0, W - 1).astype(np.intp)
-    x1 = np.clip(s0 + 1, 0, W - 1).astype(np.intp)
-    y0 = np.clip(t0, 0, H - 1).astype(np.intp)
-    y1 = np.clip(t0 + 1, 0, H - 1).astype(np.intp)
-    top = texture[y0, x0] * (1 - fs) + texture[y0, x1] * fs
-    bottom = texture[y1, x0] * (1 - fs) + texture[y1, x1] * fs
-    return (top * (1 - ft) + bottom * ft).astype(np.float32)
+    return BilinearLookup(uv, texture.shape[:2])(texture)
 
 
 def screen_to_uv(points_mm: np.ndarray, screen_size_mm, screen_offset_mm) -> tuple[np.ndarray, np.ndarray]:
