@@ -415,6 +415,7 @@ def _plot(path, rows, tradeoff):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     groups = {}
@@ -422,14 +423,15 @@ def _plot(path, rows, tradeoff):
         groups.setdefault((r["pupils"], r["density"]), {}).setdefault(r["method"], []).append(r["psnr_db_mean"])
     methods = [m for m in dict.fromkeys(r["method"] for r in rows) if m != f"SART {SART_TIME_REFERENCE}"]
     width = 0.8 / max(1, len(methods))
+    plotted = []
     for i, m in enumerate(methods):
         values = [statistics.median(g.get(m, [math.nan])) for g in groups.values()]
+        plotted += [v for v in values if math.isfinite(v)]
         axes[0].bar(np.arange(len(groups)) + i * width, values, width, label=m)
     axes[0].set_xticks(np.arange(len(groups)) + 0.4 - width / 2)
     axes[0].set_xticklabels([f"{s}\n{d}" for s, d in groups], fontsize=8)
-    finite = [r["psnr_db_mean"] for r in rows if math.isfinite(r["psnr_db_mean"])]
-    if finite:
-        axes[0].set_ylim(min(finite) - 1, max(finite) + 1)
+    if plotted:  # the plotted medians, not single frames, set the range
+        axes[0].set_ylim(min(plotted) - 2, max(plotted) + 2)
     axes[0].set_ylabel("retinal PSNR vs defect-free panel (dB)")
     axes[0].legend(fontsize=7)
     axes[0].set_title("median over images and seeds")
@@ -445,6 +447,9 @@ def _plot(path, rows, tradeoff):
             for x, y, value in zip(mb, psnr, tol):
                 axes[1].annotate(f"{value:g}", (x, y), fontsize=7)
         axes[1].set_xscale("log")
+        axes[1].xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        axes[1].xaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        axes[1].tick_params(axis="x", which="minor", labelsize=7)
         axes[1].set_xlabel("operator size (MB)")
         axes[1].set_ylabel("PSNR (dB)")
         axes[1].legend(fontsize=7)
