@@ -5,6 +5,7 @@ which exchanges an API key for a session cookie (:mod:`defectfix.service.api.ses
 Everything a page shows is drawn here or served by this service (the CSP allows nothing else).
 """
 
+import logging
 from pathlib import Path as FilePath
 from typing import Annotated
 
@@ -19,6 +20,8 @@ from ...schemas import MAX_ID, MAX_PAGE, LotYieldPublic, Name, PanelPublic
 from ..deps import PageAccess, SessionDep, StateDep, key_role
 from ..sessions import COOKIE
 __all__ = ["router", "auth_router"]
+
+log = logging.getLogger(__name__)
 
 TEMPLATES = FilePath(__file__).resolve().parents[2] / "templates"
 router = APIRouter(prefix="/dashboard", tags=["dashboard"], dependencies=[PageAccess], include_in_schema=False,
@@ -118,10 +121,13 @@ async def login(request: Request, state: StateDep):
     key = fields.get("api_key", "").strip()
     next_path = _local_next(fields.get("next"))
     role = key_role(state.settings, key)
+    client = request.client.host if request.client else "?"
     if role not in ("read", "write"):
+        log.warning("dashboard login refused from %s: not a configured key", client)
         context = {"next": next_path, "error": "That is not a configured API key.",
                    "hours": state.settings.session_max_age_s // 3600}
         return _page(request, "login.html", context, status_code=401)
+    log.info("dashboard login from %s with a %s key", client, role)
     response = RedirectResponse(next_path, status_code=303)
     response.set_cookie(COOKIE, state.sessions.issue(key, role), max_age=state.settings.session_max_age_s,
                         path="/", httponly=True, samesite="strict", secure=request.url.scheme == "https")
