@@ -1,8 +1,9 @@
 """The dashboard in headless Chromium: the yield it shows is the API's; login, lot view; screenshots.
 
 The second test drives Chromium over the DevTools protocol like a yield engineer: reads are
-private, so it logs in on the form, opens a lot whose panels share a dead driver column, checks
-that the heat maps and the histogram are drawn (and that the browser logged no CSP violation),
+private, so it logs in on the form, opens a lot whose panels share a dead driver column and a
+reticle stitching seam, checks that the heat maps show both as the browser decoded them and that
+the histogram is drawn (and that the browser logged no CSP violation),
 saves ``benchmarks/results/service_lot.png`` (with DEFECTFIX_RECORD_RESULTS=1) and logs out.
 """
 
@@ -111,9 +112,13 @@ def test_browser_logs_in_opens_a_lot_with_its_heat_map_and_logs_out(tmp_path):
     with running_service(tmp_path / "svc", env={"DEFECTFIX_PUBLIC_READ": "false"}) as server, \
             server.client(headers={"X-API-Key": READ_KEY}) as client:
         ids = []
-        for i in range(8):  # a dead driver column at x=120 on every panel, random defects around it
-            spread = [d for d in small_map(10, seed=700 + i).defects if d.x != 120]
-            defects = DefectMap(160, 90, [*spread, *(Defect.dead(120, y) for y in range(90))])
+        rng = np.random.default_rng(7)
+        for i in range(8):
+            # a dead driver column at x=120 on every panel, a reticle stitching seam at row 45 (stuck
+            # sub-pixels at a third of its columns), random defects around both
+            spread = [d for d in small_map(10, seed=700 + i).defects if d.x != 120 and d.y != 45]
+            seam = [Defect.stuck(int(x), 45, "g", 1) for x in rng.choice(160, 53, replace=False) if x != 120]
+            defects = DefectMap(160, 90, [*spread, *seam, *(Defect.dead(120, y) for y in range(90))])
             ids.append(register(client, f"COL-{i}", lot, defects).json()["id"])
         for panel_id in ids[:3]:
             job = client.post(f"/v1/panels/{panel_id}/corrections", headers=WRITE).json()
@@ -138,19 +143,23 @@ def test_browser_logs_in_opens_a_lot_with_its_heat_map_and_logs_out(tmp_path):
                                       "({id: i.id, ok: i.complete && i.naturalWidth > 0, w: i.naturalWidth}))")
             assert [i["id"] for i in images] == ["heatmap-hot", "heatmap-dead", "heatmap-stuck"]
             assert all(i["ok"] for i in images), images
-            # the dead column is the brightest column of the dead-pixel map, as the browser decoded it
-            brightest = browser.evaluate("""(() => {
-                const img = document.getElementById('heatmap-dead');
+            # as the browser decoded the heat maps: the dead column is the brightest column of the
+            # dead-pixel map, the seam the brightest row of the stuck-sub-pixel map
+            brightest = """((id, columns) => {
+                const img = document.getElementById(id);
                 const canvas = document.createElement('canvas');
                 canvas.width = img.naturalWidth; canvas.height = img.naturalHeight;
                 const ctx = canvas.getContext('2d'); ctx.drawImage(img, 0, 0);
                 const data = ctx.getImageData(0, 0, canvas.width, canvas.height).data;
-                const sums = new Array(canvas.width).fill(0);
+                const sums = new Array(columns ? canvas.width : canvas.height).fill(0);
                 for (let y = 0; y < canvas.height; y++)
-                  for (let x = 0; x < canvas.width; x++) sums[x] += data[4 * (y * canvas.width + x)];
-                return sums.indexOf(Math.max(...sums)) / canvas.width;
-            })()""")
-            assert abs(brightest - 120 / 160) < 1 / 80 + 1e-9, brightest
+                  for (let x = 0; x < canvas.width; x++) sums[columns ? x : y] += data[4 * (y * canvas.width + x)];
+                return sums.indexOf(Math.max(...sums)) / sums.length;
+            })"""
+            column = browser.evaluate(f"{brightest}('heatmap-dead', true)")
+            assert abs(column - 120 / 160) < 1 / 80 + 1e-9, column
+            row = browser.evaluate(f"{brightest}('heatmap-stuck', false)")
+            assert abs(row - 45 / 90) < 1 / 45 + 1e-9, row
             bars = browser.evaluate("document.querySelectorAll('#psnr-histogram rect.after').length")
             assert bars >= 1
             violations = [t for t in browser.console() if "Content Security Policy" in t or "Refused to" in t]
