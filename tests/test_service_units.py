@@ -306,7 +306,7 @@ def test_run_correction_corrects_one_panel_seen_from_every_pupil(tmp_path):
 # --------------------------------------------------------------------------------------------
 
 @FAST
-@given(st.integers(0, 400), st.integers(0, 2**32 - 1), st.sampled_from(["json", "csv", "png", "body"]))
+@given(st.integers(0, 400), st.integers(0, 2**32 - 1), st.sampled_from(["json", "csv", "png", "body", "indented"]))
 def test_stream_guard_never_trips_on_a_map_within_the_limit(count, seed, fmt):
     from defectfix.service.bodies import StreamGuard
 
@@ -315,9 +315,9 @@ def test_stream_guard_never_trips_on_a_map_within_the_limit(count, seed, fmt):
     kinds = rng.integers(1, 4, size=count)
     defects = DefectMap(160, 90, [Defect(int(c % 160), int(c // 160), int(k), 0 if k == 3 else None,
                                          int(rng.integers(0, 2)) if k == 3 else None) for c, k in zip(cells, kinds)])
-    if fmt == "body":
-        data = json.dumps({"serial": "S", "lot": "L", "geometry": "small", "defect_map": defects.to_json_dict()})
-        data = data.encode()
+    if fmt in ("body", "indented"):
+        data = json.dumps({"serial": "S", "lot": "L", "geometry": "small", "defect_map": defects.to_json_dict()},
+                          indent=2 if fmt == "indented" else None).encode()
     else:
         data = defects.to_bytes(fmt)
     guard = StreamGuard(max(count, 1))

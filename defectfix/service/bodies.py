@@ -32,6 +32,7 @@ __all__ = ["MalformedBody", "TooManyDefects", "UnsupportedMedia", "StreamGuard",
            "parse_multipart", "read_panel_json", "read_panel_upload", "read_small_form"]
 _SLACK = 64  # structural bytes of a legitimate document besides its entries (keys, headers, form parts)
 _COMMAS_PER_ENTRY = 5  # {"x":1,"y":2,"type":3,"channel":"r","state":1}, and the one between entries
+_LINES_PER_ENTRY = 8  # a CSV row is one line; a JSON entry printed with indent takes up to 7
 _LINES_BESIDES_ROWS = 1024 + _SLACK  # CSV header and comment lines, multipart headers
 _FLOOR = 8192  # each count's lowest limit (see StreamGuard)
 
@@ -60,8 +61,8 @@ class UnsupportedMedia(HTTPException):
 class StreamGuard:
     """Counts defect-bearing bytes of a body as it streams in; trips past `max_defects` entries.
 
-    Each defect entry of a JSON map needs one ``{`` and at most five ``,``; each CSV row needs
-    one line break. None of these bytes can hide in a legitimate document's strings (serials,
+    Each defect entry of a JSON map needs one ``{`` and at most five ``,`` (and at most seven
+    lines, printed with indent); each CSV row needs four ``,`` and a line break. None of these bytes can hide in a legitimate document's strings (serials,
     lots and geometry names are plain names), so a document that trips the guard is too long or
     not a defect map. A PNG mask (compressed: each byte about once in 256) does not trip it,
     since no limit is below 8,192 (a 2 MiB PNG; a mask of any panel here compresses to far less).
@@ -74,7 +75,7 @@ class StreamGuard:
     def __init__(self, max_defects: int):
         self.max_defects = max_defects
         self.limits = {b"{": max_defects + _SLACK, b",": _COMMAS_PER_ENTRY * max_defects + _SLACK,
-                       b"\n": max_defects + _LINES_BESIDES_ROWS}
+                       b"\n": _LINES_PER_ENTRY * max_defects + _LINES_BESIDES_ROWS}
         # never below _FLOOR: a compressed PNG holds each byte about once in 256, so with a small
         # max_defects a legitimate mask could trip the guard; the parse stage's exact limit still holds
         self.limits = {byte: max(limit, _FLOOR) for byte, limit in self.limits.items()}
