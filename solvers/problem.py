@@ -248,6 +248,34 @@ class Problem:
         res = self.residual(x)
         return np.asarray(self.operator.rmatvec(res), dtype=np.float64)
 
+    def evaluate(self, x) -> tuple[float, float]:
+        """:meth:`objective` and :meth:`kkt_residual` of ``x`` with one residual (the final
+        evaluation of every solver run).
+
+        Norms in float64. The products run in ``x``'s dtype where it is float32 and so is the
+        operator (a float32 solve: on the native kernels, no float64 upcast of ``P``); the KKT
+        residual then carries float32 rounding of the gradient, about 1e-7 relative to
+        ``|P^T| |P x - r|``. A float64 ``x`` gets :meth:`kkt_residual` exactly.
+
+        Returns
+        -------
+        objective, kkt_residual : float
+        """
+        x = self._check_x(x)
+        res = self.residual(x)  # P x in x's dtype (as objective does)
+        product = np.float32 if x.dtype == np.float32 == np.dtype(self.operator.dtype) else None
+        return 0.5 * float(np.sum(res * res)), self._kkt(x.astype(np.float64), res, product)
+
+    def _kkt(self, x: np.ndarray, res: np.ndarray, product_dtype=None) -> float:
+        free = self._free_mask
+        if not free.any():
+            return 0.0
+        if product_dtype is not None:
+            res = res.astype(product_dtype)
+        g = np.asarray(self.operator.rmatvec(res), dtype=np.float64)
+        step = projection_box(x - g, self.bounds) - x
+        return float(np.max(np.abs(step[free])))
+
     def kkt_residual(self, x) -> float:
         """Projected-gradient residual, the stopping measure common to all solvers.
 
@@ -261,12 +289,7 @@ class Problem:
         jaxopt ``_get_error`` of projected gradient.
         """
         x = self._check_x(x).astype(np.float64)
-        g = self.gradient(x)
-        step = projection_box(x - g, self.bounds) - x
-        free = self._free_mask
-        if not free.any():
-            return 0.0
-        return float(np.max(np.abs(step[free])))
+        return self._kkt(x, self.residual(x))
 
     def duality_gap(self, x) -> float:
         """Certified bound on ``objective(x) - min objective`` for a feasible ``x``.

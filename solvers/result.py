@@ -34,7 +34,8 @@ class SolverResult:
         (``0.5 ||P x_k - r||_F^2`` or None when not recorded), ``change``
         (relative change of the iterate) and ``elapsed_s`` (seconds since the run started).
     kkt_residual : float
-        Projected-gradient residual of ``x`` (:meth:`Problem.kkt_residual`), computed at the end.
+        Projected-gradient residual of ``x`` (:meth:`Problem.evaluate`), computed at the end;
+        for a float32 solve the gradient product runs in float32.
     objective : float
         ``0.5 ||P x - r||_F^2`` of the final ``x``, float64.
     method : str

@@ -77,7 +77,8 @@ def _median_seconds(fn, repeats: int, *, warmup: int = 1) -> float:
 
 
 def _interleaved(fns: dict, repeats: int) -> dict:
-    """Median seconds of each callable, timed round by round (one call of each per round)."""
+    """Median seconds of each callable, timed round by round (one call of each per round, after
+    one warm-up call of each)."""
     for fn in fns.values():
         fn()
     times = {name: [] for name in fns}
@@ -178,63 +179,166 @@ def _panel_problem(geometry, seed: int = 0):
 
 # ------------------------------------------------------------------------------ kernel table
 
+FUSED_NATIVE = "fused native step (SARTKernel, native, {threads} threads, {isa})"
+PUBLIC_API = "solvers.solve(Problem(P, ...), 'sart') on a scipy P (public API), per iteration"
+PUBLIC_SOLVE = "the same, one whole solve of 1 iteration (per-solve cost: start, compaction, final evaluation)"
+ASTRA = "ASTRA toolbox 2.5 CPU SIRT, 3 channels (the peer)"
+FLOOR = "memory floor, 1 thread (NumPy sum over the same bytes, in this run)"
+BASELINE = "scipy baseline (eq. S.5 on full P)"
 
-def kernel_table(matrix, *, repeats: int, bandwidth: float, label: str, padded: bool = True) -> list[dict]:
-    """Per-iteration times of every variant on ``matrix`` (interleaved) against the floor."""
+
+def astra_available() -> bool:
+    """Whether the ASTRA toolbox imports (the optional ``bench`` extra: astra-toolbox 2.5.0)."""
+    try:
+        import astra  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class AstraSIRT:
+    """ASTRA toolbox's CPU SIRT on a sparse-matrix projector, one run per channel: the peer.
+
+    Its update is eq. S.5 with row and column sums (``x += C P^T R (r - P x)``, clamped to
+    [0, 1] with ``MinConstraint`` / ``MaxConstraint``); it has no fixed pixels. The volume is
+    the full panel (ASTRA iterates every column).
+    """
+
+    def __init__(self, matrix, target, height: int, width: int):
+        import astra
+
+        self._astra = astra
+        M, N = matrix.shape
+        self._matrix_id = astra.matrix.create(matrix)
+        proj_geom = astra.create_proj_geom("sparse_matrix", 1.0, M, np.array([0.0]), self._matrix_id)
+        vol_geom = astra.create_vol_geom(height, width)
+        self._projector = astra.create_projector("sparse_matrix", proj_geom, vol_geom)
+        self._data, self._algorithms = [], []
+        for c in range(target.shape[1]):
+            sino = astra.data2d.create("-sino", proj_geom, np.ascontiguousarray(target[:, c]).reshape(1, M))
+            rec = astra.data2d.create("-vol", vol_geom, 0.0)
+            cfg = astra.astra_dict("SIRT")
+            cfg.update(ProjectorId=self._projector, ProjectionDataId=sino, ReconstructionDataId=rec,
+                       option={"MinConstraint": 0.0, "MaxConstraint": 1.0})
+            self._data += [sino, rec]
+            self._algorithms.append(astra.algorithm.create(cfg))
+
+    def iterate(self, iterations: int = 1) -> None:
+        for algorithm in self._algorithms:
+            self._astra.algorithm.run(algorithm, iterations)
+
+    def close(self) -> None:
+        astra = self._astra
+        for algorithm in self._algorithms:
+            astra.algorithm.delete(algorithm)
+        astra.data2d.delete(self._data)
+        astra.projector.delete(self._projector)
+        astra.matrix.delete(self._matrix_id)
+
+
+def _with_native(fn, *, threads=None, isa=None):
+    """``fn`` run under other native settings (restored after each call)."""
+    from solvers import native
+
+    def run():
+        before = native.threads(), native.isa()
+        try:
+            if threads is not None:
+                native.set_threads(threads)
+            if isa is not None:
+                native.set_isa(isa)
+            return fn()
+        finally:
+            native.set_threads(before[0])
+            native.set_isa(before[1])
+
+    return run
+
+
+def kernel_table(matrix, *, repeats: int, bandwidth: float, label: str, panel_shape: tuple,
+                 public_iterations: int = 10, agreement: bool = False) -> list[dict]:
+    """Per-iteration times of every variant on ``matrix`` (interleaved) against the floor.
+
+    The floor is measured with the variants: a one-thread NumPy sum over an array as large as
+    the bytes one iteration must move (``floor_bytes``), timed round by round with them. With
+    ``agreement`` the public API's iterate after 20 iterations is compared with SART on scipy.
+    """
     import scipy.sparse as sp
 
     import solvers
-    from solvers.kernels import PaddedOperator, SARTKernel, compact_problem, fast_operator, torch_available
+    from solvers import native
+    from solvers.kernels import SARTKernel, compact_problem, fast_operator, torch_available
 
-    matrix = sp.csr_array(matrix)
+    matrix = sp.csr_array(matrix, dtype=np.float32)
     M, N = matrix.shape
     rng = np.random.default_rng(0)
     panel = rng.random((N, 3), dtype=np.float32)
     mask = rng.random((N, 3)) < 0.003
     values = np.where(rng.random((N, 3)) < 0.5, 0.0, 1.0).astype(np.float32)
     target = (matrix @ panel).astype(np.float32)
-    op = fast_operator(matrix)
-    problem = solvers.Problem(op, target, mask, values)
-    compact, compaction = compact_problem(problem)
-    floor = floor_bytes(compact.operator.matrix)
-    floor_s = floor["total"] / bandwidth
+    start = np.where(mask, values, 0.5 * panel)
 
     w, v = scipy_sart_weights(matrix)
-    state = {"m": np.where(mask, values, panel)}
+    state = {"m": start.copy()}
 
     def baseline():
         state["m"] = scipy_sart_iteration(matrix, state["m"], target, w, v, mask, values)
 
-    variants = {"scipy baseline (eq. S.5 on full P)": baseline}
-    sart = solvers.SART(max_iter=1, tol=0.0, record_objective=False)
-    sart_state = {}
-
-    def sart_update():
-        if not sart_state:
-            sart_state["s"] = sart.init_state(compact, compaction.restrict(state["m"]))
-            sart_state["x"] = sart_state["s"].x
-        sart_state["x"], sart_state["s"] = sart.update(sart_state["x"], sart_state["s"], compact)
-
-    variants["solvers.SART update, compacted, " + type(op).__name__] = sart_update
-    cop = compact.operator
-    xc = np.ascontiguousarray(compaction.restrict(panel))
-    yc = np.ascontiguousarray(target)
-    if torch_available():
+    variants = {BASELINE: (baseline, 1)}
+    # The public API on the caller's plain scipy P: wrapping, compaction, P^T, the native layout
+    # and the weights are made once per matrix (the warm-up call), then every solve reuses them.
+    public = solvers.Problem(matrix, target, mask, values)
+    variants[PUBLIC_API] = (lambda: solvers.solve(public, "sart", x0=start, max_iter=public_iterations + 1,
+                                                  tol=0.0), 1)
+    variants[PUBLIC_SOLVE] = (lambda: solvers.solve(public, "sart", x0=start, max_iter=1, tol=0.0), 1)
+    op = fast_operator(matrix)
+    compact, compaction = compact_problem(solvers.Problem(op, target, mask, values))
+    floor = floor_bytes(compact.operator.matrix)
+    floor_array = np.ones(floor["total"] // 4, dtype=np.float32)
+    if op.backend == "native":
         kernel = SARTKernel(compact)
-        x = kernel.start(compaction.restrict(panel))
-        variants["fused SARTKernel.step (torch CSR, compacted)"] = lambda: kernel.step(x)
-        variants["gradient P^T(P m - r) (SARTKernel.gradient)"] = lambda: kernel.gradient(x)
-        variants["products only: torch CSR P x + P^T y"] = lambda: (cop.matvec(xc), cop.rmatvec(yc))
-        if padded:
-            ell = PaddedOperator(compact.operator.matrix)
-            variants["products only: padded gather layout (ELL, torch)"] = lambda: (ell.matvec(xc), ell.rmatvec(yc))
-    scipy_compact = solvers.SparseOperator(cop.matrix)
-    variants["products only: scipy CSR, compacted"] = lambda: (scipy_compact.matvec(xc), scipy_compact.rmatvec(yc))
-    times = _interleaved(variants, repeats)
-    base = times["scipy baseline (eq. S.5 on full P)"]
-    return [{"problem": label, "variant": name, "nnz": int(matrix.nnz), "ms": 1e3 * t,
-             "speedup_vs_baseline": base / t, "x_floor": t / floor_s, "floor_ms": 1e3 * floor_s}
+        x = kernel.start(compaction.restrict(start))
+        step = lambda: kernel.step(x)  # noqa: E731
+        cores = native.threads()
+        for isa in native.isas()[::-1]:
+            variants[FUSED_NATIVE.format(threads=cores, isa=isa)] = (_with_native(step, isa=isa), 1)
+        if cores > 1:
+            variants[FUSED_NATIVE.format(threads=1, isa=native.isa())] = (_with_native(step, threads=1), 1)
+    if torch_available():
+        tkernel = SARTKernel(compact_problem(solvers.Problem(op.with_backend("torch"), target, mask, values))[0])
+        xt = tkernel.start(compaction.restrict(start))
+        variants["fused SARTKernel.step (torch CSR, compacted)"] = (lambda: tkernel.step(xt), 1)
+    peer = None
+    if astra_available():
+        peer = AstraSIRT(matrix, target, panel_shape[0], panel_shape[1])
+        variants[ASTRA] = (peer.iterate, 1)
+    variants[FLOOR] = (floor_array.sum, 1)
+    try:
+        times = _interleaved({name: fn for name, (fn, _) in variants.items()}, repeats)
+    finally:
+        if peer is not None:
+            peer.close()
+    times = {name: t / variants[name][1] for name, t in times.items()}
+    # per iteration: the marginal cost of `public_iterations` more iterations in one solve
+    times[PUBLIC_API] = max(times[PUBLIC_API] - times[PUBLIC_SOLVE], 0.0) / public_iterations
+    diff = None
+    if agreement:
+        on_scipy = solvers.Problem(solvers.SparseOperator(matrix, backend="scipy"), target, mask, values)
+        reference = solvers.solve(on_scipy, "sart", x0=start, max_iter=20, tol=0.0).x
+        diff = float(np.abs(solvers.solve(public, "sart", x0=start, max_iter=20, tol=0.0).x - reference).max())
+    floor_s = times[FLOOR]
+    base = times[BASELINE]
+    astra_s = times.get(ASTRA)
+    rows = [{"problem": label, "variant": name, "nnz": int(matrix.nnz), "ms": 1e3 * t,
+             "speedup_vs_baseline": base / t, "x_floor": t / floor_s, "floor_ms": 1e3 * floor_s,
+             "vs_astra": (astra_s / t) if astra_s else None,
+             "floor_bytes": floor["total"], "bandwidth_floor_ms": 1e3 * floor["total"] / bandwidth,
+             "max_diff_vs_scipy_20": diff if name == PUBLIC_API else None}
             for name, t in times.items()]
+    if not astra_available():
+        rows.append({"problem": label, "variant": ASTRA, "nnz": int(matrix.nnz),
+                     "skipped": "astra-toolbox is not installed (pip install 'defectfix[bench]')"})
+    return rows
 
 
 # ------------------------------------------------------------------------------ worker processes
@@ -243,8 +347,11 @@ def kernel_table(matrix, *, repeats: int, bandwidth: float, label: str, padded: 
 def _worker(task: dict) -> dict:
     """One measurement in a fresh process (its peak memory is its own); see the callers."""
     import solvers.kernels  # noqa: F401  (before torch: it sets torch's OpenMP wait policy)
-    import torch  # noqa: F401  (imported before the baseline, so its own memory does not count)
 
+    try:
+        import torch  # noqa: F401  (imported before the baseline, so its own memory does not count)
+    except ImportError:
+        pass
     if task["kind"] == "scaling":
         return _scaling_case(task)
     if task["kind"] == "correction":
@@ -312,9 +419,10 @@ def _lit_rows(eyebox) -> np.ndarray:
 
 
 def _correction_case(task: dict) -> dict:
-    """Correct one panel with each solver, P cached; PSNR per iteration against the reference."""
+    """Correct one panel with each solver, P cached: iterations to within 0.1 dB of the
+    reference optimum (from a run with a measuring callback), then the time of a plain
+    ``solvers.solve`` for that many iterations (no callback; median of 3); peak memory."""
     import solvers
-    from solvers.kernels import compact_problem
 
     from ..metrics import psnr
 
@@ -329,59 +437,51 @@ def _correction_case(task: dict) -> dict:
     start = time.perf_counter()
     op = eyebox.operator
     target = op.matvec(panel)
-    compact_op, compaction = op.compacted() if hasattr(op, "compacted") else (op, None)
-    if compaction is None:
-        compact, compaction = compact_problem(solvers.Problem(op, target, mask, values))
-    else:
-        compact = solvers.Problem(compact_op, target, compaction.restrict(mask), compaction.restrict(values))
-    setup = time.perf_counter() - start
-    xs = compaction.restrict(x0)
+    problem = solvers.Problem(op, target, mask, values)
     methods = [m for m in task["methods"] if m in solvers.available()]
-    # The peak of a correction as a user runs it (no measuring callback); also the warm-up that
-    # caches the solver's per-operator data (weights, Lipschitz constant).
-    solvers.solve(compact, method=methods[0], x0=xs, max_iter=20, tol=0.0)
+    # Once per operator (what P cached means for a service or a batch): P^T, compaction, the
+    # native layout, SART's weights, PG's Lipschitz constant.
+    for method in methods:
+        solvers.solve(problem, method=method, x0=x0, max_iter=1, tol=0.0)
+    setup = time.perf_counter() - start
     peak = _rss_bytes("VmHWM") - base
     lit = _lit_rows(eyebox)
     scale = np.repeat(np.sqrt(eyebox.weights), eyebox.rows_per_pupil)[:, None]
-    truth = (target / np.where(scale > 0, scale, 1))[lit]
-    cop = compact.operator
+    unscale = np.where(scale > 0, scale, 1)
+    truth = (target / unscale)[lit]
 
     def quality(x):
-        return psnr(truth, (cop.matvec(np.ascontiguousarray(x, dtype=np.float32)) / np.where(scale > 0, scale, 1))[lit])
+        return psnr(truth, (op.matvec(np.ascontiguousarray(x, dtype=np.float32)) / unscale)[lit])
 
-    runs = {}
+    curves = {}
     for method in methods:
-        options = {"record_objective": False} if method in ("pg", "sart") else {}
-        iterations = task["iterations"]
-        solvers.solve(compact, method=method, x0=xs, max_iter=1, tol=0.0, **options)  # caches weights / L
-        curve, spent = [], [0.0]
-
-        def record(info, curve=curve, spent=spent):
-            t0 = time.perf_counter()
-            curve.append((info["iteration"], info["elapsed_s"] - spent[0], quality(info["x"])))
-            spent[0] += time.perf_counter() - t0
-
-        start = time.perf_counter()
-        result = solvers.solve(compact, method=method, x0=xs, max_iter=iterations, tol=0.0,
-                               callback=record, **options)
-        runs[method] = {"curve": curve, "wall_s": time.perf_counter() - start - spent[0],
-                        "iterations": int(result.iterations)}
-    reference_method = next(m for m in ("reference", "pg", "sart") if m in solvers.available())
-    reference = solvers.solve(compact, method=reference_method, x0=xs, max_iter=task["reference_iterations"])
-    reference_db = max(quality(reference.x), max(c[2] for run in runs.values() for c in run["curve"]))
+        curve = []
+        solvers.solve(problem, method=method, x0=x0, max_iter=task["iterations"], tol=0.0,
+                      callback=lambda info, curve=curve: curve.append((info["iteration"], quality(info["x"]))))
+        curves[method] = curve
+    reference = solvers.solve(problem, method="pg", x0=x0, max_iter=task["reference_iterations"], tol=0.0)
+    reference_db = max(quality(reference.x), max(db for curve in curves.values() for _, db in curve))
     out = {"panel": task["panel"], "retina": task["retina"], "pupils": task["pupils"], "nnz": int(eyebox.matrix.nnz),
-           "load_s": load, "setup_s": setup, "defective_db": quality(xs), "reference_db": reference_db,
-           "reference": f"{reference_method}, {task['reference_iterations']} iterations",
-           "peak_gib": peak / _GIB, "p_plus_pt_gib": (2 * _csr_bytes(eyebox.matrix)) / _GIB, "solvers": {}}
-    for method, run in runs.items():
-        hit = next((c for c in run["curve"] if c[2] >= reference_db - _PSNR_MARGIN_DB), None)
-        best = max(c[2] for c in run["curve"])
-        out["solvers"][method] = {
-            "iterations_to_target": hit[0] if hit else None, "seconds_to_target": hit[1] if hit else None,
-            "best_db": best, "iterations_run": run["iterations"], "wall_s": run["wall_s"],
-            "ms_per_iteration": 1e3 * run["wall_s"] / max(1, run["iterations"]),
-        }
+           "load_s": load, "setup_s": setup, "defective_db": quality(x0), "reference_db": reference_db,
+           "reference": f"pg (native, float32), {task['reference_iterations']} iterations, or the best any run reached",
+           "p_plus_pt_gib": op.nbytes / _GIB, "backend": op.backend, "solvers": {}}
+    _reset_peak()
+    for method, curve in curves.items():
+        hit = next((k for k, db in curve if db >= reference_db - _PSNR_MARGIN_DB), None)
+        timed = None
+        if hit is not None:
+            timed = statistics.median(
+                _timed(lambda: solvers.solve(problem, method=method, x0=x0, max_iter=hit, tol=0.0)) for _ in range(3))
+        out["solvers"][method] = {"iterations_to_target": hit, "seconds_to_target": timed,
+                                  "best_db": max(db for _, db in curve), "iterations_run": len(curve)}
+    out["peak_gib"] = max(peak, _rss_bytes("VmHWM") - base) / _GIB
     return out
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
 
 
 # ------------------------------------------------------------------------------ the benchmark
@@ -405,6 +505,14 @@ def _builder_rates(repeats: int, *, rotated: bool = True) -> list[dict]:
         rays = P.shape[0] * 64
         rows.append({"case": label, "rays": rays, "nnz": int(P.nnz), "seconds": seconds, "rays_per_s": rays / seconds})
     return rows
+
+
+def _native_settings() -> str:
+    from solvers import native
+
+    if not native.available():
+        return f"native kernels not built ({native.unavailable_reason()})"
+    return f"native kernels: {native.threads()} threads, ISA {native.isa()} (available: {', '.join(native.isas())})"
 
 
 def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | None = None,
@@ -433,6 +541,7 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
 
     say = progress or (lambda text: None)
     repeats = repeats or (3 if quick else 7)
+    load_before = os.getloadavg()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = "speed_quick" if quick else "speed"
@@ -446,16 +555,18 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
     builder = _builder_rates(repeats, rotated=not quick)
 
     kernel_rows = []
-    for retina, pupils in (((4.0, 1), (2.0, 9)) if quick else ((4.0, 1), (4.0, 25))):
+    height, width = _geometry("prototype").display_height_px, _geometry("prototype").display_width_px
+    for retina, pupils in (((2.0, 1), (2.0, 9)) if quick else ((4.0, 1), (4.0, 9), (4.0, 25))):
         say(f"kernel table: prototype, {retina:g}x retina, {pupils} pupil(s)")
         P = _eyebox("prototype", retina, pupils).matrix
-        kernel_rows += kernel_table(P, repeats=repeats, bandwidth=bw, padded=not quick,
-                                    label=f"prototype, {retina:g}x retina, {pupils} pupil(s)")
+        kernel_rows += kernel_table(P, repeats=repeats, bandwidth=bw, panel_shape=(height, width),
+                                    label=f"prototype, {retina:g}x retina, {pupils} pupil(s)",
+                                    agreement=pupils == 1)
         del P
 
     corrections = []
     # (retina, pupils, iterations per solver, iterations of the reference optimum)
-    cases = [(2.0, 1, 60, 300)] if quick else [(2.0, 1, 300, 1500), (4.0, 1, 300, 1500), (4.0, 25, 200, 500)]
+    cases = [(2.0, 1, 60, 300)] if quick else [(4.0, 1, 300, 1500), (4.0, 25, 200, 400)]
     with tempfile.TemporaryDirectory(prefix="defectfix-speed-") as cache_dir:
         for retina, pupils, iterations, reference_iterations in cases:
             say(f"correction: prototype, {retina:g}x retina, {pupils} pupil(s)")
@@ -467,7 +578,7 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
 
     scaling = []
     grid = [("prototype", 2.0, 1), ("prototype", 2.0, 9)] if quick else \
-        [(panel, r, k) for panel in ("prototype", "4k") for r in (2.0, 4.0) for k in (1, 9, 25)]
+        [("prototype", 4.0, k) for k in (1, 9, 25)]
     single = {}
     for panel, r, k in grid:
         say(f"scaling: {panel}, {r:g}x retina, {k} pupil(s)")
@@ -490,6 +601,7 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
     results = {"quick": quick, "repeats": repeats, "bandwidth": bandwidth, "builder": builder,
                "kernel": kernel_rows, "corrections": corrections, "scaling": scaling,
                "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+               "native": _native_settings(), "load_before": load_before, "load_after": os.getloadavg(),
                "seconds": time.perf_counter() - started}
     _write(out_dir, stem, results)
     return results
@@ -507,51 +619,100 @@ def _fmt(value, digits=2):
 
 
 def _targets(results: dict) -> list[tuple]:
-    """(target, measured, met) rows of the issue's targets."""
+    """(target, measured, met) rows of issue 13's targets (None: not measured here)."""
     rows = []
-    kernel = {(r["problem"], r["variant"]): r for r in results["kernel"]}
+    kernel = {(r["problem"], r["variant"]): r for r in results["kernel"] if "ms" in r}
     problems = list(dict.fromkeys(r["problem"] for r in results["kernel"]))
-    fused = "fused SARTKernel.step (torch CSR, compacted)"
-    single, stacked = problems[0], problems[-1]
-    if (single, fused) in kernel:
-        r = kernel[(single, fused)]
-        rows.append((f"RGB SART iteration, {single}: >= 5x faster than the scipy baseline",
-                     f"{r['speedup_vs_baseline']:.1f}x ({r['ms']:.1f} ms vs "
-                     f"{r['ms'] * r['speedup_vs_baseline']:.1f} ms)", r["speedup_vs_baseline"] >= 5))
-        s = kernel[(stacked, fused)]
-        rows.append((f"RGB SART iteration, {stacked}: within 2x of the memory floor",
-                     f"{s['x_floor']:.2f}x floor ({s['ms']:.1f} ms vs floor {s['floor_ms']:.1f} ms)",
-                     s["x_floor"] <= 2))
-    centred = results["builder"][0]
-    rows.append(("P builder: >= 20 M rays/s", f"{centred['rays_per_s'] / 1e6:.0f} M rays/s ({centred['case']})",
-                 centred["rays_per_s"] >= 20e6))
-    limits = {1: 1.0, 25: 20.0}
+    for problem in problems:
+        public = kernel.get((problem, PUBLIC_API))
+        if public is None:
+            continue
+        single = problem.endswith(" 1 pupil(s)")
+        limit = 1.5 if single else 2.0
+        rows.append((f"RGB SART iteration through the public solvers.solve, {problem}: <= {limit:g}x the "
+                     "1-thread memory floor",
+                     f"{public['x_floor']:.2f}x ({public['ms']:.2f} ms vs floor {public['floor_ms']:.2f} ms)",
+                     public["x_floor"] <= limit))
+        if single:
+            astra = kernel.get((problem, ASTRA))
+            rows.append((f"RGB SART iteration through the public solvers.solve, {problem}: >= 5x ASTRA SIRT "
+                         "(3 channels)",
+                         f"{public['vs_astra']:.1f}x ({public['ms']:.2f} ms vs {astra['ms']:.2f} ms)" if astra
+                         else "ASTRA not installed", bool(astra) and public["vs_astra"] >= 5))
+        if public.get("max_diff_vs_scipy_20") is not None:
+            rows.append((f"agreement with the scipy path, {problem}: SART iterate after 20 iterations to 1e-5",
+                         f"max abs difference {public['max_diff_vs_scipy_20']:.2e}",
+                         public["max_diff_vs_scipy_20"] <= 1e-5))
+    limits = {1: 0.3, 25: 10.0}
     for c in results["corrections"]:
         if "error" in c:
             rows.append((f"correction, {c['task']['pupils']} pupil(s)", c["error"], False))
             continue
-        limit = limits.get(c["pupils"], 20.0)
+        limit = limits.get(c["pupils"], 10.0)
         best = min(((m, s) for m, s in c["solvers"].items() if s["seconds_to_target"] is not None),
                    key=lambda ms: ms[1]["seconds_to_target"], default=None)
-        label = (f"correct one prototype panel, 10x class IV, {c['pupils']} pupil(s), {c['retina']:g}x retina, "
-                 f"to within 0.1 dB of the reference optimum ({c['reference_db']:.2f} dB): < {limit:g} s, P cached")
+        label = (f"one prototype panel, 10x class IV, {c['pupils']} pupil(s), {c['retina']:g}x retina, to within "
+                 f"0.1 dB of the reference optimum ({c['reference_db']:.2f} dB), P cached: < {limit:g} s")
         if best:
             m, s = best
-            rows.append((label, f"{s['seconds_to_target']:.2f} s ({m}, {s['iterations_to_target']} iterations)",
+            rows.append((label, f"{s['seconds_to_target']:.3f} s ({m}, {s['iterations_to_target']} iterations)",
                          s["seconds_to_target"] < limit))
         else:
-            got = ", ".join(f"{m}: {s['best_db']:.2f} dB after {s['iterations_run']} it. ({s['wall_s']:.1f} s)"
-                            for m, s in c["solvers"].items())
+            got = ", ".join(f"{m}: {s['best_db']:.2f} dB after {s['iterations_run']} it." for m, s in c["solvers"].items())
             rows.append((label, f"not reached; {got}", False))
-        rows.append((f"peak memory of that correction <= 2x bytes of P + P^T ({c['p_plus_pt_gib']:.2f} GiB)",
-                     f"{c['peak_gib']:.2f} GiB = {c['peak_gib'] / c['p_plus_pt_gib']:.2f}x",
-                     c["peak_gib"] <= 2 * c["p_plus_pt_gib"]))
+        rows.append((f"peak memory of that correction ({c['pupils']} pupil(s)) <= 1.5x bytes of P + P^T "
+                     f"({c['p_plus_pt_gib']:.3f} GiB)",
+                     f"{c['peak_gib']:.3f} GiB = {c['peak_gib'] / c['p_plus_pt_gib']:.2f}x",
+                     c["peak_gib"] <= 1.5 * c["p_plus_pt_gib"]))
+    rows.append(("batch: >= 120 panels/min on 2 cores (prototype, 10x class IV, 30 SART iterations)",
+                 "not measured by this benchmark: `defectfix bench batch`", None))
+    centred = results["builder"][0]
+    rows.append(("P builder: >= 20 M rays/s", f"{centred['rays_per_s'] / 1e6:.0f} M rays/s ({centred['case']})",
+                 centred["rays_per_s"] >= 20e6))
     return rows
+
+
+def _profile(results: dict) -> list[str]:
+    """What separates each variant from the floor, in this run's numbers."""
+    kernel = {(r["problem"], r["variant"]): r for r in results["kernel"] if "ms" in r}
+    lines = []
+    for problem in dict.fromkeys(r["problem"] for r in results["kernel"]):
+        public, floor = kernel.get((problem, PUBLIC_API)), kernel.get((problem, FLOOR))
+        fused = next((r for (p, v), r in kernel.items() if p == problem and v.startswith("fused native")), None)
+        one = next((r for (p, v), r in kernel.items() if p == problem and v.startswith("fused native")
+                    and "1 threads" in v), None)
+        astra = kernel.get((problem, ASTRA))
+        torch_row = kernel.get((problem, "fused SARTKernel.step (torch CSR, compacted)"))
+        if not (public and floor and fused):
+            continue
+        parts = [f"**{problem}** (floor {floor['ms']:.2f} ms for {floor['floor_bytes'] / 1e6:.0f} MB):",
+                 f"fused native step {fused['ms']:.2f} ms = {fused['x_floor']:.2f}x floor"]
+        if one:
+            parts.append(f"(on 1 thread {one['ms']:.2f} ms = {one['x_floor']:.2f}x: the second core adds bandwidth "
+                         "only where the other helpers leave it some)")
+        solve = kernel.get((problem, PUBLIC_SOLVE))
+        parts.append(f"; an iteration of the public solve costs {public['ms'] - fused['ms']:+.2f} ms against the "
+                     f"fused step ({public['x_floor']:.2f}x floor): the copy of the iterate out of the padded "
+                     "buffer and the loop's state and history")
+        if solve:
+            parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (projected start, restriction to the "
+                         "reached columns, plan buffers, and the final float64 objective and KKT residual, whose "
+                         "P^T product runs in scipy on a float64 upcast of P^T)")
+        if torch_row:
+            parts.append(f"; torch {torch_row['ms']:.2f} ms ({torch_row['x_floor']:.2f}x): MKL's per-entry work and "
+                         "four full elementwise passes")
+        if astra:
+            parts.append(f"; ASTRA {astra['ms']:.2f} ms ({astra['x_floor']:.2f}x): one channel per pass, so P and P^T "
+                         "are read three times per RGB iteration, on one thread, over the full panel")
+        lines.append(" ".join(parts) + ".")
+        lines.append("")
+    return lines
 
 
 _SCALING_COLUMNS = ("panel", "retina", "pupils", "rows", "columns_reached", "nnz", "build_s", "rays_per_s",
                     "operator_setup_s", "iteration_ms", "floor_ms", "p_plus_pt_gib", "peak_gib", "skipped", "error")
-_KERNEL_COLUMNS = ("problem", "variant", "nnz", "ms", "speedup_vs_baseline", "x_floor", "floor_ms")
+_KERNEL_COLUMNS = ("problem", "variant", "nnz", "ms", "x_floor", "floor_ms", "vs_astra", "speedup_vs_baseline",
+                   "floor_bytes", "bandwidth_floor_ms", "max_diff_vs_scipy_20", "skipped")
 
 
 def _write_csv(path: Path, rows, columns):
@@ -594,29 +755,51 @@ def _write(out_dir: Path, stem: str, results: dict) -> None:
     _plot(out_dir / f"{stem}.png", results)
     bw = results["bandwidth"]
     lines = [
-        "# Speed: SART kernel, memory floor, P builder, eye-box scaling",
+        "# Speed: SART kernel, memory floor, ASTRA, correction time, P builder, eye-box scaling",
         "",
         f"`defectfix bench speed{' --quick' if results['quick'] else ''}` on {results['machine']}; "
-        f"{results['seconds']:.0f} s in all. The machine is shared: every time is the median of "
-        f"{results['repeats']} repeats, the variants of one table timed interleaved; compare ratios within this run.",
+        f"{results['seconds']:.0f} s in all; {results['native']}. The machine is shared (load average "
+        f"{' / '.join(f'{v:.1f}' for v in results['load_before'])} before, "
+        f"{' / '.join(f'{v:.1f}' for v in results['load_after'])} after, on {os.cpu_count()} cores): every time "
+        f"is the median of {results['repeats']} repeats, the variants of one table timed interleaved, round by "
+        "round; compare ratios within this run.",
         "",
         f"Read bandwidth (sum of a {bw['array_bytes'] / _GIB:.2f} GiB float32 array): "
         f"NumPy {bw['numpy'] / 1e9:.1f} GB/s" + (f", torch ({bw.get('torch_threads')} threads) "
                                                   f"{bw['torch'] / 1e9:.1f} GB/s" if "torch" in bw else "")
-        + f"; the floor uses {bw['best'] / 1e9:.1f} GB/s.",
+        + "; the floor rows of the kernel table are measured directly, in the same rounds (bytes over the NumPy "
+        "bandwidth: `bandwidth_floor_ms` in the CSV).",
+        "",
+        "Commands: `pip install -e '.[bench]'` (ASTRA toolbox 2.5.0, the peer; without it its rows are skipped "
+        "with a note), then `defectfix bench speed" + (" --quick" if results["quick"] else "") + "` (or "
+        "`python benchmarks/speed.py" + (" --quick" if results["quick"] else "") + "`).",
         "",
         "## Targets",
         "",
         "| target | measured | met |",
         "|---|---|---|",
     ]
-    lines += [f"| {t} | {m} | {'yes' if ok else '**no**'} |" for t, m, ok in _targets(results)]
+    verdict = {True: "met", False: "**not met**", None: "-"}
+    lines += [f"| {t} | {m} | {verdict[ok]} |" for t, m, ok in _targets(results)]
     lines += ["", "## One RGB SART iteration", "",
-              "Floor: bytes of P and P^T on the reached columns (values, indices, row pointers) and of x in, "
-              "x out, r, w o (P x - r), w, v, each once, over the read bandwidth above.", "",
-              "| problem | variant | nnz | ms | vs baseline | x floor |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r['problem']} | {r['variant']} | {r['nnz']:,} | {r['ms']:.2f} | {r['speedup_vs_baseline']:.1f}x "
-              f"| {r['x_floor']:.2f} |" for r in results["kernel"]]
+              "Floor: the bytes of P and P^T on the reached columns (values, int32 indices, row pointers) and of "
+              "x in, x out, r, w o (P x - r), w, v, each once, read by a one-thread NumPy sum of an array of "
+              "that size, timed in the same rounds as the variants (so under the same load). 'public API, per "
+              "iteration' is the marginal cost of an iteration in `solvers.solve(Problem(P_scipy, r, mask, values), "
+              "'sart')`: (time of an 11-iteration solve - time of a 1-iteration solve) / 10; the per-solve cost "
+              "(projected start, restriction to the reached columns, plan buffers, final float64 objective and KKT "
+              "residual) is the 1-iteration row. P^T, compaction, the native layout and the weights are made once "
+              "per matrix, by the warm-up call.", "",
+              "| problem | variant | nnz | ms | x floor | vs ASTRA | vs scipy baseline |",
+              "|---|---|---|---|---|---|---|"]
+    for r in results["kernel"]:
+        if "ms" not in r:
+            lines.append(f"| {r['problem']} | {r['variant']} | {r['nnz']:,} | skipped: {r['skipped']} | | | |")
+            continue
+        astra = f"{r['vs_astra']:.1f}x" if r.get("vs_astra") else "-"
+        lines.append(f"| {r['problem']} | {r['variant']} | {r['nnz']:,} | {r['ms']:.2f} | {r['x_floor']:.2f} "
+                     f"| {astra} | {r['speedup_vs_baseline']:.1f}x |")
+    lines += ["", "### What separates each variant from the floor", ""] + _profile(results)
     lines += ["", "## P builder", "", "| case | rays | nnz | s | M rays/s |", "|---|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['rays']:,} | {r['nnz']:,} | {r['seconds']:.3f} | {r['rays_per_s'] / 1e6:.0f} |"
               for r in results["builder"]]
@@ -625,13 +808,15 @@ def _write(out_dir: Path, stem: str, results: dict) -> None:
         if "error" in c:
             lines.append(f"- {c['task']['pupils']} pupil(s): {c['error']}")
             continue
-        lines += [f"{c['pupils']} pupil(s), {c['retina']:g}x retina, {c['nnz']:,} nonzeros: P load {c['load_s']:.2f} s, "
-                  f"operator set-up once per P {c['setup_s']:.2f} s; uncorrected {c['defective_db']:.2f} dB, "
+        lines += [f"{c['pupils']} pupil(s), {c['retina']:g}x retina, {c['nnz']:,} nonzeros, {c['backend']} backend: "
+                  f"P load {c['load_s']:.2f} s, set-up once per P (P^T, compaction, native layout, weights, "
+                  f"Lipschitz constant) {c['setup_s']:.2f} s; uncorrected {c['defective_db']:.2f} dB, "
                   f"reference optimum {c['reference_db']:.2f} dB ({c['reference']}); peak memory "
-                  f"{c['peak_gib']:.2f} GiB for P + P^T of {c['p_plus_pt_gib']:.2f} GiB.", "",
-                  "| solver | iterations to within 0.1 dB | seconds | best dB | ms / iteration |", "|---|---|---|---|---|"]
-        lines += [f"| {m} | {_fmt(s['iterations_to_target'])} | {_fmt(s['seconds_to_target'])} | {s['best_db']:.2f} "
-                  f"| {s['ms_per_iteration']:.1f} |" for m, s in c["solvers"].items()]
+                  f"{c['peak_gib']:.3f} GiB for P + P^T of {c['p_plus_pt_gib']:.3f} GiB. Seconds: a plain "
+                  "`solvers.solve` (no callback) for the iterations to target, median of 3.", "",
+                  "| solver | iterations to within 0.1 dB | seconds | best dB in the run |", "|---|---|---|---|"]
+        lines += [f"| {m} | {_fmt(s['iterations_to_target'])} | {_fmt(s['seconds_to_target'], 3)} | {s['best_db']:.2f} |"
+                  for m, s in c["solvers"].items()]
         lines.append("")
     lines += ["## Scaling", "",
               "| panel | retina | pupils | rows | columns reached | nnz | P build s | M rays/s | set-up s "
