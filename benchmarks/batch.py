@@ -1,9 +1,27 @@
-"""Batch throughput benchmark: ``python benchmarks/batch.py [--panels N] [--small]``."""
+"""Batch throughput benchmark: ``python benchmarks/batch.py [--panels N] [--rounds R] [--small]
+[--baseline OLD_BATCH_CSV]`` (``defectfix bench batch`` without ``--baseline``)."""
 
+import argparse
 import sys
-
-from defectfix.cli import main
+from pathlib import Path
 
 if __name__ == "__main__":
-    sys.argv = ["defectfix", "bench", "batch", *sys.argv[1:]]
-    main()
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--panels", type=int, default=8)
+    parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--small", action="store_true", help="a 160 x 90 panel instead of the prototype")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    parser.add_argument("--baseline", type=Path, help="an earlier batch.csv, shown as 'before'")
+    args = parser.parse_args()
+
+    from defectfix.bench.batch import run_batch_benchmark
+    from defectfix.optics import DisplayGeometry
+
+    geometry = DisplayGeometry.prototype()
+    if args.small:
+        geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
+    run_batch_benchmark(args.out, panels=args.panels, iterations=args.iterations, geometry=geometry,
+                        rounds=args.rounds, baseline=args.baseline,
+                        progress=lambda name: print(f"running {name} ...", file=sys.stderr))
+    print((args.out / "batch.md").read_text())

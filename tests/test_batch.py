@@ -295,3 +295,33 @@ def test_batch_settings_take_pupils_in_every_form_and_key_them_by_meaning(lot):
     assert BatchSettings(geometry=lot["geometry"]).key_text() != grid[0].key_text()
     with pytest.raises(ProjectionError):
         BatchSettings(geometry=lot["geometry"], pupils=5)
+
+
+# -- per-job figures --------------------------------------------------------------------------
+
+
+def test_figures_are_drawn_per_job_only_with_figures_and_for_the_worst_panels(lot, views, settings, tmp_path):
+    """Default: retina.png only for the report's worst panels, drawn after the jobs, the same
+    figure a job draws with ``figures``; with it every job draws one (and done.json lists it)."""
+    import dataclasses
+
+    plain = run_batch(lot["maps"], views, tmp_path / "plain", settings, backend="serial", worst=2)
+    drawn = run_batch(lot["maps"], views, tmp_path / "drawn", dataclasses.replace(settings, figures=True),
+                      backend="serial", worst=2)
+    ok = sorted((r for r in plain.records if r["status"] == "ok"), key=lambda r: r["psnr_corrected_db"])
+    worst = {r["panel"] for r in ok[:2]}
+    assert plain.timings["report_figures"] == 2 and drawn.timings["report_figures"] == 0
+    for record in ok:
+        relative = Path("panels") / record["panel"] / "view"
+        plain_png, drawn_png = tmp_path / "plain" / relative / "retina.png", tmp_path / "drawn" / relative / "retina.png"
+        assert plain_png.exists() == (record["panel"] in worst)
+        assert drawn_png.exists()
+        assert "retina.png" in json.loads((tmp_path / "drawn" / relative / "done.json").read_text())["files"]
+        if record["panel"] in worst:
+            assert plain_png.read_bytes() == drawn_png.read_bytes()
+        # the figure changes no other output
+        for name in ("corrected.npy", "corrected.png"):
+            assert (tmp_path / "plain" / relative / name).read_bytes() == (tmp_path / "drawn" / relative / name).read_bytes()
+    # resuming the plain batch keeps its jobs (the report's figures are not part of done.json)
+    again = run_batch(lot["maps"], views, tmp_path / "plain", settings, backend="serial", worst=2)
+    assert again.counts["resumed"] == GOOD_MAPS and again.timings["report_figures"] == 0

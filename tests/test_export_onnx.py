@@ -16,6 +16,7 @@ import pytest
 import scipy.sparse as sp
 
 import solvers
+from defectfix.pipeline import solver_operator
 from defectfix.defects import DefectMap
 from defectfix.errors import DefectMapError
 from defectfix.deploy import (
@@ -117,7 +118,7 @@ def test_onnx_equals_sart_on_the_prototype(prototype, prototype_projection):
                        fixed_values=defects.fixed_values, iterations=2, target="panel")
     onnx.checker.check_model(model, full_check=True)
     out = _session(model).run(None, {"panel": start, "target": m0})[0]
-    problem = solvers.Problem(prototype_projection.operator,
+    problem = solvers.Problem(solver_operator(prototype_projection),
                               prototype_projection.matrix @ m0.reshape(-1, 3),
                               defects.fixed_mask.reshape(-1, 3), defects.fixed_values.reshape(-1, 3))
     reference = solvers.SART(max_iter=2, tol=0.0).run(problem, x0=start.reshape(-1, 3)).x

@@ -150,3 +150,56 @@ def test_solver_operator_is_made_once_per_projection(small_case):
     assert solver_operator(other) is not op
     x = np.random.default_rng(0).random((projection.matrix.shape[1], 3)).astype(np.float32)
     np.testing.assert_allclose(np.asarray(op.matvec(x)), projection.matrix @ x, rtol=1e-5, atol=1e-6)
+
+
+def test_magnifier_metrics_are_scikit_images_on_the_magnifier_views(small_case):
+    """The cached-reference shortcut against the full computation on the same arrays."""
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    geometry, projection, defects = small_case
+    view = smooth_view()
+    result = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+    clean, defective = (a.astype(np.float64) for a in magnifier_view(view, defects))
+    assert result.metrics["magnifier"]["psnr_db"] == pytest.approx(
+        peak_signal_noise_ratio(clean, defective, data_range=1.0), abs=1e-9)
+    assert result.metrics["magnifier"]["ssim"] == pytest.approx(
+        structural_similarity(clean, defective, data_range=1.0, channel_axis=-1), abs=1e-10)
+    # the cache is per view content: another view gets its own clean image
+    other = magnifier_view(view[:, ::-1], defects)[0]
+    assert not np.array_equal(other, clean.astype(np.float32))
+
+
+def test_png16_is_read_back_by_pypng_as_the_rounded_values(tmp_path):
+    import png
+
+    from defectfix.errors import ImageError
+    from defectfix.images import save_png16
+
+    def decode(path):
+        width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+        assert (width, height, info["bitdepth"], info["planes"]) == (29, 13, 16, 3)
+        return np.vstack([np.asarray(r, dtype=np.int64) for r in rows]).reshape(height, width, 3)
+
+    image = np.random.default_rng(3).uniform(-0.2, 1.2, size=(13, 29, 3)).astype(np.float32)
+    image[0, :3] = [0.0, 1.0, 0.5]
+    save_png16(tmp_path / "a.png", image)
+    # oracle: pypng's own writer (the previous implementation) on the same 16-bit values
+    levels = np.rint(np.clip(image, 0, 1) * 65535).astype(np.uint16)
+    png.from_array(levels.reshape(13, 29 * 3), "RGB;16").save(str(tmp_path / "pypng.png"))
+    assert np.array_equal(decode(tmp_path / "a.png"), decode(tmp_path / "pypng.png"))
+    assert list(decode(tmp_path / "a.png")[0, 0]) == [0, 65535, 32768]
+    with pytest.raises(ImageError, match="shape"):
+        save_png16(tmp_path / "b.png", image[..., 0])
+
+
+@pytest.mark.parametrize("figure", [True, False])
+def test_write_correction_draws_the_figure_only_when_asked(small_case, tmp_path, figure):
+    from defectfix.report import write_correction
+
+    geometry, projection, defects = small_case
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=2)
+    paths = write_correction(result, tmp_path, figure=figure)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert names == {"corrected.png", "corrected.npy", "metrics.json"} | ({"retina.png"} if figure else set())
+    assert set(paths) == {"corrected_png", "corrected_npy", "metrics"} | ({"retina_png"} if figure else set())
+    assert np.array_equal(np.load(tmp_path / "corrected.npy"), result.corrected_panel)

@@ -129,3 +129,39 @@ def test_box_pass_equals_the_tap_loop_of_listing_s3(length, samples, axis):
         uv = np.stack([u + offset, v] if axis == 1 else [u, v + offset], axis=-1)
         expected += sample_bilinear(texture, uv) / samples
     assert np.allclose(_box_pass(texture, length, samples, axis), expected, atol=1e-6)
+
+
+def test_bilinear_lookup_matches_a_scalar_clamp_to_edge_transcription():
+    """Oracle: GL_LINEAR with clamp-to-edge written out per sample, in float64."""
+    from defectfix.texture import BilinearLookup, sample_bilinear
+
+    rng = np.random.default_rng(5)
+    texture = rng.uniform(size=(7, 11, 3)).astype(np.float32)
+    uv = rng.uniform(-0.3, 1.3, size=(40, 2))
+    got = BilinearLookup(uv, texture.shape[:2])(texture)
+    assert np.array_equal(got, sample_bilinear(texture, uv))
+    for (u, v), value in zip(uv, got):
+        s, t = u * 11 - 0.5, v * 7 - 0.5
+        x0, y0 = math.floor(s), math.floor(t)
+        fs, ft = s - x0, t - y0
+
+        def texel(x, y):
+            return texture[min(max(y, 0), 6), min(max(x, 0), 10)].astype(np.float64)
+
+        want = ((texel(x0, y0) * (1 - fs) + texel(x0 + 1, y0) * fs) * (1 - ft)
+                + (texel(x0, y0 + 1) * (1 - fs) + texel(x0 + 1, y0 + 1) * fs) * ft)
+        assert np.allclose(value, want, atol=1e-6)
+    with pytest.raises(ImageError, match="lookup"):
+        BilinearLookup(uv, (7, 11))(texture[:6])
+
+
+def test_cached_panel_lookup_follows_the_geometry_and_view_size(small_geometry):
+    """The per-geometry cache never hands one geometry's lookup to another."""
+    view = smooth_view()
+    shifted = small_geometry.replace(screen_offset_mm=(5.0, -3.0))
+    first = resample_view(view, small_geometry, antialias=False)
+    other = resample_view(view, shifted, antialias=False)
+    assert not np.array_equal(first, other)
+    assert np.array_equal(resample_view(view, small_geometry, antialias=False), first)
+    smaller = resample_view(view[::2, ::2], small_geometry, antialias=False)
+    assert smaller.shape == first.shape and not np.array_equal(smaller, first)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import solvers
+from defectfix.pipeline import solver_operator
 from defectfix.defects import DefectMap
 from defectfix.errors import ImageError
 from defectfix.deploy import export_sart, write_bundle
@@ -47,7 +48,7 @@ def _view(shift=0):
 
 def _sart(geometry, defects, m0, iterations):
     projection = build_projection(geometry)
-    problem = solvers.Problem(projection.operator, projection.matrix @ m0.reshape(-1, 3),
+    problem = solvers.Problem(solver_operator(projection), projection.matrix @ m0.reshape(-1, 3),
                               defects.fixed_mask.reshape(-1, 3), defects.fixed_values.reshape(-1, 3))
     return solvers.SART(max_iter=iterations, tol=0.0).run(problem, x0=m0.reshape(-1, 3)).x.reshape(m0.shape)
 

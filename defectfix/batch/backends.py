@@ -119,12 +119,15 @@ def run_job(job: Job, context: JobContext) -> dict:
         solver_operator(context.projection)  # set up once per process, reused by every later job
         timings["projection_s"] = time.perf_counter() - start
         start = time.perf_counter()
+        panel = context.panel(job.view)  # resampled by a process's first job of each view
+        timings["resample_s"] = time.perf_counter() - start
+        start = time.perf_counter()
         result = correct_panel(context.views[job.view], defects, geometry, projection=context.projection,
-                               panel=context.panel(job.view), solver=settings.solver,
+                               panel=panel, solver=settings.solver,
                                iterations=settings.iterations, tol=settings.tol, target=settings.target)
         timings["correct_s"] = time.perf_counter() - start
-        timings["resample_s"] = result.timings_s.get("resample", 0.0)
         timings["solve_s"] = result.timings_s.get("solve", 0.0)
+        timings["iterations_s"] = result.timings_s.get("iterations", timings["solve_s"])
     except (DefectfixError, solvers.ProblemError) as exc:
         message = str(exc)  # maps are parsed from bytes: name the file instead of '<bytes>'
         return error_record(job.panel, job.view, job.map_path, message.replace("<bytes>", job.map_path, 1))

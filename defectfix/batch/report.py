@@ -66,12 +66,14 @@ class BatchSummary:
         'jobs', 'ran', 'resumed', 'errors', 'panels', 'measured_panels', 'removed_partial'.
     timings : dict
         Wall-clock seconds: 'projection_build_s' (P built or loaded here), 'ship_s' (the Dask
-        scatter), 'wall_s' (the whole call).
+        scatter), 'report_figures_s' (retina.png of the report's worst panels, drawn here
+        where their jobs did not; 'report_figures' counts them), 'wall_s' (the whole call).
     job_timings : dict
         By 'panel/view', for the jobs this call ran: 'read_s', 'projection_s' (the worker's
-        P load and operator set-up, non-zero for its first job only), 'correct_s' (of which
-        'resample_s' and 'solve_s'), 'write_s', 'start_unix', 'end_unix', 'cpu_s' (CPU time of
-        the worker process over the job) and 'worker'.
+        P load and operator set-up, non-zero for its first job only), 'resample_s' (the view
+        into m0, once per view and worker process), 'correct_s' (:func:`correct_panel`: of
+        which 'solve_s', and of that 'iterations_s'), 'write_s', 'start_unix', 'end_unix',
+        'cpu_s' (CPU time of the worker process over the job) and 'worker'.
     rule : YieldRule
     backend : str
     workers : int or None

@@ -1,18 +1,23 @@
-"""``defectfix bench batch``: batch throughput per backend and the cost of one panel.
+"""``defectfix bench batch``: batch throughput per backend and where a panel's time goes.
 
 The same lot (simulated 10x ISO class IV maps on the prototype, one bundled view, SART) is run
 by a process pool of 1 and 2 workers and by a Dask ``LocalCluster`` of 2 worker processes, each
-from scratch into its own directory. The three runs are interleaved and repeated (``rounds``),
-and each backend's fastest round is reported: the machine is shared, so compare the ratios
-within one table rather than absolute numbers across runs. Writes ``batch.csv`` and ``batch.md``.
+from scratch into its own directory. The runs are interleaved and repeated (``rounds``), and
+each backend's median over the rounds is reported (the machine is shared: compare the ratios
+within one table rather than absolute numbers across runs; the load average at the start of
+every run is recorded). Then one panel is corrected in this process, stage by stage, a few
+times. Writes ``batch.csv`` and ``batch.md``; with ``baseline`` (an earlier ``batch.csv``, e.g.
+the version before a change) its rows are shown beside the new ones.
 
-Columns: panels per minute over the whole call (pool or cluster start included) and over the
-span from the first job's start to the last job's end; the cost per panel, averaged over the
-jobs, split into P (the parent's cache load, the Dask scatter and each worker's one-time load and
-operator set-up, spread over the panels; beside it the trace plus set-up that a per-task build
-would repeat), the correction (resampling, SART, the rest: retinal images and metrics) and I/O
-(map parsing, writing the PNG / NPY / metrics / retina figure and hashing them); and the CPU
-seconds the worker spent per panel, which other load on the machine disturbs less than wall time.
+Throughput: panels per minute over the whole call (pool or cluster start, P load and the report
+included) and over the span from the first job's start to the last job's end (the steady state
+a long lot runs at). Stages per panel (ms wall, mean over the jobs, measured in the workers):
+read (parse the map), resample (the view into m0: once per view and worker process, so spread
+over its jobs), solve (SART; of it the iterations and the per-solve set-up), retina + metrics
+(retinal images, PSNR / SSIM, the magnifier baseline) and outputs (corrected.png 16-bit, .npy,
+metrics.json, hashing them for resume; retina.png only with ``figures``). P: the parent's load
+of the cached P, the Dask scatter and each worker's one-time load and operator set-up, spread
+over the panels.
 """
 
 from __future__ import annotations
@@ -20,16 +25,22 @@ from __future__ import annotations
 import csv
 import os
 import platform
+import statistics
 import tempfile
 import time
 from pathlib import Path
 
+__all__ = ["run_batch_benchmark", "profile_panel"]
 
-__all__ = ["run_batch_benchmark"]
+_COLUMNS = ("variant", "backend", "workers", "panels", "rounds", "load_1min", "wall_s", "panels_per_min",
+            "span_panels_per_min", "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "read_ms",
+            "resample_ms", "solve_ms", "iterations_ms", "solver_setup_ms", "metrics_ms", "outputs_ms",
+            "panel_ms", "cpu_s_per_panel")
 
-_COLUMNS = ("backend", "workers", "panels", "rounds", "wall_s", "panels_per_min", "span_panels_per_min",
-            "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "correct_ms", "resample_ms",
-            "sart_ms", "other_correct_ms", "io_ms", "read_ms", "write_ms", "cpu_s_per_panel")
+#: How an older ``batch.csv`` (before the per-stage columns) maps onto the stages.
+_OLD_COLUMNS = {"sart_ms": "solve_ms", "other_correct_ms": "metrics_ms", "write_ms": "outputs_ms"}
+
+_STAGES = ("resample", "solve", "iterations", "solver_setup", "metrics", "outputs", "figure")
 
 
 def _mean(values) -> float:
@@ -37,29 +48,101 @@ def _mean(values) -> float:
     return sum(values) / len(values) if values else 0.0
 
 
-def _row(name, workers, summary, panels, per_task_s) -> dict:
+def _row(name, workers, summary, panels, per_task_s, load) -> dict:
     jobs = list(summary.job_timings.values())
     span = max(j["end_unix"] for j in jobs) - min(j["start_unix"] for j in jobs)
     p_total = summary.timings["projection_build_s"] + summary.timings["ship_s"] + sum(j["projection_s"] for j in jobs)
-    correct = _mean(j["correct_s"] for j in jobs)
-    resample, sart = _mean(j["resample_s"] for j in jobs), _mean(j["solve_s"] for j in jobs)
-    read, write = _mean(j["read_s"] for j in jobs), _mean(j["write_s"] for j in jobs)
+    correct, solve = _mean(j["correct_s"] for j in jobs), _mean(j["solve_s"] for j in jobs)
+    iterations = _mean(j.get("iterations_s", j["solve_s"]) for j in jobs)
+    stages = {"read_ms": _mean(j["read_s"] for j in jobs), "resample_ms": _mean(j["resample_s"] for j in jobs),
+              "solve_ms": solve, "metrics_ms": correct - solve, "outputs_ms": _mean(j["write_s"] for j in jobs)}
+    stages = {k: 1000 * v for k, v in stages.items()}
     wall = summary.timings["wall_s"]
     return {
-        "backend": name, "workers": workers, "panels": panels, "wall_s": wall,
-        "panels_per_min": 60 * panels / wall, "span_panels_per_min": 60 * panels / span,
-        "p_reuse_ms_per_panel": 1000 * p_total / panels, "p_ms_if_per_task": 1000 * per_task_s,
-        "correct_ms": 1000 * correct, "resample_ms": 1000 * resample, "sart_ms": 1000 * sart,
-        "other_correct_ms": 1000 * (correct - resample - sart), "io_ms": 1000 * (read + write),
-        "read_ms": 1000 * read, "write_ms": 1000 * write, "cpu_s_per_panel": _mean(j["cpu_s"] for j in jobs),
+        "variant": "after", "backend": name, "workers": workers, "panels": panels, "load_1min": load,
+        "wall_s": wall, "panels_per_min": 60 * panels / wall, "span_panels_per_min": 60 * panels / span,
+        "p_reuse_ms_per_panel": 1000 * p_total / panels, "p_ms_if_per_task": 1000 * per_task_s, **stages,
+        "iterations_ms": 1000 * iterations, "solver_setup_ms": 1000 * (solve - iterations),
+        "panel_ms": sum(stages.values()), "cpu_s_per_panel": _mean(j["cpu_s"] for j in jobs),
     }
+
+
+def _median_row(rows: list[dict]) -> dict:
+    """Each numeric column's median over the rounds (the text columns of the first)."""
+    out = dict(rows[0])
+    for key, value in rows[0].items():
+        if isinstance(value, float):
+            out[key] = statistics.median(r[key] for r in rows)
+    return out
+
+
+def profile_panel(geometry, projection, view, maps, *, iterations: int = 30, out_dir: Path) -> dict:
+    """One panel's stages in this process, in ms, median over ``maps`` (after one warm-up).
+
+    Stages: 'resample' (:func:`~defectfix.resample.resample_view`, its per-geometry lookup
+    cached), 'solve' (of it 'iterations' and 'solver_setup'), 'metrics' (the rest of
+    :func:`~defectfix.pipeline.correct_panel`), 'outputs' (:func:`~defectfix.report.write_correction`
+    without the figure) and 'figure' (retina.png alone), plus 'panel' (all but the figure).
+    """
+    from ..pipeline import correct_panel
+    from ..report import save_retina_figure, write_correction
+    from ..resample import resample_view
+
+    samples = []
+    for i, defects in enumerate([maps[0], *maps]):
+        start = time.perf_counter()
+        panel = resample_view(view, geometry)
+        resample = time.perf_counter() - start
+        start = time.perf_counter()
+        result = correct_panel(view, defects, geometry, projection=projection, panel=panel, iterations=iterations)
+        correct = time.perf_counter() - start
+        start = time.perf_counter()
+        write_correction(result, out_dir / f"p{i}", figure=False)
+        outputs = time.perf_counter() - start
+        start = time.perf_counter()
+        save_retina_figure(result, out_dir / f"p{i}" / "retina.png", title="profile")
+        figure = time.perf_counter() - start
+        solve, its = result.timings_s["solve"], result.timings_s["iterations"]
+        if i:  # the first is a warm-up (imports, caches)
+            samples.append({"resample": resample, "solve": solve, "iterations": its, "solver_setup": solve - its,
+                            "metrics": correct - solve, "outputs": outputs, "figure": figure})
+    stages = {k: 1000 * statistics.median(s[k] for s in samples) for k in _STAGES}
+    stages["panel"] = sum(stages[k] for k in ("resample", "solve", "metrics", "outputs"))
+    return stages
+
+
+def _read_baseline(path) -> list[dict]:
+    """Rows of an earlier ``batch.csv`` (its 'after' rows) as 'before' rows in this module's columns."""
+    rows = []
+    with open(path, newline="") as handle:
+        for raw in csv.DictReader(handle):
+            row = {}
+            for key, value in raw.items():
+                key = _OLD_COLUMNS.get(key, key)
+                try:
+                    row[key] = float(value)
+                except (TypeError, ValueError):
+                    row[key] = value
+            if raw.get("variant", "after") != "after":
+                continue
+            row["variant"] = "before"
+            row.setdefault("panel_ms", sum(row.get(k, 0.0) for k in
+                                           ("read_ms", "resample_ms", "solve_ms", "metrics_ms", "outputs_ms")))
+            rows.append(row)
+    return rows
 
 
 def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30, geometry=None,
                         density_multiplier: float = 10.0, workers=(1, 2), dask_workers: int = 2,
-                        rounds: int = 2, progress=None) -> list[dict]:
-    """Run the lot on every backend, ``rounds`` times interleaved, and write ``batch.csv`` and
-    ``batch.md`` under ``out_dir`` with each backend's fastest round."""
+                        rounds: int = 2, baseline=None, progress=None) -> list[dict]:
+    """Run the lot on every backend, ``rounds`` times interleaved, profile one panel, and write
+    ``batch.csv`` and ``batch.md`` under ``out_dir`` (each backend's median over the rounds).
+
+    Parameters
+    ----------
+    baseline : path, optional
+        An earlier ``batch.csv`` whose rows are shown as 'before' beside this run's.
+    """
     from ..batch import BatchSettings, load_views, run_batch
     from ..defects import DefectMap
     from ..optics import DisplayGeometry
@@ -71,15 +154,18 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
     views = load_views(test_images="astronaut", geometry=geometry)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    load_before = os.getloadavg()
-    best: dict[str, dict] = {}
+    before = _read_baseline(baseline) if baseline else []
+    per_backend: dict[str, list] = {}
     with tempfile.TemporaryDirectory(prefix="defectfix-bench-batch-") as tmp:
         tmp = Path(tmp)
         maps = tmp / "maps"
         maps.mkdir()
+        defect_maps = []
         for seed in range(panels):
-            DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
-                               density_multiplier=density_multiplier, seed=seed).write(maps / f"panel{seed:04d}.json")
+            defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
+                                         density_multiplier=density_multiplier, seed=seed)
+            defects.write(maps / f"panel{seed:04d}.json")
+            defect_maps.append(defects)
         cache = tmp / "cache"
         projection_for(geometry, cache_dir=cache)  # traced once and stored, as a first batch does
         solver_operator(projection_for(geometry, cache=False))  # imports what the operator needs
@@ -92,67 +178,91 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
             for name, backend, options, count in runs:
                 if progress:
                     progress(f"round {round_ + 1}/{rounds}: {name}")
+                load = os.getloadavg()[0]
                 summary = run_batch(maps, views, tmp / f"{backend}-{count}-{round_}", settings, backend=backend,
                                     resume=False, cache_dir=cache, **options)
                 if summary.counts["errors"]:
                     raise RuntimeError(f"{name}: {summary.counts['errors']} jobs failed")
-                row = _row(name, count, summary, panels, per_task_s)
-                if name not in best or row["panels_per_min"] > best[name]["panels_per_min"]:
-                    best[name] = {**row, "rounds": rounds}
-    rows = list(best.values())
+                per_backend.setdefault(name, []).append(_row(name, count, summary, panels, per_task_s, load))
+        if progress:
+            progress("one panel in this process, stage by stage")
+        projection = projection_for(geometry, cache_dir=cache)
+        profile = profile_panel(geometry, projection, next(iter(views.values())), defect_maps[:5],
+                                iterations=iterations, out_dir=tmp / "profile")
+    rows = [{**_median_row(r), "rounds": rounds} for r in per_backend.values()]
     base = rows[0]["panels_per_min"]
     for row in rows:
         row["speedup_vs_1"] = row["panels_per_min"] / base
-    _write(out_dir, rows, geometry=geometry, iterations=iterations, density_multiplier=density_multiplier,
-           load=(load_before, os.getloadavg()))
+    loads = [r["load_1min"] for runs_ in per_backend.values() for r in runs_]
+    _write(out_dir, before + rows, geometry=geometry, iterations=iterations,
+           density_multiplier=density_multiplier, loads=loads, profile=profile)
     return rows
 
 
-def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, load) -> None:
+def _fmt(value, digits=0) -> str:
+    return f"{value:.{digits}f}" if isinstance(value, float) else ("-" if value in (None, "") else str(value))
+
+
+def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads, profile) -> None:
     with open(out_dir / "batch.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=_COLUMNS, lineterminator="\n")
+        writer = csv.DictWriter(handle, fieldnames=_COLUMNS, lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
         for row in rows:
             writer.writerow({k: f"{v:.3f}" if isinstance(v, float) else v for k, v in row.items()})
-    panels, rounds = rows[0]["panels"], rows[0]["rounds"]
+    new = [r for r in rows if r["variant"] == "after"]
+    panels, rounds = new[0]["panels"], new[0]["rounds"]
     lines = [
         "# Batch throughput",
         "",
         f"{panels} panels of {geometry.display_width_px} x {geometry.display_height_px} ({geometry.name}), "
         f"{density_multiplier:g}x ISO class IV defects, view 'astronaut', SART {iterations} iterations; "
         f"{os.cpu_count()} cores ({platform.processor() or platform.machine()}), shared with other work "
-        f"(load average {load[0][0]:.1f} before, {load[1][0]:.1f} after). Each backend's fastest of "
-        f"{rounds} interleaved rounds; compare the ratios within this table.",
+        f"(1-minute load average {min(loads):.1f} to {max(loads):.1f} at the runs' starts, median "
+        f"{statistics.median(loads):.1f}). Each backend's median of {rounds} interleaved rounds; compare the "
+        "ratios within this table.",
         "Command: `defectfix bench batch` (or `python benchmarks/batch.py`).",
         "",
-        "| backend | wall s | panels/min | panels/min (jobs' span) | speedup vs 1 | CPU s per panel |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| variant | backend | load | wall s | panels/min | panels/min (jobs' span) | CPU s per panel |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['backend']} | {r['wall_s']:.1f} | {r['panels_per_min']:.1f} | "
-                     f"{r['span_panels_per_min']:.1f} | {r['speedup_vs_1']:.2f} | {r['cpu_s_per_panel']:.2f} |")
+        lines.append(f"| {r['variant']} | {r['backend']} | {_fmt(r.get('load_1min'), 1)} | {_fmt(r['wall_s'], 1)} | "
+                     f"{_fmt(r['panels_per_min'], 1)} | {_fmt(r['span_panels_per_min'], 1)} | "
+                     f"{_fmt(r['cpu_s_per_panel'], 2)} |")
     lines += [
         "",
-        "Cost per panel (ms wall, mean over the jobs, measured inside the workers):",
+        "Cost per panel by stage (ms wall, mean over the jobs, measured inside the workers):",
         "",
-        "| backend | P reuse (shared) | P if built per task | correct | of it: resample | SART | retina + metrics "
-        "| I/O | of it: read map | write outputs |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| variant | backend | P (shared) | read map | resample | solve | of it: iterations | solver set-up "
+        "| retina + metrics | outputs | panel |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['backend']} | {r['p_reuse_ms_per_panel']:.0f} | {r['p_ms_if_per_task']:.0f} | "
-            f"{r['correct_ms']:.0f} | {r['resample_ms']:.0f} | {r['sart_ms']:.0f} | {r['other_correct_ms']:.0f} | "
-            f"{r['io_ms']:.0f} | {r['read_ms']:.0f} | {r['write_ms']:.0f} |")
+            f"| {r['variant']} | {r['backend']} | {_fmt(r.get('p_reuse_ms_per_panel'))} | {_fmt(r.get('read_ms'))} | "
+            f"{_fmt(r.get('resample_ms'))} | {_fmt(r.get('solve_ms'))} | {_fmt(r.get('iterations_ms'))} | "
+            f"{_fmt(r.get('solver_setup_ms'))} | {_fmt(r.get('metrics_ms'))} | {_fmt(r.get('outputs_ms'))} | "
+            f"{_fmt(r.get('panel_ms'))} |")
     lines += [
         "",
-        "P reuse: the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
-        "each worker's one-time load and operator set-up (with the import of torch, which the operator "
-        "uses), divided by the panels. P if built per task: the ray trace plus the operator set-up "
-        "(transposes, SART weights) in a warm process, what each task would repeat without sharing P. "
-        "I/O: parsing the map plus writing corrected.png (16-bit), corrected.npy, metrics.json and "
-        "retina.png (a matplotlib figure, most of it) and hashing them for resume. CPU s per panel: "
-        "CPU time of the worker process over a job (all its threads).",
+        "One panel in the benchmark's process (ms, median of 5 panels after a warm-up; the figure is drawn "
+        "apart, as a batch with `--figures` would):",
+        "",
+        "| resample | solve | of it: iterations | solver set-up | retina + metrics | outputs | panel | retina.png |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| " + " | ".join(_fmt(profile[k]) for k in ("resample", "solve", "iterations", "solver_setup", "metrics",
+                                                      "outputs", "panel", "figure")) + " |",
+        "",
+        "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
+        "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view and "
+        "worker process, spread over its jobs. Solve: the whole `solvers.solve` call; iterations: its "
+        "iterations without the per-solve set-up (problem checks, compaction, the final objective and KKT "
+        "residual). Retina + metrics: the rest of `correct_panel` (retinal images, PSNR / SSIM over the lit "
+        "region, the magnifier baseline). Outputs: corrected.png (16-bit), corrected.npy, metrics.json and "
+        "hashing them for resume; a batch draws retina.png only with `--figures` (and for the report's "
+        "worst panels, after the jobs). 'before' rows (if any) come from an earlier batch.csv, measured in "
+        "its own run: their stage split is the same jobs' timings under the older column names (solve = "
+        "SART, retina + metrics = the rest of the correction, outputs = writing, retina.png included).",
         "",
     ]
     (out_dir / "batch.md").write_text("\n".join(lines))

@@ -1,0 +1,80 @@
+"""PSNR / SSIM against a cached reference (ReferenceImage) checked against scikit-image itself."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+from defectfix.metrics import ReferenceImage, compare
+
+
+def _oracle(reference, test):
+    """scikit-image on the same arrays in float64: the computation ReferenceImage shortcuts."""
+    a, b = reference.astype(np.float64), test.astype(np.float64)
+    return (peak_signal_noise_ratio(a, b, data_range=1.0),
+            structural_similarity(a, b, data_range=1.0, channel_axis=-1))
+
+
+def _sparse_change(image, count, rng):
+    test = image.copy()
+    index = rng.choice(image.size, size=count, replace=False)
+    test.reshape(-1)[index] = rng.uniform(size=count).astype(image.dtype)
+    return test
+
+
+@settings(max_examples=25, deadline=None)
+@given(height=st.integers(7, 40), width=st.integers(7, 40), channels=st.integers(1, 3),
+       count=st.integers(1, 30), seed=st.integers(0, 2 ** 16))
+def test_reference_matches_scikit_image_on_sparse_differences(height, width, channels, count, seed):
+    """Any shape from the smallest window up, changes anywhere (borders and corners included)."""
+    rng = np.random.default_rng(seed)
+    image = rng.uniform(size=(height, width, channels)).astype(np.float32)
+    test = _sparse_change(image, min(count, image.size), rng)
+    reference = ReferenceImage(image, dense_fraction=1.0)  # always the sparse path
+    psnr_want, ssim_want = _oracle(image, test)
+    got = reference.compare(test)
+    if np.array_equal(image, test):  # the new values happened to equal the old ones
+        assert got.psnr_db == math.inf and got.ssim == 1.0
+        return
+    assert got.psnr_db == pytest.approx(psnr_want, abs=1e-9)
+    assert got.ssim == pytest.approx(ssim_want, abs=1e-10)
+
+
+def test_reference_on_a_magnifier_sized_view_with_clustered_defects():
+    """A 720 x 1280 view, defects in clusters and whole-pixel (three-channel) changes."""
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[0:720, 0:1280] / 100.0
+    image = np.stack([0.5 + 0.4 * np.sin(xx + yy), 0.5 + 0.4 * np.cos(2 * xx), 0.3 + 0.2 * np.sin(3 * yy)],
+                     axis=-1).astype(np.float32)
+    test = image.copy()
+    test[100:103, 200:204] = 1.0  # a hot cluster
+    test[0, 0] = 0.0  # corner: only cropped windows
+    test[rng.integers(0, 720, 500), rng.integers(0, 1280, 500), rng.integers(0, 3, 500)] = 0.0
+    psnr_want, ssim_want = _oracle(image, test)
+    got = ReferenceImage(image).compare(test)
+    assert got.psnr_db == pytest.approx(psnr_want, abs=1e-9)
+    assert got.ssim == pytest.approx(ssim_want, abs=1e-10)
+
+
+def test_dense_differences_fall_back_to_the_full_computation():
+    rng = np.random.default_rng(1)
+    image = rng.uniform(size=(30, 40, 3)).astype(np.float32)
+    test = np.clip(image + rng.normal(0, 0.05, image.shape), 0, 1).astype(np.float32)
+    psnr_want, ssim_want = _oracle(image, test)
+    got = ReferenceImage(image, dense_fraction=0.1).compare(test)
+    assert got == compare(image, test)
+    assert got.psnr_db == pytest.approx(psnr_want, abs=1e-12) and got.ssim == pytest.approx(ssim_want, abs=1e-12)
+
+
+def test_identical_images_and_bad_input():
+    image = np.random.default_rng(2).uniform(size=(9, 9, 3)).astype(np.float32)
+    reference = ReferenceImage(image)
+    same = reference.compare(image.copy())
+    assert same.psnr_db == math.inf and same.ssim == 1.0
+    with pytest.raises(ValueError, match="shape"):
+        reference.compare(image[:8])
+    with pytest.raises(ValueError, match="H, W >= 7"):
+        ReferenceImage(image[:6])
