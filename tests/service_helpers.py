@@ -200,7 +200,8 @@ def require_postgres():
 
     admin = postgres_admin()
     if admin is None:
-        message = "no PostgreSQL on 127.0.0.1:5432 (user postgres or root)"
+        message = ("no PostgreSQL on 127.0.0.1:5432 (user postgres or root): apt-get install -y postgresql, "
+                   "then start it with trust auth for 127.0.0.1 as .ci/run does")
         if os.environ.get("CI"):
             pytest.fail(message + "; .ci/run must start one")
         pytest.skip(message)
