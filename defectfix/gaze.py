@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DefectfixError, ProjectionError
-from .optics import DisplayGeometry
+from .optics import EYEBOX_TOLERANCE_MM, DisplayGeometry, eyebox_reach_mm
 
 __all__ = [
     "GazeTraceError",
@@ -60,7 +60,7 @@ __all__ = [
     "GazeEvent",
     "SimulatedGaze",
     "simulate_gaze",
-    "eyebox_reach_mm",
+    "eyebox_reach_mm",  # defectfix.optics owns the rule; re-exported for the gaze API
     "check_pupils_in_eyebox",
     "as_gaze_source",
     "CSV_HEADER",
@@ -71,15 +71,6 @@ CSV_HEADER = ("time_s", "x_mm", "y_mm")
 
 class GazeTraceError(DefectfixError):
     """A gaze trace is malformed (header, columns, numbers, time order) or cannot be read."""
-
-
-def eyebox_reach_mm(geometry: DisplayGeometry, pupil_diameter_mm: float | None = None) -> float:
-    """Largest |x| or |y| of a pupil centre whose whole pupil stays in the eye box (mm).
-
-    The rule of :func:`defectfix.build_projection`: ``max(|x|, |y|) + diameter / 2 <= eye_box / 2``.
-    """
-    diameter = geometry.pupil_diameter_mm if pupil_diameter_mm is None else float(pupil_diameter_mm)
-    return 0.5 * geometry.eye_box_mm - 0.5 * diameter
 
 
 def check_pupils_in_eyebox(points_mm, geometry: DisplayGeometry, *, pupil_diameter_mm: float | None = None,
@@ -102,7 +93,7 @@ def check_pupils_in_eyebox(points_mm, geometry: DisplayGeometry, *, pupil_diamet
     """
     points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 2)
     reach = eyebox_reach_mm(geometry, pupil_diameter_mm)
-    outside = np.flatnonzero(np.abs(points).max(axis=1) > reach + 1e-9)
+    outside = np.flatnonzero(np.abs(points).max(axis=1) > reach + EYEBOX_TOLERANCE_MM)
     if outside.size:
         i = int(outside[0])
         when = f" at t = {float(np.asarray(times_s)[i]):.4f} s" if times_s is not None else ""

@@ -19,7 +19,8 @@ import tomli_w
 
 from .errors import GeometryError
 
-__all__ = ["DisplayGeometry", "PUBLISHED_PERCEIVED_RESOLUTION", "pixel_centers_mm"]
+__all__ = ["DisplayGeometry", "PUBLISHED_PERCEIVED_RESOLUTION", "pixel_centers_mm", "eyebox_reach_mm",
+           "EYEBOX_TOLERANCE_MM"]
 
 #: Perceived resolution of the prototype reported by the seed (Appendix D), width x height.
 PUBLISHED_PERCEIVED_RESOLUTION = (146, 78)
@@ -381,3 +382,29 @@ def pixel_centers_mm(geometry: DisplayGeometry) -> np.ndarray:
     y = (0.5 * H - np.arange(H) - 0.5) * py
     xy = np.stack(np.meshgrid(x, y), axis=-1)
     return -xy if geometry.display_orientation == "inverted" else xy
+
+
+#: Slack on the eye-box rule, so a pupil placed exactly on the edge (in floating point) is inside.
+EYEBOX_TOLERANCE_MM = 1e-9
+
+
+def eyebox_reach_mm(geometry: DisplayGeometry, pupil_diameter_mm: float | None = None) -> float:
+    """Largest |x| or |y| of a pupil centre whose whole pupil stays in the eye box (mm).
+
+    The eye-box rule of every pupil position (projection, eye-box grid, gaze traces):
+    ``max(|x|, |y|) + diameter / 2 <= eye_box / 2`` (up to :data:`EYEBOX_TOLERANCE_MM`). The
+    eye box is square, ``geometry.eye_box_mm`` wide.
+
+    Parameters
+    ----------
+    geometry : DisplayGeometry
+    pupil_diameter_mm : float, optional
+        Default ``geometry.pupil_diameter_mm``.
+
+    Returns
+    -------
+    float
+        Negative when the pupil is wider than the eye box.
+    """
+    diameter = geometry.pupil_diameter_mm if pupil_diameter_mm is None else float(pupil_diameter_mm)
+    return 0.5 * geometry.eye_box_mm - 0.5 * diameter

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import ProjectionError
-from .optics import DisplayGeometry
+from .optics import EYEBOX_TOLERANCE_MM, DisplayGeometry, eyebox_reach_mm
 from .texture import as_image, sample_bilinear, screen_to_uv
 
 __all__ = [
@@ -172,8 +172,7 @@ def _sampling_for(geometry, retina_shape, pupil_offset_mm, pupil_diameter_mm, ac
         raise ProjectionError(f"pupil_offset_mm must be a pair (x, y), got {pupil_offset_mm!r}") from None
     if not pupil_diameter_mm > 0:
         raise ProjectionError(f"pupil_diameter_mm must be positive, got {pupil_diameter_mm}")
-    reach = max(abs(v) for v in offset) + 0.5 * pupil_diameter_mm
-    if reach > 0.5 * geometry.eye_box_mm + 1e-9:
+    if max(abs(v) for v in offset) > eyebox_reach_mm(geometry, pupil_diameter_mm) + EYEBOX_TOLERANCE_MM:
         raise ProjectionError(
             f"a {pupil_diameter_mm} mm pupil at offset {offset} mm leaves the "
             f"{geometry.eye_box_mm:.2f} mm eye box (|offset| + diameter/2 must be <= "
@@ -478,8 +477,8 @@ def eyebox_pupil_grid(geometry: DisplayGeometry, count: int = 9, *,
     n = math.isqrt(count) if isinstance(count, (int, np.integer)) and count > 0 else 0
     if n * n != count:
         raise ProjectionError(f"an eye-box grid needs a positive square number of pupils, got {count!r}")
-    diameter = geometry.pupil_diameter_mm if pupil_diameter_mm is None else float(pupil_diameter_mm)
-    reach = max(0.0, 0.5 * (geometry.eye_box_mm - diameter)) * (1 - 1e-9)
+    # just inside the rule, so every grid point passes it in floating point
+    reach = max(0.0, eyebox_reach_mm(geometry, pupil_diameter_mm)) * (1 - 1e-9)
     axis = np.linspace(-reach, reach, n) if n > 1 else np.zeros(1)
     x, y = np.meshgrid(axis, axis[::-1])
     return np.stack([x.ravel(), y.ravel()], axis=-1)

@@ -31,7 +31,16 @@ def long_gaze():
 
 
 def test_reach_is_the_projection_rule():
+    import defectfix.optics
+    from defectfix.projection import eyebox_pupil_grid
+
+    assert eyebox_reach_mm is defectfix.optics.eyebox_reach_mm  # one owner of the rule
     assert eyebox_reach_mm(GEOMETRY) == pytest.approx(REACH)
+    assert eyebox_reach_mm(GEOMETRY, 1.0) == pytest.approx(0.5 * (GEOMETRY.eye_box_mm - 1.0))
+    # the eye-box grid's corners lie on the reach, inside the rule
+    corners = eyebox_pupil_grid(GEOMETRY, 9)
+    assert np.abs(corners).max() == pytest.approx(REACH)
+    check_pupils_in_eyebox(corners, GEOMETRY)
     # build_projection accepts a pupil exactly at the reach and refuses one just beyond it
     from defectfix.projection import _sampling_for
 
