@@ -10,6 +10,7 @@ __all__ = [
     "DefectMapError",
     "ImageError",
     "ProjectionError",
+    "GazeTraceError",
 ]
 
 
@@ -31,3 +32,7 @@ class ImageError(DefectfixError):
 
 class ProjectionError(DefectfixError):
     """A projection request (pupil, retinal sampling, accommodation) is invalid."""
+
+
+class GazeTraceError(DefectfixError):
+    """A gaze trace is malformed (header, columns, numbers, time order) or cannot be read."""

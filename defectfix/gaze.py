@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DefectfixError, ProjectionError
+from .errors import DefectfixError, GazeTraceError, ProjectionError
 from .optics import EYEBOX_TOLERANCE_MM, DisplayGeometry, eyebox_reach_mm
 
 __all__ = [
@@ -67,10 +67,6 @@ __all__ = [
 ]
 
 CSV_HEADER = ("time_s", "x_mm", "y_mm")
-
-
-class GazeTraceError(DefectfixError):
-    """A gaze trace is malformed (header, columns, numbers, time order) or cannot be read."""
 
 
 def check_pupils_in_eyebox(points_mm, geometry: DisplayGeometry, *, pupil_diameter_mm: float | None = None,
