@@ -13,7 +13,7 @@ from typing import Optional
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-__all__ = ["console", "out", "progress", "load_geometry", "GEOMETRY_HELP", "PUPILS_HELP"]
+__all__ = ["console", "out", "progress", "load_geometry", "GEOMETRY_HELP", "PUPILS_HELP", "HEADROOM_HELP"]
 
 console = Console(stderr=True)
 """Messages and progress (stderr)."""
@@ -23,6 +23,8 @@ out = Console()
 GEOMETRY_HELP = "TOML geometry (default: prototype)."
 PUPILS_HELP = ("Pupil positions solved for: 'center', 'grid:NxN' (e.g. 'grid:3x3', eye-box robust), "
                "a square number K, or offsets 'x,y;x,y' in mm.")
+HEADROOM_HELP = ("Brightness headroom H: map the content into [0, 1 - H] before correction, a "
+                 "fraction (0.05 = 5 %, at most 0.5); 0 = full brightness.")
 
 
 @contextmanager

@@ -9,15 +9,16 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_geometry, out, progress
+from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_geometry, out, progress
 
 __all__ = ["register"]
 
 
 def _run_correction(view, defects, geometry, *, solver, iterations, target, pupils="center",
-                    localize_radius_ei=None):
-    """Build P for ``pupils`` with a progress bar, then solve with one."""
-    from ..pipeline import correct_panel
+                    localize_radius_ei=None, headroom=0.0):
+    """Build P for ``pupils`` with a progress bar, then solve with one (content dimmed into
+    ``[0, 1 - headroom]`` first, :func:`defectfix.headroom.correct_with_headroom`)."""
+    from ..headroom import correct_with_headroom
     from ..pupils import parse_pupils, projection_for
 
     spec = parse_pupils(pupils)
@@ -35,9 +36,9 @@ def _run_correction(view, defects, geometry, *, solver, iterations, target, pupi
             display.advance(solve_task)
             return False
 
-        return correct_panel(view, defects, geometry, projection=projection, solver=solver,
-                             iterations=iterations, target=target, callback=on_iteration,
-                             localize_radius_ei=localize_radius_ei)
+        return correct_with_headroom(view, defects, geometry, headroom=headroom, projection=projection,
+                                     solver=solver, iterations=iterations, target=target,
+                                     callback=on_iteration, localize_radius_ei=localize_radius_ei)
 
 
 def _print_metrics(result, title: str):
@@ -74,13 +75,16 @@ def demo(
     image: str = typer.Option("astronaut", help="Bundled test image."),
     seed: int = typer.Option(0, help="Seed of the simulated defect map."),
     iterations: int = typer.Option(30, min=1, help="SART iterations."),
+    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct the prototype panel showing a bundled image under a simulated defect map."""
     from ..defects import DefectMap
+    from ..headroom import validate_headroom
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..report import write_correction
 
+    headroom = validate_headroom(headroom)
     geometry = DisplayGeometry.prototype()
     view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
     defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
@@ -89,7 +93,8 @@ def demo(
     console.print(f"prototype {geometry.display_width_px} x {geometry.display_height_px}, image '{image}', "
                   f"{density_multiplier:g}x class IV: {counts['type1']} hot, {counts['type2']} dead, "
                   f"{counts['type3']} stuck sub-pixels")
-    result = _run_correction(view, defects, geometry, solver="sart", iterations=iterations, target="panel")
+    result = _run_correction(view, defects, geometry, solver="sart", iterations=iterations, target="panel",
+                             headroom=headroom)
     title = f"defectfix demo: {density_multiplier:g}x ISO class IV defects, image '{image}'"
     paths = write_correction(result, out_dir, title=title)
     _print_metrics(result, title)
@@ -137,9 +142,11 @@ def correct(
                                                     "this many elemental images of a defect change."),
     out_dir: Path = typer.Option(..., "--out", help="Output directory."),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Draw retina.png."),
+    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
     from ..defects import DefectMap
+    from ..headroom import validate_headroom
     from ..images import load_image
     from ..pipeline import check_solver, check_target
     from ..pupils import parse_pupils
@@ -147,12 +154,13 @@ def correct(
 
     check_solver(solver)
     check_target(target)
+    headroom = validate_headroom(headroom)
     spec = parse_pupils(pupils)
     geom = load_geometry(geometry_file)
     view = load_image(image)
     defects = DefectMap.read(defects_file, width=geom.display_width_px, height=geom.display_height_px)
     result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target,
-                             pupils=spec, localize_radius_ei=localize_radius)
+                             pupils=spec, localize_radius_ei=localize_radius, headroom=headroom)
     write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}", figure=figures)
     _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
 
