@@ -174,7 +174,9 @@ def local_cluster(workers: int):
     temporary is mapped and unmapped again: a prototype panel's correction took about 40 % longer
     in the workers with it (interleaved runs on the 2-core development machine), so it is left
     unset (``docker/Dockerfile`` does the same for ``dask worker`` through ``/etc/dask``). The
-    nannies start their workers with a safe method (:data:`SAFE_START_METHODS`).
+    nannies start their workers with a safe method (:data:`SAFE_START_METHODS`), and each worker
+    runs the solvers' native kernels on its share of the cores (``SOLVERS_NATIVE_THREADS``,
+    unless set here already).
 
     Raises
     ------
@@ -189,8 +191,13 @@ def local_cluster(workers: int):
 
     method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
     saved = dict(os.environ)
+    # each worker's share of the cores for the solvers' native kernels (Dask's own pre-spawn
+    # settings hold OpenMP / MKL / OpenBLAS to 1 thread but know nothing of this one); a
+    # setting in this environment wins, as in process_pool
+    native_threads = os.environ.get("SOLVERS_NATIVE_THREADS") or str(max(1, (os.cpu_count() or 1) // int(workers)))
     try:
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                              "distributed.nanny.pre-spawn-environ.SOLVERS_NATIVE_THREADS": native_threads,
                               "distributed.worker.multiprocessing-method":
                                   method if method in SAFE_START_METHODS else "spawn"}):
             return LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,

@@ -39,6 +39,12 @@ def _native_facts(_item, matrix, x):
     return native.threads(), native.default_threads(), native.NativeCSR(matrix).matvec(x)
 
 
+def _native_threads(_item):
+    from solvers import native
+
+    return native.threads() if native.available() else None
+
+
 def _results(executor, items, *args, **kwargs):
     got, errors = {}, {}
     for item, future in as_completed_bounded(executor, _square_plus, items, *args, **kwargs):
@@ -139,11 +145,17 @@ def test_dask_local_cluster_runs_the_same_jobs():
         assert worker_count(executor) == 2
         offset = share(executor, 7)
         got, errors = _results(executor, range(16), offset)
-        facts = [f.result() for _, f in as_completed_bounded(executor, _process_facts, range(2), [])]
+        facts = [f.result() for _, f in as_completed_bounded(executor, _process_facts, range(2),
+                                                            ["SOLVERS_NATIVE_THREADS"])]
+        threads = [f.result() for _, f in as_completed_bounded(executor, _native_threads, range(2))]
     finally:
         executor.shutdown()
     assert got == {i: i * i + 7 for i in range(16) if i != 13} and errors == {13: "unlucky"}
     assert all(pid != os.getpid() for pid, _ in facts)
+    # each of the 2 workers runs the native kernels on its share of the cores
+    cores_share = os.environ.get("SOLVERS_NATIVE_THREADS") or str(max(1, (os.cpu_count() or 1) // 2))
+    assert all(env["SOLVERS_NATIVE_THREADS"] == cores_share for _, env in facts)
+    assert all(t is None or t == int(cores_share) for t in threads)
 
 
 def test_dask_unreachable_scheduler_is_a_clear_error():

@@ -7,7 +7,16 @@ One job per module: :mod:`.jobs` (settings, discovery, planning, resume, manifes
 A batch is a set of defect maps (one per panel; JSON, CSV or PNG) times a set of view images
 (one image, or several bundled test images). Every (panel, view) pair is one *job*: the panel's
 defects are corrected for that view with :func:`defectfix.pipeline.correct_panel` and written
-with :func:`defectfix.report.write_correction` under ``OUT/panels/<panel>/<view>/``.
+with :func:`defectfix.report.write_correction` under ``OUT/panels/<panel>/<view>/``
+(``corrected.png`` 16-bit, ``corrected.npy``, ``metrics.json``). The matplotlib figure of the
+retinal images (``retina.png``) costs more than a job's other files together, so a job draws it
+only with ``BatchSettings(figures=True)`` (``defectfix batch --figures``); otherwise the batch
+draws it after the jobs for the worst panels its report shows, the same figure a job would draw.
+
+Each worker process keeps what every job shares: P and its solver operator (transpose, SART
+weights), the view resampled into m0, the resampler's per-geometry lookup and the magnifier
+baseline's clean view; a process-pool or local Dask worker runs the solvers' native kernels on
+its share of the cores.
 
 Resume
 ------

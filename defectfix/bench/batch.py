@@ -35,7 +35,10 @@ __all__ = ["run_batch_benchmark", "profile_panel"]
 _COLUMNS = ("variant", "backend", "workers", "panels", "rounds", "load_1min", "wall_s", "panels_per_min",
             "span_panels_per_min", "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "read_ms",
             "resample_ms", "solve_ms", "iterations_ms", "solver_setup_ms", "metrics_ms", "outputs_ms",
-            "panel_ms", "cpu_s_per_panel")
+            "panel_ms", "figure_ms", "cpu_s_per_panel")
+
+#: The ``backend`` of the one-panel, in-process stage profile's row.
+PROFILE_ROW = "one panel, in process"
 
 #: How an older ``batch.csv`` (before the per-stage columns) maps onto the stages.
 _OLD_COLUMNS = {"sart_ms": "solve_ms", "other_correct_ms": "metrics_ms", "write_ms": "outputs_ms"}
@@ -53,7 +56,8 @@ def _row(name, workers, summary, panels, per_task_s, load) -> dict:
     span = max(j["end_unix"] for j in jobs) - min(j["start_unix"] for j in jobs)
     p_total = summary.timings["projection_build_s"] + summary.timings["ship_s"] + sum(j["projection_s"] for j in jobs)
     correct, solve = _mean(j["correct_s"] for j in jobs), _mean(j["solve_s"] for j in jobs)
-    iterations = _mean(j.get("iterations_s", j["solve_s"]) for j in jobs)
+    # (versions before the split timed the solve as a whole: no iterations, no set-up)
+    iterations = _mean(j["iterations_s"] for j in jobs) if all("iterations_s" in j for j in jobs) else None
     stages = {"read_ms": _mean(j["read_s"] for j in jobs), "resample_ms": _mean(j["resample_s"] for j in jobs),
               "solve_ms": solve, "metrics_ms": correct - solve, "outputs_ms": _mean(j["write_s"] for j in jobs)}
     stages = {k: 1000 * v for k, v in stages.items()}
@@ -62,7 +66,8 @@ def _row(name, workers, summary, panels, per_task_s, load) -> dict:
         "variant": "after", "backend": name, "workers": workers, "panels": panels, "load_1min": load,
         "wall_s": wall, "panels_per_min": 60 * panels / wall, "span_panels_per_min": 60 * panels / span,
         "p_reuse_ms_per_panel": 1000 * p_total / panels, "p_ms_if_per_task": 1000 * per_task_s, **stages,
-        "iterations_ms": 1000 * iterations, "solver_setup_ms": 1000 * (solve - iterations),
+        "iterations_ms": None if iterations is None else 1000 * iterations,
+        "solver_setup_ms": None if iterations is None else 1000 * (solve - iterations),
         "panel_ms": sum(stages.values()), "cpu_s_per_panel": _mean(j["cpu_s"] for j in jobs),
     }
 
@@ -126,8 +131,9 @@ def _read_baseline(path) -> list[dict]:
             if raw.get("variant", "after") != "after":
                 continue
             row["variant"] = "before"
-            row.setdefault("panel_ms", sum(row.get(k, 0.0) for k in
-                                           ("read_ms", "resample_ms", "solve_ms", "metrics_ms", "outputs_ms")))
+            if not isinstance(row.get("panel_ms"), float):
+                row["panel_ms"] = sum(v for k in ("read_ms", "resample_ms", "solve_ms", "metrics_ms", "outputs_ms")
+                                      if isinstance(v := row.get(k), float))
             rows.append(row)
     return rows
 
@@ -194,8 +200,10 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
     for row in rows:
         row["speedup_vs_1"] = row["panels_per_min"] / base
     loads = [r["load_1min"] for runs_ in per_backend.values() for r in runs_]
+    rows.append({"variant": "after", "backend": PROFILE_ROW, "workers": 1, "panels": 5, "rounds": 1,
+                 "load_1min": os.getloadavg()[0], **{f"{k}_ms": v for k, v in profile.items()}})
     _write(out_dir, before + rows, geometry=geometry, iterations=iterations,
-           density_multiplier=density_multiplier, loads=loads, profile=profile)
+           density_multiplier=density_multiplier, loads=loads)
     return rows
 
 
@@ -203,7 +211,7 @@ def _fmt(value, digits=0) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else ("-" if value in (None, "") else str(value))
 
 
-def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads, profile) -> None:
+def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads) -> None:
     with open(out_dir / "batch.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=_COLUMNS, lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
@@ -211,6 +219,8 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
             writer.writerow({k: f"{v:.3f}" if isinstance(v, float) else v for k, v in row.items()})
     new = [r for r in rows if r["variant"] == "after"]
     panels, rounds = new[0]["panels"], new[0]["rounds"]
+    profiles = [r for r in rows if r["backend"] == PROFILE_ROW]
+    rows = [r for r in rows if r["backend"] != PROFILE_ROW]
     lines = [
         "# Batch throughput",
         "",
@@ -248,10 +258,12 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "One panel in the benchmark's process (ms, median of 5 panels after a warm-up; the figure is drawn "
         "apart, as a batch with `--figures` would):",
         "",
-        "| resample | solve | of it: iterations | solver set-up | retina + metrics | outputs | panel | retina.png |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
-        "| " + " | ".join(_fmt(profile[k]) for k in ("resample", "solve", "iterations", "solver_setup", "metrics",
-                                                      "outputs", "panel", "figure")) + " |",
+        "| variant | load | resample | solve | of it: iterations | solver set-up | retina + metrics | outputs "
+        "| panel | retina.png |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *("| " + " | ".join([r["variant"], _fmt(r.get("load_1min"), 1)] + [
+            _fmt(r.get(f"{k}_ms")) for k in ("resample", "solve", "iterations", "solver_setup", "metrics",
+                                              "outputs", "panel", "figure")]) + " |" for r in profiles),
         "",
         "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
         "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view and "
