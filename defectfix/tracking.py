@@ -51,6 +51,8 @@ __all__ = [
     "FixationSolver",
     "ProgressiveCorrection",
     "SolveTiming",
+    "SartStepper",
+    "panel_problem",
     "FALLBACK",
 ]
 
@@ -387,32 +389,77 @@ class SolveTiming:
         return self.build_s + self.setup_s + self.solve_s
 
 
-class _SartStepper:
+def panel_problem(projection, panel, defects):
+    """Eq. S.4 for one P (a pupil, or stacked over an eye box) with the panel target ``P m0``.
+
+    Parameters
+    ----------
+    projection : Projection or EyeboxProjection
+    panel : ndarray, shape (H, W, 3)
+        m0, the resampled (and, with headroom, dimmed) view.
+    defects : DefectMap
+
+    Returns
+    -------
+    solvers.Problem
+        On the fast operator of P (:func:`defectfix.pipeline.solver_operator`: the native kernel
+        when built).
+    """
+    import solvers
+
+    from .pipeline import solver_operator
+
+    H, W = projection.panel_shape
+    panel = np.asarray(panel, dtype=np.float32).reshape(H * W, 3)
+    return solvers.Problem(solver_operator(projection), projection.matrix @ panel,
+                           defects.fixed_mask.reshape(H * W, 3), defects.fixed_values.reshape(H * W, 3))
+
+
+class SartStepper:
     """SART iterations one at a time on one problem: the fused kernel when the operator allows
-    (torch), else :class:`solvers.SART`'s ``init_state`` / ``update`` stepping API (no per-run
-    bookkeeping or final KKT evaluation, what a runtime needs)."""
+    (native, torch), else :class:`solvers.SART`'s ``init_state`` / ``update`` stepping API (no
+    per-run bookkeeping or final KKT evaluation, what a runtime needs).
+
+    Parameters
+    ----------
+    problem : solvers.Problem
+    x0 : ndarray, shape (N, C)
+        The start (projected onto the box and the fixed values).
+
+    Attributes
+    ----------
+    backend : str
+        'native' or 'torch' (the fused kernel), or 'sart' (the generic stepping API).
+    """
 
     def __init__(self, problem, x0):
         import solvers
         from solvers.kernels import SARTKernel
 
         self.shape = problem.x_shape
+        self.problem = problem
         try:
             self._kernel = SARTKernel(problem)
+            self.backend = self._kernel.backend
         except solvers.OperatorError:
-            self._kernel = None  # not the torch backend: the generic stepping API
+            self._kernel = None  # not a fused-kernel backend: the generic stepping API
+            self.backend = "sart"
+            self._sart = solvers.SART()
+        self.restart(x0)
+
+    def restart(self, x0) -> None:
+        """Start again from ``x0`` (N, C) on the same problem (no new set-up)."""
         if self._kernel is not None:
             self._x = self._kernel.start(x0)
         else:
-            self._problem, self._sart = problem, solvers.SART()
-            self._state = self._sart.init_state(problem, x0)
+            self._state = self._sart.init_state(self.problem, x0)
 
     def step(self, count: int = 1) -> None:
         for _ in range(count):
             if self._kernel is not None:
                 self._kernel.step(self._x)
             else:
-                _, self._state = self._sart.update(self._state.x, self._state, self._problem)
+                _, self._state = self._sart.update(self._state.x, self._state, self.problem)
 
     def solution(self) -> np.ndarray:
         """The current iterate, float32 of the problem's shape (N, C) (a new array)."""
@@ -448,9 +495,6 @@ class _PupilCorrection:
 
     def _problem(self, pupil_mm):
         """(eq. S.4 for ``pupil_mm`` with target ``P m0``, seconds to build P, seconds to set up)."""
-        import solvers
-
-        from .pipeline import solver_operator
         from .pupils import projection_for
 
         point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
@@ -458,10 +502,7 @@ class _PupilCorrection:
         start = time.perf_counter()
         projection = projection_for(self.geometry, point, **self.projection_options)
         built = time.perf_counter()
-        H, W = self.panel.shape[:2]
-        problem = solvers.Problem(solver_operator(projection), projection.matrix @ self.panel.reshape(H * W, 3),
-                                  self.defects.fixed_mask.reshape(H * W, 3),
-                                  self.defects.fixed_values.reshape(H * W, 3))
+        problem = panel_problem(projection, self.panel, self.defects)
         matrix = projection.matrix
         self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
         return problem, built - start, time.perf_counter() - built
@@ -513,7 +554,7 @@ class FixationSolver(_PupilCorrection):
         problem, build_s, setup_s = self._problem(pupil_mm)
         start = time.perf_counter()
         H, W = self.panel.shape[:2]
-        stepper = _SartStepper(problem, self.fallback_panel(pupil_mm).reshape(H * W, 3))
+        stepper = SartStepper(problem, self.fallback_panel(pupil_mm).reshape(H * W, 3))
         begun = time.perf_counter()
         stepper.step(self.iterations)
         corrected = stepper.solution().reshape(H, W, 3)
@@ -566,7 +607,7 @@ class ProgressiveCorrection(_PupilCorrection):
         H, W = self.panel.shape[:2]
         x0 = self.fallback_panel(pupil_mm) if x0 is None else np.asarray(x0, dtype=np.float32)
         begin = time.perf_counter()
-        self._stepper = _SartStepper(problem, x0.reshape(H * W, 3))
+        self._stepper = SartStepper(problem, x0.reshape(H * W, 3))
         self.start_timings.append(SolveTiming(build_s, setup_s + time.perf_counter() - begin, 0.0))
 
     def stop(self) -> None:

@@ -9,7 +9,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from .common import GEOMETRY_HELP, load_geometry, out
+from .common import GEOMETRY_HELP, HEADROOM_HELP, load_geometry, out
 
 __all__ = ["register"]
 
@@ -117,16 +117,19 @@ def register(app: typer.Typer) -> None:
         pupil_samples: int = _PUPIL_SAMPLES,
         relaxation: float = _RELAXATION,
         weights: Weights = _WEIGHTS,
+        headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP + " The runtime applies it."),
         bundle_out: Path = typer.Option(..., "--out", help="Bundle folder."),
     ):
         """Write a runtime bundle: sart.onnx, project.onnx, shaders, uniforms.json and a README."""
         from ..deploy import write_bundle
+        from ..headroom import validate_headroom
 
+        headroom = validate_headroom(headroom)
         geometry, defects = _geometry_and_defects(geometry_file, defects_file)
         paths = write_bundle(geometry, defects, bundle_out, iterations=iterations,
                              pupils=_pupil(pupils, pupil_offset),
                              pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
-                             relaxation=relaxation, weights=weights.value)
+                             relaxation=relaxation, weights=weights.value, headroom=headroom)
         out.print(f"wrote bundle {bundle_out}: {', '.join(sorted(paths))}")
 
     @app.command("runtime")
@@ -144,6 +147,16 @@ def register(app: typer.Typer) -> None:
         out_dir: Optional[Path] = typer.Option(None, "--out",
                                                help="Write corrected frames (PNG) and runtime.json here."),
         as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+        gaze: Optional[str] = typer.Option(
+            None, "--gaze", help="Follow the eye: a gaze trace CSV (time_s,x_mm,y_mm) or 'simulate'; each "
+                                 "frame is corrected for the tracked pupil (P per fixation, the eye-box-robust "
+                                 "P during saccades and latency) on the solvers' kernels instead of sart.onnx."),
+        frame_rate: float = typer.Option(90.0, "--frame-rate", help="With --gaze: frames per second on the "
+                                                                     "trace's clock."),
+        gaze_seconds: float = typer.Option(10.0, "--gaze-seconds", help="With --gaze simulate: trace length."),
+        gaze_seed: int = typer.Option(0, "--gaze-seed", help="With --gaze simulate: seed of the trace."),
+        repeat_still: bool = typer.Option(False, "--repeat-still", help="With --gaze: show the last frame "
+                                          "again until --max-frames frames ran (a still image along the trace)."),
     ):
         """Run the per-frame loop (GLSL resample -> ONNX SART, warm-started) and report time and PSNR."""
         from rich.table import Table
@@ -151,6 +164,12 @@ def register(app: typer.Typer) -> None:
         from ..deploy import run_runtime
         from ..report import json_safe
 
+        if gaze is not None:
+            _tracked_runtime(bundle_dir, frames, gaze, antialias=antialias.value, warm_start=warm_start.value,
+                             max_frames=max_frames, measure=not no_measure, out_dir=out_dir, as_json=as_json,
+                             frame_rate=frame_rate, gaze_seconds=gaze_seconds, gaze_seed=gaze_seed,
+                             repeat_still=repeat_still)
+            return
         report = run_runtime(bundle_dir, frames, antialias=antialias.value, warm_start=warm_start.value,
                              max_frames=max_frames, out_dir=out_dir, measure=not no_measure, model=model)
         summary = report.summary()
@@ -170,3 +189,48 @@ def register(app: typer.Typer) -> None:
         out.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
                       f"resample {summary['resample_ms']:.1f} ms, SART {summary['sart_ms']:.1f} ms; "
                       "first frame left out)")
+
+
+def _tracked_runtime(bundle_dir, frames, gaze, *, antialias, warm_start, max_frames, measure, out_dir,
+                     as_json, frame_rate, gaze_seconds, gaze_seed, repeat_still):
+    """``defectfix runtime --gaze``: the eye-tracked loop (:mod:`defectfix.deploy.tracked`)."""
+    from rich.table import Table
+
+    from ..errors import DefectfixError
+    from ..report import json_safe
+
+    if warm_start == "previous":
+        raise DefectfixError("--gaze follows the pupil with the 'shift' or 'none' warm start, not 'previous'")
+    if repeat_still and max_frames is None:
+        raise DefectfixError("--repeat-still needs --max-frames (how many frames to run)")
+    from ..deploy.tracked import TrackedLoop, run_tracked
+
+    with TrackedLoop.from_bundle(bundle_dir, gaze, antialias=antialias, warm_start=warm_start,
+                                 measure=measure, frame_rate_hz=frame_rate, gaze_duration_s=gaze_seconds,
+                                 gaze_seed=gaze_seed) as loop:
+        report = run_tracked(loop, frames, max_frames=max_frames,
+                             repeat_still=max_frames if repeat_still else None)
+    summary = report.summary()
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "runtime.json").write_text(json.dumps(json_safe({"summary": summary, "frames": report.frames}),
+                                                         indent=2) + "\n")
+    if as_json:
+        out.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
+        return
+    table = Table(title=f"defectfix runtime --gaze: {report.iterations} SART iteration(s) per frame, "
+                        f"pupil followed (tracked) or eye-box robust (fallback)")
+    columns = ["frame", "time_s", "x_mm", "y_mm", "mode", "build_ms", "setup_ms", "sart_ms", "total_ms"]
+    if "psnr_corrected_db" in report.frames[0]:
+        columns += ["psnr_uncorrected_db", "psnr_corrected_db"]
+    for name in columns:
+        table.add_column(name.replace("_", " "), justify="left" if name == "mode" else "right")
+    for row in report.frames:
+        table.add_row(*(str(row[c]) if c in ("frame", "mode") else f"{row[c]:.3f}" if c in ("time_s", "x_mm", "y_mm")
+                        else f"{row[c]:.2f}" for c in columns))
+    out.print(table)
+    out.print(f"{summary['tracked_frames']} of {summary['frames']} frames tracked, {summary['pupil_builds']} P "
+              f"builds; mean {summary['total_ms']:.1f} ms per frame (resample {summary['resample_ms']:.1f}, "
+              f"P build {summary['build_ms']:.1f}, set-up {summary['setup_ms']:.1f}, SART "
+              f"{summary['sart_ms']:.1f}; first frame left out), worst {summary['max_total_ms']:.1f} ms; "
+              f"operators held {summary['state_mib']:.1f} MiB")

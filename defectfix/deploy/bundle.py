@@ -18,6 +18,13 @@ A spec of several pupils (an eye-box grid) is refused with an :class:`ExportErro
 metadata, the lit region, the uniforms and the runtime's retinal measurement all describe one
 eye position, so a stacked eye-box P has no bundle form yet; correct for the eye box offline
 (``defectfix batch --pupils``) or write one bundle per pupil position.
+
+Headroom
+--------
+``write_bundle(..., headroom=H)`` records a brightness headroom
+(:mod:`defectfix.headroom`) in ``uniforms.json`` (``"headroom": {"fraction": H, "peak": 1 - H}``):
+the runtime multiplies every resampled frame m0 by ``1 - H`` before SART, so the correction has
+room above the content to compensate dark defects. A bundle without the entry has H = 0.
 """
 
 from __future__ import annotations
@@ -54,6 +61,7 @@ __all__ = [
     "ModelSession",
     "Bundle",
     "load_bundle",
+    "read_manifest",
 ]
 
 log = logging.getLogger(__name__)
@@ -252,7 +260,7 @@ sha256 `{defects_sha}` ({fixed} fixed sub-pixels), pupil at ({pupil_x}, {pupil_y
    correction carries over and keeps converging while the content moves. Feeding `m_hat` back
    as it is (`--warm-start previous`) suits a still image only.
 
-`defectfix runtime . --frames VIDEO_OR_IMAGES` runs exactly this loop (moderngl on a headless
+{headroom_step}`defectfix runtime . --frames VIDEO_OR_IMAGES` runs exactly this loop (moderngl on a headless
 EGL context + onnxruntime; no torch) and reports the time and the retinal PSNR of every frame.
 
 The models are valid only for this geometry, defect map and pupil: their metadata
@@ -264,21 +272,30 @@ and the runtime refuses a bundle whose files disagree.
 def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="center",
                  pupil_diameter_mm: float | None = None, pupil_samples: int = 64,
                  relaxation: float = 1.0, weights: str = "full", opset: int = DEFAULT_OPSET,
-                 projection=None,
+                 projection=None, headroom: float = 0.0,
                  external_data_threshold_bytes: int = EXTERNAL_DATA_THRESHOLD_BYTES) -> dict:
     """Write a runtime bundle: models, shaders, uniforms.json, README, geometry and defect map.
 
     The SART model takes a panel as its target (``target='panel'``): the runtime passes the
     resampled frame m0 and the graph forms ``P m0`` itself. The pupil and model options are
-    those of :func:`export_sart` (one pupil position).
+    those of :func:`export_sart` (one pupil position). ``headroom`` H
+    (:func:`defectfix.headroom.validate_headroom`) is recorded for the runtime, which dims m0
+    by ``1 - H`` (see the module notes); the models do not depend on it.
 
     Returns
     -------
     dict
         name -> Path of every file written.
+
+    Raises
+    ------
+    DefectfixError
+        A headroom outside ``[0, MAX_HEADROOM]`` (before anything is written).
     """
     from .. import __version__
+    from ..headroom import validate_headroom
 
+    headroom = validate_headroom(headroom)
     out = Path(out_dir)
     (out / "shaders").mkdir(parents=True, exist_ok=True)
     result = export_sart(geometry, defects, out / "sart.onnx", iterations=iterations,
@@ -305,6 +322,7 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
         "retina": {"shape": list(projection.retina_shape), "lit_region": json.loads(meta["lit_region"])},
         "pupil": {"offset_mm": json.loads(meta["pupil_offset_mm"]),
                   "diameter_mm": meta["pupil_diameter_mm"], "samples": meta["pupil_samples"]},
+        "headroom": {"fraction": headroom, "peak": 1.0 - headroom},
         "shaders": {role: {"vertex": f"shaders/{v}", "fragment": f"shaders/{f}"}
                     for role, (v, f) in SHADER_FILES.items()},
         "uniforms": shader_uniforms(geometry),
@@ -330,6 +348,9 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
         defects_sha=meta["defects_sha256"][:16], fixed=int(defects.fixed_mask.sum()),
         pupil_x=offset[0], pupil_y=offset[1], pupil_d=meta["pupil_diameter_mm"], version=__version__,
         iterations=iterations,
+        headroom_step=(f"Brightness headroom {100 * headroom:g} %: multiply m0 by {1 - headroom:g} "
+                       "(`uniforms.json` headroom.peak) right after step 3, before steps 4 and 5.\n\n"
+                       if headroom else ""),
         sart_data=" (+ `sart.onnx.data`)" if (out / "sart.onnx.data").exists() else "",
         project_data=" (+ `project.onnx.data`)" if (out / "project.onnx.data").exists() else "",
     )
@@ -457,6 +478,52 @@ class Bundle:
         (r0, r1), (c0, c1) = self.manifest["retina"]["lit_region"]
         return slice(r0, r1), slice(c0, c1)
 
+    @property
+    def headroom(self) -> float:
+        """H: the runtime dims m0 by ``1 - H`` (0 for a bundle written without headroom)."""
+        return manifest_headroom(self.manifest, self.path)
+
+
+def manifest_headroom(manifest: dict, where="uniforms.json") -> float:
+    """The headroom H a bundle manifest records (0 when it has none).
+
+    Raises
+    ------
+    BundleError
+        A recorded headroom that is not a valid fraction.
+    """
+    from ..headroom import validate_headroom
+
+    entry = manifest.get("headroom") or {}
+    try:
+        return validate_headroom(entry.get("fraction", 0.0) if isinstance(entry, dict) else entry)
+    except DefectfixError as exc:
+        raise BundleError(f"{where}: {exc}") from None
+
+
+def read_manifest(path) -> dict:
+    """``uniforms.json`` of a bundle folder, checked to be a defectfix bundle manifest.
+
+    Raises
+    ------
+    BundleError
+        A missing or malformed file, or another format.
+    """
+    root = Path(path)
+    manifest_path = root / "uniforms.json"
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise BundleError(f"{root} is not a defectfix bundle: cannot read uniforms.json "
+                          f"({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{manifest_path} is not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
+        raise BundleError(f"{manifest_path} is not a defectfix bundle manifest "
+                          f"(format {manifest.get('format') if isinstance(manifest, dict) else None!r})")
+    manifest_headroom(manifest, manifest_path)
+    return manifest
+
 
 def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -> Bundle:
     """Open a bundle and check that its parts belong together.
@@ -473,24 +540,14 @@ def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -
     Raises
     ------
     BundleError
-        If ``uniforms.json`` or a model is missing or malformed, the SART model does not take a
-        panel target, or the models' geometry / defect map hashes or panel size disagree with
+        If ``uniforms.json`` or a model is missing or malformed (a recorded headroom included),
+        the SART model does not take a panel target, or the models' geometry / defect map hashes or panel size disagree with
         ``uniforms.json``.
     """
     from ..defects import DefectMap
 
     root = Path(path)
-    manifest_path = root / "uniforms.json"
-    try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise BundleError(f"{root} is not a defectfix bundle: cannot read uniforms.json "
-                          f"({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise BundleError(f"{manifest_path} is not valid JSON: {exc}") from None
-    if manifest.get("format") != BUNDLE_FORMAT:
-        raise BundleError(f"{manifest_path} is not a defectfix bundle manifest "
-                          f"(format {manifest.get('format')!r})")
+    manifest = read_manifest(root)
     sart = ModelSession(root / model, threads=threads)
     project = ModelSession(root / manifest["models"]["project"]["file"], threads=threads)
     H, W = int(manifest["panel"]["height_px"]), int(manifest["panel"]["width_px"])

@@ -4,7 +4,8 @@ A bundle (:func:`defectfix.deploy.bundle.write_bundle`) holds ``sart.onnx``, ``p
 shaders and ``uniforms.json``. :class:`FrameLoop` runs it the way a headset runtime would:
 
 1. the view of the frame is resampled into the panel image m0 by the bundle's shaders on a real
-   OpenGL context (:class:`defectfix.deploy.gl.GLResampler`, headless EGL);
+   OpenGL context (:class:`defectfix.deploy.gl.GLResampler`, headless EGL), and dimmed by
+   ``1 - H`` for a bundle with a brightness headroom H;
 2. ``sart.onnx`` (onnxruntime) corrects it: input ``panel`` the warm start, ``target`` m0
    (the graph forms the retinal target P m0), output the corrected panel m_hat;
 3. m_hat is the frame to show; the next frame starts from its own m0 plus this correction
@@ -204,6 +205,7 @@ class FrameLoop:
                                                                             threads=threads)
         self.warm_start = warm_start
         self.measure = measure
+        self._peak = np.float32(1.0 - self.bundle.headroom)
         self.gl = GLResampler(self.bundle.manifest["uniforms"], antialias=antialias, context=context)
         H, W = self.bundle.panel_shape
         # two sets of buffers, alternating: a frame's output is the next one's input
@@ -232,6 +234,8 @@ class FrameLoop:
         panel, corrected = self._panels[slot], self._corrected[slot]
         t0 = time.perf_counter()
         self.gl.resample(frame, out=panel)
+        if self._peak != 1.0:  # the bundle's brightness headroom: m0 into [0, 1 - H]
+            panel *= self._peak
         t1 = time.perf_counter()
         if self._last is None or self.warm_start == "none":
             start = panel

@@ -1,0 +1,520 @@
+"""The eye-tracked runtime loop: each frame corrected for where the tracker says the pupil is.
+
+:class:`TrackedLoop` is the per-frame loop of :mod:`defectfix.deploy.runtime` with a pupil
+position per frame. Each frame
+
+1. takes the tracker's sample of the pupil, from a gaze trace (``time_s,x_mm,y_mm`` CSV, a
+   :class:`~defectfix.gaze.GazeTrace`) or a Python callable ``time_s -> (x_mm, y_mm)``
+   (:func:`defectfix.gaze.as_gaze_source`; a pupil outside the eye box is refused);
+2. feeds it to a :class:`~defectfix.tracking.PupilFollower` (saccade detection, fixation
+   estimate, solve requests);
+3. resamples the view into m0 (the bundle's GLSL shaders, or eq. S.1 on the CPU), dimmed into
+   ``[0, 1 - H]`` for a brightness headroom H;
+4. runs SART iterations (the native kernel when built, :class:`~defectfix.tracking.SartStepper`)
+   warm-started like the bundle runtime (m0 plus the last frame's correction) on
+
+   - P of the current fixation's pupil, built by :func:`defectfix.pupils.projection_for` (the one
+     P builder) when the follower asks for it, or
+   - the eye-box-robust P (stacked over ``fallback_pupils``) during saccades, while a fixation
+     settles, and until the new pupil's P is ready (tracker and solve latency): the fallback is
+     never worse than correcting without tracking.
+
+The ONNX models of a bundle bake one P as a weight, so following the pupil needs the solvers'
+kernels: this loop imports solvers and the projection builder (the plain
+:class:`~defectfix.deploy.runtime.FrameLoop` does not).
+
+Cost per frame: the iterations on P of the fixation (``nnz(P)`` of one pupil) or of the robust
+stack (K pupils' rows); a confirmed fixation adds one P build and one problem set-up
+(``timings_ms['build']`` and ``['setup']``; with ``background=True`` the build runs on a worker
+thread and the fallback is shown until it is done). Every frame whose content differs from the
+last one sets the problem up again, since its target ``P m0`` changes (see docs/tracking.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DefectfixError, GazeTraceError, ImageError
+
+__all__ = ["TrackedLoop", "TrackedFrame", "TrackedReport", "run_tracked", "gaze_for_runtime"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrackedFrame:
+    """One frame of :class:`TrackedLoop`.
+
+    Attributes
+    ----------
+    index : int
+    time_s : float
+        The frame's time on the gaze trace's clock.
+    measured_mm : (float, float)
+        The tracker's pupil sample.
+    mode : {'tracked', 'fallback'}
+        Corrected for the fixation's pupil, or with the eye-box-robust P.
+    solved_mm : (float, float) or None
+        The pupil the frame was corrected for (None on the fallback).
+    corrected : ndarray, shape (H, W, 3), float32
+        m_hat, the panel to show (a new array).
+    panel : ndarray, shape (H, W, 3), float32
+        m0 (dimmed by the headroom), the resampled frame.
+    timings_ms : dict
+        'resample', 'build' (P for a new pupil, synchronous builds only), 'setup' (problem and
+        kernel), 'sart' (the iterations), 'total'.
+    psnr_db : dict
+        With ``measure``: 'uncorrected' and 'corrected' retinal PSNR against ``P m0`` over the
+        lit region, at ``solved_mm`` (tracked) or at the robust grid's pupil nearest the
+        measured one (fallback).
+    """
+
+    index: int
+    time_s: float
+    measured_mm: tuple
+    mode: str
+    solved_mm: tuple | None
+    corrected: np.ndarray = field(repr=False)
+    panel: np.ndarray = field(repr=False)
+    timings_ms: dict = field(default_factory=dict)
+    psnr_db: dict = field(default_factory=dict)
+
+
+class _Corrector:
+    """One P (a pupil, or the robust stack) and its SART stepper for the current content."""
+
+    def __init__(self, projection, defects, pupil_mm=None):
+        self.projection, self.defects = projection, defects
+        self.pupil_mm = pupil_mm
+        self._stepper = None
+        self._content = None  # the m0 the stepper's target P m0 was formed from
+        self._lit = {}
+
+    @property
+    def nbytes(self) -> int:
+        matrix = self.projection.matrix
+        return int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
+
+    def correct(self, panel, start, iterations: int):
+        """(m_hat, setup seconds, iteration seconds): ``iterations`` SART steps from ``start``."""
+        from ..tracking import SartStepper, panel_problem
+
+        begin = time.perf_counter()
+        H, W = panel.shape[:2]
+        if self._stepper is None or not np.array_equal(panel, self._content):
+            # a new target P m0: the problem is set up again (solvers have no retarget yet)
+            self._stepper = SartStepper(panel_problem(self.projection, panel, self.defects),
+                                        start.reshape(H * W, 3))
+            self._content = panel.copy()
+        else:
+            self._stepper.restart(start.reshape(H * W, 3))
+        ready = time.perf_counter()
+        self._stepper.step(iterations)
+        corrected = self._stepper.solution().reshape(H, W, 3)
+        return corrected, ready - begin, time.perf_counter() - ready
+
+    def measure_projection(self, measured_mm):
+        """(Projection, lit region) to score a frame: this P, or the robust block nearest the pupil."""
+        from ..pipeline import lit_region
+
+        projection = self.projection
+        k = 0
+        if getattr(projection, "sampling", None) is None:  # stacked: the nearest pupil's block
+            offsets = projection.pupil_offsets_mm
+            k = int(np.argmin(np.sum((offsets - np.asarray(measured_mm)) ** 2, axis=1)))
+            projection = projection.block(k)
+        if k not in self._lit:
+            self._lit[k] = (projection, lit_region(projection))
+        return self._lit[k]
+
+
+def gaze_for_runtime(gaze, geometry, *, frame_rate_hz: float = 90.0, duration_s: float | None = None,
+                     seed: int = 0):
+    """A gaze source for the runtime and the time of its first sample.
+
+    Parameters
+    ----------
+    gaze : GazeTrace, str, path, callable or 'simulate'
+        A trace or a CSV path (every sample must keep the pupil in the eye box), a callable
+        ``time_s -> (x_mm, y_mm)`` (checked per frame), or ``'simulate'``: the measured trace of
+        :func:`defectfix.gaze.simulate_gaze` (``duration_s`` long, ``seed``), clipped into the
+        eye box (the simulated tracker's noise can report a pupil just past the edge).
+    geometry : DisplayGeometry
+    frame_rate_hz, duration_s, seed :
+        For ``'simulate'``.
+
+    Returns
+    -------
+    (callable, float)
+        ``times_s -> pupils (T, 2)``, and the trace's first time (0 for a callable).
+
+    Raises
+    ------
+    GazeTraceError
+        A malformed trace or an unknown source.
+    ProjectionError
+        A pupil outside the eye box.
+    """
+    from ..gaze import GazeModel, GazeTrace, as_gaze_source, simulate_gaze
+    from ..optics import eyebox_reach_mm
+
+    if isinstance(gaze, str) and gaze == "simulate":
+        model = GazeModel(frame_rate_hz=frame_rate_hz)
+        simulated = simulate_gaze(geometry, duration_s or 10.0, model=model, seed=seed)
+        reach = eyebox_reach_mm(geometry)
+        gaze = GazeTrace(simulated.measured.time_s, np.clip(simulated.measured.pupil_mm, -reach, reach))
+    elif isinstance(gaze, (str, Path)):
+        gaze = GazeTrace.from_csv(gaze, geometry=geometry)
+    start = float(gaze.time_s[0]) if isinstance(gaze, GazeTrace) else 0.0
+    return as_gaze_source(gaze, geometry=geometry), start
+
+
+class TrackedLoop:
+    """The eye-tracked per-frame loop (see the module docstring).
+
+    Parameters
+    ----------
+    geometry : DisplayGeometry
+    defects : DefectMap
+    gaze : GazeTrace, str, path or callable
+        See :func:`gaze_for_runtime` ('simulate' included).
+    frame_rate_hz : float
+        Frame ``i`` is shown at ``start + i / frame_rate_hz`` on the gaze clock.
+    iterations : int
+        SART iterations per frame.
+    fallback_pupils : pupil spec
+        The eye-box-robust P (:func:`defectfix.pupils.parse_pupils`; default a 3 x 3 grid).
+    policy : FollowPolicy, optional
+        How the follower reacts (:class:`defectfix.tracking.FollowPolicy`).
+    headroom : float
+        H of :func:`defectfix.headroom.validate_headroom`: m0 is dimmed by ``1 - H``.
+    resample : callable(view) -> (H, W, 3) float32, optional
+        Default eq. S.1 on the CPU (:func:`defectfix.resample.resample_view`).
+    warm_start : {'shift', 'none'}
+        'shift' starts from m0 plus the last frame's correction (the bundle runtime's default).
+    measure : bool
+        Score every frame (see :class:`TrackedFrame`), outside the timed part.
+    background : bool
+        Build P for a new pupil on a worker thread (the fallback is shown until it is ready)
+        instead of within the frame that asks for it.
+    projection_options : dict, optional
+        Keywords of :func:`defectfix.pupils.projection_for` (``retina_shape``,
+        ``retina_oversample``, ``pupil_samples``, ...) for every P. P of a tracked pupil is not
+        cached on disk (every fixation is a new pupil); the robust P is.
+    gaze_duration_s, gaze_seed : optional
+        For ``gaze='simulate'``.
+
+    Raises
+    ------
+    DefectMapError
+        A defect map that does not fit the panel.
+    GazeTraceError, ProjectionError
+        A malformed trace, or a pupil outside the eye box (at load, or at the frame).
+    """
+
+    def __init__(self, geometry, defects, gaze, *, frame_rate_hz: float = 90.0, iterations: int = 5,
+                 fallback_pupils="grid:3x3", policy=None, headroom: float = 0.0, resample=None,
+                 warm_start: str = "shift", measure: bool = True, background: bool = False,
+                 projection_options: dict | None = None, gaze_duration_s: float | None = None,
+                 gaze_seed: int = 0):
+        from ..errors import DefectMapError
+        from ..headroom import validate_headroom
+        from ..pupils import projection_for
+        from ..tracking import PupilFollower
+
+        if not (isinstance(frame_rate_hz, (int, float)) and math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
+            raise DefectfixError(f"frame_rate_hz must be a positive number, got {frame_rate_hz!r}")
+        if not isinstance(iterations, (int, np.integer)) or iterations < 1:
+            raise DefectfixError(f"iterations must be an integer >= 1, got {iterations!r}")
+        if warm_start not in ("shift", "none"):
+            raise DefectfixError(f"warm_start must be 'shift' or 'none', got {warm_start!r}")
+        if (defects.width, defects.height) != (geometry.display_width_px, geometry.display_height_px):
+            raise DefectMapError(
+                f"defect map is for a {defects.width} x {defects.height} panel but the geometry's "
+                f"display is {geometry.display_width_px} x {geometry.display_height_px}")
+        self.geometry, self.defects = geometry, defects
+        self.headroom = validate_headroom(headroom)
+        self.frame_rate_hz = float(frame_rate_hz)
+        self.iterations = int(iterations)
+        self.warm_start, self.measure = warm_start, measure
+        self._gaze, self._start_s = gaze_for_runtime(gaze, geometry, frame_rate_hz=frame_rate_hz,
+                                                     duration_s=gaze_duration_s, seed=gaze_seed)
+        self._options = dict(projection_options or {})
+        if resample is None:
+            from ..resample import resample_view
+
+            def resample(view):
+                return resample_view(view, geometry)
+        self._resample = resample
+        self.follower = PupilFollower(policy, geometry=geometry)
+        begin = time.perf_counter()
+        self.fallback = _Corrector(projection_for(geometry, fallback_pupils, **self._options), defects)
+        self.fallback_build_s = time.perf_counter() - begin
+        self._fixation: _Corrector | None = None
+        self._pending: Future | None = None
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="defectfix-pupil") if background else None
+        self._last = None  # (m0, m_hat) of the last frame
+        self._index = 0
+        self.build_seconds: list[float] = []
+        self._closers: list = []
+
+    @classmethod
+    def from_bundle(cls, bundle_dir, gaze, *, antialias: str = "separable", iterations: int | None = None,
+                    **options) -> "TrackedLoop":
+        """The tracked loop of a runtime bundle: its geometry, defect map, headroom, retina and
+        pupil sampling, SART iterations and GLSL resampling (headless EGL).
+
+        Parameters
+        ----------
+        bundle_dir : path
+            A folder :func:`defectfix.deploy.bundle.write_bundle` wrote.
+        gaze :
+            See :func:`gaze_for_runtime`.
+        antialias : {'separable', 'single_pass', 'none'}
+            The GL resampler's prefilter.
+        iterations : int, optional
+            SART iterations per frame (default the bundle's).
+        **options
+            Other keywords of :class:`TrackedLoop` (not ``headroom`` or ``resample``: the
+            bundle's own are used).
+
+        Raises
+        ------
+        BundleError
+            Not a bundle, or one without geometry.toml / defects.json.
+        """
+        from ..defects import DefectMap
+        from ..optics import DisplayGeometry
+        from .bundle import BundleError, manifest_headroom, read_manifest
+        from .gl import GLResampler
+
+        for name in ("headroom", "resample"):
+            if name in options:
+                raise DefectfixError(f"a bundle's tracked loop uses the bundle's {name}; do not pass {name}=")
+        root = Path(bundle_dir)
+        manifest = read_manifest(root)
+        for name in ("geometry.toml", "defects.json"):
+            if not (root / name).is_file():
+                raise BundleError(f"{root} has no {name}: the tracked runtime builds P per pupil from it")
+        geometry = DisplayGeometry.from_file(root / "geometry.toml")
+        H, W = int(manifest["panel"]["height_px"]), int(manifest["panel"]["width_px"])
+        defects = DefectMap.read(root / "defects.json", width=W, height=H)
+        pupil = manifest["pupil"]
+        projection_options = {"retina_shape": tuple(manifest["retina"]["shape"]),
+                              "pupil_diameter_mm": float(pupil["diameter_mm"]),
+                              "pupil_samples": int(pupil["samples"]), **options.pop("projection_options", {})}
+        resampler = GLResampler(manifest["uniforms"], antialias=antialias)
+
+        def resample(view):
+            return resampler.resample(view)
+
+        try:
+            loop = cls(geometry, defects, gaze, iterations=iterations or int(manifest["models"]["sart"]["iterations"]),
+                       headroom=manifest_headroom(manifest, root / "uniforms.json"), resample=resample,
+                       projection_options=projection_options, **options)
+        except BaseException:
+            resampler.close()
+            raise
+        loop._closers.append(resampler.close)
+        return loop
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+        while self._closers:
+            self._closers.pop()()
+
+    @property
+    def state_nbytes(self) -> int:
+        """Memory of the operators held: the robust P and the current fixation's P."""
+        return self.fallback.nbytes + (self._fixation.nbytes if self._fixation is not None else 0)
+
+    def _build(self, pupil_mm) -> _Corrector:
+        from ..pupils import projection_for
+
+        begin = time.perf_counter()
+        projection = projection_for(self.geometry, [pupil_mm], **{"cache": False, **self._options})
+        self.build_seconds.append(time.perf_counter() - begin)
+        return _Corrector(projection, self.defects, tuple(pupil_mm))
+
+    def _follow(self, time_s: float, measured) -> float:
+        """Update the fixation from the tracker's sample; seconds spent building P here."""
+        decision = self.follower.update(time_s, measured)
+        if decision.moving:
+            self._fixation, self._pending = None, None  # a late build of a left fixation is dropped
+            return 0.0
+        built = 0.0
+        if decision.request is not None:
+            pupil = decision.request.pupil_mm
+            if self._executor is None:
+                begin = time.perf_counter()
+                self._fixation = self._build(pupil)
+                built = time.perf_counter() - begin
+            else:  # the previous panel of this fixation (or the fallback) until the new P is ready
+                self._pending = self._executor.submit(self._build, pupil)
+        if self._pending is not None and self._pending.done():
+            self._fixation, self._pending = self._pending.result(), None
+        return built
+
+    def process(self, view, *, pupil_mm=None) -> TrackedFrame:
+        """Correct one frame (a view image, H_v x W_v x 3) for the pupil at its time.
+
+        Parameters
+        ----------
+        view : array_like
+        pupil_mm : (float, float), optional
+            The tracker's sample for this frame, instead of the loop's gaze source.
+
+        Raises
+        ------
+        ProjectionError
+            The pupil leaves the eye box.
+        GazeTraceError
+            A sample that is not two finite numbers.
+        """
+        from ..gaze import check_pupils_in_eyebox
+
+        time_s = self._start_s + self._index / self.frame_rate_hz
+        if pupil_mm is None:
+            measured = np.asarray(self._gaze([time_s])[0], dtype=np.float64)
+        else:
+            measured = np.asarray(pupil_mm, dtype=np.float64)
+            if measured.shape != (2,) or not np.all(np.isfinite(measured)):
+                raise GazeTraceError(f"a pupil sample is two finite numbers (x_mm, y_mm), got {pupil_mm!r}")
+            check_pupils_in_eyebox(measured, self.geometry, times_s=[time_s])
+        t0 = time.perf_counter()
+        panel = np.array(self._resample(view), dtype=np.float32)
+        if self.headroom:
+            panel *= np.float32(1.0 - self.headroom)
+        t1 = time.perf_counter()
+        build_s = self._follow(time_s, measured)
+        corrector = self._fixation or self.fallback
+        if self._last is None or self.warm_start == "none":
+            start = panel
+        else:
+            last_panel, last_corrected = self._last
+            start = panel + (last_corrected - last_panel)
+        corrected, setup_s, sart_s = corrector.correct(panel, start, self.iterations)
+        t2 = time.perf_counter()
+        self._last = (panel, corrected)
+        tracked = corrector is not self.fallback
+        timings = {"resample": 1e3 * (t1 - t0), "build": 1e3 * build_s, "setup": 1e3 * setup_s,
+                   "sart": 1e3 * sart_s, "total": 1e3 * (t2 - t0)}
+        frame = TrackedFrame(self._index, time_s, tuple(float(v) for v in measured),
+                             "tracked" if tracked else "fallback", corrector.pupil_mm if tracked else None,
+                             corrected, panel, timings)
+        if self.measure:
+            frame.psnr_db = self._psnr(corrector, measured, panel, corrected)
+        self._index += 1
+        return frame
+
+    def _psnr(self, corrector, measured, panel, corrected) -> dict:
+        from ..metrics import psnr
+
+        projection, box = corrector.measure_projection(measured)
+        defective = np.where(self.defects.fixed_mask, self.defects.fixed_values, panel)
+        reference = projection.retina_image(panel)[box]
+        return {"uncorrected": psnr(reference, projection.retina_image(defective)[box]),
+                "corrected": psnr(reference, projection.retina_image(corrected)[box])}
+
+
+@dataclass
+class TrackedReport:
+    """Per-frame rows of :func:`run_tracked` and their summary.
+
+    Attributes
+    ----------
+    frames : list of dict
+        'frame', 'time_s', 'x_mm', 'y_mm', 'mode', the timings ('resample_ms', 'build_ms',
+        'setup_ms', 'sart_ms', 'total_ms') and with measuring 'psnr_uncorrected_db' and
+        'psnr_corrected_db'.
+    iterations : int
+    state_nbytes : int
+        Largest memory of the operators held (robust P + one fixation's P).
+    fallback_build_s : float
+        Building (or reading from the cache) the robust P at start-up.
+    """
+
+    frames: list
+    iterations: int
+    state_nbytes: int
+    fallback_build_s: float
+
+    def summary(self) -> dict:
+        """Frame counts per mode, mean times (the first frame left out when there are others),
+        the P builds, and the mean PSNR of tracked and fallback frames when measured."""
+        rows = self.frames[1:] if len(self.frames) > 1 else self.frames
+        keys = ("resample_ms", "build_ms", "setup_ms", "sart_ms", "total_ms")
+        out = {"frames": len(self.frames), "iterations": self.iterations,
+               "tracked_frames": sum(r["mode"] == "tracked" for r in self.frames),
+               "fallback_frames": sum(r["mode"] == "fallback" for r in self.frames),
+               **{k: float(np.mean([r[k] for r in rows])) for k in keys},
+               "max_total_ms": float(max(r["total_ms"] for r in self.frames)),
+               "pupil_builds": sum(r["build_ms"] > 0 for r in self.frames),
+               "state_mib": self.state_nbytes / 2 ** 20, "fallback_build_s": self.fallback_build_s}
+        if "psnr_corrected_db" in self.frames[0]:
+            for key in ("psnr_uncorrected_db", "psnr_corrected_db"):
+                values = [r[key] for r in self.frames]
+                out[f"mean_{key}"] = float(np.mean(values))
+        return out
+
+
+def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, repeat_still: int | None = None,
+                progress=None) -> TrackedReport:
+    """Run a :class:`TrackedLoop` over a clip.
+
+    Parameters
+    ----------
+    loop : TrackedLoop
+    frames : path, str or iterable of ndarray
+        A source for :func:`defectfix.deploy.runtime.read_frames`, or the frames themselves.
+    max_frames : int, optional
+    repeat_still : int, optional
+        Show the clip's last frame again until this many frames ran (a still image along a gaze
+        trace).
+    progress : callable(TrackedFrame), optional
+
+    Returns
+    -------
+    TrackedReport
+    """
+    from .runtime import read_frames
+
+    source = read_frames(frames) if isinstance(frames, (str, Path)) else frames
+    rows, peak, last = [], 0, None
+
+    def one(view):
+        nonlocal peak
+        result = loop.process(view)
+        peak = max(peak, loop.state_nbytes)
+        row = {"frame": result.index, "time_s": result.time_s, "x_mm": result.measured_mm[0],
+               "y_mm": result.measured_mm[1], "mode": result.mode,
+               **{f"{k}_ms": v for k, v in result.timings_ms.items()},
+               **{f"psnr_{k}_db": v for k, v in result.psnr_db.items()}}
+        rows.append(row)
+        if progress is not None:
+            progress(result)
+
+    for view in source:
+        if max_frames is not None and len(rows) >= max_frames:
+            break
+        one(view)
+        last = view
+    if not rows:
+        raise ImageError(f"no frames in {frames}")
+    while repeat_still is not None and len(rows) < min(repeat_still, max_frames or repeat_still):
+        one(last)
+    return TrackedReport(rows, loop.iterations, peak, loop.fallback_build_s)
