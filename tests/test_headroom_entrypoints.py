@@ -85,3 +85,69 @@ def test_cli_correct_and_demo_refuse_a_bad_headroom_in_one_line(panel_files, val
     assert not (panel_files / "bad").exists()  # refused before any work
     proc = run("demo", "--headroom", value, "--out", panel_files / "bad_demo", check=False)
     _one_error_line(proc, "headroom", fragment)
+
+
+# ------------------------------------------------------------------------------ the service
+
+
+def _service_spec(tmp_path, geometry, defects, **correction):
+    return {"geometry": geometry.to_dict(), "defect_map": defects.to_bytes("json"),
+            "correction": {"pupil_offsets_mm": [[0.0, 0.0], [0.5, 0.0]], "test_images": ["coffee"],
+                           "iterations": 3, "solver": "sart", "target": "panel", "solve_pupils": "configured",
+                           **correction},
+            "artifacts_dir": str(tmp_path / "artifacts"), "cache_dir": str(tmp_path / "cache")}
+
+
+def _artifact(tmp_path, job_id):
+    return np.load(next((tmp_path / "artifacts").rglob(f"{job_id}/corrected.npy")))
+
+
+def test_service_job_headroom_zero_is_the_job_without_it_and_h_dims(tmp_path):
+    from defectfix.pipeline import correct_panel, pupil_metrics
+    from defectfix.projection import build_eyebox_projection, build_projection
+    from defectfix.resample import resample_view
+    from defectfix.service.core.config import CorrectionSettings
+    from defectfix.service.correction import _view, run_correction
+
+    assert CorrectionSettings().headroom == 0.0
+    geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90)
+    defects = DefectMap.simulate(160, 90, density_multiplier=50, seed=2)
+    without = run_correction(1, _service_spec(tmp_path, geometry, defects))
+    zero = run_correction(2, _service_spec(tmp_path, geometry, defects, headroom=0.0))
+
+    def results(out):  # everything but the solve's wall time
+        return [{**case, "solver": {k: v for k, v in case["solver"].items() if k != "seconds"}}
+                for case in out["cases"]]
+
+    assert results(zero) == results(without)
+    np.testing.assert_array_equal(_artifact(tmp_path, 2), _artifact(tmp_path, 1))
+    dimmed = run_correction(3, _service_spec(tmp_path, geometry, defects, headroom=0.1))
+    # oracle: correct_panel on content dimmed by hand, scored against the dimmed references
+    view = _view("coffee", geometry) * np.float32(0.9)
+    stacked = build_eyebox_projection(geometry, pupils=np.array([[0.0, 0.0], [0.5, 0.0]]),
+                                      cache_dir=tmp_path / "cache")
+    expected = correct_panel(view, defects, geometry, projection=stacked, iterations=3,
+                             panel=resample_view(_view("coffee", geometry), geometry) * np.float32(0.9))
+    np.testing.assert_allclose(_artifact(tmp_path, 3), expected.corrected_panel, atol=1e-6)
+    second = build_projection(geometry, pupil_offset_mm=(0.5, 0.0), cache_dir=tmp_path / "cache")
+    m = pupil_metrics(view, geometry, second, {"defect_free": expected.panel, "defective": expected.defective_panel,
+                                               "corrected": expected.corrected_panel})
+    assert dimmed["cases"][1]["psnr_db"]["ideal"] == pytest.approx(m["against_ideal"]["corrected"]["psnr_db"],
+                                                                   abs=1e-3)
+    assert dimmed["cases"][1]["psnr_db"]["panel"] == pytest.approx(m["against_panel"]["corrected"]["psnr_db"],
+                                                                   abs=1e-3)
+
+
+@pytest.mark.parametrize("value", [5, -0.01, float("nan")])
+def test_service_settings_refuse_a_bad_headroom(value, tmp_path):
+    from pydantic import ValidationError
+
+    from defectfix.service.core.config import CorrectionSettings, Settings
+
+    with pytest.raises(ValidationError, match="headroom must be a fraction"):
+        CorrectionSettings(headroom=value)
+    proc = subprocess.run([sys.executable, "-m", "defectfix", "serve", "--data-dir", tmp_path],
+                          capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "DEFECTFIX_CORRECTION__HEADROOM": str(value)})
+    _one_error_line(proc, "bad service settings", "correction.headroom", "headroom must be a fraction")
+    assert Settings(correction={"headroom": 0.05}).correction.headroom == 0.05

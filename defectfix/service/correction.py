@@ -2,7 +2,9 @@
 
 :func:`run_correction` corrects the panel once per test image, solving for the pupil
 positions ``solve_pupils`` names (by default every configured pupil position at once: the
-eye-box-robust correction), evaluates that one panel at every configured pupil position, writes
+eye-box-robust correction) on content dimmed by the configured brightness headroom
+(:func:`defectfix.headroom.correct_with_headroom`; none by default), evaluates that one panel at
+every configured pupil position, writes
 the first image's corrected panel and retinal images as the job's artifacts and returns the
 metrics. It is a top-level function of picklable arguments so that any executor (a local
 process pool, a Dask cluster) can run it. Each worker process keeps the projections it built
@@ -17,9 +19,10 @@ from collections import OrderedDict
 import numpy as np
 
 from ..defects import DefectMap
+from ..headroom import apply_headroom, correct_with_headroom
 from ..images import save_png16, test_image
 from ..optics import DisplayGeometry
-from ..pipeline import correct_panel, pupil_metrics
+from ..pipeline import pupil_metrics
 from ..pupils import parse_pupils, projection_for
 from ..report import json_safe
 from .artifacts import ArtifactStore
@@ -113,16 +116,19 @@ def run_correction(job_id: int, spec: dict) -> dict:
     solve_for = options.get("solve_pupils", "configured")
     solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for)
     projection = _projection(geometry, solve_offsets, spec["cache_dir"])
+    headroom = options.get("headroom", 0.0)  # jobs stored before the setting existed: none
     cases, first = [], None
     for image in options["test_images"]:
         # one corrected panel per image (a panel cannot follow the eye), seen from every pupil
         view = _view(image, geometry)
-        result = correct_panel(view, defects, geometry, projection=projection, solver=options["solver"],
-                               iterations=options["iterations"], target=options["target"])
+        result = correct_with_headroom(view, defects, geometry, headroom=headroom, projection=projection,
+                                       solver=options["solver"], iterations=options["iterations"],
+                                       target=options["target"])
+        seen = apply_headroom(view, headroom)  # the ideal retina of the dimmed content
         panels = {"defect_free": result.panel, "defective": result.defective_panel,
                   "corrected": result.corrected_panel}
         for pupil in offsets:
-            m = pupil_metrics(view, geometry, _projection(geometry, [pupil], spec["cache_dir"]), panels)
+            m = pupil_metrics(seen, geometry, _projection(geometry, [pupil], spec["cache_dir"]), panels)
             cases.append(json_safe({
                 "pupil_offset_mm": [float(v) for v in pupil],
                 "image": image,

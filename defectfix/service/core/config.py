@@ -43,6 +43,10 @@ class CorrectionSettings(BaseModel):
         ``pupil_offsets_mm`` at once, the eye-box-robust correction), 'center' (the seed's
         single-pupil method), 'grid:NxN' or offsets 'x,y;x,y' in mm. The panel is always
         evaluated at ``pupil_offsets_mm``.
+    headroom : float
+        Brightness headroom H (:mod:`defectfix.headroom`): the content is mapped into
+        ``[0, 1 - H]`` before correction and every metric is against the dimmed references;
+        0 (default) is the correction at full brightness.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -55,6 +59,18 @@ class CorrectionSettings(BaseModel):
     solver: str = "sart"
     target: Literal["panel", "ideal"] = "panel"
     solve_pupils: str = "configured"
+    headroom: float = 0.0
+
+    @field_validator("headroom")
+    @classmethod
+    def _headroom(cls, value):
+        from ...errors import DefectfixError
+        from ...headroom import validate_headroom
+
+        try:
+            return validate_headroom(value)
+        except DefectfixError as exc:
+            raise ValueError(str(exc)) from None
 
     @field_validator("solve_pupils")
     @classmethod
