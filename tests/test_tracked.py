@@ -175,7 +175,7 @@ def bundle_files(tmp_path_factory, small_geometry, defects):
     save_png16(folder / "view.png", smooth_view())
     times = np.arange(12) / RATE
     GazeTrace(times, np.where((times < 0.06)[:, None], FIRST, SECOND)).to_csv(folder / "trace.csv")
-    for name, headroom in (("plain", None), ("dim", 0.05)):
+    for name, headroom in (("plain", None), ("zero", 0), ("dim", 0.05)):
         extra = [] if headroom is None else ["--headroom", headroom]
         run("bundle", "--geometry", folder / "small.toml", "--defects", folder / "map.json", "--iterations", 2,
             "--out", folder / name, *extra)
@@ -207,10 +207,19 @@ def test_bundle_headroom_is_recorded_and_applied_by_the_runtime(bundle_files):
     assert plain.headroom == 0.0 and "headroom" in plain.manifest
     assert dim.headroom == 0.05 and dim.manifest["headroom"]["peak"] == pytest.approx(0.95)
     assert "Brightness headroom 5 %" in (bundle_files / "dim" / "README.md").read_text()
+    # --headroom 0 writes the bundle of no option
+    for name in ("uniforms.json", "sart.onnx", "project.onnx", "README.md"):
+        assert (bundle_files / "zero" / name).read_bytes() == (bundle_files / "plain" / name).read_bytes(), name
     view = smooth_view()
     with FrameLoop(plain, measure=False) as a, FrameLoop(dim, measure=False) as b:
-        m0, m0_dim = a.process(view).panel.copy(), b.process(view).panel.copy()
+        first, dimmed = a.process(view), b.process(view)
+        m0, m0_dim = first.panel.copy(), dimmed.panel.copy()
+        corrected, corrected_dim = first.corrected.copy(), dimmed.corrected.copy()
     np.testing.assert_allclose(m0_dim, m0 * np.float32(0.95), rtol=1e-6)
+    # the dimmed frame's SART is the model's on the dimmed m0 (same P, same mask)
+    expected = plain.sart.run(panel=m0_dim, target=m0_dim)
+    np.testing.assert_allclose(corrected_dim, expected, atol=1e-6)
+    assert not np.allclose(corrected_dim, corrected)
 
 
 @pytest.mark.parametrize("args, fragment", [
