@@ -13,6 +13,7 @@ if __name__ == "__main__":
     parser.add_argument("--small", action="store_true", help="a 160 x 90 panel instead of the prototype")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     parser.add_argument("--baseline", type=Path, help="an earlier batch.csv, shown as 'before'")
+    parser.add_argument("--note", action="append", default=[], help="a line for batch.md (repeatable)")
     args = parser.parse_args()
 
     from defectfix.bench.batch import run_batch_benchmark
@@ -22,6 +23,6 @@ if __name__ == "__main__":
     if args.small:
         geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
     run_batch_benchmark(args.out, panels=args.panels, iterations=args.iterations, geometry=geometry,
-                        rounds=args.rounds, baseline=args.baseline,
+                        rounds=args.rounds, baseline=args.baseline, notes=args.note,
                         progress=lambda name: print(f"running {name} ...", file=sys.stderr))
     print((args.out / "batch.md").read_text())

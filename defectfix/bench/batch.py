@@ -35,7 +35,7 @@ __all__ = ["run_batch_benchmark", "profile_panel"]
 _COLUMNS = ("variant", "backend", "workers", "panels", "rounds", "load_1min", "wall_s", "panels_per_min",
             "span_panels_per_min", "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "read_ms",
             "resample_ms", "solve_ms", "iterations_ms", "solver_setup_ms", "metrics_ms", "outputs_ms",
-            "panel_ms", "figure_ms", "cpu_s_per_panel")
+            "panel_ms", "figure_ms", "cpu_s_per_panel", "cpu_bound_panels_per_min")
 
 #: The ``backend`` of the one-panel, in-process stage profile's row.
 PROFILE_ROW = "one panel, in process"
@@ -62,7 +62,7 @@ def _row(name, workers, summary, panels, per_task_s, load) -> dict:
               "solve_ms": solve, "metrics_ms": correct - solve, "outputs_ms": _mean(j["write_s"] for j in jobs)}
     stages = {k: 1000 * v for k, v in stages.items()}
     wall = summary.timings["wall_s"]
-    return {
+    row = {
         "variant": "after", "backend": name, "workers": workers, "panels": panels, "load_1min": load,
         "wall_s": wall, "panels_per_min": 60 * panels / wall, "span_panels_per_min": 60 * panels / span,
         "p_reuse_ms_per_panel": 1000 * p_total / panels, "p_ms_if_per_task": 1000 * per_task_s, **stages,
@@ -70,6 +70,10 @@ def _row(name, workers, summary, panels, per_task_s, load) -> dict:
         "solver_setup_ms": None if iterations is None else 1000 * (solve - iterations),
         "panel_ms": sum(stages.values()), "cpu_s_per_panel": _mean(j["cpu_s"] for j in jobs),
     }
+    # what the workers would reach with a core each and nothing else running: the shared
+    # machine's load moves wall times much more than CPU times
+    row["cpu_bound_panels_per_min"] = workers * 60 / row["cpu_s_per_panel"] if row["cpu_s_per_panel"] else None
+    return row
 
 
 def _median_row(rows: list[dict]) -> dict:
@@ -140,7 +144,7 @@ def _read_baseline(path) -> list[dict]:
 
 def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30, geometry=None,
                         density_multiplier: float = 10.0, workers=(1, 2), dask_workers: int = 2,
-                        rounds: int = 2, baseline=None, progress=None) -> list[dict]:
+                        rounds: int = 2, baseline=None, notes=(), progress=None) -> list[dict]:
     """Run the lot on every backend, ``rounds`` times interleaved, profile one panel, and write
     ``batch.csv`` and ``batch.md`` under ``out_dir`` (each backend's median over the rounds).
 
@@ -148,6 +152,8 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
     ----------
     baseline : path, optional
         An earlier ``batch.csv`` whose rows are shown as 'before' beside this run's.
+    notes : sequence of str
+        Lines for ``batch.md`` (what 'before' and 'after' are, say).
     """
     from ..batch import BatchSettings, load_views, run_batch
     from ..defects import DefectMap
@@ -203,7 +209,7 @@ def run_batch_benchmark(out_dir: Path, *, panels: int = 8, iterations: int = 30,
     rows.append({"variant": "after", "backend": PROFILE_ROW, "workers": 1, "panels": 5, "rounds": 1,
                  "load_1min": os.getloadavg()[0], **{f"{k}_ms": v for k, v in profile.items()}})
     _write(out_dir, before + rows, geometry=geometry, iterations=iterations,
-           density_multiplier=density_multiplier, loads=loads)
+           density_multiplier=density_multiplier, loads=loads, notes=notes)
     return rows
 
 
@@ -211,7 +217,7 @@ def _fmt(value, digits=0) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else ("-" if value in (None, "") else str(value))
 
 
-def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads) -> None:
+def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads, notes=()) -> None:
     with open(out_dir / "batch.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=_COLUMNS, lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
@@ -231,14 +237,19 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         f"{statistics.median(loads):.1f}). Each backend's median of {rounds} interleaved rounds; compare the "
         "ratios within this table.",
         "Command: `defectfix bench batch` (or `python benchmarks/batch.py`).",
+        *(f"{note}" for note in notes),
         "",
-        "| variant | backend | load | wall s | panels/min | panels/min (jobs' span) | CPU s per panel |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| variant | backend | load | wall s | panels/min | panels/min (jobs' span) | CPU s per panel "
+        "| panels/min if CPU-bound |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        cpu_bound = r.get("cpu_bound_panels_per_min")
+        if not isinstance(cpu_bound, float) and isinstance(r.get("cpu_s_per_panel"), float):
+            cpu_bound = float(r["workers"]) * 60 / r["cpu_s_per_panel"]
         lines.append(f"| {r['variant']} | {r['backend']} | {_fmt(r.get('load_1min'), 1)} | {_fmt(r['wall_s'], 1)} | "
                      f"{_fmt(r['panels_per_min'], 1)} | {_fmt(r['span_panels_per_min'], 1)} | "
-                     f"{_fmt(r['cpu_s_per_panel'], 2)} |")
+                     f"{_fmt(r['cpu_s_per_panel'], 2)} | {_fmt(cpu_bound, 0)} |")
     lines += [
         "",
         "Cost per panel by stage (ms wall, mean over the jobs, measured inside the workers):",
@@ -264,6 +275,12 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         *("| " + " | ".join([r["variant"], _fmt(r.get("load_1min"), 1)] + [
             _fmt(r.get(f"{k}_ms")) for k in ("resample", "solve", "iterations", "solver_setup", "metrics",
                                               "outputs", "panel", "figure")]) + " |" for r in profiles),
+        "",
+        "Panels/min: over the whole call (pool or cluster start, P load, the report and its figures "
+        "included); over the jobs' span (first job's start to last job's end, the steady state of a long "
+        "lot); if CPU-bound: workers x 60 / CPU s per panel, what the workers would reach with a core each "
+        "on an otherwise idle machine (an estimate: the load of other work moves wall times far more than "
+        "CPU times).",
         "",
         "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
         "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view and "
