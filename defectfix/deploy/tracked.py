@@ -102,8 +102,13 @@ class _Corrector:
         matrix = self.projection.matrix
         return int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
 
-    def correct(self, panel, start, iterations: int):
-        """(m_hat, setup seconds, iteration seconds): ``iterations`` SART steps from ``start``."""
+    def correct(self, panel, start, iterations: int, *, resume: bool = False):
+        """(m_hat, setup seconds, iteration seconds): ``iterations`` SART steps from ``start``.
+
+        With ``resume`` and the content of the last call, the iteration goes on from where it
+        stopped instead of restarting from ``start`` (the shift warm start of unchanged content
+        is that iterate up to float rounding; restarting would project and copy the full panel).
+        """
         from ..tracking import SartStepper, panel_problem
 
         begin = time.perf_counter()
@@ -113,7 +118,7 @@ class _Corrector:
             self._stepper = SartStepper(panel_problem(self.projection, panel, self.defects),
                                         start.reshape(H * W, 3))
             self._content = panel.copy()
-        else:
+        elif not resume:
             self._stepper.restart(start.reshape(H * W, 3))
         ready = time.perf_counter()
         self._stepper.step(iterations)
@@ -198,7 +203,8 @@ class TrackedLoop:
     resample : callable(view) -> (H, W, 3) float32, optional
         Default eq. S.1 on the CPU (:func:`defectfix.resample.resample_view`).
     warm_start : {'shift', 'none'}
-        'shift' starts from m0 plus the last frame's correction (the bundle runtime's default).
+        'shift' starts from m0 plus the last frame's correction (the bundle runtime's default);
+        on unchanged content under the same P the iteration simply goes on.
     measure : bool
         Score every frame (see :class:`TrackedFrame`), outside the timed part.
     background : bool
@@ -261,6 +267,7 @@ class TrackedLoop:
         self._pending: Future | None = None
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="defectfix-pupil") if background else None
         self._last = None  # (m0, m_hat) of the last frame
+        self._last_corrector = None
         self._index = 0
         self.build_seconds: list[float] = []
         self._closers: list = []
@@ -407,9 +414,10 @@ class TrackedLoop:
         else:
             last_panel, last_corrected = self._last
             start = panel + (last_corrected - last_panel)
-        corrected, setup_s, sart_s = corrector.correct(panel, start, self.iterations)
+        resume = self.warm_start == "shift" and corrector is self._last_corrector
+        corrected, setup_s, sart_s = corrector.correct(panel, start, self.iterations, resume=resume)
         t2 = time.perf_counter()
-        self._last = (panel, corrected)
+        self._last, self._last_corrector = (panel, corrected), corrector
         tracked = corrector is not self.fallback
         timings = {"resample": 1e3 * (t1 - t0), "build": 1e3 * build_s, "setup": 1e3 * setup_s,
                    "sart": 1e3 * sart_s, "total": 1e3 * (t2 - t0)}
