@@ -18,6 +18,8 @@ __all__ = [
     "parse_pupils",
     "projection_for",
     "correct_panel",
+    "compile_correction",
+    "CompiledCorrection",
     "errors",
 ]
 
@@ -35,6 +37,8 @@ _LOCATION = {
     "parse_pupils": "defectfix.pupils",
     "projection_for": "defectfix.pupils",
     "correct_panel": "defectfix.pipeline",
+    "compile_correction": "defectfix.compiled",
+    "CompiledCorrection": "defectfix.compiled",
     "errors": "defectfix.errors",
 }
 

@@ -11,6 +11,7 @@ __all__ = [
     "ImageError",
     "ProjectionError",
     "GazeTraceError",
+    "CompiledCorrectionError",
 ]
 
 
@@ -36,3 +37,7 @@ class ProjectionError(DefectfixError):
 
 class GazeTraceError(DefectfixError):
     """A gaze trace is malformed (header, columns, numbers, time order) or cannot be read."""
+
+
+class CompiledCorrectionError(DefectfixError):
+    """A compiled correction cannot be built, read or applied as asked."""

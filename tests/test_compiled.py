@@ -475,3 +475,31 @@ def test_artifact_writes_the_operator_and_its_summary(tmp_path, small_geometry, 
     assert on_disk["worst_pupil_psnr_db"]["smooth"]["compiled + 0"] > on_disk["worst_pupil_psnr_db"]["smooth"]["defective"]
     loaded = CompiledCorrection.load(tmp_path / "panel.npz", panel_shape=(90, 160))
     assert loaded.nnz == compiled.nnz
+
+
+# ---------------------------------------------------------------------------- kernel
+
+@pytest.mark.parametrize("backend", [None, "scipy", "native"])
+def test_per_frame_product_on_every_backend_equals_a_dense_product(backend):
+    import solvers
+
+    from defectfix.compiled.kernel import CorrectionKernel
+
+    if backend == "native" and not solvers.backends.native_available():
+        pytest.skip("native kernels not built")
+    rng = np.random.default_rng(3)
+    C = sp.random_array((400, 37), density=0.1, rng=rng, format="csr", dtype=np.float32)
+    e = rng.standard_normal(37).astype(np.float32)
+    kernel = CorrectionKernel(C, backend=backend)
+    if backend is not None:
+        assert kernel.backend == backend
+    np.testing.assert_allclose(kernel(e), C.toarray().astype(np.float64) @ e, rtol=1e-5, atol=1e-6)
+
+
+def test_apply_runs_on_the_solvers_default_backend(small_projection, small_defects):
+    import solvers
+
+    compiled = compile_correction(small_projection, small_defects, hops=3)
+    assert compiled.kernel.backend == solvers.backends.select_backend()
+    empty = compile_correction(small_projection, small_defects, hops=0)
+    assert empty.kernel.backend == "scipy"  # nothing to multiply: no operator made

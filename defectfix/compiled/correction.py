@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import DefectfixError
-from .kernel import correction_product
+from ..errors import CompiledCorrectionError
+from .kernel import CorrectionKernel
 
 __all__ = ["CompiledCorrection", "CompiledCorrectionError", "FORMAT", "FORMAT_VERSION",
            "operator_fingerprint", "clipped_sart"]
@@ -28,10 +28,6 @@ FORMAT = "defectfix-compiled-correction"
 FORMAT_VERSION = 1
 
 _ARRAYS = ("defect_index", "defect_values", "rows", "indptr", "indices", "data", "column_bounds")
-
-
-class CompiledCorrectionError(DefectfixError):
-    """A compiled correction cannot be built, read or applied as asked."""
 
 
 def operator_fingerprint(matrix) -> str:
@@ -243,7 +239,7 @@ class CompiledCorrection:
         panel = self._check_panel(m0)
         flat = panel.reshape(-1)
         error = self.defect_values - flat[self.defect_index]
-        flat[self.rows] += correction_product(self.matrix, error)
+        flat[self.rows] += self.kernel(error)
         if clip:
             np.clip(flat, 0.0, 1.0, out=flat)
         flat[self.defect_index] = self.defect_values
@@ -253,6 +249,15 @@ class CompiledCorrection:
                                  self.fixed_mask, self.fixed_values, iterations=int(iterations),
                                  relaxation=self.relaxation, weights=self.weights)
         return panel
+
+    @property
+    def kernel(self) -> CorrectionKernel:
+        """The per-frame product ``C e`` (:class:`~defectfix.compiled.kernel.CorrectionKernel`:
+        the native kernel where the solvers have it), made on first use and kept."""
+        kernel = self._attached.get("kernel")
+        if kernel is None:
+            kernel = self._attached["kernel"] = CorrectionKernel(self.matrix)
+        return kernel
 
     def error_bound(self, m0) -> float:
         """Bound on ``||apply(m0, clip=False) - m_K||_V``, ``m_K`` the exact K unclamped iterations.

@@ -2,16 +2,28 @@
 
 Compiling C_K runs K unclipped SART iterations on many probe columns at once (a product with
 ``P`` and one with ``P^T`` per iteration); applying it is one sparse product ``C_K e`` per frame.
-Both go through this module so that a faster kernel (the native one of ``solvers/_native``) can
-replace scipy here without touching the algorithm.
+Both go through this module, so the algorithm does not know which kernel runs them.
+
+* Applying (:class:`CorrectionKernel`, per frame): a float32 :class:`solvers.SparseOperator`, whose
+  backend the solvers choose (:func:`solvers.backends.select_backend`: the native C kernel of
+  :mod:`solvers.native` where it is built, else torch, else scipy; ``SOLVERS_BACKEND`` overrides).
+  Where no solvers operator can be made, scipy's product.
+* Compiling (:class:`ProbeProducts`): scipy in float64. The native kernel computes in float32
+  only, and the probes of 30 iterations are kept in float64 so that the compiled operator equals
+  K SART iterations to 1e-5 before it is rounded to float32 once (compiling is once per panel,
+  seconds at 10x class IV: docs/compiled.md).
 """
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["ProbeProducts", "correction_product"]
+__all__ = ["ProbeProducts", "CorrectionKernel", "correction_product"]
+
+log = logging.getLogger(__name__)
 
 
 class ProbeProducts:
@@ -57,9 +69,47 @@ class ProbeProducts:
         return np.asarray(self.adjoint_matrix @ y)
 
 
-def correction_product(matrix: sp.csr_array, error: np.ndarray) -> np.ndarray:
-    """``C e``: the compiled operator (R x L CSR) times the defect errors (L,) -> (R,).
+class CorrectionKernel:
+    """The per-frame product ``C e`` of a compiled operator, on the solvers' product backend.
 
-    The per-frame product of :meth:`defectfix.compiled.CompiledCorrection.apply`.
+    Parameters
+    ----------
+    matrix : scipy.sparse.csr_array, shape (R, L), float32
+        The compiled operator.
+    backend : str, optional
+        A solvers backend name ('native', 'torch', 'scipy'); default the solvers' choice.
+
+    Attributes
+    ----------
+    backend : str
+        Who computes the product ('native', 'torch', 'scipy').
+    """
+
+    def __init__(self, matrix, *, backend: str | None = None):
+        import solvers
+
+        self.matrix = matrix
+        self._operator = None
+        self.backend = "scipy"
+        if matrix.shape[0] and matrix.shape[1]:
+            try:
+                self._operator = solvers.SparseOperator(matrix, dtype=np.float32, backend=backend)
+                self.backend = self._operator.backend
+            except solvers.OperatorError as exc:  # e.g. a size the native kernel's int32 cannot hold
+                if backend is not None:
+                    raise
+                log.info("compiled correction product on scipy: %s", exc)
+
+    def __call__(self, error: np.ndarray) -> np.ndarray:
+        """``C e`` for e of shape (L,) -> (R,), float32."""
+        if self._operator is None:
+            return np.asarray(self.matrix @ error, dtype=np.float32)
+        return self._operator.matvec(np.asarray(error, dtype=np.float32))
+
+
+def correction_product(matrix: sp.csr_array, error: np.ndarray) -> np.ndarray:
+    """``C e``: the compiled operator (R x L CSR) times the defect errors (L,) -> (R,), in scipy.
+
+    The reference of :class:`CorrectionKernel` (one product, no set-up).
     """
     return np.asarray(matrix @ error)

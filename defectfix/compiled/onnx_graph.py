@@ -54,7 +54,7 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     CompiledCorrectionError
         For ``iterations`` outside [0, MAX_ITERATIONS] or iterations without the compiled-for P.
     """
-    from ..deploy.onnx_graph import DEFAULT_OPSET, _Graph, _tensor, gather_layout, sart_model
+    from ..deploy.onnx_graph import DEFAULT_OPSET, GraphBuilder, float_tensor, gather_layout, sart_model
 
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) \
             or not 0 <= iterations <= MAX_ITERATIONS:
@@ -62,7 +62,7 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     opset = DEFAULT_OPSET if opset is None else int(opset)
     H, W = compiled.panel_shape
     size = H * W * 3
-    g = _Graph()
+    g = GraphBuilder()
     frame = g.op("Reshape", "frame", g.shape(size), name="frame_flat")
     defect_index = compiled.defect_index
     stuck = g.const("defect_values", compiled.defect_values.astype(np.float32))
@@ -98,11 +98,11 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     }
     doc = (f"defectfix: compiled correction C_{compiled.hops} of a {W} x {H} panel with "
            f"{compiled.n_defects} fixed sub-pixels, then {iterations} clipped SART iteration(s).")
-    outputs = [_tensor(output, (H, W, 3))]
+    outputs = [float_tensor(output, (H, W, 3))]
     if iterations:
         g.op("Identity", "frame", output="frame_out")
-        outputs.append(_tensor("frame_out", (H, W, 3)))
-    model = g.model("defectfix_compiled", [_tensor("frame", (H, W, 3))], outputs, opset=opset, doc=doc,
+        outputs.append(float_tensor("frame_out", (H, W, 3)))
+    model = g.model("defectfix_compiled", [float_tensor("frame", (H, W, 3))], outputs, opset=opset, doc=doc,
                     metadata=metadata)
     if not iterations:
         return model

@@ -45,6 +45,8 @@ __all__ = [
     "sart_model",
     "projection_model",
     "save_model",
+    "GraphBuilder",
+    "float_tensor",
 ]
 
 log = logging.getLogger(__name__)
@@ -202,8 +204,12 @@ def gather_layout(matrix, *, index_map: np.ndarray | None = None, growth: float 
 # --------------------------------------------------------------------------------------------
 
 
-class _Graph:
-    """A small helper around onnx.helper: named initializers and one node per call."""
+class GraphBuilder:
+    """A small helper around onnx.helper: named initializers and one node per call.
+
+    Public so that other graphs over the same gather layout (the compiled correction's,
+    :mod:`defectfix.compiled.onnx_graph`) are built the same way.
+    """
 
     def __init__(self):
         self.nodes, self.initializers = [], []
@@ -300,7 +306,8 @@ def _int32(indices: np.ndarray) -> np.ndarray:
     return indices.astype(np.int32)
 
 
-def _tensor(name: str, shape) -> object:
+def float_tensor(name: str, shape) -> object:
+    """A float32 graph input / output of ``shape`` (onnx ``ValueInfoProto``)."""
     from onnx import TensorProto, helper
 
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, list(shape))
@@ -466,7 +473,7 @@ def sart_model(matrix, *, panel_shape, retina_shape, fixed_mask, fixed_values, i
     layout = _layouts(problem.operator.matrix, step, growth)
     Na, Mr = layout.active.size, layout.rows.lines.size
 
-    g = _Graph()
+    g = GraphBuilder()
     x = g.op("Reshape", "panel", g.shape(N * C), name="panel_flat")
     fixed_flat = np.flatnonzero(mask.reshape(-1))
     active_flat = _channel_major(layout.active, C)          # (C * Na,) entries of the active pixels
@@ -541,8 +548,8 @@ def sart_model(matrix, *, panel_shape, retina_shape, fixed_mask, fixed_values, i
     }
     doc = (f"defectfix: {iterations} SART iteration(s) (Lanman & Luebke 2013, eq. S.5/S.6) for a "
            f"{W} x {H} panel with {int(mask.sum())} fixed sub-pixels; target = {target}.")
-    return g.model("defectfix_sart", [_tensor("panel", (H, W, C)), _tensor("target", target_shape)],
-                   [_tensor("next_panel", (H, W, C))], opset=opset, doc=doc, metadata=info)
+    return g.model("defectfix_sart", [float_tensor("panel", (H, W, C)), float_tensor("target", target_shape)],
+                   [float_tensor("next_panel", (H, W, C))], opset=opset, doc=doc, metadata=info)
 
 
 def projection_model(matrix, *, panel_shape, retina_shape, channels: int = 3,
@@ -558,7 +565,7 @@ def projection_model(matrix, *, panel_shape, retina_shape, channels: int = 3,
     N, M, C = H * W, M_y * M_x, int(channels)
     layout = _layouts(csr, None, growth)
     Na, Mr = layout.active.size, layout.rows.lines.size
-    g = _Graph()
+    g = GraphBuilder()
     x = g.op("Reshape", "panel", g.shape(N * C), name="panel_flat")
     x = g.op("GatherElements", x, g.const("active_entries", _int32(_channel_major(layout.active, C))),
              axis=0, name="active")
@@ -582,8 +589,8 @@ def projection_model(matrix, *, panel_shape, retina_shape, channels: int = 3,
         "projection_sha256": _matrix_sha256(csr),
         **(metadata or {}),
     }
-    return g.model("defectfix_projection", [_tensor("panel", (H, W, C))],
-                   [_tensor("retina", (M_y, M_x, C))], opset=opset,
+    return g.model("defectfix_projection", [float_tensor("panel", (H, W, C))],
+                   [float_tensor("retina", (M_y, M_x, C))], opset=opset,
                    doc=f"defectfix: retinal image r = P m (eq. S.3) of a {W} x {H} panel.",
                    metadata=info)
 
