@@ -1,5 +1,5 @@
-"""``defectfix bench speed``: the SART kernel against scipy and the memory floor, the P builder,
-the correction time and memory, and the scaling to the eye box and a 4K panel.
+"""``defectfix bench speed``: the SART kernel against scipy, ASTRA and the memory floor, the P
+builder, the correction time and memory, and the scaling over the eye box.
 
 Everything runs in one call, so the ratios hold even though the machine is shared (absolute
 times move with the load; every time is the median of several repeats, and the variants of one
@@ -7,26 +7,30 @@ table are timed interleaved, round by round, so that a burst of load hits them a
 
 Sections (all written to ``speed.md``; tables also to CSV, the plot to PNG):
 
-- **kernel**: one RGB SART iteration on the same P by a straightforward ``scipy.sparse``
-  transcription of eq. S.5 (full panel, ``P.T @``, NumPy vector work: the baseline a user would
-  write), by ``solvers.SART`` on the fast operator, and by the fused kernel
-  (:class:`solvers.kernels.SARTKernel`); the products alone in CSR (torch, scipy) and the
-  padded gather layout; each against the memory-traffic floor.
+- **kernel**: one RGB SART iteration on the same P (prototype, 4x retina, 1, 9 and 25 pupils;
+  ``--quick``: 2x retina, 1 and 9) by a straightforward ``scipy.sparse`` transcription of eq.
+  S.5 (the baseline a user would write), through the public ``solvers.solve`` on a plain scipy P
+  (per iteration: the marginal cost; and one whole 1-iteration solve), by the fused native step
+  (:class:`solvers.kernels.SARTKernel` on the native backend: every ISA, all threads and one),
+  by the torch fused kernel, by ASTRA toolbox 2.5's CPU SIRT on 3 channels (the peer; the
+  optional ``bench`` extra, skipped with a note when missing), and the 1-thread memory floor.
 - **floor**: bytes one iteration must move (P and P^T on the reached columns, each once: values,
   column indices, row pointers; and the vectors, each once: x in, x out, r, w o (P x - r), w, v)
-  divided by the read bandwidth of a large array sum measured in the same run.
+  read by a one-thread NumPy sum of an array that large, timed in the same rounds as the
+  variants (so under the same load of a shared machine).
 - **correction**: a prototype panel (bundled image, simulated 10x ISO class IV map, target 'panel'),
-  P cached: seconds until the retinal PSNR is within 0.1 dB of the reference optimum, for each
-  registered solver on the compacted problem; peak memory against P plus P^T.
-- **scaling**: retina sampling x pupil positions x panel -> nnz, P build time, rays/s, iteration
-  time, peak memory (each case in a fresh process, so its peak is its own).
+  P cached, 1 and 25 pupils: the iterations each solver needs to come within 0.1 dB of the
+  reference optimum's retinal PSNR, then the time of a plain ``solvers.solve`` for that many
+  (median of 3); peak memory against the bytes of P plus P^T.
+- **scaling**: pupil positions (prototype, 4x retina, 1 / 9 / 25 pupils; ``--quick``: 2x, 1 / 9)
+  -> nnz, P build time, rays/s, iteration time, peak memory (each case in a fresh process, so
+  its peak is its own).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import platform
 import statistics
