@@ -387,6 +387,8 @@ def _scaling_case(task: dict) -> dict:
 
     import solvers
 
+    from ..pipeline import solver_operator
+
     base = _rss_bytes()
     _reset_peak()
     start = time.perf_counter()
@@ -396,7 +398,7 @@ def _scaling_case(task: dict) -> dict:
     sampling = eyebox.samplings[0]
     rays = P.shape[0] * sampling.pupil_samples
     start = time.perf_counter()
-    op = eyebox.operator
+    op = solver_operator(eyebox)
     setup = time.perf_counter() - start
     N = P.shape[1]
     compact_op, compaction = op.compacted()
@@ -429,6 +431,7 @@ def _correction_case(task: dict) -> dict:
     import solvers
 
     from ..metrics import psnr
+    from ..pipeline import solver_operator
 
     geometry = _geometry(task["panel"])
     panel, mask, values = _panel_problem(geometry)
@@ -439,7 +442,7 @@ def _correction_case(task: dict) -> dict:
     eyebox = _eyebox(task["panel"], task["retina"], task["pupils"], cache=True, cache_dir=task["cache_dir"])
     load = time.perf_counter() - start
     start = time.perf_counter()
-    op = eyebox.operator
+    op = solver_operator(eyebox)
     target = op.matvec(panel)
     problem = solvers.Problem(op, target, mask, values)
     methods = [m for m in task["methods"] if m in solvers.available()]
