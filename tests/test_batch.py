@@ -325,3 +325,15 @@ def test_figures_are_drawn_per_job_only_with_figures_and_for_the_worst_panels(lo
     # resuming the plain batch keeps its jobs (the report's figures are not part of done.json)
     again = run_batch(lot["maps"], views, tmp_path / "plain", settings, backend="serial", worst=2)
     assert again.counts["resumed"] == GOOD_MAPS and again.timings["report_figures"] == 0
+
+
+@pytest.mark.parametrize("flag", ["--figures", "--no-figures"])
+def test_cli_figures_flag_draws_or_omits_every_jobs_figure(lot, tmp_path, flag):
+    """With --worst 0 the report draws none itself: retina.png exists exactly when asked for."""
+    result = subprocess.run(_cli("batch", lot["maps"], "--image", lot["view_file"], "--geometry", lot["geometry_file"],
+                                 "--serial", "--iterations", 2, "--worst", 0, flag, "--out", tmp_path),
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    folders = [f for f in (tmp_path / "panels").glob("panel*/view") if (f / "done.json").exists()]
+    assert len(folders) == GOOD_MAPS
+    assert all((f / "retina.png").exists() == (flag == "--figures") for f in folders)
