@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_compiled_bench", "register"]
+__all__ = ["run_compiled_bench"]
 
 log = logging.getLogger(__name__)
 
@@ -458,17 +458,3 @@ def _plot(path, rows, tradeoff):
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
-
-def register(bench_app) -> None:
-    """Add ``compiled`` to the ``defectfix bench`` group."""
-    import typer
-
-    @bench_app.command("compiled")
-    def compiled(
-        quick: bool = typer.Option(False, "--quick", help="Single pupil, 10x class IV, two images (about two minutes)."),
-        out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
-    ):
-        """Compiled correction (C_K + 0/1/2 SART iterations) vs SART 5 / 30 / the reference optimum."""
-        from . import results_dir
-
-        run_compiled_bench(out or results_dir(), quick=quick, echo=typer.echo)

@@ -13,6 +13,7 @@ import typer
 
 from ..errors import DefectfixError
 from . import batch, bench, correct, defects, deploy, serve
+from . import compile as compile_group  # the module name would hide the builtin compile here
 from .common import console
 
 __all__ = ["app", "main"]
@@ -20,7 +21,7 @@ __all__ = ["app", "main"]
 app = typer.Typer(help="Defect correction for near-eye light field displays.", no_args_is_help=True,
                   add_completion=False)
 
-for group in (correct, defects, batch, deploy, serve, bench):
+for group in (correct, defects, batch, compile_group, deploy, serve, bench):
     group.register(app)
 del group
 

@@ -86,6 +86,17 @@ def batch(
     typer.echo(f"wrote {out_dir}/batch.csv, batch.md")
 
 
+def compiled(
+    quick: bool = typer.Option(False, "--quick", help="Single pupil, 10x class IV, two images (a few minutes)."),
+    out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+):
+    """Compiled correction (C_K + 0/1/2 SART iterations) vs SART 5 / 30 / the reference optimum:
+    PSNR, per-frame time (native kernel, onnxruntime), compile time, size."""
+    from ..bench.compiled import run_compiled_bench
+
+    run_compiled_bench(_results_dir(out), quick=quick, echo=typer.echo)
+
+
 def defocus(
     quick: bool = typer.Option(False, "--quick", help="3 x 3 distances and one image (seconds)."),
     out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
@@ -182,8 +193,8 @@ def speed(
     typer.echo(f"wrote {out_dir}/{stem}.md, {stem}_kernel.csv, {stem}_scaling.csv, {stem}.png")
 
 
-BENCHMARKS = {"accuracy": accuracy, "batch": batch, "defocus": defocus, "eyebox": eyebox, "gaze": gaze,
-              "headroom": headroom, "runtime": runtime, "speed": speed}
+BENCHMARKS = {"accuracy": accuracy, "batch": batch, "compiled": compiled, "defocus": defocus, "eyebox": eyebox,
+              "gaze": gaze, "headroom": headroom, "runtime": runtime, "speed": speed}
 """Command of each benchmark, by name."""
 
 

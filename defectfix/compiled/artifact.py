@@ -127,7 +127,8 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
     Returns
     -------
     dict
-        The summary: file, bytes, entries, defects, options, compile statistics, PSNR.
+        The summary: file, bytes (``nbytes``, and ``p_bytes`` / ``size_vs_p`` against P's CSR
+        bytes), entries, defects, options, compile statistics, PSNR.
     """
     path = Path(path)
     start = time.perf_counter()
@@ -140,6 +141,9 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
         "relaxation": compiled.relaxation, "weights": compiled.weights,
         "operator_fingerprint": compiled.operator_fingerprint, "compile": compiled.info,
     }
+    p_bytes = compiled.info.get("p_bytes")
+    if p_bytes:  # the operator's size against that of P (what per-frame SART would carry)
+        summary.update(p_bytes=int(p_bytes), size_vs_p=compiled.nbytes / p_bytes)
     if views:
         if projection is None or geometry is None:
             from .correction import CompiledCorrectionError

@@ -35,7 +35,7 @@ from .colouring import dilated_cells, greedy_colouring, pixel_footprints, pixel_
 from .correction import CompiledCorrection, CompiledCorrectionError, operator_fingerprint
 from .kernel import ProbeProducts
 
-__all__ = ["compile_correction", "DEFAULT_RADIUS", "DEFAULT_TOLERANCE"]
+__all__ = ["compile_correction", "check_options", "DEFAULT_RADIUS", "DEFAULT_TOLERANCE"]
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,23 @@ def _defect_arrays(defects, panel_shape, n_columns):
     if not (np.all(np.isfinite(stuck)) and np.all((stuck >= 0) & (stuck <= 1))):
         raise DefectMapError("fixed values must lie in [0, 1]")
     return mask, values
+
+
+def check_options(*, hops: int = 30, tolerance: float = DEFAULT_TOLERANCE, relaxation: float = 1.0,
+                  weights: str = "full", radius: int | None = DEFAULT_RADIUS, batch: int = 4) -> tuple:
+    """Validate :func:`compile_correction`'s options (before any P is built).
+
+    Returns
+    -------
+    tuple
+        ``(hops, tolerance, relaxation, radius, batch)`` as int / float.
+
+    Raises
+    ------
+    CompiledCorrectionError
+        The first bad option, named, with the value given.
+    """
+    return _check_options(hops, tolerance, relaxation, weights, radius, batch)
 
 
 def _check_options(hops, tolerance, relaxation, weights, radius, batch):
