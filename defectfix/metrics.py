@@ -106,25 +106,28 @@ class ReferenceImage:
 
     def _ssim(self, rows, cols, chans, x, e) -> float:
         H, W, C = self.image.shape
-        # window sums of e, x e and e^2 at every window centre a difference reaches
-        # (centres outside the image, or within the border scikit-image crops, are dropped)
-        sources = np.stack([e, x * e, e * e])
-        offsets = np.arange(-_PAD, _PAD + 1)
-        dy, dx = (a.reshape(-1) for a in np.meshgrid(offsets, offsets, indexing="ij"))
-        cy = (rows[None, :] + dy[:, None]).reshape(-1)
-        cx = (cols[None, :] + dx[:, None]).reshape(-1)
-        keep = (cy >= _PAD) & (cy < H - _PAD) & (cx >= _PAD) & (cx < W - _PAD)
-        flat = ((cy * W + cx) * C + np.tile(chans, _WINDOW ** 2))[keep]
-        centres, inverse = np.unique(flat, return_inverse=True)
-        values = np.tile(sources, (1, _WINDOW ** 2))[:, keep]
-        sums = np.stack([np.bincount(inverse, weights=v, minlength=centres.size) for v in values])
-        sums /= _WINDOW ** 2
+        n = rows.size
+        index = np.int32 if H * W * C < 2 ** 31 else np.int64  # halves the sort's traffic
+        # every window centre (row + dy, col + dx) a difference reaches, as a flat index; those
+        # outside the image or within the border scikit-image crops are dropped
+        offsets = np.arange(-_PAD, _PAD + 1, dtype=index)
+        cy = rows.astype(index)[None, :] + offsets[:, None]
+        cx = cols.astype(index)[None, :] + offsets[:, None]
+        flat = ((cy[:, None, :] * W + cx[None, :, :]) * C + chans.astype(index)).reshape(-1)
+        keep = (((cy >= _PAD) & (cy < H - _PAD))[:, None, :]
+                & ((cx >= _PAD) & (cx < W - _PAD))[None, :, :]).reshape(-1)
+        source = np.broadcast_to(np.arange(n, dtype=index), (_WINDOW, _WINDOW, n)).reshape(-1)
+        if not keep.all():
+            flat, source = flat[keep], source[keep]
+        # window sums of e, x e and e^2 per centre: sort by centre, add each run
+        order = np.argsort(flat, kind="stable")
+        flat, source = flat[order], source[order]
+        starts = np.flatnonzero(np.concatenate(([True], flat[1:] != flat[:-1])))
+        centres = flat[starts]
+        s_e, s_xe, s_ee = (np.add.reduceat(v[source], starts) / _WINDOW ** 2 for v in (e, x * e, e * e))
         ux = self._ux.reshape(-1)[centres]
         uxx = self._uxx.reshape(-1)[centres]
-        uy = ux + sums[0]
-        uxy = uxx + sums[1]
-        uyy = uxx + 2 * sums[1] + sums[2]
-        s_map = _ssim_terms(ux, uy, uxx, uyy, uxy)
+        s_map = _ssim_terms(ux, ux + s_e, uxx, uxx + 2 * s_xe + s_ee, uxx + s_xe)
         # per channel: (sum over the windows a difference reaches + 1 for every other) / windows
         channel = centres % C
         touched = np.bincount(channel, minlength=C)
