@@ -541,8 +541,8 @@ def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -
     ------
     BundleError
         If ``uniforms.json`` or a model is missing or malformed (a recorded headroom included),
-        the SART model does not take a panel target, or the models' geometry / defect map hashes or panel size disagree with
-        ``uniforms.json``.
+        the SART model does not take a panel target, or the models' geometry / defect map
+        hashes or panel size disagree with ``uniforms.json``.
     """
     from ..defects import DefectMap
 
