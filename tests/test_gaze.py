@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from defectfix.errors import DefectfixError, ProjectionError
 from defectfix.gaze import (
@@ -192,3 +194,26 @@ def test_drift_is_brownian():
     steps = np.concatenate(steps)
     expected = model.drift_std_mm_per_sqrt_s * math.sqrt(1 / model.frame_rate_hz)
     assert steps.std() == pytest.approx(expected, rel=0.05)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(0.5, 4.0))
+def test_the_gaze_check_and_the_projection_agree_on_every_pupil(x, y, diameter):
+    # one rule for both: a pupil the trace check accepts is one P can be built for, and back
+    from defectfix.projection import _sampling_for
+
+    try:
+        check_pupils_in_eyebox([(x, y)], GEOMETRY, pupil_diameter_mm=diameter)
+        accepted_by_gaze = True
+    except ProjectionError:
+        accepted_by_gaze = False
+    try:
+        _sampling_for(GEOMETRY, (4, 4), (x, y), diameter, None, 4, 1.0)
+        accepted_by_projection = True
+    except ProjectionError:
+        accepted_by_projection = False
+    assert accepted_by_gaze == accepted_by_projection
+    # and the explicit rule: max(|x|, |y|) + d/2 <= eye_box/2 (away from the edge's rounding)
+    margin = 0.5 * GEOMETRY.eye_box_mm - (max(abs(x), abs(y)) + 0.5 * diameter)
+    if abs(margin) > 1e-6:
+        assert accepted_by_gaze == (margin > 0)
