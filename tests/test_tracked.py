@@ -63,11 +63,19 @@ def run_jump(small_geometry, defects):
     with TrackedLoop(small_geometry, defects, _jump, iterations=3, frame_rate_hz=RATE,
                      projection_options={"retina_shape": RETINA}) as loop:
         frames = [loop.process(view) for _ in range(13)]
-    return view, frames
+        backend = loop.backend
+    return view, frames, backend
+
+
+def test_iterations_run_on_the_default_kernel(run_jump):
+    from solvers.backends import select_backend
+
+    default = select_backend(None)
+    assert run_jump[2] == (default if default in ("native", "torch") else "sart")
 
 
 def test_modes_follow_fixations_and_saccades(run_jump):
-    _, frames = run_jump
+    _, frames, _ = run_jump
     modes = [f.mode for f in frames]
     # settle 2 frames, tracked through the first fixation; the jump and one settling frame on
     # the fallback; tracked again from the frame that confirms the second fixation
@@ -78,7 +86,7 @@ def test_modes_follow_fixations_and_saccades(run_jump):
 
 
 def test_frames_equal_sart_on_the_pupil_they_were_corrected_for(small_geometry, defects, run_jump):
-    view, frames = run_jump
+    view, frames, _ = run_jump
     m0 = resample_view(view, small_geometry)
     np.testing.assert_array_equal(frames[0].panel, m0)
     robust = build_eyebox_projection(small_geometry, pupils=eyebox_pupil_grid(small_geometry, 9),

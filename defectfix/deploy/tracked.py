@@ -345,6 +345,13 @@ class TrackedLoop:
             self._closers.pop()()
 
     @property
+    def backend(self) -> str | None:
+        """Where the last frame's SART ran: 'native' or 'torch' (the fused kernel), 'sart' (the
+        generic stepping API); None before the first frame."""
+        corrector = self._last_corrector
+        return None if corrector is None or corrector._stepper is None else corrector._stepper.backend
+
+    @property
     def state_nbytes(self) -> int:
         """Memory of the operators held: the robust P and the current fixation's P."""
         return self.fallback.nbytes + (self._fixation.nbytes if self._fixation is not None else 0)
