@@ -192,8 +192,11 @@ def bundle_files(tmp_path_factory, small_geometry, defects):
 
 def test_cli_runtime_follows_a_gaze_trace(bundle_files):
     proc = run("runtime", bundle_files / "dim", "--frames", bundle_files / "view.png", "--gaze",
-               bundle_files / "trace.csv", "--max-frames", 12, "--repeat-still", "--json")
+               bundle_files / "trace.csv", "--max-frames", 12, "--repeat-still", "--json",
+               "--out", bundle_files / "frames")
     data = json.loads(proc.stdout)
+    assert json.loads((bundle_files / "frames" / "runtime.json").read_text()) == data
+    assert len(list((bundle_files / "frames").glob("frame_*.png"))) == 12
     modes = [r["mode"] for r in data["frames"]]
     # FIRST for frames 0-5 (t < 0.06 s), SECOND from frame 6
     assert modes == ["fallback"] + ["tracked"] * 5 + ["fallback"] * 2 + ["tracked"] * 4

@@ -30,6 +30,11 @@ class Antialias(str, Enum):
     none = "none"
 
 
+class RuntimeMode(str, Enum):
+    sart = "sart"
+    compiled = "compiled"
+
+
 class WarmStart(str, Enum):
     shift = "shift"
     previous = "previous"
@@ -118,6 +123,12 @@ def register(app: typer.Typer) -> None:
         relaxation: float = _RELAXATION,
         weights: Weights = _WEIGHTS,
         headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP + " The runtime applies it."),
+        compiled: bool = typer.Option(False, "--compiled", help="Also carry the compiled correction: compiled.npz "
+                                      "(C_K) and compiled.onnx (C_K, then --compiled-iterations clipped SART "
+                                      "iterations), run by defectfix runtime --mode compiled."),
+        compiled_iterations: int = typer.Option(2, "--compiled-iterations",
+                                                help="With --compiled: SART iterations after the compiled step (0-2)."),
+        hops: int = typer.Option(30, "--hops", help="With --compiled: K, the SART iterations compiled."),
         bundle_out: Path = typer.Option(..., "--out", help="Bundle folder."),
     ):
         """Write a runtime bundle: sart.onnx, project.onnx, shaders, uniforms.json and a README."""
@@ -129,7 +140,9 @@ def register(app: typer.Typer) -> None:
         paths = write_bundle(geometry, defects, bundle_out, iterations=iterations,
                              pupils=_pupil(pupils, pupil_offset),
                              pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
-                             relaxation=relaxation, weights=weights.value, headroom=headroom)
+                             relaxation=relaxation, weights=weights.value, headroom=headroom,
+                             compiled=compiled, compiled_iterations=compiled_iterations,
+                             compiled_options={"hops": hops})
         out.print(f"wrote bundle {bundle_out}: {', '.join(sorted(paths))}")
 
     @app.command("runtime")
@@ -143,6 +156,9 @@ def register(app: typer.Typer) -> None:
                                   "previous = last corrected panel, none = cold."),
         max_frames: Optional[int] = typer.Option(None, min=1),
         model: str = typer.Option("sart.onnx", help="SART model file inside the bundle."),
+        mode: RuntimeMode = typer.Option(RuntimeMode.sart, "--mode",
+                                         help="sart: the warm-started SART model; compiled: the bundle's compiled "
+                                              "correction (defectfix bundle --compiled), no warm start."),
         no_measure: bool = typer.Option(False, "--no-measure", help="Skip the retinal PSNR."),
         out_dir: Optional[Path] = typer.Option(None, "--out",
                                                help="Write corrected frames (PNG) and runtime.json here."),
@@ -165,18 +181,25 @@ def register(app: typer.Typer) -> None:
         from ..report import json_safe
 
         if gaze is not None:
+            if mode is RuntimeMode.compiled:
+                from ..errors import DefectfixError
+
+                raise DefectfixError("--gaze follows the pupil with SART; it cannot go with --mode compiled "
+                                     "(a compiled correction is for one pupil)")
             _tracked_runtime(bundle_dir, frames, gaze, antialias=antialias.value, warm_start=warm_start.value,
                              max_frames=max_frames, measure=not no_measure, out_dir=out_dir, as_json=as_json,
                              frame_rate=frame_rate, gaze_seconds=gaze_seconds, gaze_seed=gaze_seed,
                              repeat_still=repeat_still)
             return
         report = run_runtime(bundle_dir, frames, antialias=antialias.value, warm_start=warm_start.value,
-                             max_frames=max_frames, out_dir=out_dir, measure=not no_measure, model=model)
+                             max_frames=max_frames, out_dir=out_dir, measure=not no_measure, model=model,
+                             mode=mode.value)
         summary = report.summary()
         if as_json:
             out.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
             return
-        table = Table(title=f"defectfix runtime: {report.iterations} SART iteration(s) per frame, "
+        step = "compiled correction + " if report.mode == "compiled" else ""
+        table = Table(title=f"defectfix runtime: {step}{report.iterations} SART iteration(s) per frame, "
                             f"antialias {report.antialias}, warm start {report.warm_start}")
         columns = ["frame", "resample_ms", "sart_ms", "total_ms"]
         if "psnr_corrected_db" in report.frames[0]:
@@ -208,13 +231,9 @@ def _tracked_runtime(bundle_dir, frames, gaze, *, antialias, warm_start, max_fra
     with TrackedLoop.from_bundle(bundle_dir, gaze, antialias=antialias, warm_start=warm_start,
                                  measure=measure, frame_rate_hz=frame_rate, gaze_duration_s=gaze_seconds,
                                  gaze_seed=gaze_seed) as loop:
-        report = run_tracked(loop, frames, max_frames=max_frames,
+        report = run_tracked(loop, frames, max_frames=max_frames, out_dir=out_dir,
                              repeat_still=max_frames if repeat_still else None)
     summary = report.summary()
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "runtime.json").write_text(json.dumps(json_safe({"summary": summary, "frames": report.frames}),
-                                                         indent=2) + "\n")
     if as_json:
         out.print_json(json.dumps(json_safe({"summary": summary, "frames": report.frames})))
         return

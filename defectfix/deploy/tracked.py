@@ -488,7 +488,7 @@ class TrackedReport:
 
 
 def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, repeat_still: int | None = None,
-                progress=None) -> TrackedReport:
+                out_dir=None, progress=None) -> TrackedReport:
     """Run a :class:`TrackedLoop` over a clip.
 
     Parameters
@@ -500,6 +500,9 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
     repeat_still : int, optional
         Show the clip's last frame again until this many frames ran (a still image along a gaze
         trace).
+    out_dir : path, optional
+        Write every corrected panel there as ``frame_00000.png`` (8-bit RGB) and the rows and
+        summary as ``runtime.json``, as :func:`defectfix.deploy.runtime.run_runtime` does.
     progress : callable(TrackedFrame), optional
 
     Returns
@@ -510,6 +513,9 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
 
     source = read_frames(frames) if isinstance(frames, (str, Path)) else frames
     rows, peak, last = [], 0, None
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
 
     def one(view):
         nonlocal peak
@@ -520,6 +526,11 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
                **{f"{k}_ms": v for k, v in result.timings_ms.items()},
                **{f"psnr_{k}_db": v for k, v in result.psnr_db.items()}}
         rows.append(row)
+        if out is not None:
+            import imageio.v3 as iio
+
+            iio.imwrite(out / f"frame_{result.index:05d}.png",
+                        np.rint(np.clip(result.corrected, 0, 1) * 255).astype(np.uint8))
         if progress is not None:
             progress(result)
 
@@ -532,4 +543,12 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
         raise ImageError(f"no frames in {frames}")
     while repeat_still is not None and len(rows) < min(repeat_still, max_frames or repeat_still):
         one(last)
-    return TrackedReport(rows, loop.iterations, peak, loop.fallback_build_s)
+    report = TrackedReport(rows, loop.iterations, peak, loop.fallback_build_s)
+    if out is not None:
+        import json
+
+        from ..report import json_safe
+
+        (out / "runtime.json").write_text(json.dumps(json_safe(
+            {"summary": report.summary(), "frames": rows}), indent=2) + "\n")
+    return report
