@@ -17,18 +17,20 @@ Needs ``onnx`` (imported here, where the graph is built).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from .correction import CompiledCorrection, CompiledCorrectionError
 
-__all__ = ["compiled_model", "MAX_ITERATIONS"]
+__all__ = ["compiled_model", "write_compiled_models", "MAX_ITERATIONS"]
 
 #: The most clipped SART iterations the model appends (the compiled step stands for the rest).
 MAX_ITERATIONS = 2
 
 
 def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, projection=None,
-                   opset: int | None = None, growth: float = 1.2):
+                   opset: int | None = None, growth: float = 1.2, metadata: dict | None = None):
     """The ONNX model applying ``compiled`` to a frame, then ``iterations`` clipped SART iterations.
 
     Parameters
@@ -43,6 +45,8 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
         ONNX opset (default that of :mod:`defectfix.deploy.onnx_graph`).
     growth : float
         Bucket ratio of the gather layout.
+    metadata : dict, optional
+        More ``defectfix.*`` metadata entries (a bundle's geometry and defect-map hashes).
 
     Returns
     -------
@@ -95,6 +99,8 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
         "relaxation": compiled.relaxation, "weights": compiled.weights,
         "tolerance": compiled.tolerance, "compiled_nnz": compiled.nnz,
         "operator_fingerprint": compiled.operator_fingerprint,
+        "panel_shape": json.dumps([int(H), int(W), 3]),
+        **(metadata or {}),
     }
     doc = (f"defectfix: compiled correction C_{compiled.hops} of a {W} x {H} panel with "
            f"{compiled.n_defects} fixed sub-pixels, then {iterations} clipped SART iteration(s).")
@@ -126,3 +132,64 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
         entry.key, entry.value = f"defectfix.{key}", str(value)
     return merged
 
+
+
+def write_compiled_models(projection, defects, out_dir, *, hops: int = 30, iterations: int = MAX_ITERATIONS,
+                          relaxation: float = 1.0, weights: str = "full", opset: int | None = None,
+                          metadata: dict | None = None, external_data_threshold_bytes: int | None = None,
+                          **options) -> tuple[dict, dict]:
+    """A runtime bundle's compiled correction: ``compiled.npz`` and ``compiled.onnx`` in ``out_dir``.
+
+    Parameters
+    ----------
+    projection : Projection
+        The bundle's P (one pupil).
+    defects : DefectMap
+    out_dir : path
+    hops : int
+        K of the compiled operator.
+    iterations : int
+        Clipped SART iterations the model runs after the compiled step (0 to
+        :data:`MAX_ITERATIONS`).
+    relaxation, weights : SART's, as for the bundle's ``sart.onnx``.
+    opset, metadata, external_data_threshold_bytes
+        As :func:`defectfix.deploy.onnx_graph.sart_model` and ``save_model``.
+    **options
+        More options of :func:`defectfix.compiled.compile_correction` (``tolerance``, ``radius``).
+
+    Returns
+    -------
+    paths : dict
+        name -> Path of every file written.
+    entry : dict
+        The ``models.compiled`` entry of the bundle's ``uniforms.json``.
+
+    Raises
+    ------
+    CompiledCorrectionError
+        Bad options (checked before anything is compiled).
+    """
+    from pathlib import Path
+
+    from ..deploy.onnx_graph import EXTERNAL_DATA_THRESHOLD_BYTES, save_model
+    from .compile import check_options, compile_correction
+
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) \
+            or not 0 <= iterations <= MAX_ITERATIONS:
+        raise CompiledCorrectionError(f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {iterations!r}")
+    check_options(hops=hops, relaxation=relaxation, weights=weights, **options)
+    out = Path(out_dir)
+    compiled = compile_correction(projection, defects, hops=hops, relaxation=relaxation, weights=weights,
+                                  **options)
+    paths = {"compiled.npz": compiled.save(out / "compiled.npz")}
+    model = compiled_model(compiled, iterations=int(iterations), opset=opset, metadata=metadata)
+    threshold = EXTERNAL_DATA_THRESHOLD_BYTES if external_data_threshold_bytes is None else external_data_threshold_bytes
+    paths.update({p.name: p for p in save_model(model, out / "compiled.onnx",
+                                                 external_data_threshold_bytes=threshold)})
+    H, W = compiled.panel_shape
+    entry = {"file": "compiled.onnx", "operator": "compiled.npz", "hops": compiled.hops,
+             "iterations": int(iterations), "relaxation": compiled.relaxation, "weights": compiled.weights,
+             "tolerance": compiled.tolerance, "radius": compiled.radius, "nnz": compiled.nnz,
+             "nbytes": compiled.nbytes, "inputs": {"frame": [H, W, 3]}, "outputs": {"next_panel": [H, W, 3]},
+             "frame": "the resampled frame m0 (no warm start: the compiled step stands for the iterations)"}
+    return paths, entry

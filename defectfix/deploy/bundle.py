@@ -269,10 +269,22 @@ and the runtime refuses a bundle whose files disagree.
 """
 
 
+_COMPILED_README = """
+## Compiled correction (`compiled.onnx`, `compiled.npz`)
+
+`compiled.npz` holds the panel's compiled correction C_{hops} ({nnz:,} entries, {megabytes:.1f} MB): {hops}
+unclamped SART iterations as one sparse operator of the defect errors. `compiled.onnx` applies it
+to a frame: input `frame` = m0 of step 3, output `next_panel`, the gather of m0 at the defects,
+the sparse product, the clamp, then {iterations} clipped SART iteration(s). No warm start: run it in
+place of step 4 and skip step 5 (`defectfix runtime . --frames ... --mode compiled`).
+"""
+
+
 def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="center",
                  pupil_diameter_mm: float | None = None, pupil_samples: int = 64,
                  relaxation: float = 1.0, weights: str = "full", opset: int = DEFAULT_OPSET,
-                 projection=None, headroom: float = 0.0,
+                 projection=None, headroom: float = 0.0, compiled: bool = False,
+                 compiled_iterations: int = 2, compiled_options: dict | None = None,
                  external_data_threshold_bytes: int = EXTERNAL_DATA_THRESHOLD_BYTES) -> dict:
     """Write a runtime bundle: models, shaders, uniforms.json, README, geometry and defect map.
 
@@ -281,6 +293,13 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
     those of :func:`export_sart` (one pupil position). ``headroom`` H
     (:func:`defectfix.headroom.validate_headroom`) is recorded for the runtime, which dims m0
     by ``1 - H`` (see the module notes); the models do not depend on it.
+
+    With ``compiled=True`` the bundle also carries the panel's compiled correction
+    (:func:`defectfix.compiled.onnx_graph.write_compiled_models`): ``compiled.npz``, the operator
+    C_K, and ``compiled.onnx``, which applies it to a frame m0 and runs ``compiled_iterations``
+    (0-2) clipped SART iterations after it (``defectfix runtime --mode compiled``);
+    ``compiled_options`` go to :func:`defectfix.compiled.compile_correction` (``hops``,
+    ``tolerance``, ``radius``).
 
     Returns
     -------
@@ -336,6 +355,14 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
                         "outputs": {"retina": [*projection.retina_shape, 3]}},
         },
     }
+    if compiled:
+        from ..compiled.onnx_graph import write_compiled_models
+
+        written, uniforms["models"]["compiled"] = write_compiled_models(
+            projection, defects, out, iterations=compiled_iterations, relaxation=relaxation, weights=weights,
+            opset=opset, external_data_threshold_bytes=external_data_threshold_bytes,
+            metadata={k: meta[k] for k in ("geometry_sha256", "defects_sha256")}, **(compiled_options or {}))
+        paths.update(written)
     paths["uniforms.json"] = out / "uniforms.json"
     paths["uniforms.json"].write_text(json.dumps(uniforms, indent=2) + "\n", encoding="utf-8")
     paths["geometry.toml"] = out / "geometry.toml"
@@ -354,6 +381,10 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
         sart_data=" (+ `sart.onnx.data`)" if (out / "sart.onnx.data").exists() else "",
         project_data=" (+ `project.onnx.data`)" if (out / "project.onnx.data").exists() else "",
     )
+    if compiled:
+        entry = uniforms["models"]["compiled"]
+        readme += _COMPILED_README.format(hops=entry["hops"], iterations=entry["iterations"], nnz=entry["nnz"],
+                                          megabytes=entry["nbytes"] / 1e6)
     paths["README.md"] = out / "README.md"
     paths["README.md"].write_text(readme, encoding="utf-8")
     return paths
@@ -455,6 +486,8 @@ class Bundle:
     project : ModelSession
     fixed_mask, fixed_values : ndarray, shape (H, W, 3)
         The defect map (from ``defects.json``), to show the uncorrected panel.
+    compiled : ModelSession or None
+        ``compiled.onnx`` when opened with ``mode='compiled'``.
     """
 
     path: Path
@@ -463,6 +496,7 @@ class Bundle:
     project: ModelSession
     fixed_mask: np.ndarray = field(repr=False)
     fixed_values: np.ndarray = field(repr=False)
+    compiled: ModelSession | None = None
 
     @property
     def panel_shape(self) -> tuple[int, int]:
@@ -525,7 +559,7 @@ def read_manifest(path) -> dict:
     return manifest
 
 
-def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -> Bundle:
+def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None, mode: str = "sart") -> Bundle:
     """Open a bundle and check that its parts belong together.
 
     Parameters
@@ -536,6 +570,9 @@ def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -
         The SART model file inside it (a bundle may hold several, e.g. for 1, 3 and 5 iterations).
     threads : int, optional
         onnxruntime intra-op threads.
+    mode : {'sart', 'compiled'}
+        'compiled' also opens the compiled correction model (a bundle written with
+        ``write_bundle(..., compiled=True)``).
 
     Raises
     ------
@@ -548,10 +585,22 @@ def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -
 
     root = Path(path)
     manifest = read_manifest(root)
+    if mode not in ("sart", "compiled"):
+        raise BundleError(f"mode must be 'sart' or 'compiled', got {mode!r}")
     sart = ModelSession(root / model, threads=threads)
     project = ModelSession(root / manifest["models"]["project"]["file"], threads=threads)
+    compiled = None
+    if mode == "compiled":
+        entry = manifest["models"].get("compiled")
+        if not entry:
+            raise BundleError(f"{root} has no compiled correction: write it with "
+                              "defectfix bundle ... --compiled")
+        compiled = ModelSession(root / entry["file"], threads=threads)
+        if compiled.metadata.get("model") != "compiled":
+            raise BundleError(f"{entry['file']} is not a compiled-correction model "
+                              f"(model={compiled.metadata.get('model')!r})")
     H, W = int(manifest["panel"]["height_px"]), int(manifest["panel"]["width_px"])
-    for session in (sart, project):
+    for session in (sart, project) + ((compiled,) if compiled else ()):
         meta = session.metadata
         for key in ("geometry_sha256", "defects_sha256"):
             if meta.get(key) != manifest[key]:
@@ -566,6 +615,6 @@ def load_bundle(path, *, model: str = "sart.onnx", threads: int | None = None) -
                           "target='panel'), got model={sart.metadata.get('model')!r} "
                           f"target={sart.metadata.get('target')!r}")
     defects = DefectMap.read(root / "defects.json", width=W, height=H)
-    return Bundle(root, manifest, sart, project, defects.fixed_mask, defects.fixed_values)
+    return Bundle(root, manifest, sart, project, defects.fixed_mask, defects.fixed_values, compiled)
 
 

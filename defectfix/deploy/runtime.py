@@ -11,6 +11,10 @@ shaders and ``uniforms.json``. :class:`FrameLoop` runs it the way a headset runt
 3. m_hat is the frame to show; the next frame starts from its own m0 plus this correction
    (m_hat - m0), or from m_hat itself (see :data:`WARM_STARTS`).
 
+With ``mode='compiled'`` step 2 runs the bundle's ``compiled.onnx`` instead (the compiled
+correction C_K applied to m0, then 0-2 clipped SART iterations: :mod:`defectfix.compiled`),
+with no warm start (the compiled step stands for the iterations a warm start would carry over).
+
 With ``measure=True`` the retinal images ``P m`` of the uncorrected (defective) and corrected
 panels are formed by ``project.onnx`` and compared with ``P m0`` (PSNR over the bundle's lit
 region), outside the timed part.
@@ -35,6 +39,7 @@ from .bundle import Bundle, load_bundle
 
 __all__ = [
     "WARM_STARTS",
+    "MODES",
     "FrameLoop",
     "FrameResult",
     "RuntimeReport",
@@ -50,6 +55,8 @@ log = logging.getLogger(__name__)
 #: the last corrected panel back as it is (best for a still image, but on moving content it
 #: starts from the old content). 'none' starts every frame from its own m0 (cold).
 WARM_STARTS = ("shift", "previous", "none")
+#: What corrects each frame: the bundle's ``sart.onnx`` (warm-started) or its ``compiled.onnx``.
+MODES = ("sart", "compiled")
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
@@ -160,7 +167,8 @@ class FrameResult:
     panel : ndarray, shape (H, W, 3), float32
         m0, the resampled frame (reused likewise).
     timings_ms : dict
-        'resample' (upload, GLSL passes, read-back), 'sart' (onnxruntime) and 'total'
+        'resample' (upload, GLSL passes, read-back), 'sart' (the correction model in
+        onnxruntime: ``sart.onnx``, or ``compiled.onnx`` in the compiled mode) and 'total'
         (both plus the warm-start arithmetic).
     psnr_db : dict
         With ``measure``: 'uncorrected' and 'corrected' retinal PSNR against P m0 over the
@@ -192,17 +200,27 @@ class FrameLoop:
         onnxruntime intra-op threads.
     context : moderngl.Context, optional
         Share an OpenGL context.
+    mode : {'sart', 'compiled'}
+        See :data:`MODES`; 'compiled' needs a bundle written with ``compiled=True`` and ignores
+        ``warm_start`` (reported as 'none').
     """
 
     def __init__(self, bundle, *, antialias: str = "separable", warm_start: str = "shift",
                  measure: bool = True, model: str = "sart.onnx", threads: int | None = None,
-                 context=None):
+                 context=None, mode: str = "sart"):
         from .gl import GLResampler
 
         if warm_start not in WARM_STARTS:
             raise DefectfixError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
+        if mode not in MODES:
+            raise DefectfixError(f"mode must be one of {MODES}, got {mode!r}")
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, model=model,
-                                                                            threads=threads)
+                                                                            threads=threads, mode=mode)
+        if mode == "compiled" and self.bundle.compiled is None:
+            raise DefectfixError("mode='compiled' needs a bundle opened with load_bundle(..., mode='compiled')")
+        self.mode = mode
+        if mode == "compiled":
+            warm_start = "none"
         self.warm_start = warm_start
         self.measure = measure
         self._peak = np.float32(1.0 - self.bundle.headroom)
@@ -246,7 +264,10 @@ class FrameLoop:
             start = np.subtract(last_corrected, last_panel, out=self._start)
             start += panel
         t2 = time.perf_counter()
-        self.bundle.sart.run(panel=start, target=panel, out=corrected)
+        if self.mode == "compiled":
+            self.bundle.compiled.run(frame=panel, out=corrected)
+        else:
+            self.bundle.sart.run(panel=start, target=panel, out=corrected)
         t3 = time.perf_counter()
         self._last = (panel, corrected)
         timings = {"resample": 1e3 * (t1 - t0), "sart": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
@@ -278,14 +299,17 @@ class RuntimeReport:
         'frame', 'resample_ms', 'sart_ms', 'total_ms', and with measuring 'psnr_uncorrected_db'
         and 'psnr_corrected_db'.
     iterations : int
-        SART iterations per frame (the model's).
+        SART iterations per frame (the model's; after the compiled step in the compiled mode).
     antialias, warm_start : str
+    mode : str
+        'sart' or 'compiled' (:data:`MODES`).
     """
 
     frames: list
     iterations: int
     antialias: str
     warm_start: str
+    mode: str = "sart"
 
     def summary(self) -> dict:
         """Mean times and frames per second (the first frame, which warms up, left out when
@@ -293,7 +317,7 @@ class RuntimeReport:
         rows = self.frames[1:] if len(self.frames) > 1 else self.frames
         mean = {k: float(np.mean([r[k] for r in rows])) for k in ("resample_ms", "sart_ms", "total_ms")}
         out = {"frames": len(self.frames), "iterations": self.iterations,
-               "antialias": self.antialias, "warm_start": self.warm_start, **mean,
+               "antialias": self.antialias, "warm_start": self.warm_start, "mode": self.mode, **mean,
                "fps": 1e3 / mean["total_ms"] if mean["total_ms"] > 0 else float("inf")}
         last = self.frames[-1]
         for key in ("psnr_uncorrected_db", "psnr_corrected_db"):
@@ -304,7 +328,8 @@ class RuntimeReport:
 
 def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start: str = "shift",
                 max_frames: int | None = None, out_dir=None, measure: bool = True,
-                model: str = "sart.onnx", threads: int | None = None, progress=None) -> RuntimeReport:
+                model: str = "sart.onnx", threads: int | None = None, progress=None,
+                mode: str = "sart") -> RuntimeReport:
     """Run the whole per-frame loop of a bundle over a clip.
 
     Parameters
@@ -312,7 +337,7 @@ def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start:
     bundle_dir : path
     frames : path, str or iterable of ndarray
         A source for :func:`read_frames`, or the frames themselves.
-    antialias, warm_start, measure, model, threads :
+    antialias, warm_start, measure, model, threads, mode :
         See :class:`FrameLoop`.
     max_frames : int, optional
     out_dir : path, optional
@@ -331,7 +356,7 @@ def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     with FrameLoop(bundle_dir, antialias=antialias, warm_start=warm_start, measure=measure,
-                   model=model, threads=threads) as loop:
+                   model=model, threads=threads, mode=mode) as loop:
         for frame in source:
             if max_frames is not None and len(rows) >= max_frames:
                 break
@@ -346,10 +371,12 @@ def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start:
                             np.rint(np.clip(result.corrected, 0, 1) * 255).astype(np.uint8))
             if progress is not None:
                 progress(result)
-        iterations = loop.bundle.iterations
+        iterations = (int(loop.bundle.compiled.metadata["iterations"]) if mode == "compiled"
+                      else loop.bundle.iterations)
+        warm_start = loop.warm_start
     if not rows:
         raise ImageError(f"no frames in {frames}")
-    report = RuntimeReport(rows, iterations, antialias, warm_start)
+    report = RuntimeReport(rows, iterations, antialias, warm_start, mode)
     if out is not None:
         from ..report import json_safe
 
