@@ -30,7 +30,7 @@ import numpy as np
 from .compaction import Subproblem, coupled_columns  # noqa: F401  (coupled_columns: old path)
 from .constraints import project
 from .errors import OptionError, ProblemError
-from .operators import sparse_matrix  # noqa: F401  (old import path)
+from .operators import native_of, sparse_matrix  # noqa: F401  (sparse_matrix: old import path)
 from .problem import Problem
 from .result import SolverResult
 
@@ -146,16 +146,6 @@ def read_only(a: np.ndarray) -> np.ndarray:
 def sqnorm(a: np.ndarray) -> float:
     """``||a||_F^2`` accumulated in float64."""
     return float(np.sum(np.square(a, dtype=np.float64)))
-
-
-def native_of(op, dtype):
-    """The :class:`~solvers.native.NativeCSR` of ``op`` (``P`` with ``P^T``) when ``op`` is a
-    float32 operator on the native backend and the products are wanted in float32; else None.
-    """
-    getter = getattr(op, "native_operator", None)
-    if np.dtype(dtype) != np.float32 or not callable(getter):
-        return None
-    return getter()
 
 
 def residual_and_objective(op, x: np.ndarray, target: np.ndarray,
@@ -340,7 +330,7 @@ class IterateState:
         if self.residual is None:
             problem = self.subproblem.problem
             self.residual = (np.asarray(problem.operator.matvec(self.x), dtype=self.x.dtype)
-                             - problem.target.astype(self.x.dtype))
+                             - problem.cast("target", self.x.dtype))
         return self.residual
 
     def extras(self) -> dict:

@@ -15,13 +15,12 @@ knows how:
 - :func:`compact_problem`: the restricted :class:`~solvers.Problem` and its compaction, for
   callers that iterate by hand.
 
-It imports nothing else of :mod:`solvers` (the operators import it), so problems are restricted
-with :func:`dataclasses.replace`.
+It imports nothing else of :mod:`solvers` (the operators import it): problems restrict
+themselves (:meth:`~solvers.Problem.restrict_columns`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import weakref
 from dataclasses import dataclass
@@ -43,8 +42,12 @@ __all__ = [
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
-# operator -> (columns or None, reduced operator); entries vanish with their operator.
+# operator -> (columns or None, reduced operator, dropped columns or None); entries vanish with
+# their operator.
 _COLUMN_CACHE: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
+# problem -> (reduced operator, restricted problem): a problem solved again (new start, other
+# solver) is restricted once.
+_RESTRICTED_CACHE: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
 
 
 def canonical_csr(matrix, dtype) -> sp.csr_array:
@@ -227,42 +230,39 @@ def coupled_columns(operator):
         ``P[:, columns]`` in the operator's dtype and backend (``operator`` itself when
         ``columns`` is None).
     """
+    return _coupled(operator)[:2]
+
+
+def _coupled(operator) -> tuple:
+    """:func:`coupled_columns` and the dropped columns (ascending, or None), cached."""
     try:
         return _COLUMN_CACHE[operator]
     except (KeyError, TypeError):
         pass
-    columns, reduced = None, operator
+    columns, reduced, dropped = None, operator, None
     compacted = getattr(operator, "compacted", None)
     if callable(compacted):
         op, compaction = compacted()
         if not compaction.is_identity:
             columns, reduced = compaction.columns, op
+            keep = np.ones(compaction.n_columns, dtype=bool)
+            keep[columns] = False
+            dropped = np.flatnonzero(keep)
+    entry = (columns, reduced, dropped)
     try:
-        _COLUMN_CACHE[operator] = (columns, reduced)
+        _COLUMN_CACHE[operator] = entry
     except TypeError:  # not weak-referenceable: do not cache
         pass
-    return columns, reduced
+    return entry
 
 
 # ------------------------------------------------------------------------------ problems
 
 
-def _select_rows(bound, columns, n: int):
-    """Rows ``columns`` of a bound that has one row per column of P (scalars pass through)."""
-    if np.ndim(bound) == 2 and np.shape(bound)[0] == n and n > 1:
-        return np.asarray(bound)[columns]
-    return bound
-
-
 def _restricted_problem(problem, columns, reduced):
-    """``problem`` on the columns ``columns`` of P, with ``reduced`` as its operator."""
-    n = problem.shape[1]
-    return dataclasses.replace(
-        problem, matrix=reduced, fixed_mask=problem.fixed_mask[columns],
-        fixed_values=problem.fixed_values[columns],
-        lower=_select_rows(problem.lower, columns, n),
-        upper=_select_rows(problem.upper, columns, n),
-    )
+    """``problem`` on the columns ``columns`` of P, with ``reduced`` as its operator
+    (:meth:`~solvers.Problem.restrict_columns`: nothing it already checked is checked again)."""
+    return problem.restrict_columns(columns, reduced)
 
 
 def _sqnorm(a: np.ndarray) -> float:
@@ -300,13 +300,17 @@ class Subproblem:
 
         ``compact=False`` keeps every column (the subproblem is ``problem`` itself).
         """
-        columns, reduced = coupled_columns(problem.operator) if compact else (None, None)
+        if not compact:
+            return cls(problem, None, x_full, 0.0, problem)
+        columns, reduced, dropped = _coupled(problem.operator)
         if columns is None:
             return cls(problem, None, x_full, 0.0, problem)
-        dropped = np.ones(problem.shape[1], dtype=bool)
-        dropped[columns] = False
-        return cls(_restricted_problem(problem, columns, reduced), columns, x_full,
-                   _sqnorm(x_full[dropped]), problem)
+        cached = _RESTRICTED_CACHE.get(problem)
+        if cached is None or cached[0] is not reduced:
+            cached = (reduced, _restricted_problem(problem, columns, reduced))
+            _RESTRICTED_CACHE[problem] = cached
+        return cls(cached[1], columns, x_full, _sqnorm(np.take(x_full, dropped, axis=0)),
+                   problem)
 
     def belongs_to(self, problem) -> bool:
         """Whether this subproblem was made from ``problem`` (the same object)."""

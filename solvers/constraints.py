@@ -115,7 +115,7 @@ class Constraints:
         """The constraints of ``problem`` (a :class:`~solvers.Problem`) in ``dtype``."""
         dtype = np.dtype(dtype)
         return cls(_typed_bound(problem.lower, dtype), _typed_bound(problem.upper, dtype),
-                   problem.fixed_mask, problem.fixed_values.astype(dtype))
+                   problem.fixed_mask, problem.cast("fixed_values", dtype))
 
     @property
     def bounds(self) -> tuple:

@@ -29,6 +29,7 @@ __all__ = [
     "sparse_matrix",
     "is_linear_operator",
     "dottest",
+    "native_of",
 ]
 
 _FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
@@ -408,6 +409,16 @@ def fast_operator(matrix, *, dtype=np.float32, backend: str | None = None) -> Sp
     name = select_backend(backend)
     cls = TorchCSROperator if name == TorchCSROperator.default_backend else SparseOperator
     return cls(matrix, dtype=dtype, backend=name)
+
+
+def native_of(op, dtype):
+    """The :class:`~solvers.native.NativeCSR` of ``op`` (``P`` with ``P^T``) when ``op`` is a
+    float32 operator on the native backend and the products are wanted in float32; else None.
+    """
+    getter = getattr(op, "native_operator", None)
+    if np.dtype(dtype) != np.float32 or not callable(getter):
+        return None
+    return getter()
 
 
 def sparse_matrix(operator):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ProblemError
-from .operators import aslinearoperator
+from .operators import aslinearoperator, native_of
 from .constraints import projection_box
 
 __all__ = ["Problem"]
@@ -30,6 +30,13 @@ def _as_columns(a, rows: int, name: str, expect: str) -> np.ndarray:
     if a.ndim != 2 or a.shape[0] != rows:
         raise ProblemError(f"{name} must have shape {expect}, got {np.shape(a)}")
     return a
+
+
+def _restrict_bound(bound, columns, n: int):
+    """Rows ``columns`` of a bound with one row per column of P (other bounds pass through)."""
+    if np.ndim(bound) == 2 and np.shape(bound)[0] == n and n > 1:
+        return _readonly(np.asarray(bound)[columns])
+    return bound
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +158,59 @@ class Problem:
         set_(self, "lower", lower)
         set_(self, "upper", upper)
         set_(self, "_free_mask", _readonly(~mask))
+        set_(self, "_cast_cache", {})
+
+    def restrict_columns(self, columns: np.ndarray, operator) -> "Problem":
+        """This problem on the columns ``columns`` of ``P``, with ``operator`` (``P[:, columns]``).
+
+        The fixed mask, fixed values and array bounds are the rows ``columns`` of this problem's,
+        which were validated when it was made, so they are not checked again (a solver restricts
+        the problem on every run); the target is shared, as are its cast copies (:meth:`cast`).
+
+        Parameters
+        ----------
+        columns : ndarray of int, shape (n,)
+            Kept columns, each in ``range(N)``.
+        operator : LinearOperator, shape (M, n)
+
+        Returns
+        -------
+        Problem
+        """
+        op = aslinearoperator(operator)
+        n = self.shape[1]
+        if tuple(op.shape) != (self.shape[0], len(columns)):
+            raise ProblemError(f"operator of shape {tuple(op.shape)} does not fit "
+                               f"{len(columns)} columns of P of shape {self.shape}")
+        out = object.__new__(Problem)
+        set_ = object.__setattr__
+        mask = _readonly(self.fixed_mask[columns])
+        for name, value in (
+            ("matrix", operator), ("operator", op), ("target", self.target),
+            ("fixed_mask", mask), ("fixed_values", _readonly(self.fixed_values[columns])),
+            ("lower", _restrict_bound(self.lower, columns, n)),
+            ("upper", _restrict_bound(self.upper, columns, n)),
+            ("_free_mask", _readonly(~mask)), ("_cast_cache", {}),
+        ):
+            set_(out, name, value)
+        # the target is the same array: share its cast copies
+        out._cast_cache.update({k: v for k, v in self._cast_cache.items() if k[0] == "target"})
+        return out
+
+    def cast(self, name: str, dtype) -> np.ndarray:
+        """``target`` or ``fixed_values`` in ``dtype``, read-only, made once per problem.
+
+        What a solver of that dtype iterates with; the float64 arrays stay the problem's.
+        """
+        if name not in ("target", "fixed_values"):
+            raise ProblemError(f"cast takes 'target' or 'fixed_values', got {name!r}")
+        key = (name, np.dtype(dtype))
+        cached = self._cast_cache.get(key)
+        if cached is None:
+            source = getattr(self, name)
+            cached = source if source.dtype == key[1] else _readonly(source.astype(key[1]))
+            self._cast_cache[key] = cached
+        return cached
 
     @staticmethod
     def _bound(b, name: str, n: int, c: int):
@@ -252,29 +312,47 @@ class Problem:
         """:meth:`objective` and :meth:`kkt_residual` of ``x`` with one residual (the final
         evaluation of every solver run).
 
-        Norms in float64. The products run in ``x``'s dtype where it is float32 and so is the
-        operator (a float32 solve: on the native kernels, no float64 upcast of ``P``); the KKT
-        residual then carries float32 rounding of the gradient, about 1e-7 relative to
-        ``|P^T| |P x - r|``. A float64 ``x`` gets :meth:`kkt_residual` exactly.
+        Norms in float64. For a float32 ``x`` on a float32 operator the products run in float32
+        (no float64 upcast of ``P``): on the native kernels one fused pass gives ``P x - r``
+        (``r`` rounded to float32) and its norm, one ``P^T`` pass the gradient, and the
+        projected step is taken in float32; the objective then agrees with the float64
+        evaluation to about 1e-7 relative and the KKT residual to float32 rounding of the
+        gradient and of ``x`` (about 1e-7 of ``|x| + |P^T| |P x - r|``). A float64 ``x`` gets
+        :meth:`objective` and :meth:`kkt_residual` exactly.
 
         Returns
         -------
         objective, kkt_residual : float
         """
         x = self._check_x(x)
+        native = native_of(self.operator, x.dtype) if x.dtype == np.float32 else None
+        if native is not None:
+            # one fused residual pass and one P^T pass in float32, float64 norms; the KKT
+            # step in float32 (its rounding, ~1e-7 of |x|, is that of the iterate itself)
+            gradient, objective = native.gradient(x, self.cast("target", np.float32))
+            return objective, self._kkt_of_gradient(x, gradient)
         res = self.residual(x)  # P x in x's dtype (as objective does)
         product = np.float32 if x.dtype == np.float32 == np.dtype(self.operator.dtype) else None
         return 0.5 * float(np.sum(res * res)), self._kkt(x.astype(np.float64), res, product)
 
     def _kkt(self, x: np.ndarray, res: np.ndarray, product_dtype=None) -> float:
-        free = self._free_mask
-        if not free.any():
+        if not self._free_mask.any():
             return 0.0
         if product_dtype is not None:
             res = res.astype(product_dtype)
         g = np.asarray(self.operator.rmatvec(res), dtype=np.float64)
-        step = projection_box(x - g, self.bounds) - x
-        return float(np.max(np.abs(step[free])))
+        return self._kkt_of_gradient(x, g)
+
+    def _kkt_of_gradient(self, x: np.ndarray, g: np.ndarray) -> float:
+        """``max |projection_box(x - g) - x|`` over the free entries, in ``x``'s dtype."""
+        free = self._free_mask
+        if not free.any():
+            return 0.0
+        step = np.subtract(x, g, dtype=x.dtype)
+        projection_box(step, self.bounds, out=step)
+        step -= x
+        np.abs(step, out=step)
+        return float(np.max(step, where=free, initial=0.0))
 
     def kkt_residual(self, x) -> float:
         """Projected-gradient residual, the stopping measure common to all solvers.

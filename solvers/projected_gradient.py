@@ -165,7 +165,7 @@ class ProjectedGradient(IterativeSolver):
         p = subproblem.problem
         dt = self.dtype
         op = typed_operator(p.operator, dt)
-        target = p.target.astype(dt)
+        target = p.cast("target", dt)
         x = subproblem.restrict(subproblem.template).astype(dt, copy=True)
         residual, objective = residual_and_objective(op, x, target, dt)
         return PGState(

@@ -288,7 +288,7 @@ class SART(IterativeSolver):
         w, v = sart_weights(source.operator, dtype=dt,
                             free_mask=source.free_mask if self.weights == "free" else None)
         step = read_only((dt.type(self.relaxation) * subproblem.restrict(v)).astype(dt))
-        target = p.target.astype(dt)
+        target = p.cast("target", dt)
         x = np.array(subproblem.restrict(subproblem.template), dtype=dt)
         constraints = Constraints.of(p, dt)
         fused = fused_plan_operator(op, dt, p.n_channels)
@@ -463,7 +463,7 @@ class SARTKernel:
         op = self.problem.operator
         w, v = sart_weights(op, dtype=np.float32)
         step = np.array(float(relaxation) * v, dtype=np.float32)
-        target = self.problem.target.astype(np.float32)
+        target = self.problem.cast("target", np.float32)
         if self.backend == "native":
             self._native = op.native_operator()
             self._target = target
@@ -478,7 +478,7 @@ class SARTKernel:
         self._P, self._PT = op.product_handles()
         self._w = torch.from_numpy(np.array(w))
         self._step = torch.from_numpy(step)
-        self._r = torch.from_numpy(target)
+        self._r = torch.from_numpy(np.array(target))  # torch wants a writeable array
         self._neg_wr = -(self._w * self._r)  # w o (P x - r) = (P x) o w + (-w o r): one pass
         self._y = torch.empty((m, c), dtype=torch.float32)
         self._g = torch.empty((n, c), dtype=torch.float32)
