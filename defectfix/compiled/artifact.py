@@ -127,7 +127,7 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
     Returns
     -------
     dict
-        The summary: file, bytes (``nbytes``, and ``p_bytes`` / ``size_vs_p`` against P's CSR
+        The summary as written (plain JSON data; an infinite PSNR is None): file, bytes (``nbytes``, and ``p_bytes`` / ``size_vs_p`` against P's CSR
         bytes), entries, defects, options, compile statistics, PSNR.
     """
     path = Path(path)
@@ -153,7 +153,10 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
     summary["write_seconds"] = time.perf_counter() - start
     meta = path.with_name(path.name + ".json")
     tmp = meta.with_name(meta.name + f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=float))
+    from ..report import json_safe
+
+    summary = json_safe(summary)  # strict JSON: the PSNR of identical images (inf) becomes null
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False))
     os.replace(tmp, meta)
     log.info("wrote compiled correction %s (%d entries, %.1f MB)", path, compiled.nnz, compiled.nbytes / 1e6)
     return summary

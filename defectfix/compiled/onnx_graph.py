@@ -7,8 +7,8 @@ Input ``frame`` (H, W, 3) float32, the frame m0; output ``next_panel`` (H, W, 3)
 2. ``C_K e``: C's rows in the padded gather layout of :mod:`defectfix.deploy.onnx_graph`
    (one GatherElements of ``e`` per bucket, a Mul by the coefficients and a ReduceSum), added to
    the frame's values at those rows;
-3. the panel assembled by one GatherElements from (corrected rows, stuck values, frame) and
-   clamped (Clip), exactly as ``apply`` does in NumPy;
+3. the panel: the clamped frame with the clamped corrected rows and the stuck values put in by
+   one ScatterElements, exactly as ``apply`` does in NumPy;
 4. with ``iterations`` > 0, the SART model of :func:`defectfix.deploy.onnx_graph.sart_model`
    (target kind 'panel', fed the same frame) appended, warm-started from step 3.
 
@@ -75,22 +75,24 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     error = g.op("Sub", stuck, wanted, name="defect_error")
     layout = gather_layout(compiled.matrix, growth=growth)
     rows = compiled.rows[layout.lines]          # the sub-pixel of each product position
-    sources = []
+    lower, upper = g.const("lower", np.float32(0.0)), g.const("upper", np.float32(1.0))
+    # The panel: the clamped frame with the corrected rows (clamped) and the stuck values
+    # scattered in. One ScatterElements over the frame touches only those R + L entries: the
+    # panel-sized work is one clamp and one copy (a Concat and a GatherElements of every
+    # entry took three times as long in onnxruntime at 10x class IV).
+    entries, updates = [defect_index], [stuck]
     if rows.size:
         product = g.product(layout, error, 1, compiled.n_defects, "C", "C")
         product = g.op("Reshape", product, g.shape(rows.size), name="C_e")
         base = g.op("GatherElements", frame, g.const("row_entries", rows.astype(np.int32)), axis=0,
                     name="frame_at_rows")
-        sources.append(g.op("Add", base, product, name="corrected_rows"))
-    sources.append(stuck)
-    # Entry i of the panel reads its corrected row, its stuck value or the frame itself.
-    source = np.arange(size, dtype=np.int64) + rows.size + defect_index.size
-    source[rows] = np.arange(rows.size)
-    source[defect_index] = rows.size + np.arange(defect_index.size)
-    assembled = g.op("Concat", *sources, frame, axis=0, name="sources")
-    assembled = g.op("GatherElements", assembled, g.const("panel_entries", source.astype(np.int32)),
-                     axis=0, name="assembled")
-    clamped = g.op("Clip", assembled, g.const("lower", np.float32(0.0)), g.const("upper", np.float32(1.0)),
+        corrected = g.op("Add", base, product, name="corrected_rows")
+        entries.insert(0, rows)
+        updates.insert(0, g.op("Clip", corrected, lower, upper, name="corrected_rows_clamped"))
+    clamped_frame = g.op("Clip", frame, lower, upper, name="frame_clamped")
+    scattered = g.op("Concat", *updates, axis=0, name="updates") if len(updates) > 1 else updates[0]
+    clamped = g.op("ScatterElements", clamped_frame,
+                   g.const("panel_entries", np.concatenate(entries).astype(np.int32)), scattered, axis=0,
                    name="compiled_flat")
     output = "next_panel" if iterations == 0 else "compiled_panel"
     g.op("Reshape", clamped, g.shape(H, W, 3), output=output)

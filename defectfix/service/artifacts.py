@@ -22,6 +22,8 @@ ARTIFACT_MEDIA_TYPES = {
     "retina_defect_free.png": "image/png",
     "retina_defective.png": "image/png",
     "retina_corrected.png": "image/png",
+    "compiled.npz": "application/octet-stream",
+    "compiled.npz.json": "application/json",
 }
 """Every file a job publishes, with the media type it is served as."""
 

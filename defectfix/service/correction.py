@@ -6,7 +6,9 @@ eye-box-robust correction) on content dimmed by the configured brightness headro
 (:func:`defectfix.headroom.correct_with_headroom`; none by default), evaluates that one panel at
 every configured pupil position, writes
 the first image's corrected panel and retinal images as the job's artifacts and returns the
-metrics. It is a top-level function of picklable arguments so that any executor (a local
+metrics. The artifacts also hold the panel's compiled correction for the P it was solved for
+(``compiled.npz``, what a headset's firmware would be flashed with, and ``compiled.npz.json``:
+its size and the PSNR it reaches on the job's test images; :mod:`defectfix.compiled`). It is a top-level function of picklable arguments so that any executor (a local
 process pool, a Dask cluster) can run it. Each worker process keeps the projections it built
 (P per geometry and pupil) in memory, on top of the on-disk cache.
 """
@@ -83,6 +85,15 @@ def _write_artifacts(folder, result) -> None:
         _save_png8(folder / f"retina_{key}.png", result.retina[key])
 
 
+def _write_compiled(folder, geometry, defects, projection, views: dict) -> None:
+    """The compiled correction of the panel for the job's P, scored on the job's views."""
+    from ..compiled import compile_panel, write_compiled_artifact
+
+    compiled, _ = compile_panel(geometry, defects, projection=projection)
+    write_compiled_artifact(compiled, folder / "compiled.npz", projection=projection, geometry=geometry,
+                            views=views)
+
+
 def run_correction(job_id: int, spec: dict) -> dict:
     """Run one job.
 
@@ -117,7 +128,7 @@ def run_correction(job_id: int, spec: dict) -> dict:
     solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for)
     projection = _projection(geometry, solve_offsets, spec["cache_dir"])
     headroom = options.get("headroom", 0.0)  # jobs stored before the setting existed: none
-    cases, first = [], None
+    cases, first, seen_views = [], None, {}
     for image in options["test_images"]:
         # one corrected panel per image (a panel cannot follow the eye), seen from every pupil
         view = _view(image, geometry)
@@ -125,6 +136,7 @@ def run_correction(job_id: int, spec: dict) -> dict:
                                        solver=options["solver"], iterations=options["iterations"],
                                        target=options["target"])
         seen = apply_headroom(view, headroom)  # the ideal retina of the dimmed content
+        seen_views[image] = seen
         panels = {"defect_free": result.panel, "defective": result.defective_panel,
                   "corrected": result.corrected_panel}
         for pupil in offsets:
@@ -145,4 +157,5 @@ def run_correction(job_id: int, spec: dict) -> dict:
             first = result
     with ArtifactStore(spec["artifacts_dir"]).staging(job_id) as folder:
         _write_artifacts(folder, first)
+        _write_compiled(folder, geometry, defects, projection, seen_views)
     return {"cases": cases, "artifact_case": 0, "seconds": time.perf_counter() - start}

@@ -37,10 +37,12 @@ def read_job(job_id: JobId, session: SessionDep):
 
 
 @router.get("/{job_id}/artifacts/{name}", response_class=FileResponse,
-            summary="An artifact of a finished job: the corrected panel (PNG 16-bit, NPY float32) or a "
-                    "retinal image (PNG)",
+            summary="An artifact of a finished job: the corrected panel (PNG 16-bit, NPY float32), a "
+                    "retinal image (PNG), or the panel's compiled correction (compiled.npz) and its "
+                    "summary (compiled.npz.json: size, PSNR on the test images)",
             responses={**errors(404), 200: {"content": {"image/png": {},
-                                                                      "application/octet-stream": {}}}})
+                                                                      "application/octet-stream": {},
+                                                                      "application/json": {}}}})
 def read_artifact(job_id: JobId, name: str, session: SessionDep, state: StateDep):
     crud.get_job(session, job_id)
     path = state.artifacts.file(job_id, name)
