@@ -27,7 +27,8 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from .compaction import Subproblem, coupled_columns  # noqa: F401  (coupled_columns: old path)
+from .compaction import Subproblem, sqnorm
+from .compaction import coupled_columns  # noqa: F401  (old import path)
 from .constraints import project
 from .errors import OptionError, ProblemError
 from .operators import native_of, sparse_matrix  # noqa: F401  (sparse_matrix: old import path)
@@ -141,11 +142,6 @@ def read_only(a: np.ndarray) -> np.ndarray:
     v = a.view()
     v.flags.writeable = False
     return v
-
-
-def sqnorm(a: np.ndarray) -> float:
-    """``||a||_F^2`` accumulated in float64."""
-    return float(np.sum(np.square(a, dtype=np.float64)))
 
 
 def residual_and_objective(op, x: np.ndarray, target: np.ndarray,

@@ -38,6 +38,7 @@ __all__ = [
     "compact_columns",
     "compact_problem",
     "coupled_columns",
+    "sqnorm",
 ]
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
@@ -265,8 +266,35 @@ def _restricted_problem(problem, columns, reduced):
     return problem.restrict_columns(columns, reduced)
 
 
-def _sqnorm(a: np.ndarray) -> float:
-    return float(np.sum(np.square(a, dtype=np.float64)))
+# Elements per block of sqnorm: a float64 temporary that stays in cache (a full-size one would
+# cost a fresh allocation, and its page faults, on every call).
+_SQNORM_BLOCK = 1 << 15
+
+
+def sqnorm(a: np.ndarray, rows: np.ndarray | None = None) -> float:
+    """``||a||_F^2`` (of the rows ``rows`` of ``a`` when given), accumulated in float64.
+
+    Blockwise, so that no full-size float64 temporary is made; pairwise summation within a
+    block, so the value is that of ``np.sum(np.square(a, dtype=float64))`` to about 1e-16
+    relative.
+    """
+    a = np.asarray(a)
+    if rows is None:
+        flat = a.reshape(-1)
+        if flat.size <= _SQNORM_BLOCK:
+            return float(np.sum(np.square(flat, dtype=np.float64)))
+        buffer = np.empty(_SQNORM_BLOCK, dtype=np.float64)
+        total = 0.0
+        for begin in range(0, flat.size, _SQNORM_BLOCK):
+            part = flat[begin:begin + _SQNORM_BLOCK]
+            block = buffer[: part.size]
+            np.square(part, out=block, dtype=np.float64)
+            total += float(block.sum())
+        return total
+    width = max(1, int(np.prod(a.shape[1:], dtype=np.int64)))
+    step = max(1, _SQNORM_BLOCK // width)
+    return sum(sqnorm(np.take(a, rows[begin:begin + step], axis=0))
+               for begin in range(0, len(rows), step))
 
 
 @dataclass(frozen=True, eq=False)
@@ -309,7 +337,7 @@ class Subproblem:
         if cached is None or cached[0] is not reduced:
             cached = (reduced, _restricted_problem(problem, columns, reduced))
             _RESTRICTED_CACHE[problem] = cached
-        return cls(cached[1], columns, x_full, _sqnorm(np.take(x_full, dropped, axis=0)),
+        return cls(cached[1], columns, x_full, sqnorm(x_full, dropped),
                    problem)
 
     def belongs_to(self, problem) -> bool:
@@ -335,8 +363,8 @@ class Subproblem:
         ``tiny`` is the smallest normal number of ``x_old``'s dtype.
         """
         tiny = float(np.finfo(x_old.dtype).tiny) if x_old.dtype in _FLOATS else 1e-308
-        num = math.sqrt(_sqnorm(x_new - x_old))
-        den = math.sqrt(_sqnorm(x_old) + self.rest_sqnorm)
+        num = math.sqrt(sqnorm(x_new - x_old))
+        den = math.sqrt(sqnorm(x_old) + self.rest_sqnorm)
         return num / max(den, tiny)
 
 

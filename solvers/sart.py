@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
@@ -42,6 +43,19 @@ _TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+# (restricted) problem -> {(dtype, relaxation, weights): (plan, lock)}: the fused step's padded
+# buffers, made once per problem and reused by its later solves. A run holds the lock of the
+# plan it steps until it ends; a run that finds the plan busy makes its own.
+_PLAN_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+# per thread: the plan locks the runs in progress hold (released when their run ends)
+_RUNS = threading.local()
+
+
+def _held_locks() -> list:
+    """The plan locks held by the runs in progress in this thread."""
+    if not hasattr(_RUNS, "held"):
+        _RUNS.held = []
+    return _RUNS.held
 
 
 def _reciprocal(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -167,10 +181,11 @@ class SARTState(IterateState):
     constraints: Constraints = field(repr=False)
     plan: Any = field(default=None, repr=False)
     generation: int = -1
+    plan_lock: Any = field(default=None, repr=False)
 
     def __getstate__(self) -> dict:
         # The plan's buffers stay in this process; an unpickled state continues on NumPy.
-        state = dict(self.__dict__, plan=None, generation=-1)
+        state = dict(self.__dict__, plan=None, generation=-1, plan_lock=None)
         if state["residual"] is None:
             state["residual"] = self.current_residual()
         return state
@@ -278,6 +293,57 @@ class SART(IterativeSolver):
 
     # ------------------------------------------------------------------ solver API
 
+    def run(self, problem: Problem, x0=None, callback=None):
+        # A run may reuse the problem's cached plan (see _plan); it gives it back when it ends.
+        held = _held_locks()
+        mark = len(held)
+        _RUNS.depth = getattr(_RUNS, "depth", 0) + 1
+        try:
+            return super().run(problem, x0, callback)
+        finally:
+            _RUNS.depth -= 1
+            while len(held) > mark:
+                held.pop().release()
+
+    def _initial_state(self, problem: Problem, x0):
+        state = super()._initial_state(problem, x0)
+        held = _held_locks()
+        if state.plan is not None and not any(lock is state.plan_lock for lock in held):
+            # continuing a previous run's state: its plan may since be stepping another run
+            if state.plan_lock.acquire(blocking=False):
+                held.append(state.plan_lock)
+            else:  # a plan of its own; the first update loads the state's iterate into it
+                fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1])
+                plan, lock = self._plan(state.subproblem.problem, fused, state.target,
+                                        state.row_weights, state.step, state.constraints)
+                state = replace(state, plan=plan, plan_lock=lock, generation=-1)
+        return state
+
+    def _plan(self, problem: Problem, fused, target, w, step, constraints):
+        """A plan of the fused step for ``problem``: its cached one when no run holds it, else
+        a new one (cached when no other is). Inside :meth:`run` the plan's lock is held until
+        the run ends; outside (``init_state``) the state keeps the plan for itself."""
+        in_run = getattr(_RUNS, "depth", 0) > 0
+        key = (self.dtype, self.relaxation, self.weights)
+        try:
+            per_problem = _PLAN_CACHE.setdefault(problem, {}) if in_run else {}
+        except TypeError:
+            per_problem = {}
+        cached = per_problem.get(key)
+        if cached is not None and cached[1].acquire(blocking=False):
+            plan, lock = cached
+        else:
+            plan = fused.sart(target, row_weights=w, step=step, lower=constraints.lower,
+                              upper=constraints.upper, fixed_mask=constraints.fixed_mask,
+                              fixed_values=constraints.fixed_values)
+            lock = threading.Lock()
+            lock.acquire()
+            if cached is None or cached[1].locked():
+                per_problem[key] = (plan, lock)
+        if in_run:
+            _held_locks().append(lock)
+        return plan, lock
+
     def _start(self, subproblem: Subproblem) -> SARTState:
         """Weights, typed data and ``P x0 - r`` at the projected start of ``subproblem``."""
         dt = self.dtype
@@ -293,14 +359,12 @@ class SART(IterativeSolver):
         constraints = Constraints.of(p, dt)
         fused = fused_plan_operator(op, dt, p.n_channels)
         if fused is not None:
-            plan = fused.sart(target, row_weights=w, step=step, lower=constraints.lower,
-                              upper=constraints.upper, fixed_mask=constraints.fixed_mask,
-                              fixed_values=constraints.fixed_values)
+            plan, lock = self._plan(p, fused, target, w, step, constraints)
             objective = plan.start(x)
             return SARTState(
                 iteration=0, x=x, residual=None, objective=objective, change=math.inf,
                 subproblem=subproblem, row_weights=w, step=step, operator=op, target=target,
-                constraints=constraints, plan=plan, generation=plan.generation,
+                constraints=constraints, plan=plan, generation=plan.generation, plan_lock=lock,
             )
         residual = self._matvec(op, x) - target
         return SARTState(

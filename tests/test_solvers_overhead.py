@@ -142,3 +142,41 @@ def test_evaluate_with_nothing_free_has_zero_kkt():
     assert kkt == 0.0
     assert objective == pytest.approx(0.5 * np.sum((dense @ np.full((dense.shape[1], 1), 0.5)
                                                     - target) ** 2), rel=1e-6)
+
+
+def _fused_problem(seed=4):
+    dense, target, mask, values, lower, upper = _problem_arrays(seed=seed)
+    op = SparseOperator(sp.csr_array(dense), backend="native")
+    return Problem(op, target, mask, values, lower, upper)
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_sart_reuses_the_plan_of_a_problem_and_a_continued_result_is_exact():
+    problem = _fused_problem()
+    straight = solvers.solve(problem, "sart", max_iter=20, tol=0.0)
+    first = solvers.solve(problem, "sart", max_iter=10, tol=0.0)
+    assert first.state.plan is straight.state.plan  # the buffers are made once per problem
+    other = solvers.solve(problem, "sart", x0=np.full(problem.x_shape, 0.3), max_iter=3, tol=0.0)
+    assert other.state.plan is first.state.plan  # it moved the plan on...
+    resumed = solvers.solve(problem, "sart", x0=first, max_iter=10, tol=0.0)
+    np.testing.assert_array_equal(resumed.x, straight.x)  # ...and the continuation reloads
+    assert resumed.objective == straight.objective
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_a_solve_while_another_holds_the_plan_gets_its_own():
+    problem = _fused_problem(seed=5)
+    plain = solvers.solve(problem, "sart", max_iter=6, tol=0.0)
+    inner = []
+
+    def callback(info):  # a second solve of the same problem while the first steps its plan
+        inner.append(solvers.solve(problem, "sart", max_iter=2, tol=0.0))
+
+    outer = solvers.solve(problem, "sart", max_iter=6, tol=0.0, callback=callback)
+    np.testing.assert_array_equal(outer.x, plain.x)
+    assert all(r.state.plan is not outer.state.plan for r in inner)
+    np.testing.assert_array_equal(inner[-1].x, solvers.solve(problem, "sart", max_iter=2,
+                                                             tol=0.0).x)
+    # by hand (init_state) a state keeps a plan of its own
+    state = solvers.SART().init_state(problem)
+    assert state.plan is not solvers.solve(problem, "sart", max_iter=1, tol=0.0).state.plan
