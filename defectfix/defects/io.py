@@ -1,8 +1,13 @@
 """Defect map files: JSON (``.json``), CSV (``.csv``) and an 8-bit RGB PNG mask (``.png``).
 
 Formats are documented on :meth:`defectfix.defects.DefectMap.read`. The readers build maps
-through the map type they are given (``map_type.from_records``, ``map_type.from_arrays``), so
+through the map type they are given (``map_type.from_columns``, ``map_type.from_arrays``), so
 this module knows the formats and nothing of the model's validation.
+
+Each reader takes a whole file's entries at once (one regular-expression match per CSV column,
+one lookup per distinct channel text, NumPy checks in the model), and only when that fast read
+meets something it does not accept does it read again entry by entry, line by line, to name
+the first bad entry with the message it always gave.
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ import csv
 import io
 import json
 import re
+from itertools import repeat
+from operator import eq, itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +155,39 @@ def from_json_dict(map_type, data, *, width=None, height=None):
     entries = data["defects"]
     if not isinstance(entries, list):
         raise DefectMapError(f"'defects' must be a list, got {type(entries).__name__}")
+    columns = _json_columns(entries)
+    if columns is None:
+        columns = _json_columns_per_entry(entries)
+    return map_type.from_columns(size["width"], size["height"], *columns)
+
+
+
+def _json_columns(entries):
+    """The five field columns of JSON entries, read all at once; None when some entry is not a
+    plain dict with its keys (:func:`_json_columns_per_entry` then names it)."""
+    if entries and set(map(type, entries)) != {dict}:
+        return None
+    try:
+        xs, ys, kinds = (list(map(itemgetter(key), entries)) for key in ("x", "y", "type"))
+    except KeyError:
+        return None
+    n = len(entries)
+    has_keys = np.ones(n, dtype=bool)
+    for key in ("channel", "state"):
+        has_keys &= np.fromiter(map(dict.__contains__, entries, repeat(key)), dtype=bool, count=n)
+    if not has_keys.all():  # an absent key reads as None on a type 1 or 2 entry, an error on type 3
+        try:
+            stuck = np.fromiter(map(eq, kinds, repeat(TYPE_STUCK)), dtype=bool, count=n)
+        except (TypeError, ValueError):  # a 'type' whose == is not a bool: the per-entry check
+            return None
+        if (stuck & ~has_keys).any():
+            return None
+    channels, states = (list(map(dict.get, entries, repeat(key))) for key in ("channel", "state"))
+    return xs, ys, kinds, channels, states
+
+
+def _json_columns_per_entry(entries):
+    """:func:`_json_columns` one entry at a time, raising for the first bad entry."""
     defects = []
     for index, entry in enumerate(entries):
         if not isinstance(entry, dict):
@@ -161,7 +201,7 @@ def from_json_dict(map_type, data, *, width=None, height=None):
                 if key not in entry:
                     raise entry_error(index, f"missing key {key!r} of a type 3 defect")
         defects.append((entry["x"], entry["y"], kind, entry.get("channel"), entry.get("state")))
-    return map_type.from_records(size["width"], size["height"], defects)
+    return tuple(zip(*defects)) if defects else ((),) * 5
 
 
 def check_format(fmt):
@@ -258,17 +298,82 @@ def _csv_text(defect_map):
     return out.getvalue()
 
 
+_CSV_INT = re.compile(r"[+-]?\d+")
 _SIZE_COMMENT = re.compile(r"#\s*(width|height)\s*[=:]\s*(.*?)\s*$", re.IGNORECASE)
 
 
 def _csv_int(text, name, lineno):
     text = text.strip()
-    if not re.fullmatch(r"[+-]?\d+", text):
+    if not _CSV_INT.fullmatch(text):
         raise DefectMapError(f"line {lineno}: {name}={text!r} is not an integer")
     return int(text)
 
 
-def _parse_csv(map_type, text, *, width, height):
+_CSV_INT_LINES = re.compile(r"[+-]?\d+(?:\n[+-]?\d+)*")
+"""Integers one per line: a whole column of stripped CSV fields checked by one match."""
+
+
+def _size_comment(stripped, lineno, size):
+    """Read a ``# width=W`` / ``# height=H`` comment line into ``size`` (others are ignored)."""
+    match = _SIZE_COMMENT.fullmatch(stripped)
+    if match:
+        key = match.group(1).lower()
+        value = _csv_int(match.group(2), key, lineno)
+        if value <= 0:
+            raise DefectMapError(f"line {lineno}: {key}={value} is not positive")
+        if size[key] is not None and size[key] != value:
+            raise DefectMapError(
+                f"line {lineno}: {key}={value} contradicts {key}={size[key]} above"
+            )
+        size[key] = value
+
+
+def _csv_columns(text):
+    """``(size, line numbers, five field columns)`` of CSV text, each column read at once; None
+    on anything :func:`_csv_columns_per_line` must look at (it names the bad line)."""
+    stripped = list(map(str.strip, text.splitlines()))
+    size = {"width": None, "height": None}
+    content = []
+    try:
+        for lineno, line in enumerate(stripped, start=1):
+            if line[:1] == "#":
+                _size_comment(line, lineno, size)
+            elif line:
+                content.append(lineno)
+    except DefectMapError:
+        return None
+    if not content:
+        return None
+    header = stripped[content[0] - 1]
+    lines = content[1:]
+    rows = [stripped[lineno - 1] for lineno in lines]
+    body = "\n".join(rows)
+    # Without quotes (or NULs) the csv module splits a line exactly at its commas.
+    if '"' in header or '"' in body or "\x00" in header or "\x00" in body:
+        return None
+    if tuple(f.strip().lower() for f in header.split(",")) != _CSV_HEADER:
+        return None
+    if not rows:
+        return size, lines, ((),) * len(_CSV_HEADER)
+    fields = [row.split(",") for row in rows]
+    if set(map(len, fields)) != {len(_CSV_HEADER)}:
+        return None
+    texts = [list(map(str.strip, column)) for column in zip(*fields)]
+    if not all(_CSV_INT_LINES.fullmatch("\n".join(column)) for column in texts[:3]):
+        return None
+    xs, ys, kinds = (list(map(int, column)) for column in texts[:3])
+    channel_of = {t: None if t == "" else parse_channel(t) for t in set(texts[3])}
+    state_of = {t: int(t) if _CSV_INT.fullmatch(t) else None for t in set(texts[4]) if t}
+    if any(t and channel_of[t] is None for t in channel_of) or None in state_of.values():
+        return None
+    state_of[""] = None
+    channels = list(map(channel_of.__getitem__, texts[3]))
+    states = list(map(state_of.__getitem__, texts[4]))
+    return size, lines, (xs, ys, kinds, channels, states)
+
+
+def _csv_columns_per_line(text):
+    """:func:`_csv_columns` one line at a time, raising for the first bad line."""
     size = {"width": None, "height": None}
     header_seen = False
     defects, lines = [], []
@@ -277,17 +382,7 @@ def _parse_csv(map_type, text, *, width, height):
         if not stripped:
             continue
         if stripped.startswith("#"):
-            match = _SIZE_COMMENT.fullmatch(stripped)
-            if match:
-                key = match.group(1).lower()
-                value = _csv_int(match.group(2), key, lineno)
-                if value <= 0:
-                    raise DefectMapError(f"line {lineno}: {key}={value} is not positive")
-                if size[key] is not None and size[key] != value:
-                    raise DefectMapError(
-                        f"line {lineno}: {key}={value} contradicts {key}={size[key]} above"
-                    )
-                size[key] = value
+            _size_comment(stripped, lineno, size)
             continue
         fields = [f.strip() for f in next(csv.reader([stripped]))]
         if not header_seen:
@@ -317,6 +412,14 @@ def _parse_csv(map_type, text, *, width, height):
         lines.append(lineno)
     if not header_seen:
         raise DefectMapError(f"no CSV header line {','.join(_CSV_HEADER)!r}")
+    return size, lines, (tuple(zip(*defects)) if defects else ((),) * len(_CSV_HEADER))
+
+
+def _parse_csv(map_type, text, *, width, height):
+    parsed = _csv_columns(text)
+    if parsed is None:
+        parsed = _csv_columns_per_line(text)
+    size, lines, columns = parsed
     if width is not None:
         size["width"] = width
     if height is not None:
@@ -328,7 +431,7 @@ def _parse_csv(map_type, text, *, width, height):
             "height=, or add '# width=W' and '# height=H' lines before the header"
         )
     try:
-        return map_type.from_records(size["width"], size["height"], defects)
+        return map_type.from_columns(size["width"], size["height"], *columns)
     except DefectMapError as error:
         index = getattr(error, "defect_index", None)
         if index is None:
@@ -376,8 +479,7 @@ def _parse_png(map_type, data, *, width, height):
             f"channel {channel_name(c)} (expected {_PNG_GOOD} good, {_PNG_OFF} stuck off, "
             f"{_PNG_ON} stuck on)"
         )
-    mask = image != _PNG_GOOD
-    return map_type.from_arrays(mask, (image == _PNG_ON).astype(np.float32))
+    return map_type.from_arrays(image != _PNG_GOOD, image == _PNG_ON)
 
 
 def encode(defect_map, fmt):

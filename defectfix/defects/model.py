@@ -22,6 +22,8 @@ off, 255 stuck on); see :meth:`DefectMap.read` and :meth:`DefectMap.write`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import repeat
+from operator import attrgetter
 
 import numpy as np
 
@@ -46,6 +48,7 @@ MAX_PANEL_SIDE = 1 << 20
 that every sub-pixel index ``(y * W + x) * 3 + c`` fits in int64."""
 
 _IMPLIED_STATE = {TYPE_HOT: 1, TYPE_DEAD: 0}
+_FIELDS = ("x", "y", "type", "channel", "state")
 
 
 @dataclass(frozen=True)
@@ -177,6 +180,114 @@ def _normalise_defect(index, defect, width, height):
     return x, y, kind, None, None
 
 
+_NONE_TYPE = type(None)
+_INVALID = -2
+"""Code of a channel or state value the vectorised check rejects (the per-entry check names it)."""
+_COLUMN_TYPES = frozenset({int, str, _NONE_TYPE})
+"""Types the vectorised check reads in channel and state columns; any other (bool, float, a NumPy
+integer) sends the whole list through the per-entry check, which knows every accepted form."""
+
+
+def _plain_int_column(values, n):
+    """int64 array of `values` when every one is a plain int that fits; else None."""
+    if n and set(map(type, values)) != {int}:
+        return None
+    try:
+        return np.fromiter(values, dtype=np.int64, count=n)
+    except OverflowError:
+        return None
+
+
+def _channel_code(value):
+    if value is None:
+        return NO_CHANNEL
+    channel = parse_channel(value)
+    return _INVALID if channel is None else channel
+
+
+def _state_code(value):
+    if value is None:
+        return NO_CHANNEL
+    return value if type(value) is int and value in (0, 1) else _INVALID
+
+
+def _coded_column(values, n, code):
+    """Codes of a channel or state column (one `code` call per distinct value), whether any value
+    was a str, or None when a value has a type outside :data:`_COLUMN_TYPES`."""
+    if not set(map(type, values)) <= _COLUMN_TYPES:
+        return None
+    # One code per distinct value; bools are excluded above, so 1 and True never share a key.
+    table = {value: code(value) for value in set(values)}
+    codes = np.fromiter(map(table.__getitem__, values), dtype=np.int64, count=n)
+    has_str = any(type(value) is str for value in table)
+    return codes, has_str
+
+
+def _normalise_columns(width, height, xs, ys, kinds, channels, states):
+    """Validate and normalise a whole entry list at once; None when it needs the per-entry check.
+
+    Parameters
+    ----------
+    width, height : int
+        The validated panel size.
+    xs, ys, kinds, channels, states : list
+        The raw field values of every entry, as :class:`Defect` would hold them.
+
+    Returns
+    -------
+    columns : tuple of ndarray or None
+        ``(x, y, type, channel, state, plain)``: int64 columns with :data:`NO_CHANNEL` for the
+        channel and state of type 1 and 2 entries, and ``plain`` (bool) True where the entry is
+        already in normal form (integer channel, no state on a type 1 or 2 entry). None when any
+        entry is invalid or has a form only :func:`_normalise_defect` reads: that check then
+        runs over the list, names the first bad entry, or normalises the rest (NumPy integers,
+        say); so this function never decides an error message.
+    """
+    n = len(xs)
+    x, y, kind = (_plain_int_column(column, n) for column in (xs, ys, kinds))
+    channel_codes = _coded_column(channels, n, _channel_code)
+    state_codes = _coded_column(states, n, _state_code)
+    if x is None or y is None or kind is None or channel_codes is None or state_codes is None:
+        return None
+    (channel, channel_has_str), (state, _) = channel_codes, state_codes
+    stuck = kind == TYPE_STUCK
+    whole = (kind == TYPE_HOT) | (kind == TYPE_DEAD)
+    implied = np.where(kind == TYPE_HOT, 1, 0)
+    valid = (
+        (x >= 0) & (x < width) & (y >= 0) & (y < height) & (stuck | whole)
+        & np.where(stuck, (channel >= 0) & (state >= 0),
+                   (channel == NO_CHANNEL) & ((state == NO_CHANNEL) | (state == implied)))
+    )
+    if not valid.all():
+        return None
+    plain = np.where(stuck, True, state == NO_CHANNEL)
+    if channel_has_str:
+        plain &= ~stuck | np.fromiter(map(isinstance, channels, repeat(int)), dtype=bool, count=n)
+    return x, y, kind, channel, np.where(stuck, state, NO_CHANNEL), plain
+
+
+def _normalise_entries(entries, width, height):
+    """Validate entries one at a time (the check that names the first bad entry); the columns
+    :func:`_normalise_columns` returns."""
+    plain = np.fromiter((_is_canonical(d, width, height) for d in entries), dtype=bool,
+                        count=len(entries))
+    rows = [
+        (d.x, d.y, d.type, d.channel, d.state) if ok else _normalise_defect(i, d, width, height)
+        for i, (d, ok) in enumerate(zip(entries, plain.tolist()))
+    ]
+    n = len(rows)
+    x = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
+    y = np.fromiter((r[1] for r in rows), dtype=np.int64, count=n)
+    kind = np.fromiter((r[2] for r in rows), dtype=np.int64, count=n)
+    channel = np.fromiter(
+        (NO_CHANNEL if r[3] is None else r[3] for r in rows), dtype=np.int64, count=n
+    )
+    state = np.fromiter(
+        (NO_CHANNEL if r[4] is None else r[4] for r in rows), dtype=np.int64, count=n
+    )
+    return x, y, kind, channel, state, plain
+
+
 def _check_duplicates(x, y, kind, channel, width):
     """Raise for the first entry (in input order) whose sub-pixel an earlier entry holds."""
     n = x.size
@@ -256,37 +367,63 @@ class DefectMap:
             raise DefectMapError(
                 f"defects must be a sequence of Defect, got {type(self.defects).__name__}"
             ) from None
-        canonical = [_is_canonical(d, width, height) for d in entries]
-        rows = [
-            (d.x, d.y, d.type, d.channel, d.state) if ok else _normalise_defect(i, d, width, height)
-            for i, (d, ok) in enumerate(zip(entries, canonical))
-        ]
-        n = len(rows)
-        x = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
-        y = np.fromiter((r[1] for r in rows), dtype=np.int64, count=n)
-        kind = np.fromiter((r[2] for r in rows), dtype=np.int64, count=n)
-        channel = np.fromiter(
-            (NO_CHANNEL if r[3] is None else r[3] for r in rows), dtype=np.int64, count=n
-        )
-        state = np.fromiter(
-            (NO_CHANNEL if r[4] is None else r[4] for r in rows), dtype=np.int64, count=n
-        )
+        columns = None
+        if not entries or set(map(type, entries)) == {Defect}:
+            fields = [list(map(attrgetter(name), entries)) for name in _FIELDS]
+            columns = _normalise_columns(width, height, *fields)
+        if columns is None:
+            columns = _normalise_entries(entries, width, height)
+        self._set_state(width, height, *columns, entries)
+
+    @classmethod
+    def _assemble(cls, width, height, x, y, kind, channel, state, plain, entries=None):
+        """A map of validated, normalised int64 columns (see :func:`_normalise_columns`), no
+        :meth:`__post_init__`; ``entries``, when given, are the input's Defects (reused where
+        ``plain``)."""
+        defect_map = cls.__new__(cls)
+        defect_map._set_state(width, height, x, y, kind, channel, state, plain, entries)
+        return defect_map
+
+    def _set_state(self, width, height, x, y, kind, channel, state, plain, entries):
+        """Check duplicates, sort to raster order, build the Defect tuple and the columns."""
         _check_duplicates(x, y, kind, channel, width)
         order = np.lexsort((channel, x, y))
-        normalised = tuple(
-            entries[i] if canonical[i] else Defect(*rows[i])
-            for i in order.tolist()
-        )
         columns = {
             "x": x[order], "y": y[order], "type": kind[order],
             "channel": channel[order], "state": state[order],
         }
         for array in columns.values():
             array.setflags(write=False)
+        if entries is not None and plain.all():
+            normalised = tuple(map(entries.__getitem__, order.tolist()))
+        else:
+            optional = [
+                np.where(columns[name] == NO_CHANNEL, None, columns[name].astype(object)).tolist()
+                for name in ("channel", "state")
+            ]
+            fresh = map(Defect, *(columns[name].tolist() for name in ("x", "y", "type")), *optional)
+            if entries is None:
+                normalised = tuple(fresh)
+            else:  # keep the caller's Defect objects where they are already in normal form
+                normalised = tuple(
+                    entries[i] if keep else made
+                    for i, keep, made in zip(order.tolist(), plain[order].tolist(), fresh)
+                )
         object.__setattr__(self, "width", width)
         object.__setattr__(self, "height", height)
         object.__setattr__(self, "defects", normalised)
         object.__setattr__(self, "_columns", columns)
+
+    def __getstate__(self):
+        # The fixed arrays are a cache (11 MB for a 1280 x 720 panel): rebuilt, not pickled.
+        state = dict(self.__dict__)
+        state.pop("_array_cache", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        for array in self._columns.values():  # unpickled arrays come back writeable
+            array.setflags(write=False)
 
     def __repr__(self):
         counts = self.counts()
@@ -417,14 +554,59 @@ class DefectMap:
 
     @classmethod
     def _from_columns(cls, width, height, x, y, kind, channel, state):
-        """Build a map from integer columns (channel/state ignored where kind != 3)."""
-        x, y, kind = (np.asarray(a).tolist() for a in (x, y, kind))
-        channel, state = np.asarray(channel).tolist(), np.asarray(state).tolist()
-        defects = [
-            Defect(xi, yi, ti, ci, si) if ti == TYPE_STUCK else Defect(xi, yi, ti)
-            for xi, yi, ti, ci, si in zip(x, y, kind, channel, state)
-        ]
-        return cls(width, height, defects)
+        """Build a map from integer arrays (channel/state ignored where kind != 3)."""
+        stuck = np.asarray(kind) == TYPE_STUCK
+        channel = np.where(stuck, channel, NO_CHANNEL).tolist()
+        state = np.where(stuck, state, NO_CHANNEL).tolist()
+        x, y, kind = (np.asarray(column).tolist() for column in (x, y, kind))
+        return cls.from_columns(
+            width, height, x, y, kind,
+            [None if c == NO_CHANNEL else c for c in channel],
+            [None if s == NO_CHANNEL else s for s in state],
+        )
+
+    @classmethod
+    def from_columns(cls, width, height, x, y, type, channel, state):
+        """Build a map from one sequence per :class:`Defect` field (entry ``i`` is
+        ``Defect(x[i], y[i], type[i], channel[i], state[i])``).
+
+        Parameters
+        ----------
+        width, height : int
+            Panel size in pixels.
+        x, y, type, channel, state : sequence
+            Equal lengths; the values each field of :class:`Defect` accepts (``channel`` and
+            ``state`` None for types 1 and 2, ``channel`` 0..2 or ``'r'``, ``'g'``, ``'b'``).
+
+        Returns
+        -------
+        defect_map : DefectMap
+            Equal to ``DefectMap(width, height, [Defect(*e) for e in zip(x, y, type, channel,
+            state)])``.
+
+        Raises
+        ------
+        DefectMapError
+            As the constructor, naming the entry's index.
+
+        Notes
+        -----
+        The file readers build maps here. The whole list is checked with NumPy at once; only
+        when that check fails (or meets a form it does not read, such as NumPy integers) do the
+        entries go one at a time through the constructor's check, which names the first bad
+        one. Both give the same map.
+        """
+        width, height = _check_size(width, height)
+        fields = [list(column) for column in (x, y, type, channel, state)]
+        if len({len(column) for column in fields}) > 1:
+            raise DefectMapError(
+                "x, y, type, channel and state must have one value per defect, got lengths "
+                + ", ".join(str(len(column)) for column in fields)
+            )
+        columns = _normalise_columns(width, height, *fields)
+        if columns is None:
+            return cls(width, height, list(map(Defect, *fields)))
+        return cls._assemble(width, height, *columns)
 
     @classmethod
     def from_records(cls, width, height, records):
@@ -436,7 +618,11 @@ class DefectMap:
         DefectMapError
             As the constructor, naming the record's index.
         """
-        return cls(width, height, [Defect(*record) for record in records])
+        records = [tuple(record) for record in records]
+        if any(len(record) != len(_FIELDS) for record in records):  # the TypeError Defect gives
+            return cls(width, height, [Defect(*record) for record in records])
+        columns = list(zip(*records)) if records else [()] * len(_FIELDS)
+        return cls.from_columns(width, height, *columns)
 
     @classmethod
     def simulate(cls, width, height, *, iso_class=None, density_multiplier=None, seed=0,
@@ -541,33 +727,38 @@ class DefectMap:
             mask = mask.astype(bool)
         if values.dtype.kind not in "biuf":
             raise DefectMapError(f"fixed_values must be numeric, got dtype {values.dtype}")
-        values = values.astype(np.float64)
-        bad = mask & (values != 0) & (values != 1)
+        height, width = mask.shape[:2]
+        # Everything past here looks only at the pixels with a fixed sub-pixel (a few thousand of
+        # a million): whole-panel reductions over the last axis of 3 are slow in NumPy.
+        flat_mask, flat_values = mask.reshape(-1, 3), values.reshape(-1, 3)
+        pixels = np.flatnonzero(flat_mask[:, 0] | flat_mask[:, 1] | flat_mask[:, 2])
+        fixed, stuck_at = flat_mask[pixels], flat_values[pixels]
+        bad = fixed & (stuck_at != 0) & (stuck_at != 1)
         if bad.any():
-            y, x, c = (int(i) for i in np.argwhere(bad)[0])
+            row, c = (int(i) for i in np.argwhere(bad)[0])  # the first in raster order
+            y, x = divmod(int(pixels[row]), width)
             raise DefectMapError(
-                f"fixed value {float(values[y, x, c])!r} at x={x}, y={y}, channel "
+                f"fixed value {float(stuck_at[row, c])!r} at x={x}, y={y}, channel "
                 f"{channel_name(c)} is neither 0 (stuck off) nor 1 (stuck on)"
             )
-        height, width = mask.shape[:2]
-        full = mask.all(axis=2)
-        hot = full & (values == 1).all(axis=2)
-        dead = full & (values == 0).all(axis=2)
-        single = mask & ~(hot | dead)[..., None]
-        hy, hx = np.nonzero(hot)
-        dy, dx = np.nonzero(dead)
-        sy, sx, sc = np.nonzero(single)
-        ss = values[sy, sx, sc].astype(np.int64)
-        none_h = np.full(hx.size, NO_CHANNEL)
-        none_d = np.full(dx.size, NO_CHANNEL)
-        return cls._from_columns(
+        width, height = _check_size(width, height)
+        stuck_on = fixed & (stuck_at == 1)
+        full = fixed.all(axis=1)
+        hot = full & stuck_on.all(axis=1)
+        dead = full & ~stuck_on.any(axis=1)
+        single_row, single_channel = np.nonzero(fixed & ~(hot | dead)[:, None])
+        whole_pixels = pixels[hot | dead]
+        entry_pixels = np.concatenate([whole_pixels, pixels[single_row]])
+        none = np.full(whole_pixels.size, NO_CHANNEL)
+        return cls._assemble(
             width, height,
-            np.concatenate([hx, dx, sx]),
-            np.concatenate([hy, dy, sy]),
-            np.concatenate([np.full(hx.size, TYPE_HOT), np.full(dx.size, TYPE_DEAD),
-                            np.full(sx.size, TYPE_STUCK)]),
-            np.concatenate([none_h, none_d, sc]),
-            np.concatenate([none_h, none_d, ss]),
+            entry_pixels % width,
+            entry_pixels // width,
+            np.concatenate([np.where(hot[hot | dead], TYPE_HOT, TYPE_DEAD),
+                            np.full(single_row.size, TYPE_STUCK)]),
+            np.concatenate([none, single_channel]),
+            np.concatenate([none, stuck_on[single_row, single_channel].astype(np.int64)]),
+            np.ones(entry_pixels.size, dtype=bool),
         )
 
     # ---- JSON ---------------------------------------------------------------------------------
