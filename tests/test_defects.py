@@ -350,11 +350,34 @@ def test_fixed_arrays_small_map():
     assert mask.sum() == 8 and values.sum() == 4
 
 
-def test_fixed_arrays_are_fresh_copies():
+def test_fixed_arrays_are_cached_and_read_only():
     dm = DefectMap(4, 3, [Defect.hot(0, 0)])
     mask = dm.fixed_mask
-    mask[:] = False
+    with pytest.raises(ValueError, match="read-only"):
+        mask[:] = False
+    with pytest.raises(ValueError, match="read-only"):
+        dm.fixed_values[0, 0, 0] = 0.5
     assert dm.fixed_mask[0, 0].all()
+    assert dm.fixed_mask is mask and dm.fixed_values is dm.fixed_values
+    changed = mask.copy()
+    changed[:] = False
+    assert dm.fixed_mask[0, 0].all() and (dm.fixed_values[0, 0] == 1).all()
+
+
+def test_pickle_drops_the_array_cache_and_stays_read_only():
+    import pickle
+
+    dm = DefectMap.simulate(320, 180, density_multiplier=10, seed=3)
+    bare = len(pickle.dumps(dm))
+    dm.fixed_mask, dm.fixed_values  # fill the cache (320 * 180 * 3 * 5 bytes = 864 kB)
+    data = pickle.dumps(dm)
+    assert len(data) == bare
+    again = pickle.loads(data)
+    assert again == dm
+    np.testing.assert_array_equal(again.fixed_mask, dm.fixed_mask)
+    np.testing.assert_array_equal(again.fixed_values, dm.fixed_values)
+    assert not again.fixed_mask.flags.writeable
+    assert not any(column.flags.writeable for column in again._columns.values())
 
 
 # ---- simulate -----------------------------------------------------------------------------------

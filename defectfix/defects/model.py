@@ -435,19 +435,25 @@ class DefectMap:
     # ---- arrays -----------------------------------------------------------------------------
 
     def _arrays(self):
+        """The (mask, values) pair, built on first use and kept: the map is immutable."""
         cached = self.__dict__.get("_array_cache")
         if cached is None:
             c = self._columns
-            mask = np.zeros((self.height, self.width, 3), dtype=bool)
-            values = np.zeros((self.height, self.width, 3), dtype=np.float32)
+            n_pixels = self.height * self.width
             whole = c["type"] != TYPE_STUCK
-            wy, wx = c["y"][whole], c["x"][whole]
-            mask[wy, wx, :] = True
-            values[wy, wx, :] = (c["type"][whole] == TYPE_HOT)[:, None]
-            sub = ~whole
-            sy, sx, sc = c["y"][sub], c["x"][sub], c["channel"][sub]
-            mask[sy, sx, sc] = True
-            values[sy, sx, sc] = c["state"][sub]
+            # Flat sub-pixel indices (y * W + x) * 3 + channel: one scatter per array.
+            whole_first = (c["y"][whole] * self.width + c["x"][whole]) * 3
+            stuck = ~whole
+            stuck_index = (c["y"][stuck] * self.width + c["x"][stuck]) * 3 + c["channel"][stuck]
+            index = np.concatenate([(whole_first[:, None] + np.arange(3)).ravel(), stuck_index])
+            stuck_at = np.concatenate([np.repeat(c["type"][whole] == TYPE_HOT, 3),
+                                       c["state"][stuck] == 1])
+            mask = np.zeros(n_pixels * 3, dtype=bool)
+            values = np.zeros(n_pixels * 3, dtype=np.float32)
+            mask[index] = True
+            values[index] = stuck_at
+            shape = (self.height, self.width, 3)
+            mask, values = mask.reshape(shape), values.reshape(shape)
             mask.setflags(write=False)
             values.setflags(write=False)
             cached = (mask, values)
@@ -458,18 +464,21 @@ class DefectMap:
     def fixed_mask(self):
         """ndarray of bool, shape (H, W, 3): True where a sub-pixel is stuck.
 
-        A new (writeable) array on every access; eq. S.4's ``D`` selects these sub-pixels.
+        Eq. S.4's ``D`` selects these sub-pixels. Built on first access and then the same
+        read-only array every time (the map is immutable, and a panel's correction reads it
+        several times); ``.copy()`` it to get an array to change.
         """
-        return self._arrays()[0].copy()
+        return self._arrays()[0]
 
     @property
     def fixed_values(self):
         """ndarray of float32, shape (H, W, 3): the stuck sub-pixels' values, 0 elsewhere.
 
         Type 1 gives 1 on all three channels, type 2 gives 0, type 3 its `state` on its
-        channel: eq. S.4's ``d``. A new (writeable) array on every access.
+        channel: eq. S.4's ``d``. Like :attr:`fixed_mask`, one read-only array built on first
+        access.
         """
-        return self._arrays()[1].copy()
+        return self._arrays()[1]
 
     # ---- counts and classification ----------------------------------------------------------
 
