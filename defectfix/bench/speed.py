@@ -702,9 +702,11 @@ def _profile(results: dict) -> list[str]:
                      f"fused step ({public['x_floor']:.2f}x floor): the copy of the iterate out of the padded "
                      "buffer and the loop's state and history")
         if solve:
-            parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (projected start, restriction to the "
-                         "reached columns, plan buffers, and the final float64 objective and KKT residual, whose "
-                         "P^T product runs in scipy on a float64 upcast of P^T)")
+            its = solve["ms"] / fused["ms"]
+            parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (= {its:.1f} fused steps: the projected "
+                         "start and the map back on the full panel, the start's residual pass, one iteration, and the "
+                         "final objective and KKT residual, a residual pass and a P^T pass in float32 with float64 "
+                         "norms; the restricted problem and the plan buffers are reused, the Problem being the same)")
         if torch_row:
             parts.append(f"; torch {torch_row['ms']:.2f} ms ({torch_row['x_floor']:.2f}x): MKL's per-entry work and "
                          "four full elementwise passes")
