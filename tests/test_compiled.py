@@ -503,3 +503,26 @@ def test_apply_runs_on_the_solvers_default_backend(small_projection, small_defec
     assert compiled.kernel.backend == solvers.backends.select_backend()
     empty = compile_correction(small_projection, small_defects, hops=0)
     assert empty.kernel.backend == "scipy"  # nothing to multiply: no operator made
+
+
+@pytest.mark.parametrize("weights", ["full", "free"])
+def test_onnx_iterations_on_their_support_equal_full_panel_sart(small_projection, weights, tmp_path):
+    """Few defects: the SART iterations after the compiled step run on a small part of the panel
+    (:func:`sart_support`), and still equal clamped SART over the whole panel (dense oracle)."""
+    ort = pytest.importorskip("onnxruntime")
+    from defectfix.compiled.onnx_graph import compiled_model, sart_support
+
+    defects = DefectMap.simulate(160, 90, density_multiplier=2, seed=5)
+    frame = np.random.default_rng(8).random((90, 160, 3)).astype(np.float32)
+    compiled = compile_correction(small_projection, defects, hops=6, weights=weights, relaxation=1.3)
+    changed = np.unique(np.concatenate([compiled.rows, compiled.defect_index]) // 3)
+    pixels, rows = sart_support(small_projection.matrix, changed, 2)
+    assert 0 < pixels.size < 0.8 * 90 * 160 and 0 < rows.size < small_projection.matrix.shape[0]
+    expected = dense_sart(small_projection.matrix, frame, defects.fixed_mask, defects.fixed_values, 2,
+                          relaxation=1.3, weights=weights, clip=True, start=compiled.apply(frame))
+    session = ort.InferenceSession(compiled_model(compiled, iterations=2).SerializeToString(),
+                                   providers=["CPUExecutionProvider"])
+    (out,) = session.run(None, {"frame": frame})
+    np.testing.assert_allclose(out, expected, atol=2e-5, rtol=0)
+    changed_by_sart = np.flatnonzero(np.any(np.abs(expected - compiled.apply(frame)) > 1e-7, axis=2).reshape(-1))
+    assert changed_by_sart.size and np.isin(changed_by_sart, pixels).all()

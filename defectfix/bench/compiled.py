@@ -5,7 +5,8 @@ prototype panel's C_K is compiled once; then for each image the frame is correct
 SART 30 (from the defective panel, clipped), optionally the reference optimum, and the compiled
 operator followed by 0, 1 or 2 clipped SART iterations. Recorded: retinal PSNR against the
 defect-free panel over each pupil's lit field (mean and worst over the pupils), per-frame time
-(scipy products, all methods timed the same way), compile time, and the operator's size against
+(the solvers' product backend, the native kernel where it is built, for the compiled product
+and the SART iterations alike; all methods timed the same way), compile time, and the operator's size against
 the bytes of P. A second table trades the drop tolerance against size, bound and PSNR.
 
 Writes ``compiled.csv``, ``compiled_tradeoff.csv``, ``compiled_onnx.csv`` (onnxruntime frame times
@@ -142,7 +143,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
     for spec in config["pupils"]:
         projection = projection_for(geometry, spec)
         operator = solver_operator(projection)
-        config["kernel"] = type(operator).__name__
+        config["kernel"] = getattr(operator, "backend", type(operator).__name__)
         p_bytes = sum(a.nbytes for a in (projection.matrix.data, projection.matrix.indices,
                                          projection.matrix.indptr))
         single = not hasattr(projection, "blocks")
@@ -186,6 +187,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                             kkt_tol=1e-5))
                         record("reference", np.asarray(result.x, np.float32).reshape(m0.shape), seconds)
                     compiled.apply(m0, iterations=1)  # first use attaches and checks P: not per frame
+                    config["compiled_kernel"] = compiled.kernel.backend
                     for k in COMPILED_ITERATIONS:
                         panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k), repeats)
                         record(f"compiled + {k}", panel, seconds)
@@ -239,7 +241,8 @@ def _tradeoff(geometry, config, frames, hops) -> list:
 
 
 def _onnx_timing(case, frames, *, repeats) -> list:
-    """The compiled model (+ 0 / 1 / 2 iterations) and the 5-iteration SART model in onnxruntime."""
+    """The compiled model (+ 0 / 1 / 2 iterations) and the 1-, 2- and 5-iteration SART models in
+    onnxruntime, timed in interleaved rounds (median per model)."""
     try:
         import onnxruntime as ort
 
@@ -254,26 +257,34 @@ def _onnx_timing(case, frames, *, repeats) -> list:
     mask, values = defects.fixed_mask, defects.fixed_values
     defective = np.where(mask, values, m0).astype(np.float32)
     H, W = m0.shape[:2]
-    models = {"SART 5": (sart_model(projection.matrix, panel_shape=(H, W),
-                                    retina_shape=projection.retina_shape, fixed_mask=mask,
-                                    fixed_values=values, iterations=5, target="panel"),
-                         {"panel": defective, "target": m0})}
+    def sart(iterations):
+        return (sart_model(projection.matrix, panel_shape=(H, W), retina_shape=projection.retina_shape,
+                           fixed_mask=mask, fixed_values=values, iterations=iterations, target="panel"),
+                {"panel": defective, "target": m0})
+
+    # SART 1 and 2: the breakdown of 'compiled + k' (its SART part is the k-iteration SART model
+    # with its target P m0, warm-started from the compiled step).
+    models = {f"SART {k}": sart(k) for k in (1, 2, 5)}
     for k in COMPILED_ITERATIONS:
         models[f"compiled + {k}"] = (compiled_model(compiled, iterations=k), {"frame": m0})
-    out = []
+    sessions = {}
     for method, (model, feeds) in models.items():
         blob = model.SerializeToString()
         session = ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
         (panel,) = session.run(None, feeds)  # warm-up (allocations), not timed
-        times = []
-        for _ in range(repeats):
+        sessions[method] = (session, feeds, panel, len(blob))
+    times = {method: [] for method in sessions}
+    for _ in range(repeats):  # interleaved rounds: every model sees the same load
+        for method, (session, feeds, _, _) in sessions.items():
             start = time.perf_counter()
             session.run(None, feeds)
-            times.append(time.perf_counter() - start)
+            times[method].append(time.perf_counter() - start)
+    out = []
+    for method, (session, _, panel, size) in sessions.items():
         mean, worst = score(panel)
         out.append({"pupils": "center", "density": density, "seed": seed, "image": name, "method": method,
-                    "psnr_db_mean": mean, "frame_ms": 1e3 * statistics.median(times),
-                    "model_megabytes": len(blob) / 1e6, "repeats": repeats,
+                    "psnr_db_mean": mean, "frame_ms": 1e3 * statistics.median(times[method]),
+                    "model_megabytes": size / 1e6, "repeats": repeats,
                     "threads": session.get_session_options().intra_op_num_threads or "default"})
     return out
 
@@ -321,8 +332,9 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, o
         "against the defect-free panel over each pupil's lit field; for an eye-box stack the mean "
         "over its pupils (worst pupil in the CSV). SART starts from the defective panel and clamps "
         "every iteration; 'compiled + k' is the compiled step (clamped) then k clipped SART "
-        "iterations. Frame times (median of the timed runs; SART 30 and the reference once): the compiled product in scipy, SART iterations in the pipeline's "
-        f"solver operator ({config.get('kernel', '?')}), every method through the same SART loop "
+        "iterations. Frame times (median of the timed runs; SART 30 and the reference once): the compiled product on the "
+        f"{config.get('compiled_kernel', '?')} backend, SART iterations on the pipeline's solver operator "
+        f"({config.get('kernel', '?')} backend), every method through the same SART loop "
         f"(`defectfix.compiled.clipped_sart`), on {platform.machine()} shared with other work (compare within this table). Total "
         f"{seconds / 60:.1f} min.",
         "",
@@ -389,6 +401,13 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, o
             lines += ["", f"compiled + 2 is {speedup:.2f}x faster per frame than the 5-iteration SART model at "
                       f"{comp2['psnr_db_mean'] - sart5['psnr_db_mean']:+.2f} dB (target >= 2x at equal or better "
                       f"PSNR: {'met' if ok else 'not met'})."]
+            comp0, sart2 = by.get("compiled + 0"), by.get("SART 2")
+            if comp0 and sart2:
+                lines += ["", f"Breakdown: the compiled step alone (compiled + 0) takes {comp0['frame_ms']:.1f} ms; "
+                          f"the 2-iteration SART model (its set-up P m0 and two iterations over the whole panel) "
+                          f"takes {sart2['frame_ms']:.1f} ms, so compiled + 2 can be at most "
+                          f"{sart5['frame_ms'] / sart2['frame_ms']:.2f}x faster than SART 5 however cheap the "
+                          "compiled step is."]
     lines += ["", "## Trade-off: window radius and drop tolerance (single pupil, "
               f"{tradeoff[0]['density'] if tradeoff else ''}, seed {config['seeds'][0]}; medians over images)", "",
               "| vary | value | compile (s) | entries | MB | error bound (V-norm) | compiled + 0 | compiled + 2 |",

@@ -9,8 +9,9 @@ Input ``frame`` (H, W, 3) float32, the frame m0; output ``next_panel`` (H, W, 3)
    the frame's values at those rows;
 3. the panel: the clamped frame with the clamped corrected rows and the stuck values put in by
    one ScatterElements, exactly as ``apply`` does in NumPy;
-4. with ``iterations`` > 0, the SART model of :func:`defectfix.deploy.onnx_graph.sart_model`
-   (target kind 'panel', fed the same frame) appended, warm-started from step 3.
+4. with ``iterations`` > 0, that many clipped SART iterations warm-started from step 3, on the
+   pixels they can change only (:func:`sart_support`; the same products as
+   :func:`defectfix.deploy.onnx_graph.sart_model`, in the same gather layout), scattered in.
 
 Needs ``onnx`` (imported here, where the graph is built).
 """
@@ -23,7 +24,7 @@ import numpy as np
 
 from .correction import CompiledCorrection, CompiledCorrectionError
 
-__all__ = ["compiled_model", "write_compiled_models", "MAX_ITERATIONS"]
+__all__ = ["compiled_model", "sart_support", "write_compiled_models", "MAX_ITERATIONS"]
 
 #: The most clipped SART iterations the model appends (the compiled step stands for the rest).
 MAX_ITERATIONS = 2
@@ -58,7 +59,7 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     CompiledCorrectionError
         For ``iterations`` outside [0, MAX_ITERATIONS] or iterations without the compiled-for P.
     """
-    from ..deploy.onnx_graph import DEFAULT_OPSET, GraphBuilder, float_tensor, gather_layout, sart_model
+    from ..deploy.onnx_graph import DEFAULT_OPSET, GraphBuilder, float_tensor, gather_layout
 
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) \
             or not 0 <= iterations <= MAX_ITERATIONS:
@@ -94,8 +95,10 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     clamped = g.op("ScatterElements", clamped_frame,
                    g.const("panel_entries", np.concatenate(entries).astype(np.int32)), scattered, axis=0,
                    name="compiled_flat")
-    output = "next_panel" if iterations == 0 else "compiled_panel"
-    g.op("Reshape", clamped, g.shape(H, W, 3), output=output)
+    if iterations:
+        _, matrix = compiled._operator_for(projection)  # checks it is the compiled-for P
+        clamped = _local_sart(g, compiled, matrix, frame, clamped, int(iterations), growth)
+    g.op("Reshape", clamped, g.shape(H, W, 3), output="next_panel")
     metadata = {
         "model": "compiled", "hops": compiled.hops, "iterations": int(iterations),
         "relaxation": compiled.relaxation, "weights": compiled.weights,
@@ -106,34 +109,109 @@ def compiled_model(compiled: CompiledCorrection, *, iterations: int = 0, project
     }
     doc = (f"defectfix: compiled correction C_{compiled.hops} of a {W} x {H} panel with "
            f"{compiled.n_defects} fixed sub-pixels, then {iterations} clipped SART iteration(s).")
-    outputs = [float_tensor(output, (H, W, 3))]
-    if iterations:
-        g.op("Identity", "frame", output="frame_out")
-        outputs.append(float_tensor("frame_out", (H, W, 3)))
-    model = g.model("defectfix_compiled", [float_tensor("frame", (H, W, 3))], outputs, opset=opset, doc=doc,
-                    metadata=metadata)
-    if not iterations:
-        return model
+    return g.model("defectfix_compiled", [float_tensor("frame", (H, W, 3))], [float_tensor("next_panel", (H, W, 3))],
+                   opset=opset, doc=doc, metadata=metadata)
 
-    from onnx import compose
 
-    _, matrix = compiled._operator_for(projection)  # checks it is the compiled-for P
-    # The SART model only needs M = rows of P (a stacked P included): its retina as (M, 1).
-    sart = sart_model(matrix, panel_shape=(H, W), retina_shape=(int(matrix.shape[0]), 1), fixed_mask=compiled.fixed_mask,
-                      fixed_values=compiled.fixed_values, iterations=int(iterations),
-                      relaxation=compiled.relaxation, weights=compiled.weights, target="panel",
-                      opset=opset, growth=growth)
-    # The SART graph's own names get a prefix (its inputs and output keep theirs).
-    sart = compose.add_prefix(sart, "sart_", rename_inputs=False, rename_outputs=False)
-    del model.metadata_props[:], sart.metadata_props[:]  # merge_models refuses differing ones: set below
-    merged = compose.merge_models(model, sart, io_map=[("compiled_panel", "panel"), ("frame_out", "target")],
-                                  outputs=["next_panel"], doc_string=doc)
-    del merged.metadata_props[:]
-    for key, value in metadata.items():
-        entry = merged.metadata_props.add()
-        entry.key, entry.value = f"defectfix.{key}", str(value)
-    return merged
+def sart_support(matrix, changed_pixels: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where ``iterations`` SART iterations from a start that differs from m0 on some pixels act.
 
+    With the target ``P m0``, the residual ``P (x - m0)`` is nonzero only on the rows of P that
+    touch a pixel where ``x`` differs from m0, and an iteration changes only the pixels those
+    rows touch. From the pixels ``T_0`` the compiled step changed: ``B_i`` = rows touching
+    ``T_i``, ``T_{i+1} = T_i + pixels of B_i``.
+
+    Parameters
+    ----------
+    matrix : scipy sparse, shape (M, N)
+        P.
+    changed_pixels : ndarray of int
+        ``T_0``.
+    iterations : int
+        k >= 1.
+
+    Returns
+    -------
+    pixels : ndarray of int64
+        ``T_k`` restricted to the pixels SART can move (a positive column sum), increasing.
+    rows : ndarray of int64
+        ``B_{k-1}``, increasing: every residual of the k iterations lives there, and every
+        column of these rows lies in ``pixels`` or is never moved.
+    """
+    import scipy.sparse as sp
+
+    csr = sp.csr_array(matrix)
+    csc = sp.csc_array(csr)
+    pixels = np.zeros(csr.shape[1], dtype=bool)
+    pixels[np.asarray(changed_pixels, dtype=np.int64)] = True
+    rows = np.zeros(csr.shape[0], dtype=bool)
+    for _ in range(iterations):
+        rows = np.asarray(csc @ pixels.astype(np.float32)) > 0
+        pixels |= np.asarray(csr.T @ rows.astype(np.float32)) > 0
+    active = np.asarray(csc.sum(axis=0)).reshape(-1) > 0
+    return np.flatnonzero(pixels & active), np.flatnonzero(rows)
+
+
+def _local_sart(g, compiled: CompiledCorrection, matrix, frame: str, start: str, iterations: int,
+                growth: float) -> str:
+    """Nodes of ``iterations`` clipped SART iterations from ``start`` (flat) on their support only.
+
+    Equal to full-panel SART towards ``P m0`` (:func:`defectfix.compiled.clipped_sart`) for a
+    frame in [0, 1] (outside the support the start is the frame itself, clamped: no residual,
+    no change): :func:`sart_support` gives the pixels T and rows B; the residual is
+    ``P_BT (x_T - m0_T)``, which needs no target product, the weights are the whole P's
+    (:func:`solvers.sart_weights`), and the result is scattered into the start. At class IV the
+    support holds about a third of P's entries, at 10x about nine tenths (docs/compiled.md).
+    """
+    import scipy.sparse as sp
+    import solvers
+
+    from ..deploy.onnx_graph import gather_layout
+
+    csr = sp.csr_array(matrix, dtype=np.float32)
+    N = csr.shape[1]
+    mask_flat = compiled.fixed_mask.reshape(N, 3)
+    w, v = solvers.sart_weights(solvers.SparseOperator(csr, dtype=np.float64), dtype=np.float64,
+                                free_mask=~mask_flat if compiled.weights == "free" else None)
+    changed = np.unique(np.concatenate([compiled.rows, compiled.defect_index]) // 3)
+    pixels, rows = sart_support(csr, changed, iterations)
+    if not pixels.size or not rows.size:
+        return start
+    sub = csr[rows][:, pixels]
+    step = (compiled.relaxation * np.asarray(v, dtype=np.float64).reshape(-1)[pixels]).astype(np.float32)
+    transpose = sp.csr_array(sub.T)
+    scaled = sp.csr_array((transpose.data * np.repeat(step, np.diff(transpose.indptr)), transpose.indices,
+                           transpose.indptr), shape=transpose.shape)  # lambda v_n folded into row n of P^T
+    order = gather_layout(scaled, growth=growth).lines       # the sub-vector's pixel order
+    if order.size != pixels.size:
+        raise AssertionError("a support pixel has no row in the support's rows")
+    position = np.empty(pixels.size, dtype=np.int64)
+    position[order] = np.arange(order.size)
+    forward = gather_layout(sub, index_map=position, growth=growth)
+    row_position = np.full(rows.size, -1, dtype=np.int64)
+    row_position[forward.lines] = np.arange(forward.lines.size)
+    backward = gather_layout(scaled, index_map=row_position, growth=growth)
+    n, L = order.size, forward.lines.size
+    entries = (pixels[order][None, :] * 3 + np.arange(3)[:, None]).reshape(-1)  # channel-major
+    table = g.const("support_entries", entries.astype(np.int32))
+    x = g.op("GatherElements", start, table, axis=0, name="support_start")
+    m0 = g.op("GatherElements", frame, table, axis=0, name="support_frame")
+    fixed = compiled.fixed_mask.reshape(-1)[entries]
+    stuck = compiled.fixed_values.reshape(-1)[entries]
+    low = g.const("support_lower", np.where(fixed, stuck, 0.0).astype(np.float32))
+    high = g.const("support_upper", np.where(fixed, stuck, 1.0).astype(np.float32))
+    row_weights = np.broadcast_to(np.asarray(w, dtype=np.float64)[rows], (rows.size, 3))[forward.lines]
+    row_weights = g.const("support_row_weights", np.ascontiguousarray(row_weights.T, dtype=np.float32))
+    for k in range(1, iterations + 1):
+        change = g.op("Sub", x, m0, name=f"it{k}_change")
+        residual = g.product(forward, change, 3, n, f"it{k}_P", "P")        # P (x - m0) on B
+        weighted = g.op("Mul", residual, row_weights, name=f"it{k}_weighted")
+        weighted = g.op("Reshape", weighted, g.shape(3 * L), name=f"it{k}_weighted_flat")
+        correction = g.op("Reshape", g.product(backward, weighted, 3, L, f"it{k}_PT", "PT"), g.shape(3 * n),
+                          name=f"it{k}_correction")
+        x = g.op("Sub", x, correction, name=f"it{k}_update")
+        x = g.op("Min", g.op("Max", x, low, name=f"it{k}_low"), high, name=f"it{k}_fixed")
+    return g.op("ScatterElements", start, table, x, axis=0, name="iterated_flat")
 
 
 def write_compiled_models(projection, defects, out_dir, *, hops: int = 30, iterations: int = MAX_ITERATIONS,
