@@ -110,7 +110,7 @@ def evaluate_compiled(compiled: CompiledCorrection, projection, geometry, views:
 
 
 def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=None, geometry=None,
-                            views: dict | None = None, iterations=(0, 2)) -> dict:
+                            views: dict | None = None, iterations=(0, 2), extra: dict | None = None) -> dict:
     """Save the operator to ``path`` and its summary to ``path`` + ``.json``.
 
     Parameters
@@ -123,6 +123,8 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
     views : dict of str to ndarray, optional
         Test images to evaluate on (:func:`evaluate_compiled`); none: size only.
     iterations : sequence of int
+    extra : dict, optional
+        More entries of the summary (e.g. a batch's resume key).
 
     Returns
     -------
@@ -150,6 +152,7 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
 
             raise CompiledCorrectionError("evaluating an artifact on views needs projection= and geometry=")
         summary.update(evaluate_compiled(compiled, projection, geometry, views, iterations=iterations))
+    summary.update(extra or {})
     summary["write_seconds"] = time.perf_counter() - start
     meta = path.with_name(path.name + ".json")
     tmp = meta.with_name(meta.name + f".{os.getpid()}.tmp")
