@@ -826,3 +826,272 @@ def test_property_classify_matches_brute_force(case):
     again = DefectMap.from_arrays(mask, values)
     np.testing.assert_array_equal(again.fixed_mask, mask)
     np.testing.assert_array_equal(again.fixed_values, values)
+
+
+# ---- the whole-list (vectorised) readers against the per-entry check ---------------------------
+#
+# DefectMap.from_columns, the constructor and the JSON / CSV readers check a whole entry list with
+# NumPy and fall back to the per-entry check only when that fails. The oracle here is the
+# per-entry path itself (the fast checks switched off) plus the normal form written out by hand.
+
+CHANNEL_FORMS = {0: (0, "r", "R", " r ", "0"), 1: (1, "g", "G", "g ", "1"), 2: (2, "b", "B", " 2")}
+"""Every accepted spelling of each channel."""
+
+
+def per_entry_only():
+    """A context in which every reader takes the per-entry path."""
+    from contextlib import ExitStack
+    from unittest import mock
+
+    from defectfix.defects import io as defects_io
+    from defectfix.defects import model as defects_model
+
+    stack = ExitStack()
+    stack.enter_context(mock.patch.object(defects_model, "_normalise_columns", return_value=None))
+    stack.enter_context(mock.patch.object(defects_io, "_json_columns", return_value=None))
+    stack.enter_context(mock.patch.object(defects_io, "_csv_columns", return_value=None))
+    return stack
+
+
+@st.composite
+def raw_entry_lists(draw, max_side=24, max_pixels=20):
+    """(width, height, raw entries, normal form): valid entries of every type in every form.
+
+    Each drawn pixel gets a hot or dead defect or stuck sub-pixels on some of its channels;
+    fields take each accepted form (channel letters in any case and spacing, digit strings,
+    NumPy integers, the implied state of a hot or dead pixel); the list is shuffled. The normal
+    form is the (x, y, type, channel, state) tuples in raster order, written from the draw.
+    """
+    width, height = draw(st.integers(1, max_side)), draw(st.integers(1, max_side))
+    pixels = draw(st.lists(st.tuples(st.integers(0, width - 1), st.integers(0, height - 1)),
+                           max_size=max_pixels, unique=True))
+    entries, normal = [], []
+    # NumPy integers send a whole list down the per-entry path: only in some lists
+    numpy_forms = draw(st.sampled_from([False, False, False, True]))
+    as_int = st.sampled_from([int, int, np.int64, np.int32] if numpy_forms else [int])
+    for x, y in pixels:
+        kind = draw(st.sampled_from([1, 2, 3]))
+        fx, fy = draw(as_int)(x), draw(as_int)(y)
+        if kind != 3:
+            state = draw(st.sampled_from([None, None, 1 if kind == 1 else 0]))
+            entries.append((fx, fy, draw(as_int)(kind), None, state))
+            normal.append((x, y, kind, None, None))
+            continue
+        channels = draw(st.sets(st.integers(0, 2), min_size=1))
+        for channel in channels:
+            state = draw(st.integers(0, 1))
+            form = draw(st.sampled_from(CHANNEL_FORMS[channel]))
+            entries.append((fx, fy, 3, form, draw(as_int)(state)))
+            normal.append((x, y, 3, channel, state))
+    order = draw(st.permutations(range(len(entries))))
+    return width, height, [entries[i] for i in order], sorted(normal, key=lambda e: (e[1], e[0], e[3] or 0))
+
+
+BAD_FIELDS = [
+    ("x", lambda w, h: w), ("x", lambda w, h: -1), ("y", lambda w, h: h), ("x", lambda w, h: 1.0),
+    ("x", lambda w, h: True), ("x", lambda w, h: "3"), ("type", lambda w, h: 4),
+    ("type", lambda w, h: 0), ("type", lambda w, h: 3.0), ("channel", lambda w, h: 3),
+    ("channel", lambda w, h: "x"), ("channel", lambda w, h: ""), ("channel", lambda w, h: True),
+    ("channel", lambda w, h: 1.0), ("state", lambda w, h: 2), ("state", lambda w, h: "1"),
+    ("state", lambda w, h: True), ("state", lambda w, h: -1), ("state", lambda w, h: 10**30),
+    ("x", lambda w, h: 2**70),
+]
+"""A field and a bad value for it (out of range, wrong type, bool, float, text)."""
+
+
+@st.composite
+def maybe_bad_entry_lists(draw):
+    """Raw entries, each possibly with a bad field, a hot/dead state contradiction, a channel on
+    a hot/dead pixel, a missing type 3 channel or state, or a repeated entry."""
+    width, height, entries, _ = draw(raw_entry_lists(max_side=12, max_pixels=10))
+    entries = [list(e) for e in entries]
+    names = ("x", "y", "type", "channel", "state")
+    for _ in range(draw(st.sampled_from([0, 1, 1, 1, 2]))):
+        if not entries:
+            break
+        i = draw(st.integers(0, len(entries) - 1))
+        choice = draw(st.integers(0, len(BAD_FIELDS) + 3))
+        if choice < len(BAD_FIELDS):
+            name, bad = BAD_FIELDS[choice]
+            entries[i][names.index(name)] = bad(width, height)
+        elif choice == len(BAD_FIELDS):
+            entries.append(list(entries[i]))  # the same sub-pixel twice
+        elif choice == len(BAD_FIELDS) + 1:
+            entries[i][3] = 0  # a channel on a hot or dead pixel, or a plain change on type 3
+        elif choice == len(BAD_FIELDS) + 2:
+            entries[i][4] = {1: 0, 2: 1}.get(entries[i][2], None)  # contradicts hot / dead
+        else:
+            entries[i][draw(st.sampled_from([3, 4]))] = None
+    return width, height, [tuple(e) for e in entries]
+
+
+def outcome(build):
+    """The map `build()` returns, or the message of the DefectMapError it raises."""
+    try:
+        return build()
+    except DefectMapError as error:
+        return f"error: {error}"
+
+
+def as_plain_tuples(dm):
+    return [(d.x, d.y, d.type, d.channel, d.state) for d in dm.defects]
+
+
+@settings(max_examples=200, deadline=None)
+@given(raw_entry_lists())
+def test_property_whole_list_check_equals_per_entry_check_on_valid_maps(case):
+    width, height, entries, normal = case
+    columns = list(zip(*entries)) if entries else [()] * 5
+    fast = DefectMap.from_columns(width, height, *columns)
+    built = DefectMap(width, height, [Defect(*e) for e in entries])
+    records = DefectMap.from_records(width, height, entries)
+    with per_entry_only():
+        slow = DefectMap(width, height, [Defect(*e) for e in entries])
+    assert as_plain_tuples(fast) == normal  # the hand-written normal form
+    assert fast == built == records == slow
+    for dm in (fast, built, records):
+        assert all(type(v) is int or v is None for d in dm.defects for v in vars(d).values())
+        mask, values = loop_arrays(dm)
+        np.testing.assert_array_equal(dm.fixed_mask, mask)
+        np.testing.assert_array_equal(dm.fixed_values, values)
+
+
+@settings(max_examples=300, deadline=None)
+@given(maybe_bad_entry_lists())
+def test_property_whole_list_check_names_the_same_bad_entry(case):
+    width, height, entries = case
+    columns = list(zip(*entries)) if entries else [()] * 5
+    fast = outcome(lambda: DefectMap.from_columns(width, height, *columns))
+    built = outcome(lambda: DefectMap(width, height, [Defect(*e) for e in entries]))
+    with per_entry_only():
+        slow = outcome(lambda: DefectMap(width, height, [Defect(*e) for e in entries]))
+    assert fast == built == slow
+
+
+MUTATIONS = [(name, bad(5, 4)) for name, bad in BAD_FIELDS] + [
+    ("channel", 0), ("channel", None), ("state", None), ("state", 0), ("state", 1),
+]
+"""Bad values, and values bad on some types only (a channel on a hot pixel, no state on type 3)."""
+BASE_ENTRIES = [(1, 1, 1, None, None), (2, 1, 2, None, 0), (3, 2, 3, "g", 1), (0, 0, 3, 2, 0),
+                (4, 3, 3, " R", 1)]
+
+
+@pytest.mark.parametrize("index", range(len(BASE_ENTRIES)))
+@pytest.mark.parametrize(("name", "value"), MUTATIONS)
+def test_every_bad_field_on_every_type_gets_the_per_entry_message(name, value, index):
+    entries = [list(e) for e in BASE_ENTRIES]
+    entries[index][("x", "y", "type", "channel", "state").index(name)] = value
+    columns = list(zip(*entries))
+    fast = outcome(lambda: DefectMap.from_columns(5, 4, *columns))
+    with per_entry_only():
+        slow = outcome(lambda: DefectMap.from_columns(5, 4, *columns))
+    assert fast == slow
+    text = json_text(5, 4, entries)
+    fast = outcome(lambda: DefectMap.from_bytes(text, "json"))
+    with per_entry_only():
+        assert outcome(lambda: DefectMap.from_bytes(text, "json")) == fast
+
+
+def json_text(width, height, entries):
+    """A JSON map of raw entries (type 1 and 2 entries without channel / state keys at times)."""
+    def entry(e):
+        out = {"x": e[0], "y": e[1], "type": e[2]}
+        if e[3] is not None or e[2] == 3:
+            out["channel"] = e[3]
+        if e[4] is not None or e[2] == 3:
+            out["state"] = e[4]
+        return out
+    plain = [tuple(v.item() if isinstance(v, np.generic) else v for v in e) for e in entries]
+    return json.dumps({"width": width, "height": height, "defects": [entry(e) for e in plain]})
+
+
+def csv_text(width, height, entries, spaces):
+    lines = [f"# width={width}", "x, y, type, channel, state", f"#height = {height}", ""]
+    for e in entries:
+        fields = ["" if v is None else str(v) for v in e]
+        lines.append(spaces.join(fields))
+    return "\n".join(lines) + "\n"
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(maybe_bad_entry_lists(), raw_entry_lists().map(lambda c: c[:3])),
+       st.sampled_from([",", " , ", ",\t"]))
+def test_property_json_and_csv_readers_equal_their_per_line_reading(case, separator):
+    width, height, entries = case
+    plain = [tuple(v.item() if isinstance(v, np.generic) else v for v in e) for e in entries]
+    for fmt, text in (("json", json_text(width, height, plain)),
+                      ("csv", csv_text(width, height, plain, separator))):
+        fast = outcome(lambda: DefectMap.from_bytes(text.encode(), fmt))
+        with per_entry_only():
+            slow = outcome(lambda: DefectMap.from_bytes(text.encode(), fmt))
+        assert fast == slow, (fmt, text)
+
+
+def test_csv_and_json_fall_back_for_forms_only_the_per_line_reader_takes():
+    csv = '# width=4\n# height=3\nx,y,type,channel,state\n"1",2,3,"g",1\n0,0,1,,\n'
+    assert DefectMap.from_bytes(csv, "csv") == DefectMap(4, 3, [Defect.stuck(1, 2, 1, 1),
+                                                               Defect.hot(0, 0)])
+    data = {"width": 4, "height": 3, "defects": [{"x": 1, "y": 2, "type": 2}, [0, 0, 1]]}
+    with pytest.raises(DefectMapError, match="defect #1: expected an object, got list"):
+        DefectMap.from_json_dict(data)
+    data["defects"][1] = {"x": 0, "y": 0, "type": 3, "channel": "r"}
+    with pytest.raises(DefectMapError, match="defect #1: missing key 'state' of a type 3 defect"):
+        DefectMap.from_json_dict(data)
+
+
+def loop_from_arrays(mask, values):
+    """Independent reference of DefectMap.from_arrays: one pixel at a time, in raster order."""
+    entries = []
+    height, width = mask.shape[:2]
+    for y in range(height):
+        for x in range(width):
+            fixed = [c for c in range(3) if mask[y, x, c]]
+            stuck_at = [int(values[y, x, c]) for c in fixed]
+            if len(fixed) == 3 and stuck_at in ([1, 1, 1], [0, 0, 0]):
+                entries.append((x, y, 1 if stuck_at[0] == 1 else 2, None, None))
+            else:
+                entries.extend((x, y, 3, c, s) for c, s in zip(fixed, stuck_at))
+    return entries
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(1, 20), st.integers(1, 20), st.data())
+def test_property_from_arrays_and_png_equal_a_per_pixel_loop(width, height, data):
+    # A mostly-good panel with whole-pixel and single sub-pixel faults, of mixed values.
+    codes = data.draw(st.lists(st.sampled_from([128] * 6 + [0, 255]), min_size=height * width * 3,
+                               max_size=height * width * 3))
+    image = np.array(codes, dtype=np.uint8).reshape(height, width, 3)
+    for y, x in data.draw(st.lists(st.tuples(st.integers(0, height - 1), st.integers(0, width - 1)),
+                                   max_size=4)):
+        image[y, x] = data.draw(st.sampled_from([0, 255]))  # a hot or dead pixel
+    mask, values = image != 128, (image == 255).astype(data.draw(st.sampled_from([np.float32, bool,
+                                                                                 np.uint8])))
+    dm = DefectMap.from_arrays(mask, values)
+    assert as_plain_tuples(dm) == loop_from_arrays(mask, values)
+    png = iio.imwrite("<bytes>", image, plugin="pillow", extension=".png")
+    assert DefectMap.from_bytes(png, "png") == dm
+    np.testing.assert_array_equal(dm.fixed_mask, mask)
+    np.testing.assert_array_equal(dm.fixed_values, values.astype(np.float32))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 12), st.data())
+def test_property_from_arrays_names_the_first_bad_value_in_raster_order(width, height, data):
+    mask = np.array(data.draw(st.lists(st.booleans(), min_size=height * width * 3,
+                                       max_size=height * width * 3))).reshape(height, width, 3)
+    values = np.zeros((height, width, 3))
+    bad = data.draw(st.lists(st.tuples(st.integers(0, height - 1), st.integers(0, width - 1),
+                                       st.integers(0, 2), st.sampled_from([0.5, -1.0, 2.0])),
+                             min_size=1, max_size=3))
+    for y, x, c, v in bad:
+        values[y, x, c] = v
+    wrong = mask & (values != 0) & (values != 1)
+    if not wrong.any():
+        DefectMap.from_arrays(mask, values)
+        return
+    y, x, c = np.argwhere(wrong)[0]
+    message = (f"fixed value {float(values[y, x, c])!r} at x={x}, y={y}, channel {'rgb'[c]} is neither "
+               "0 (stuck off) nor 1 (stuck on)")
+    with pytest.raises(DefectMapError) as raised:
+        DefectMap.from_arrays(mask, values)
+    assert str(raised.value) == message

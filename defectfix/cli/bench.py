@@ -65,11 +65,16 @@ def accuracy(
 
 
 def batch(
-    panels: int = typer.Option(8, min=1, help="Panels in the lot."),
+    panels: int = typer.Option(16, min=1, help="Panels in the lot (enough that worker start-up does not "
+                                               "dominate)."),
     iterations: int = typer.Option(30, min=1, help="SART iterations."),
     rounds: int = typer.Option(2, min=1, help="Interleaved rounds; each backend's fastest is kept."),
     small: bool = typer.Option(False, "--small", help="A 160 x 90 panel instead of the prototype (seconds)."),
     out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+    baseline: Optional[Path] = typer.Option(None, "--baseline", exists=True, dir_okay=False,
+                                            help="An earlier batch.csv, shown as 'before' beside this run."),
+    note: Optional[list[str]] = typer.Option(None, "--note", help="A line for batch.md, e.g. what 'before' "
+                                                                  "is (repeatable)."),
 ):
     """Panels per minute for 1 and 2 pool workers and a 2-worker Dask LocalCluster, and the
     cost per panel split into P reuse, correction and I/O."""
@@ -81,6 +86,7 @@ def batch(
         geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
     out_dir = _results_dir(out)
     run_batch_benchmark(out_dir, panels=panels, iterations=iterations, geometry=geometry, rounds=rounds,
+                        baseline=baseline, notes=tuple(note or ()),
                         progress=lambda name: typer.echo(f"running {name} ...", err=True))
     typer.echo((Path(out_dir) / "batch.md").read_text())
     typer.echo(f"wrote {out_dir}/batch.csv, batch.md")
