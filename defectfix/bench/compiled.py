@@ -192,7 +192,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                         panel, seconds = _timed(lambda: compiled.apply(m0, iterations=k), repeats)
                         record(f"compiled + {k}", panel, seconds)
 
-    onnx_rows = _onnx_timing(onnx_case, frames, repeats=3 if quick else 7) if onnx_case else []
+    onnx_rows = _onnx_timing(onnx_case, frames, repeats=7 if quick else 15) if onnx_case else []
     _write_csv(out_dir / "compiled_onnx.csv", onnx_rows)
     tradeoff = _tradeoff(geometry, config, frames, hops)
     summary = _summary(rows)
@@ -279,13 +279,21 @@ def _onnx_timing(case, frames, *, repeats) -> list:
             start = time.perf_counter()
             session.run(None, feeds)
             times[method].append(time.perf_counter() - start)
+    from ..compiled.onnx_graph import sart_support
+
+    changed = np.unique(np.concatenate([compiled.rows, compiled.defect_index]) // 3)
+    pixels, support_rows = sart_support(projection.matrix, changed, max(COMPILED_ITERATIONS))
+    support_nnz = projection.matrix.tocsr()[support_rows][:, pixels].nnz if support_rows.size else 0
+    support = {"support_pixel_share": pixels.size / (H * W),
+               "support_row_share": support_rows.size / projection.matrix.shape[0],
+               "support_nnz_share": support_nnz / projection.matrix.nnz}
     out = []
     for method, (session, _, panel, size) in sessions.items():
         mean, worst = score(panel)
         out.append({"pupils": "center", "density": density, "seed": seed, "image": name, "method": method,
                     "psnr_db_mean": mean, "frame_ms": 1e3 * statistics.median(times[method]),
                     "model_megabytes": size / 1e6, "repeats": repeats,
-                    "threads": session.get_session_options().intra_op_num_threads or "default"})
+                    "threads": session.get_session_options().intra_op_num_threads or "default", **support})
     return out
 
 
@@ -403,11 +411,16 @@ def _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, o
                       f"PSNR: {'met' if ok else 'not met'})."]
             comp0, sart2 = by.get("compiled + 0"), by.get("SART 2")
             if comp0 and sart2:
-                lines += ["", f"Breakdown: the compiled step alone (compiled + 0) takes {comp0['frame_ms']:.1f} ms; "
-                          f"the 2-iteration SART model (its set-up P m0 and two iterations over the whole panel) "
-                          f"takes {sart2['frame_ms']:.1f} ms, so compiled + 2 can be at most "
-                          f"{sart5['frame_ms'] / sart2['frame_ms']:.2f}x faster than SART 5 however cheap the "
-                          "compiled step is."]
+                lines += ["", f"Breakdown: the compiled step alone (compiled + 0) takes {comp0['frame_ms']:.1f} ms, "
+                          f"its two SART iterations (compiled + 2 minus compiled + 0) "
+                          f"{comp2['frame_ms'] - comp0['frame_ms']:.1f} ms on their support "
+                          f"({100 * comp2['support_pixel_share']:.0f} % of the pixels, "
+                          f"{100 * comp2['support_row_share']:.0f} % of the rows and "
+                          f"{100 * comp2['support_nnz_share']:.0f} % of the entries of P), against "
+                          f"{sart2['frame_ms']:.1f} ms for the 2-iteration SART model over the whole panel "
+                          f"(set-up P m0 included) and {sart5['frame_ms']:.1f} ms for SART 5. The fewer of P's "
+                          "entries the support holds (fewer defects), the cheaper the iterations after the "
+                          "compiled step."]
     lines += ["", "## Trade-off: window radius and drop tolerance (single pupil, "
               f"{tradeoff[0]['density'] if tradeoff else ''}, seed {config['seeds'][0]}; medians over images)", "",
               "| vary | value | compile (s) | entries | MB | error bound (V-norm) | compiled + 0 | compiled + 2 |",
