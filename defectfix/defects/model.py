@@ -342,7 +342,7 @@ class DefectMap:
 
     See Also
     --------
-    DefectMap.simulate, DefectMap.from_arrays, DefectMap.read
+    DefectMap.simulate, DefectMap.from_columns, DefectMap.from_arrays, DefectMap.read
 
     Examples
     --------
