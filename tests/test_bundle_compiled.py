@@ -14,7 +14,7 @@ import pytest
 
 from defectfix.compiled import CompiledCorrection, compile_correction
 from defectfix.defects import DefectMap
-from defectfix.deploy import BundleError, FrameLoop, load_bundle, run_runtime, write_bundle
+from defectfix.deploy import BundleError, FrameLoop, load_bundle, write_bundle
 from defectfix.pupils import projection_for
 
 from conftest import smooth_view

@@ -6,8 +6,6 @@ its 'defective' PSNR equals the job's own uncorrected metric (a separate code pa
 per-pupil cases), and the compiled step improves on it.
 """
 
-import io
-import json
 
 import numpy as np
 import pytest

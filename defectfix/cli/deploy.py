@@ -210,7 +210,8 @@ def register(app: typer.Typer) -> None:
             table.add_row(*(str(row[c]) if c == "frame" else f"{row[c]:.2f}" for c in columns))
         out.print(table)
         out.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
-                      f"resample {summary['resample_ms']:.1f} ms, SART {summary['sart_ms']:.1f} ms; "
+                      f"resample {summary['resample_ms']:.1f} ms, "
+                      f"{'compiled' if report.mode == 'compiled' else 'SART'} {summary['sart_ms']:.1f} ms; "
                       "first frame left out)")
 
 
