@@ -526,3 +526,15 @@ def test_onnx_iterations_on_their_support_equal_full_panel_sart(small_projection
     np.testing.assert_allclose(out, expected, atol=2e-5, rtol=0)
     changed_by_sart = np.flatnonzero(np.any(np.abs(expected - compiled.apply(frame)) > 1e-7, axis=2).reshape(-1))
     assert changed_by_sart.size and np.isin(changed_by_sart, pixels).all()
+
+
+def test_public_names():
+    import defectfix
+    import defectfix.compiled
+    import defectfix.errors
+
+    assert defectfix.compile_correction is defectfix.compiled.compile_correction
+    assert defectfix.CompiledCorrection is defectfix.compiled.CompiledCorrection
+    assert defectfix.compiled.CompiledCorrectionError is defectfix.errors.CompiledCorrectionError
+    assert issubclass(defectfix.errors.CompiledCorrectionError, defectfix.errors.DefectfixError)
+    assert {"compile_correction", "CompiledCorrection"} <= set(defectfix.__all__)
