@@ -1095,3 +1095,19 @@ def test_property_from_arrays_names_the_first_bad_value_in_raster_order(width, h
     with pytest.raises(DefectMapError) as raised:
         DefectMap.from_arrays(mask, values)
     assert str(raised.value) == message
+
+
+@pytest.mark.parametrize("fmt, text, message", [
+    ("csv", "# width=160\n# height=90\nx,y,type,channel,state\n" + "1" * 5000 + ",2,1,,\n",
+     "line 4: x='" + "1" * 40 + "...' is not an integer of at most 18 digits"),
+    ("csv", "# width=" + "1" * 5000 + "\n# height=90\nx,y,type,channel,state\n1,2,1,,\n",
+     "line 1: width='" + "1" * 40 + "...' is not an integer of at most 18 digits"),
+    ("json", '{"width": ' + "1" * 5000 + ', "height": 90, "defects": []}',
+     "malformed JSON: Exceeds the limit"),
+])
+def test_numbers_too_long_for_int_conversion_are_a_defect_map_error(fmt, text, message):
+    # Python refuses int() of more than 4,300 digits with a bare ValueError; a service
+    # receiving such a file must answer with the map's own error, not a 500.
+    with pytest.raises(DefectMapError) as caught:
+        DefectMap.from_bytes(text.encode(), fmt)
+    assert message in str(caught.value)

@@ -283,6 +283,8 @@ def _parse_json(map_type, text, *, width, height):
         ) from None
     except RecursionError:  # the stdlib decoder recurses once per nested array or object
         raise DefectMapError("malformed JSON: nested too deeply for a defect map") from None
+    except ValueError as error:  # e.g. an integer of more than 4,300 digits
+        raise DefectMapError(f"malformed JSON: {error}") from None
     return from_json_dict(map_type, data, width=width, height=height)
 
 
@@ -298,18 +300,21 @@ def _csv_text(defect_map):
     return out.getvalue()
 
 
-_CSV_INT = re.compile(r"[+-]?\d+")
+# At most 18 digits: every valid field fits an int64, and Python refuses to convert strings of
+# more than 4,300 digits with a plain ValueError.
+_CSV_INT = re.compile(r"[+-]?\d{1,18}")
 _SIZE_COMMENT = re.compile(r"#\s*(width|height)\s*[=:]\s*(.*?)\s*$", re.IGNORECASE)
 
 
 def _csv_int(text, name, lineno):
     text = text.strip()
     if not _CSV_INT.fullmatch(text):
-        raise DefectMapError(f"line {lineno}: {name}={text!r} is not an integer")
+        shown = text if len(text) <= 40 else text[:40] + "..."
+        raise DefectMapError(f"line {lineno}: {name}={shown!r} is not an integer of at most 18 digits")
     return int(text)
 
 
-_CSV_INT_LINES = re.compile(r"[+-]?\d+(?:\n[+-]?\d+)*")
+_CSV_INT_LINES = re.compile(r"[+-]?\d{1,18}(?:\n[+-]?\d{1,18})*")
 """Integers one per line: a whole column of stripped CSV fields checked by one match."""
 
 
