@@ -1099,9 +1099,9 @@ def test_property_from_arrays_names_the_first_bad_value_in_raster_order(width, h
 
 @pytest.mark.parametrize("fmt, text, message", [
     ("csv", "# width=160\n# height=90\nx,y,type,channel,state\n" + "1" * 5000 + ",2,1,,\n",
-     "line 4: x='" + "1" * 40 + "...' is not an integer of at most 18 digits"),
+     "line 4: x='" + "1" * 40 + "...' is not an integer of at most 4,000 digits"),
     ("csv", "# width=" + "1" * 5000 + "\n# height=90\nx,y,type,channel,state\n1,2,1,,\n",
-     "line 1: width='" + "1" * 40 + "...' is not an integer of at most 18 digits"),
+     "line 1: width='" + "1" * 40 + "...' is not an integer of at most 4,000 digits"),
     ("json", '{"width": ' + "1" * 5000 + ', "height": 90, "defects": []}',
      "malformed JSON: Exceeds the limit"),
 ])

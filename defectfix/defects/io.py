@@ -300,9 +300,9 @@ def _csv_text(defect_map):
     return out.getvalue()
 
 
-# At most 18 digits: every valid field fits an int64, and Python refuses to convert strings of
-# more than 4,300 digits with a plain ValueError.
-_CSV_INT = re.compile(r"[+-]?\d{1,18}")
+# At most 4,000 digits: Python refuses to convert strings of more than 4,300 digits with a
+# bare ValueError, and no valid field comes near that.
+_CSV_INT = re.compile(r"[+-]?\d{1,4000}")
 _SIZE_COMMENT = re.compile(r"#\s*(width|height)\s*[=:]\s*(.*?)\s*$", re.IGNORECASE)
 
 
@@ -310,11 +310,11 @@ def _csv_int(text, name, lineno):
     text = text.strip()
     if not _CSV_INT.fullmatch(text):
         shown = text if len(text) <= 40 else text[:40] + "..."
-        raise DefectMapError(f"line {lineno}: {name}={shown!r} is not an integer of at most 18 digits")
+        raise DefectMapError(f"line {lineno}: {name}={shown!r} is not an integer of at most 4,000 digits")
     return int(text)
 
 
-_CSV_INT_LINES = re.compile(r"[+-]?\d{1,18}(?:\n[+-]?\d{1,18})*")
+_CSV_INT_LINES = re.compile(r"[+-]?\d{1,4000}(?:\n[+-]?\d{1,4000})*")
 """Integers one per line: a whole column of stripped CSV fields checked by one match."""
 
 
