@@ -151,3 +151,63 @@ def test_service_settings_refuse_a_bad_headroom(value, tmp_path):
                           env={**os.environ, "DEFECTFIX_CORRECTION__HEADROOM": str(value)})
     _one_error_line(proc, "bad service settings", "correction.headroom", "headroom must be a fraction")
     assert Settings(correction={"headroom": 0.05}).correction.headroom == 0.05
+
+
+# ------------------------------------------------------------------------------ batch
+
+
+def _batch(folder, out, *extra):
+    run("batch", folder / "lot", "--geometry", folder / "small.toml", "--test-images", "coffee", "--iterations", 3,
+        "--serial", "--out", folder / out, *extra)
+    panel = np.load(next((folder / out / "panels" / "p1").rglob("corrected.npy")))
+    return panel, (folder / out / "summary.csv").read_text()
+
+
+def test_batch_headroom_zero_is_the_batch_without_it_and_h_is_recorded(panel_files):
+    import csv
+    import io
+
+    (panel_files / "lot").mkdir(exist_ok=True)
+    DefectMap.simulate(160, 90, density_multiplier=100, seed=2).write(panel_files / "lot" / "p1.json")
+    plain, plain_csv = _batch(panel_files, "batch_plain")
+    zero, zero_csv = _batch(panel_files, "batch_zero", "--headroom", 0)
+    np.testing.assert_array_equal(zero, plain)
+    assert zero_csv == plain_csv
+    assert csv.DictReader(io.StringIO(plain_csv)).__next__()["headroom"] == "0.000"
+    # H = 0 keeps the resume keys: the key text of the settings as they were before the option
+    from defectfix.batch import BatchSettings
+
+    settings = BatchSettings(iterations=3)
+    assert settings.key_text() == repr((settings.geometry.key(), "sart", 3, 1e-5, "panel", [], "center", False))
+
+    def keys(out):
+        return [j["key"] for j in json.loads((panel_files / out / "manifest.json").read_text())["jobs"]]
+
+    assert keys("batch_zero") == keys("batch_plain")
+    dimmed, dimmed_csv = _batch(panel_files, "batch_dim", "--headroom", 0.1)
+    row = csv.DictReader(io.StringIO(dimmed_csv)).__next__()
+    assert row["headroom"] == "0.100" and row["status"] == "ok"
+    manifest = json.loads((panel_files / "batch_dim" / "manifest.json").read_text())
+    assert manifest["settings"]["headroom"] == 0.1
+    assert keys("batch_dim") != keys("batch_plain")  # another H is another job
+    # oracle: correct_panel on content dimmed by hand
+    from defectfix.pipeline import correct_panel
+    from defectfix.resample import resample_view
+
+    geometry = DisplayGeometry.from_file(panel_files / "small.toml")
+    defects = DefectMap.read(panel_files / "lot" / "p1.json", width=160, height=90)
+    metrics = json.loads(next((panel_files / "batch_dim" / "panels" / "p1").rglob("metrics.json")).read_text())
+    assert metrics["headroom"] == {"fraction": 0.1, "peak": pytest.approx(0.9)}
+    from defectfix.batch.jobs import load_views
+
+    view = load_views(test_images="coffee", geometry=geometry)["coffee"]
+    expected = correct_panel(view * np.float32(0.9), defects, geometry, iterations=3,
+                             panel=resample_view(view, geometry) * np.float32(0.9)).corrected_panel
+    np.testing.assert_allclose(dimmed, expected, atol=1e-6)
+
+
+def test_batch_refuses_a_bad_headroom_in_one_line(panel_files):
+    (panel_files / "lot").mkdir(exist_ok=True)
+    proc = run("batch", panel_files / "lot", "--headroom", 5, "--out", panel_files / "batch_bad", check=False)
+    _one_error_line(proc, "headroom", "5 % is 0.05")
+    assert not (panel_files / "batch_bad").exists()

@@ -83,6 +83,7 @@ def _record(job: Job, metrics: dict) -> dict:
         "psnr_corrected_vs_ideal_db": metrics["against_ideal"]["corrected"]["psnr_db"],
         "iterations": solver["iterations"],
         "kkt_residual": solver["kkt_residual"],
+        "headroom": metrics.get("headroom", {}).get("fraction", 0.0),
     }
 
 
@@ -104,7 +105,8 @@ def run_job(job: Job, context: JobContext) -> dict:
     import solvers
 
     from ..defects import DefectMap
-    from ..pipeline import correct_panel, solver_operator
+    from ..headroom import correct_with_headroom
+    from ..pipeline import solver_operator
     from ..report import json_safe, write_correction
 
     settings, geometry = context.settings, context.settings.geometry
@@ -122,9 +124,10 @@ def run_job(job: Job, context: JobContext) -> dict:
         panel = context.panel(job.view)  # resampled by a process's first job of each view
         timings["resample_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        result = correct_panel(context.views[job.view], defects, geometry, projection=context.projection,
-                               panel=panel, solver=settings.solver,
-                               iterations=settings.iterations, tol=settings.tol, target=settings.target)
+        # the undimmed m0: correct_with_headroom dims it (H = 0: correct_panel as it is)
+        result = correct_with_headroom(context.views[job.view], defects, geometry, headroom=settings.headroom,
+                                       projection=context.projection, panel=panel, solver=settings.solver,
+                                       iterations=settings.iterations, tol=settings.tol, target=settings.target)
         timings["correct_s"] = time.perf_counter() - start
         timings["solve_s"] = result.timings_s.get("solve", 0.0)
         timings["iterations_s"] = result.timings_s.get("iterations", timings["solve_s"])

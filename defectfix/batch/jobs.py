@@ -63,11 +63,16 @@ class BatchSettings:
     figures : bool
         Draw every job's retina.png (a matplotlib figure, the costliest file of a job). Off by
         default: the batch then draws it only for the worst panels its report shows.
+    headroom : float
+        Brightness headroom H (:func:`defectfix.headroom.correct_with_headroom`): content dimmed
+        into ``[0, 1 - H]`` before correction; 0 (default) is the correction without it.
 
     Raises
     ------
     ProjectionError
         For a malformed pupil spec.
+    DefectfixError
+        For a headroom outside ``[0, MAX_HEADROOM]``.
     """
 
     geometry: DisplayGeometry = field(default_factory=DisplayGeometry.prototype)
@@ -78,15 +83,20 @@ class BatchSettings:
     projection_options: dict = field(default_factory=dict)
     pupils: PupilSpec = field(default_factory=PupilSpec.center)
     figures: bool = False
+    headroom: float = 0.0
 
     def __post_init__(self):
+        from ..headroom import validate_headroom
+
         object.__setattr__(self, "pupils", parse_pupils(self.pupils))
+        object.__setattr__(self, "headroom", validate_headroom(self.headroom))
 
     def key_text(self) -> str:
         """Stable text of every setting that changes a job's outputs."""
+        # headroom only when set: batches run before it existed keep their keys
         return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
                      self.target, sorted(self.projection_options.items()), str(self.pupils),
-                     bool(self.figures)))
+                     bool(self.figures), *((("headroom", self.headroom),) if self.headroom else ())))
 
     def build_projection(self, cache_dir):
         """P for :attr:`pupils`: one pupil's, or stacked over several (:func:`projection_for`)."""
@@ -343,7 +353,8 @@ def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: di
         "format": FORMAT,
         "settings": {"geometry": settings.geometry.to_dict(), "pupils": str(settings.pupils), "solver": settings.solver,
                      "iterations": settings.iterations, "tol": settings.tol, "target": settings.target,
-                     "projection_options": settings.projection_options, "figures": settings.figures},
+                     "projection_options": settings.projection_options, "figures": settings.figures,
+                     "headroom": settings.headroom},
         "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},
         "backend": backend, "workers": workers, "counts": counts, "timings": timings,
         "jobs": [{"panel": j.panel, "view": j.view, "map": j.map_path, "key": j.key,

@@ -97,7 +97,7 @@ class BatchSummary:
 
 _CSV_COLUMNS = ("panel", "view", "map", "status", "iso_class", "type1", "type2", "type3",
                 "psnr_defective_db", "psnr_corrected_db", "psnr_gain_db", "ssim_defective",
-                "ssim_corrected", "psnr_corrected_vs_ideal_db", "iterations", "kkt_residual",
+                "ssim_corrected", "psnr_corrected_vs_ideal_db", "iterations", "kkt_residual", "headroom",
                 "pass_before", "pass_after", "error")
 
 

@@ -167,6 +167,7 @@ def _draw_report_figures(worst: list, jobs: list, context: JobContext, out_dir: 
     ``done.json`` lists, so drawing it does not disturb resume. Returns how many were drawn.
     """
     from ..defects import DefectMap
+    from ..headroom import apply_headroom
     from ..pipeline import centre_pupil, defective_panel, pupil_metrics
     from ..report import save_retina_figure
 
@@ -182,10 +183,12 @@ def _draw_report_figures(worst: list, jobs: list, context: JobContext, out_dir: 
             context.projection = context.settings.build_projection(cache_dir)
         defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
                                        height=geometry.display_height_px)
-        panel = context.panel(job.view)
+        headroom = context.settings.headroom  # the job corrected the dimmed content
+        panel = apply_headroom(context.panel(job.view), headroom)
         panels = {"defect_free": panel, "defective": defective_panel(defects, panel),
                   "corrected": np.load(folder / "corrected.npy")}
-        seen = pupil_metrics(context.views[job.view], geometry, centre_pupil(context.projection), panels)
+        seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
+                             centre_pupil(context.projection), panels)
         tmp = folder / f".retina{TMP_MARK}{os.getpid()}.png"
         save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view))
         os.replace(tmp, path)

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_geometry, out, progress
+from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_geometry, out, progress
 
 __all__ = ["register", "default_test_images"]
 
@@ -43,6 +43,7 @@ def batch(
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip jobs already done (content hash)."),
     figures: bool = typer.Option(False, "--figures/--no-figures",
                                  help="Draw every job's retina.png (default: only the report's worst panels)."),
+    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct every panel of a lot: per panel corrected.png/.npy + metrics, then summary.csv,
     summary.md and report.html (yield before/after, PSNR histogram, worst panels)."""
@@ -50,6 +51,7 @@ def batch(
 
     from ..batch import BatchSettings, YieldRule, load_views, run_batch
     from ..errors import DefectfixError
+    from ..headroom import validate_headroom
     from ..pipeline import check_solver, check_target
     from ..pupils import parse_pupils
 
@@ -62,6 +64,7 @@ def batch(
     check_solver(solver)
     check_target(target)
     parse_pupils(pupils)  # a malformed spec fails here, before any map is read
+    headroom = validate_headroom(headroom)
     backend = "serial" if serial else "dask" if (scheduler or dask_local) else "local"
     geometry = load_geometry(geometry_file)
     if image is None and test_images is None:
@@ -70,7 +73,7 @@ def batch(
         console.print(f"no --image or --test-images: correcting for the bundled test images {', '.join(names)}")
     views = load_views(image=image, test_images=test_images, geometry=geometry)
     settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target,
-                             pupils=pupils, figures=figures)
+                             pupils=pupils, figures=figures, headroom=headroom)
 
     with progress() as display:
         task = display.add_task(f"batch ({backend})", total=None)
