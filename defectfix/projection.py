@@ -133,16 +133,6 @@ class Projection:
     from_cache: bool = False
 
     @property
-    def operator(self):
-        """Deprecated: use :func:`defectfix.pipeline.solver_operator` (the same cached object).
-
-        Kept while callers switch; the optics layer itself does not pick solver kernels.
-        """
-        from .pipeline import solver_operator
-
-        return solver_operator(self)
-
-    @property
     def retina_shape(self) -> tuple:
         return tuple(self.sampling.shape)
 
@@ -590,13 +580,6 @@ class EyeboxProjection:
         if panel.shape != (H, W, 3):
             raise ProjectionError(f"panel must have shape {(H, W, 3)}, got {panel.shape}")
         return self.unstack(self.matrix @ panel.reshape(H * W, 3))
-
-    @property
-    def operator(self):
-        """Deprecated: use :func:`defectfix.pipeline.solver_operator` (the same cached object)."""
-        from .pipeline import solver_operator
-
-        return solver_operator(self)
 
 
 def build_eyebox_projection(geometry: DisplayGeometry, *, pupils=9, weights=None, progress=None,

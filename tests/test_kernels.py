@@ -22,6 +22,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 import solvers
 from defectfix import projection as projection_module
 from defectfix.errors import ProjectionError
+from defectfix.pipeline import solver_operator
 from defectfix.projection import (
     build_eyebox_projection,
     build_projection,
@@ -252,9 +253,9 @@ def test_fast_kernel_equals_scipy_on_the_prototype(prototype_projection, backend
     if backend not in solvers.available_backends():
         pytest.skip(f"the {backend} backend is not available here")
     P = prototype_projection.matrix
-    default = prototype_projection.operator
+    default = solver_operator(prototype_projection)
     assert default.backend == solvers.available_backends()[0]  # the fastest installed: native
-    assert prototype_projection.operator is default  # built once per projection
+    assert solver_operator(prototype_projection) is default  # built once per projection
     op = default.with_backend(backend)
     rng = np.random.default_rng(9)
     panel = rng.random((P.shape[1], 3), dtype=np.float32)
@@ -389,8 +390,8 @@ def test_eyebox_grid_build_and_errors(small_geometry):
 def test_eyebox_operator_is_the_fast_kernel(small_geometry):
     eyebox = build_eyebox_projection(small_geometry, pupils=4, retina_shape=(6, 8), pupil_samples=4,
                                      weights=[0.25] * 4, cache=False)
-    op = eyebox.operator
-    assert op.backend == solvers.available_backends()[0] and eyebox.operator is op
+    op = solver_operator(eyebox)
+    assert op.backend == solvers.available_backends()[0] and solver_operator(eyebox) is op
     x = np.random.default_rng(11).random((160 * 90, 3), dtype=np.float32)
     assert_allclose(op.matvec(x), eyebox.matrix @ x, rtol=1e-5, atol=1e-6)
 
@@ -403,5 +404,5 @@ def test_projection_operator_without_torch_is_scipy(small_geometry, monkeypatch)
     monkeypatch.setattr(backends, "_CHOSEN", None)
     monkeypatch.delenv(backends.ENV_VARIABLE, raising=False)
     projection = build_projection(small_geometry, retina_shape=(5, 5), cache=False)
-    assert isinstance(projection.operator, solvers.SparseOperator)
-    assert projection.operator.backend == "scipy"
+    assert isinstance(solver_operator(projection), solvers.SparseOperator)
+    assert solver_operator(projection).backend == "scipy"

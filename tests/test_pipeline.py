@@ -144,7 +144,8 @@ def test_solver_operator_is_made_once_per_projection(small_case):
 
     geometry, projection, _ = small_case
     op = solver_operator(projection)
-    assert solver_operator(projection) is op and projection.operator is op
+    assert solver_operator(projection) is op
+    assert not hasattr(projection, "operator")  # the optics layer does not pick solver kernels
     assert op.shape == projection.matrix.shape
     other = build_projection(geometry, retina_shape=(30, 50))
     assert solver_operator(other) is not op
