@@ -67,8 +67,9 @@ def solver_operator(projection):
     Returns
     -------
     solvers operator
-        :func:`solvers.kernels.fast_operator` of ``projection.matrix``: the threaded torch kernel
-        when torch is installed, else ``solvers.SparseOperator``.
+        :func:`solvers.fast_operator` of ``projection.matrix``: a ``solvers.SparseOperator`` on
+        the fastest product backend installed (the native OpenMP kernel, else torch, else scipy;
+        ``SOLVERS_BACKEND`` picks one).
     """
     key = id(projection)
     with _OPERATORS_LOCK:
