@@ -63,3 +63,24 @@ def test_every_panel_gets_its_operator_and_a_row(lot, small_geometry, tmp_path):
     other = compile_lot(discover_maps(folder), settings, views, out, projection, options={"hops": 5})
     assert not any(r["resumed"] for r in other)
     assert CompiledCorrection.load(out / "panels" / "p1" / "compiled.npz").hops == 5
+
+
+def test_batch_command_with_compiled(lot, small_geometry, tmp_path):
+    folder, maps = lot
+    (folder / "wrong.json").unlink()
+    small_geometry.to_file(tmp_path / "small.toml")
+    proc = subprocess.run([sys.executable, "-m", "defectfix", "batch", str(folder), "--geometry",
+                           str(tmp_path / "small.toml"), "--test-images", "coffee", "--iterations", "2", "--serial",
+                           "--compiled", "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stderr
+    assert "compiled.csv" in proc.stdout
+    with open(tmp_path / "out" / "compiled.csv") as handle:
+        table = {r["panel"]: r for r in csv.DictReader(handle)}
+    assert set(table) == set(maps)
+    for name, defects in maps.items():
+        summary = json.loads((tmp_path / "out" / "panels" / name / "compiled.npz.json").read_text())
+        assert summary["defective_subpixels"] == int(defects.fixed_mask.sum()) == int(table[name]["defective_subpixels"])
+        assert summary["hops"] == 30 and set(summary["psnr_db"]) == {"coffee"}
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["timings"]["compiled_s"] > 0

@@ -86,6 +86,11 @@ def compile_lot(sources, settings, views: dict, out_dir, projection, *, resume: 
     from ..errors import DefectfixError
 
     options = dict(options or {})
+    headroom = float(getattr(settings, "headroom", 0.0) or 0.0)
+    if headroom:  # scored on the dimmed content the batch corrects (defectfix.headroom)
+        from ..headroom import apply_headroom
+
+        views = {name: apply_headroom(view, headroom) for name, view in views.items()}
     out_dir = Path(out_dir)
     geometry = settings.geometry
     rows = []

@@ -44,6 +44,7 @@ def run_batch(
     resume: bool = True,
     cache_dir=None,
     progress=None,
+    compiled: dict | None = None,
 ) -> BatchSummary:
     """Correct every (panel, view) of a batch, resuming finished jobs, and write the summary.
 
@@ -78,6 +79,10 @@ def run_batch(
         Projection cache (default :func:`defectfix.projection.default_cache_dir`).
     progress : callable(done, total, record), optional
         Called once with ``record=None`` after planning, then after every job.
+    compiled : dict, optional
+        Also write every panel's compiled correction (``panels/<panel>/compiled.npz`` + ``.json``,
+        ``compiled.csv``: :func:`defectfix.batch.compiled.compile_lot`) with these options of
+        :func:`defectfix.compiled.compile_correction` (``{}``: the defaults); None: not.
 
     Returns
     -------
@@ -148,6 +153,14 @@ def run_batch(
                         removed_partial=removed, job_timings=job_timings, backend=backend,
                         workers=info["workers"],
                         timings={"projection_build_s": build_seconds, "ship_s": info["ship_seconds"]})
+    if compiled is not None:
+        from .compiled import compile_lot
+
+        start = time.perf_counter()
+        if context.projection is None:  # every job was resumed: P from the cache
+            context.projection = settings.build_projection(cache_dir)
+        compile_lot(sources, settings, views, out_dir, context.projection, resume=resume, options=compiled)
+        summary.timings["compiled_s"] = time.perf_counter() - start
     start = time.perf_counter()
     figures = _draw_report_figures(worst_records(records, worst), jobs, context, out_dir, cache_dir)
     summary.timings["report_figures"] = figures
@@ -156,6 +169,8 @@ def run_batch(
     summary.paths = write_reports(summary, out_dir, worst, manifest(
         settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
         timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings))
+    if compiled is not None:
+        summary.paths["compiled_csv"] = out_dir / "compiled.csv"
     return summary
 
 

@@ -44,6 +44,9 @@ def batch(
     figures: bool = typer.Option(False, "--figures/--no-figures",
                                  help="Draw every job's retina.png (default: only the report's worst panels)."),
     headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
+    compiled: bool = typer.Option(False, "--compiled", help="Also write each panel's compiled correction "
+                                  "(panels/<panel>/compiled.npz + .json: size, PSNR +0/+2 on the views) and "
+                                  "compiled.csv: docs/compiled.md."),
 ):
     """Correct every panel of a lot: per panel corrected.png/.npy + metrics, then summary.csv,
     summary.md and report.html (yield before/after, PSNR histogram, worst panels)."""
@@ -83,7 +86,7 @@ def batch(
 
         summary = run_batch(maps, views, out_dir, settings, backend=backend, workers=workers,
                             scheduler=scheduler, dask_local=dask_local, rule=YieldRule(pass_psnr),
-                            worst=worst, resume=resume, progress=on_job)
+                            worst=worst, resume=resume, progress=on_job, compiled={} if compiled else None)
 
     c = summary.counts
 
@@ -100,7 +103,8 @@ def batch(
     out.print(table)
     if c["errors"]:
         console.print(f"{c['errors']} job(s) failed; see {summary.paths['summary_md']}")
-    out.print(f"wrote {summary.paths['summary_csv']}, {summary.paths['summary_md']}, {summary.paths['report_html']}")
+    out.print(f"wrote {summary.paths['summary_csv']}, {summary.paths['summary_md']}, {summary.paths['report_html']}"
+              + (f", {summary.paths['compiled_csv']}" if compiled else ""))
 
 
 def register(app: typer.Typer) -> None:
