@@ -21,7 +21,8 @@ pytestmark = pytest.mark.timeout(300)
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    with running_service(tmp_path_factory.mktemp("service-compiled")) as srv:
+    with running_service(tmp_path_factory.mktemp("service-compiled"),
+                         env={"DEFECTFIX_CORRECTION__COMPILED": "true"}) as srv:
         yield srv
 
 

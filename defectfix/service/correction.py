@@ -4,13 +4,14 @@
 positions ``solve_pupils`` names (by default every configured pupil position at once: the
 eye-box-robust correction) on content dimmed by the configured brightness headroom
 (:func:`defectfix.headroom.correct_with_headroom`; none by default), evaluates that one panel at
-every configured pupil position, writes
-the first image's corrected panel and retinal images as the job's artifacts and returns the
-metrics. The artifacts also hold the panel's compiled correction for the P it was solved for
-(``compiled.npz``, what a headset's firmware would be flashed with, and ``compiled.npz.json``:
-its size and the PSNR it reaches on the job's test images; :mod:`defectfix.compiled`). It is a top-level function of picklable arguments so that any executor (a local
-process pool, a Dask cluster) can run it. Each worker process keeps the projections it built
-(P per geometry and pupil) in memory, on top of the on-disk cache.
+every configured pupil position, writes the first image's corrected panel and retinal images as
+the job's artifacts and returns the metrics. With the ``compiled`` setting the artifacts also
+hold the panel's compiled correction for the P it was solved for (``compiled.npz``, what a
+headset's firmware would be flashed with, and ``compiled.npz.json``: its size and the PSNR it
+reaches on the job's test images; :mod:`defectfix.compiled`). It is a top-level function of
+picklable arguments so that any executor (a local process pool, a Dask cluster) can run it. Each
+worker process keeps the projections it built (P per geometry and pupil) in memory, on top of
+the on-disk cache.
 """
 
 from __future__ import annotations
@@ -157,5 +158,6 @@ def run_correction(job_id: int, spec: dict) -> dict:
             first = result
     with ArtifactStore(spec["artifacts_dir"]).staging(job_id) as folder:
         _write_artifacts(folder, first)
-        _write_compiled(folder, geometry, defects, projection, seen_views)
+        if options.get("compiled", False):  # jobs stored before the setting existed: none
+            _write_compiled(folder, geometry, defects, projection, seen_views)
     return {"cases": cases, "artifact_case": 0, "seconds": time.perf_counter() - start}

@@ -47,6 +47,10 @@ class CorrectionSettings(BaseModel):
         Brightness headroom H (:mod:`defectfix.headroom`): the content is mapped into
         ``[0, 1 - H]`` before correction and every metric is against the dimmed references;
         0 (default) is the correction at full brightness.
+    compiled : bool
+        Also publish the panel's compiled correction (``compiled.npz`` and its summary, see
+        :mod:`defectfix.compiled`) as job artifacts: what a headset's firmware is flashed with.
+        Off by default: it adds several seconds per prototype job.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -60,6 +64,7 @@ class CorrectionSettings(BaseModel):
     target: Literal["panel", "ideal"] = "panel"
     solve_pupils: str = "configured"
     headroom: float = 0.0
+    compiled: bool = False
 
     @field_validator("headroom")
     @classmethod
