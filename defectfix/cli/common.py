@@ -13,7 +13,7 @@ from typing import Optional
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-__all__ = ["console", "out", "progress", "load_geometry", "GEOMETRY_HELP", "PUPILS_HELP", "HEADROOM_HELP"]
+__all__ = ["console", "out", "progress", "load_geometry", "load_defects", "GEOMETRY_HELP", "PUPILS_HELP", "HEADROOM_HELP"]
 
 console = Console(stderr=True)
 """Messages and progress (stderr)."""
@@ -40,3 +40,10 @@ def load_geometry(path: Optional[Path]):
     from ..optics import DisplayGeometry
 
     return DisplayGeometry.from_file(path) if path else DisplayGeometry.prototype()
+
+
+def load_defects(path: Path, geometry):
+    """The defect map file at ``path``, checked against the geometry's panel size."""
+    from ..defects import DefectMap
+
+    return DefectMap.read(path, width=geometry.display_width_px, height=geometry.display_height_px)

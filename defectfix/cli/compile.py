@@ -14,7 +14,7 @@ from typing import Optional
 
 import typer
 
-from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_geometry, out
+from .common import GEOMETRY_HELP, PUPILS_HELP, console, load_defects, load_geometry, out
 
 __all__ = ["register", "DEFAULT_TEST_IMAGES"]
 
@@ -44,7 +44,6 @@ def compile_command(
 
     from ..compiled import DEFAULT_RADIUS, DEFAULT_TOLERANCE, compile_panel, write_compiled_artifact
     from ..compiled.compile import check_options
-    from ..defects import DefectMap
     from ..pupils import parse_pupils
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
@@ -52,8 +51,7 @@ def compile_command(
     check_options(hops=hops, tolerance=tolerance, radius=radius)  # bad options fail before any work
     spec = parse_pupils(pupils)
     geometry = load_geometry(geometry_file)
-    defects = DefectMap.read(defects_file, width=geometry.display_width_px,
-                             height=geometry.display_height_px)
+    defects = load_defects(defects_file, geometry)
     views = {}
     if test_images.strip().lower() != "none":
         from ..batch import load_views

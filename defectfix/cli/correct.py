@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_geometry, out, progress
+from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_defects, load_geometry, out, progress
 
 __all__ = ["register"]
 
@@ -145,7 +145,6 @@ def correct(
     headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
-    from ..defects import DefectMap
     from ..headroom import validate_headroom
     from ..images import load_image
     from ..pipeline import check_solver, check_target
@@ -158,7 +157,7 @@ def correct(
     spec = parse_pupils(pupils)
     geom = load_geometry(geometry_file)
     view = load_image(image)
-    defects = DefectMap.read(defects_file, width=geom.display_width_px, height=geom.display_height_px)
+    defects = load_defects(defects_file, geom)
     result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target,
                              pupils=spec, localize_radius_ei=localize_radius, headroom=headroom)
     write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}", figure=figures)

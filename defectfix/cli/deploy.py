@@ -9,7 +9,7 @@ from typing import Optional, Tuple
 
 import typer
 
-from .common import GEOMETRY_HELP, HEADROOM_HELP, load_geometry, out
+from .common import GEOMETRY_HELP, HEADROOM_HELP, load_defects, load_geometry, out
 
 __all__ = ["register"]
 
@@ -42,12 +42,8 @@ class WarmStart(str, Enum):
 
 
 def _geometry_and_defects(geometry_file: Optional[Path], defects_file: Path):
-    from ..defects import DefectMap
-
     geometry = load_geometry(geometry_file)
-    defects = DefectMap.read(defects_file, width=geometry.display_width_px,
-                             height=geometry.display_height_px)
-    return geometry, defects
+    return geometry, load_defects(defects_file, geometry)
 
 
 def _pupil(pupils: Optional[str], pupil_offset: Optional[Tuple[float, float]]):
