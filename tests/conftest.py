@@ -1,6 +1,8 @@
 """Shared fixtures. The projection cache goes to a per-session temporary directory."""
 
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -46,3 +48,13 @@ def smooth_view(height=288, width=512):
         0.5 + 0.2 * np.cos(2 * np.pi * 2.0 * u) * np.cos(2 * np.pi * 1.0 * v),
     ]
     return np.stack(channels, axis=-1).astype(np.float32)
+
+
+def run_cli(*args, cwd=None, check=True):
+    """``python -m defectfix ARGS`` in a subprocess (a wide terminal); raises on a non-zero exit
+    when ``check``, showing both streams."""
+    proc = subprocess.run([sys.executable, "-m", "defectfix", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=300, env={**os.environ, "COLUMNS": "200"})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
+    return proc

@@ -1,11 +1,9 @@
 """The CLI end to end, as a user runs it: real subprocesses, real files."""
 
 import json
-import os
 import re
 import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -14,15 +12,10 @@ from defectfix.defects import DefectMap
 from defectfix.images import read_png16, save_png16
 from defectfix.optics import DisplayGeometry
 
-from conftest import smooth_view
+from conftest import run_cli, smooth_view
 
 
-def run(*args, cwd=None, check=True):
-    proc = subprocess.run([sys.executable, "-m", "defectfix", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=300, env={**os.environ, "COLUMNS": "200"})
-    if check and proc.returncode != 0:
-        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
-    return proc
+run = run_cli
 
 
 def test_console_script_is_installed():

@@ -1,9 +1,6 @@
 """``defectfix compile`` end to end: real subprocesses, real files, checked against the library."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -14,13 +11,10 @@ from defectfix.defects import DefectMap
 from defectfix.optics import DisplayGeometry
 from defectfix.pupils import projection_for
 
+from conftest import run_cli
 
-def run(*args, cwd=None, check=True):
-    proc = subprocess.run([sys.executable, "-m", "defectfix", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=300, env={**os.environ, "COLUMNS": "200"})
-    if check and proc.returncode != 0:
-        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
-    return proc
+
+run = run_cli
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,6 @@ the pupil each frame was corrected for (or the eye-box-robust stack on fallback 
 the warm start the loop documents; P itself comes from ``build_projection`` for that pupil."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,7 +17,7 @@ from defectfix.images import save_png16
 from defectfix.projection import build_eyebox_projection, build_projection, eyebox_pupil_grid
 from defectfix.resample import resample_view
 
-from conftest import smooth_view
+from conftest import run_cli, smooth_view
 
 RETINA = (30, 50)
 RATE = 90.0
@@ -167,12 +164,7 @@ def test_a_malformed_trace_is_refused(small_geometry, defects, tmp_path):
 # ------------------------------------------------------------------------------ the CLI on a bundle
 
 
-def run(*args, cwd=None, check=True):
-    proc = subprocess.run([sys.executable, "-m", "defectfix", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=300, env={**os.environ, "COLUMNS": "200"})
-    if check and proc.returncode != 0:
-        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
-    return proc
+run = run_cli
 
 
 @pytest.fixture(scope="module")
