@@ -9,36 +9,24 @@ from typing import Optional, Tuple
 
 import typer
 
+from ..deploy import ANTIALIAS_MODES, ONNX_TARGET_KINDS, WARM_STARTS
+from ..deploy.runtime import MODES as RUNTIME_MODES
 from .common import GEOMETRY_HELP, HEADROOM_HELP, load_defects, load_geometry, out
 
 __all__ = ["register"]
 
 
-class Weights(str, Enum):
-    full = "full"
-    free = "free"
+def _choices(name: str, values) -> type[Enum]:
+    """A str Enum for Typer's choice lists, from the library's own tuple of choices."""
+    return Enum(name, {value: value for value in values}, type=str)
 
 
-class ModelTarget(str, Enum):
-    retina = "retina"
-    panel = "panel"
-
-
-class Antialias(str, Enum):
-    separable = "separable"
-    single_pass = "single_pass"
-    none = "none"
-
-
-class RuntimeMode(str, Enum):
-    sart = "sart"
-    compiled = "compiled"
-
-
-class WarmStart(str, Enum):
-    shift = "shift"
-    previous = "previous"
-    none = "none"
+# the choices live in the library; the CLI only names them
+Weights = _choices("Weights", ("full", "free"))  # solvers.sart_weights
+ModelTarget = _choices("ModelTarget", ONNX_TARGET_KINDS)
+Antialias = _choices("Antialias", ANTIALIAS_MODES)
+RuntimeMode = _choices("RuntimeMode", RUNTIME_MODES)
+WarmStart = _choices("WarmStart", WARM_STARTS)
 
 
 def _geometry_and_defects(geometry_file: Optional[Path], defects_file: Path):
