@@ -389,7 +389,7 @@ class SolveTiming:
         return self.build_s + self.setup_s + self.solve_s
 
 
-def panel_problem(projection, panel, defects):
+def panel_problem(projection, panel, defects, *, like=None):
     """Eq. S.4 for one P (a pupil, or stacked over an eye box) with the panel target ``P m0``.
 
     Parameters
@@ -398,6 +398,10 @@ def panel_problem(projection, panel, defects):
     panel : ndarray, shape (H, W, 3)
         m0, the resampled (and, with headroom, dimmed) view.
     defects : DefectMap
+    like : solvers.Problem, optional
+        A problem made earlier for the same ``defects`` (another pupil's): its validated fixed
+        mask, values and bounds are reused (:meth:`solvers.Problem.with_operator`), so only the
+        new P and target are checked. The result is the same problem.
 
     Returns
     -------
@@ -411,8 +415,11 @@ def panel_problem(projection, panel, defects):
 
     H, W = projection.panel_shape
     panel = np.asarray(panel, dtype=np.float32).reshape(H * W, 3)
-    return solvers.Problem(solver_operator(projection), projection.matrix @ panel,
-                           defects.fixed_mask.reshape(H * W, 3), defects.fixed_values.reshape(H * W, 3))
+    operator, target = solver_operator(projection), projection.matrix @ panel
+    if like is not None:
+        return like.with_operator(operator, target)
+    return solvers.Problem(operator, target, defects.fixed_mask.reshape(H * W, 3),
+                           defects.fixed_values.reshape(H * W, 3))
 
 
 class SartStepper:
@@ -482,6 +489,7 @@ class _PupilCorrection:
         self.defects, self.geometry = defects, geometry
         self.projection_options = {"cache": False, **(projection_options or {})}
         self.last_projection_nbytes = 0
+        self._last_problem = None
 
     def fallback_panel(self, pupil_mm) -> np.ndarray:
         """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
@@ -502,7 +510,9 @@ class _PupilCorrection:
         start = time.perf_counter()
         projection = projection_for(self.geometry, point, **self.projection_options)
         built = time.perf_counter()
-        problem = panel_problem(projection, self.panel, self.defects)
+        # the defects are this object's: after the first pupil only P and P m0 are new
+        problem = panel_problem(projection, self.panel, self.defects, like=self._last_problem)
+        self._last_problem = problem
         matrix = projection.matrix
         self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
         return problem, built - start, time.perf_counter() - built

@@ -32,6 +32,17 @@ def _as_columns(a, rows: int, name: str, expect: str) -> np.ndarray:
     return a
 
 
+def _checked_target(target, m: int, n: int) -> np.ndarray:
+    """``target`` as a new float64 (m, C) array, or a ProblemError naming what is wrong."""
+    target = _as_columns(target, m, "target", f"({m}, C) or ({m},) for P of shape {(m, n)}")
+    if not np.issubdtype(target.dtype, np.number):
+        raise ProblemError(f"target must be numeric, got dtype {target.dtype}")
+    target = np.array(target, dtype=np.float64)
+    if not np.all(np.isfinite(target)):
+        raise ProblemError("target contains NaN or infinite values")
+    return target
+
+
 def _restrict_bound(bound, columns, n: int):
     """Rows ``columns`` of a bound with one row per column of P (other bounds pass through)."""
     if np.ndim(bound) == 2 and np.shape(bound)[0] == n and n > 1:
@@ -104,13 +115,7 @@ class Problem:
         set_(self, "operator", op)
         m, n = (int(s) for s in op.shape)
 
-        target = _as_columns(self.target, m, "target",
-                             f"({m}, C) or ({m},) for P of shape {(m, n)}")
-        if not np.issubdtype(target.dtype, np.number):
-            raise ProblemError(f"target must be numeric, got dtype {target.dtype}")
-        target = np.array(target, dtype=np.float64)
-        if not np.all(np.isfinite(target)):
-            raise ProblemError("target contains NaN or infinite values")
+        target = _checked_target(self.target, m, n)
         c = target.shape[1]
         expect = f"({n}, {c})" + (f" or ({n},)" if c == 1 else "")
         where = f" for P of shape {(m, n)} and target of shape {target.shape}"
@@ -196,6 +201,61 @@ class Problem:
         # the target is the same array: share its cast copies
         out._cast_cache.update({k: v for k, v in self._cast_cache.items() if k[0] == "target"})
         return out
+
+    def with_operator(self, matrix, target) -> "Problem":
+        """This problem with a new ``P`` and target ``r``: the same fixed mask, values and bounds.
+
+        What a tracked display solves for every new pupil (a new P of the same panel, the same
+        defects). The constraints were validated when this problem was made and are shared, not
+        copied or checked again (on the prototype that check is most of a fixation's set-up);
+        only what is new is checked: ``matrix`` must have this problem's N columns and
+        ``target`` its C channels, numeric and finite. The result equals
+        ``Problem(matrix, target, self.fixed_mask, self.fixed_values, self.lower, self.upper)``.
+
+        Parameters
+        ----------
+        matrix : scipy sparse array/matrix, ndarray or operator, shape (M', N)
+            The new ``P``, wrapped by :func:`~solvers.aslinearoperator` (pass this problem's
+            ``operator`` to keep it, as :meth:`with_target` does).
+        target : ndarray, shape (M', C), or (M',) when C = 1
+
+        Returns
+        -------
+        Problem
+
+        Raises
+        ------
+        ProblemError
+            If ``matrix`` does not have N columns, or the target has the wrong shape or is not
+            numeric and finite.
+        """
+        op = aslinearoperator(matrix)
+        m, n = (int(s) for s in op.shape)
+        if n != self.shape[1]:
+            raise ProblemError(f"matrix must have the problem's {self.shape[1]} columns, got "
+                               f"shape {(m, n)}")
+        target = _checked_target(target, m, n)
+        if target.shape[1] != self.n_channels:
+            raise ProblemError(f"target must have the problem's {self.n_channels} channel(s), "
+                               f"got shape {target.shape}")
+        out = object.__new__(Problem)
+        set_ = object.__setattr__
+        for name, value in (
+            ("matrix", matrix), ("operator", op), ("target", _readonly(target)),
+            ("fixed_mask", self.fixed_mask), ("fixed_values", self.fixed_values),
+            ("lower", self.lower), ("upper", self.upper), ("_free_mask", self._free_mask),
+            ("_cast_cache", {}),
+        ):
+            set_(out, name, value)
+        # the fixed values are the same array: share their cast copies
+        out._cast_cache.update(
+            {k: v for k, v in self._cast_cache.items() if k[0] == "fixed_values"})
+        return out
+
+    def with_target(self, target) -> "Problem":
+        """This problem with a new target ``r`` on the same operator (its cached weights and
+        native handles stay valid); see :meth:`with_operator`."""
+        return self.with_operator(self.operator, target)
 
     def cast(self, name: str, dtype) -> np.ndarray:
         """``target`` or ``fixed_values`` in ``dtype``, read-only, made once per problem.

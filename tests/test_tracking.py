@@ -201,3 +201,23 @@ def test_progressive_frames_are_sart_iterations(small_geometry, small_problem):
     assert progressive.active
     progressive.stop()
     assert not progressive.active
+
+
+def test_later_fixations_reuse_the_constraints_and_solve_the_same(small_geometry, small_problem):
+    panel, defects, defective = small_problem
+    options = {"retina_shape": (30, 50)}
+    solver = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
+                            projection_options=options, cache_panels=0)
+    first = solver._last_problem
+    solver.solve((0.2, 0.1))
+    problem_of_first = solver._last_problem
+    for pupil in ((-0.3, 0.25), (0.45, -0.1)):
+        reused = solver.solve(pupil)
+        # the constraints of the first pupil's problem are shared, P and the target are new
+        assert solver._last_problem.fixed_mask is problem_of_first.fixed_mask
+        assert solver._last_problem.operator is not problem_of_first.operator
+        # a fresh solver validates the whole problem for that pupil: the same panel, bit for bit
+        fresh = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
+                               projection_options=options, cache_panels=0).solve(pupil)
+        np.testing.assert_array_equal(reused, fresh)
+    assert first is None

@@ -94,6 +94,7 @@ class _Corrector:
         self.projection, self.defects = projection, defects
         self.pupil_mm = pupil_mm
         self._stepper = None
+        self._problem = None  # the last eq. S.4 set up (its validated constraints are reused)
         self._content = None  # the m0 the stepper's target P m0 was formed from
         self._lit = {}
 
@@ -102,21 +103,25 @@ class _Corrector:
         matrix = self.projection.matrix
         return int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
 
-    def correct(self, panel, start, iterations: int, *, resume: bool = False):
+    def correct(self, panel, start, iterations: int, *, resume: bool = False, like=None):
         """(m_hat, setup seconds, iteration seconds): ``iterations`` SART steps from ``start``.
 
         With ``resume`` and the content of the last call, the iteration goes on from where it
         stopped instead of restarting from ``start`` (the shift warm start of unchanged content
         is that iterate up to float rounding; restarting would project and copy the full panel).
+        ``like``: a problem set up for the same defects by another corrector, whose validated
+        constraints a first set-up here reuses (later ones reuse this corrector's own).
         """
         from ..tracking import SartStepper, panel_problem
 
         begin = time.perf_counter()
         H, W = panel.shape[:2]
         if self._stepper is None or not np.array_equal(panel, self._content):
-            # a new target P m0: the problem is set up again (solvers have no retarget yet)
-            self._stepper = SartStepper(panel_problem(self.projection, panel, self.defects),
-                                        start.reshape(H * W, 3))
+            # a new target P m0 (or a new P): only P and P m0 are checked, the constraints of
+            # an earlier problem for these defects are reused
+            like = self._problem if self._problem is not None else like
+            self._problem = panel_problem(self.projection, panel, self.defects, like=like)
+            self._stepper = SartStepper(self._problem, start.reshape(H * W, 3))
             self._content = panel.copy()
         elif not resume:
             self._stepper.restart(start.reshape(H * W, 3))
@@ -422,7 +427,8 @@ class TrackedLoop:
             last_panel, last_corrected = self._last
             start = panel + (last_corrected - last_panel)
         resume = self.warm_start == "shift" and corrector is self._last_corrector
-        corrected, setup_s, sart_s = corrector.correct(panel, start, self.iterations, resume=resume)
+        corrected, setup_s, sart_s = corrector.correct(panel, start, self.iterations, resume=resume,
+                                                       like=self.fallback._problem)
         t2 = time.perf_counter()
         self._last, self._last_corrector = (panel, corrected), corrector
         tracked = corrector is not self.fallback
