@@ -461,6 +461,14 @@ class SartStepper:
         else:
             self._state = self._sart.init_state(self.problem, x0)
 
+    def retarget(self, problem, x0) -> None:
+        """Go on with ``problem``, this stepper's problem with a new target
+        (:meth:`solvers.Problem.with_target`), from ``x0``: the kernel's set-up is kept."""
+        if self._kernel is not None:
+            self._kernel.retarget(problem)
+        self.problem = problem
+        self.restart(x0)
+
     def step(self, count: int = 1) -> None:
         for _ in range(count):
             if self._kernel is not None:

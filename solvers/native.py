@@ -776,6 +776,30 @@ class SARTPlan:
         self._row_pass()
         return self.objective
 
+    def set_target(self, target) -> None:
+        """Give the plan a new target ``r`` (same P, weights, step and constraints).
+
+        Written into the plan's target buffer in place (no new buffers or arguments); the
+        iterate is then stale: call :meth:`start` before the next :meth:`step`.
+
+        Parameters
+        ----------
+        target : ndarray, shape (M, C) (or (M,) when C = 1), real floats (used as float32)
+
+        Raises
+        ------
+        OperatorError
+            If the shape is not the plan's (M, C) or the dtype is not floating-point.
+        """
+        m = self.operator.shape[0]
+        r, _ = _float_block(target, m, "SART target")
+        if r.shape[1] != self.n_channels:
+            raise OperatorError(f"SART target must have shape ({m}, {self.n_channels}), got "
+                                f"{np.shape(target)}")
+        self._r[:, : self.n_channels] = r
+        self.generation += 1  # a state that held this plan's iterate no longer matches it
+        self.objective = None  # step() refuses until start()
+
     def step(self) -> tuple[float, float]:
         """One SART iteration in place.
 

@@ -556,6 +556,33 @@ class SARTKernel:
     def _bound(b):
         return float(b) if np.ndim(b) == 0 else _torch().from_numpy(np.asarray(b, np.float32))
 
+    def retarget(self, problem: Problem) -> None:
+        """Iterate on ``problem``, this kernel's problem with a new target
+        (:meth:`Problem.with_target`): the compaction, weights and buffers are kept, only the
+        target is replaced (on 'native' in the plan's buffer, :meth:`SARTPlan.set_target`).
+        Call :meth:`start` next.
+
+        Raises
+        ------
+        OperatorError
+            If ``problem`` is not on this kernel's operator or has another shape.
+        """
+        if (problem.operator is not self._full_problem.operator
+                or problem.x_shape != self._full_problem.x_shape):
+            raise OperatorError("retarget needs this kernel's problem with a new target "
+                                "(Problem.with_target), got another operator or shape")
+        # compaction drops columns only: the compact problem's target is the full one's
+        compact = (problem if self.compaction.is_identity
+                   else self.problem.with_target(problem.target))
+        target = compact.cast("target", np.float32)
+        if self.backend == "native":
+            self._plan.set_target(target)
+            self._target = target
+        else:
+            self._r = _torch().from_numpy(np.array(target))
+            self._neg_wr = -(self._w * self._r)
+        self._full_problem, self.problem = problem, compact
+
     def start(self, x0=None) -> np.ndarray:
         """A feasible float32 start (N_used, C): ``x0`` (N, C) of the original problem (default
         zeros), clamped and fixed as :func:`~solvers.base.start_point` does, restricted to the

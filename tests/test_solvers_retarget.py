@@ -119,3 +119,57 @@ def test_only_the_new_parts_are_checked_and_errors_name_them():
     # the same errors as a full validation of those inputs
     with pytest.raises(ProblemError, match="NaN or infinite"):
         Problem(matrix, bad, mask, values, lower, upper)
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_sart_plan_with_a_new_target_iterates_as_a_fresh_plan():
+    from solvers.sart import sart_weights
+
+    matrix = _matrix(13, 90)
+    mask, values, lower, upper = _constraints(seed=13)
+    op = SparseOperator(matrix, backend="native")
+    w, v = sart_weights(op, dtype=np.float32)
+    kwargs = dict(row_weights=w, step=np.asarray(v, np.float32), lower=lower, upper=upper,
+                  fixed_mask=mask, fixed_values=values)
+    x0 = np.clip(np.random.default_rng(14).uniform(size=(120, 3)), lower, upper)
+    x0 = np.where(mask, values, x0).astype(np.float32)
+    first, second = (_target(matrix, s).astype(np.float32) for s in (15, 16))
+    plan = op.native_operator().sart(first, **kwargs)
+    plan.start(x0)
+    plan.step()
+    plan.set_target(second)
+    with pytest.raises(solvers.OperatorError, match="start"):
+        plan.step()  # the iterate's residual was for the old target
+    fresh = op.native_operator().sart(second, **kwargs)
+    assert plan.start(x0) == fresh.start(x0)
+    for _ in range(5):
+        assert plan.step() == fresh.step()
+    assert np.array_equal(plan._x, fresh._x)
+    with pytest.raises(solvers.OperatorError, match="shape \\(90, 3\\)"):
+        plan.set_target(second[:, :2])
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_kernel_retarget_equals_a_kernel_set_up_for_the_new_target():
+    from solvers.kernels import SARTKernel
+
+    matrix = _matrix(17, 100)
+    mask, values, lower, upper = _constraints(seed=17)
+    first = Problem(SparseOperator(matrix, backend="native"), _target(matrix, 17), mask, values,
+                    lower, upper)
+    second = first.with_target(_target(matrix, 18))
+    x0 = np.random.default_rng(19).uniform(size=first.x_shape).astype(np.float32)
+    kernel = SARTKernel(first)
+    x = kernel.start(x0)
+    kernel.step(x)
+    kernel.retarget(second)
+    x = kernel.start(x0)
+    fresh = SARTKernel(Problem(SparseOperator(matrix, backend="native"), second.target, mask,
+                               values, lower, upper))
+    y = fresh.start(x0)
+    for _ in range(6):
+        kernel.step(x)
+        fresh.step(y)
+    assert np.array_equal(kernel.solution(x), fresh.solution(y))
+    with pytest.raises(solvers.OperatorError, match="retarget needs"):
+        kernel.retarget(Problem(matrix, second.target, mask, values, lower, upper))

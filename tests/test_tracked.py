@@ -103,6 +103,23 @@ def test_frames_equal_sart_on_the_pupil_they_were_corrected_for(small_geometry, 
     assert frames[8].psnr_db["corrected"] > frames[0].psnr_db["corrected"] + 5
 
 
+def test_changing_content_under_one_pupil_retargets_the_kernel(small_geometry, defects):
+    # a view that changes every frame at a still pupil: the kernel gets each frame's P m0 as its
+    # new target (no new set-up) and every frame is SART on that target
+    views = [np.clip(smooth_view() * (0.6 + 0.1 * k), 0.0, 1.0) for k in range(4)]
+    with TrackedLoop(small_geometry, defects, lambda t: FIRST, iterations=3, frame_rate_hz=RATE,
+                     warm_start="none", projection_options={"retina_shape": RETINA}) as loop:
+        frames = [loop.process(views[0]), loop.process(views[1])]
+        stepper = loop._fixation._stepper  # set up for frame 1's content
+        frames += [loop.process(view) for view in views[2:]]
+        assert loop._fixation._stepper is stepper  # frames 2, 3: the same stepper, retargeted
+    P = build_projection(small_geometry, pupil_offset_mm=FIRST, retina_shape=RETINA).matrix
+    assert [f.mode for f in frames] == ["fallback"] + ["tracked"] * 3
+    for k in (1, 2, 3):
+        m0 = resample_view(views[k], small_geometry)
+        np.testing.assert_allclose(frames[k].corrected, _sart(P, m0, defects, m0, 3), atol=1e-4)
+
+
 def test_headroom_dims_every_frame(small_geometry, defects):
     view = smooth_view()
     with TrackedLoop(small_geometry, defects, lambda t: (0.0, 0.0), iterations=2, headroom=0.1,

@@ -121,7 +121,10 @@ class _Corrector:
             # an earlier problem for these defects are reused
             like = self._problem if self._problem is not None else like
             self._problem = panel_problem(self.projection, panel, self.defects, like=like)
-            self._stepper = SartStepper(self._problem, start.reshape(H * W, 3))
+            if self._stepper is not None and self._problem.operator is self._stepper.problem.operator:
+                self._stepper.retarget(self._problem, start.reshape(H * W, 3))  # new content, same P
+            else:
+                self._stepper = SartStepper(self._problem, start.reshape(H * W, 3))
             self._content = panel.copy()
         elif not resume:
             self._stepper.restart(start.reshape(H * W, 3))
