@@ -108,28 +108,10 @@ def json_dict(defect_map):
 
 
 def from_json_dict(map_type, data, *, width=None, height=None):
-    """Build a map from the dict :func:`json_dict` returns.
+    """Build a ``map_type`` from the dict :func:`json_dict` returns.
 
-    Parameters
-    ----------
-    map_type : type
-        :class:`~defectfix.defects.DefectMap` (passed in, so this module does not import the
-        model).
-    data : dict
-        Keys ``width``, ``height``, ``defects`` (each entry ``x``, ``y``, ``type``, and for
-        type 3 ``channel`` as 0..2 or ``'r'``, ``'g'``, ``'b'`` and ``state``);
-        ``format`` and ``version``, when present, must be ``"defectfix-defect-map"`` and 1.
-    width, height : int, optional
-        The panel size the caller expects; an error if the data says otherwise.
-
-    Returns
-    -------
-    defect_map : DefectMap
-
-    Raises
-    ------
-    DefectMapError
-        Naming the missing or mistyped key, or the entry that is out of range.
+    The reader behind :meth:`DefectMap.from_json_dict`, whose docstring gives the keys, options
+    and errors; ``map_type`` is passed in so that this module does not import the model.
     """
     if not isinstance(data, dict):
         raise DefectMapError(
