@@ -44,6 +44,7 @@ __all__ = [
     "FrameResult",
     "RuntimeReport",
     "read_frames",
+    "write_frame_png",
     "run_runtime",
 ]
 
@@ -326,6 +327,15 @@ class RuntimeReport:
         return out
 
 
+def write_frame_png(out: Path, index: int, corrected: np.ndarray) -> Path:
+    """Write a corrected frame (values in [0, 1]) as ``out/frame_NNNNN.png``, 8-bit."""
+    import imageio.v3 as iio
+
+    path = Path(out) / f"frame_{index:05d}.png"
+    iio.imwrite(path, np.rint(np.clip(corrected, 0, 1) * 255).astype(np.uint8))
+    return path
+
+
 def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start: str = "shift",
                 max_frames: int | None = None, out_dir=None, measure: bool = True,
                 model: str = "sart.onnx", threads: int | None = None, progress=None,
@@ -365,10 +375,7 @@ def run_runtime(bundle_dir, frames, *, antialias: str = "separable", warm_start:
             row.update({f"psnr_{k}_db": v for k, v in result.psnr_db.items()})
             rows.append(row)
             if out is not None:
-                import imageio.v3 as iio
-
-                iio.imwrite(out / f"frame_{result.index:05d}.png",
-                            np.rint(np.clip(result.corrected, 0, 1) * 255).astype(np.uint8))
+                write_frame_png(out, result.index, result.corrected)
             if progress is not None:
                 progress(result)
         iterations = (int(loop.bundle.compiled.metadata["iterations"]) if mode == "compiled"

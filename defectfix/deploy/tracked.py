@@ -518,7 +518,7 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
     -------
     TrackedReport
     """
-    from .runtime import read_frames
+    from .runtime import read_frames, write_frame_png
 
     source = read_frames(frames) if isinstance(frames, (str, Path)) else frames
     rows, peak, last = [], 0, None
@@ -536,10 +536,7 @@ def run_tracked(loop: TrackedLoop, frames, *, max_frames: int | None = None, rep
                **{f"psnr_{k}_db": v for k, v in result.psnr_db.items()}}
         rows.append(row)
         if out is not None:
-            import imageio.v3 as iio
-
-            iio.imwrite(out / f"frame_{result.index:05d}.png",
-                        np.rint(np.clip(result.corrected, 0, 1) * 255).astype(np.uint8))
+            write_frame_png(out, result.index, result.corrected)
         if progress is not None:
             progress(result)
 
