@@ -158,6 +158,19 @@ def running_service(data_dir, **kwargs):
         server.stop()
 
 
+@contextlib.contextmanager
+def running_service_on(database: str, data_dir, **kwargs):
+    """:func:`running_service` on ``'sqlite'`` (its file under ``data_dir``) or ``'postgresql'``
+    (a fresh database on the local server, dropped afterwards)."""
+    if database == "sqlite":
+        with running_service(data_dir, **kwargs) as server:
+            yield server
+    else:
+        with postgres_database(require_postgres()) as url, \
+                running_service(data_dir, database_url=url, **kwargs) as server:
+            yield server
+
+
 # --------------------------------------------------------------------------------------------
 # PostgreSQL
 # --------------------------------------------------------------------------------------------

@@ -7,8 +7,7 @@ import png
 import pytest
 
 from defectfix.defects import Defect, DefectMap
-from service_helpers import READ_KEY, WRITE, postgres_database, register, require_postgres, running_service, \
-    small_map, wait_job
+from service_helpers import READ_KEY, WRITE, register, running_service_on, small_map, wait_job
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -16,12 +15,8 @@ pytestmark = pytest.mark.timeout(300)
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def server(request, tmp_path_factory):
     data_dir = tmp_path_factory.mktemp(f"service-{request.param}")
-    if request.param == "sqlite":
-        with running_service(data_dir) as srv:
-            yield srv
-    else:
-        with postgres_database(require_postgres()) as url, running_service(data_dir, database_url=url) as srv:
-            yield srv
+    with running_service_on(request.param, data_dir) as srv:
+        yield srv
 
 
 @pytest.fixture

@@ -23,8 +23,8 @@ import pytest
 import sqlalchemy as sa
 
 from defectfix.defects import Defect, DefectMap
-from service_helpers import RESULTS, WRITE, WRITE_KEY, RawConnection, postgres_database, process_memory_kib, \
-    register, require_postgres, reset_peak_memory, running_service, small_map
+from service_helpers import RESULTS, RawConnection, WRITE, WRITE_KEY, process_memory_kib, register, \
+    reset_peak_memory, running_service_on, small_map
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -35,13 +35,8 @@ JSON = {"Content-Type": "application/json", "X-API-Key": WRITE_KEY}
 def server(request, tmp_path_factory):
     data_dir = tmp_path_factory.mktemp(f"hardening-{request.param}")
     env = {"DEFECTFIX_WORKER_BACKEND": "none"}  # correction jobs stay queued: the race is on the queue
-    if request.param == "sqlite":
-        with running_service(data_dir, env=env) as srv:
-            yield srv
-    else:
-        with postgres_database(require_postgres()) as url, running_service(data_dir, database_url=url,
-                                                                           env=env) as srv:
-            yield srv
+    with running_service_on(request.param, data_dir, env=env) as srv:
+        yield srv
 
 
 @pytest.fixture

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from defectfix.defects import Defect, DefectMap
-from service_helpers import READ_KEY, WRITE, WRITE_KEY, postgres_database, register, require_postgres, \
-    running_service, small_map, wait_job
+from service_helpers import READ_KEY, WRITE, WRITE_KEY, register, running_service_on, small_map, \
+    wait_job
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -51,13 +51,8 @@ def lot_server(request, tmp_path_factory):
         assert all(j["status"] == "succeeded" for j in finished), finished
         return srv, maps, ids, finished
 
-    if request.param == "sqlite":
-        with running_service(data_dir, env=env) as srv:
-            yield seeded(srv)
-    else:
-        with postgres_database(require_postgres()) as url, running_service(data_dir, database_url=url,
-                                                                           env=env) as srv:
-            yield seeded(srv)
+    with running_service_on(request.param, data_dir, env=env) as srv:
+        yield seeded(srv)
 
 
 def _login(client, key=READ_KEY, headers=None):

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, Phase, settings
 from schemathesis.config import SchemathesisConfig
 
 from defectfix.defects import Defect, DefectMap
-from service_helpers import WRITE, WRITE_KEY, postgres_database, register, require_postgres, running_service
+from service_helpers import WRITE, WRITE_KEY, register, running_service_on
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -36,13 +36,8 @@ def api_server(request, tmp_path_factory):
             client.post(f"/v1/panels/{panel['id']}/corrections", headers=WRITE)
         return srv
 
-    if request.param == "sqlite":
-        with running_service(data_dir, env=env) as srv:
-            yield seeded(srv)
-    else:
-        with postgres_database(require_postgres()) as url, running_service(data_dir, database_url=url,
-                                                                           env=env) as srv:
-            yield seeded(srv)
+    with running_service_on(request.param, data_dir, env=env) as srv:
+        yield seeded(srv)
 
 
 @pytest.fixture(scope="module")
