@@ -31,7 +31,7 @@ from .compaction import Subproblem, sqnorm
 from .compaction import coupled_columns  # noqa: F401  (old import path)
 from .constraints import project
 from .errors import OptionError, ProblemError
-from .operators import native_of, sparse_matrix  # noqa: F401  (sparse_matrix: old import path)
+from .operators import SparseOperator, native_of, sparse_matrix
 from .problem import Problem
 from .result import SolverResult
 
@@ -44,6 +44,8 @@ __all__ = [
     "check_dtype",
     "check_number",
     "check_positive_int",
+    "diagonal_majorizer",
+    "fused_plan_operator",
     "lipschitz_constant",
     "native_of",
     "read_only",
@@ -61,6 +63,10 @@ _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 _TYPED_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 # operator -> {iterations: L}
 _LIPSCHITZ_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+# reasons a fused native step was not used, each said once
+_FUSED_FALLBACK_LOGGED: set = set()
+# operator -> D of diagonal_majorizer (or None where P is not known to be nonnegative)
+_MAJORIZER_CACHE: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 
 
 # ------------------------------------------------------------------------------ option checks
@@ -157,6 +163,30 @@ def residual_and_objective(op, x: np.ndarray, target: np.ndarray,
         return residual, 0.5 * sq
     residual = np.asarray(op.matvec(x), dtype=dtype) - target
     return residual, 0.5 * sqnorm(residual)
+
+
+def fused_plan_operator(op, dtype, channels: int, solver: str):
+    """The :class:`~solvers.native.NativeCSR` a solver's fused native step runs on, or None.
+
+    ``op`` must be a :class:`~solvers.SparseOperator` on the 'native' backend; the fused steps
+    (:class:`~solvers.native.SARTPlan`, :class:`~solvers.native.ProjectedGradientPlan`) handle
+    float32 and 1 to 4 channels. Outside that (float64, more channels) ``solver`` runs on
+    products and NumPy vector work, which is said once per reason in a log line (INFO).
+    """
+    if not isinstance(op, SparseOperator) or op.backend != "native":
+        return None
+    reason = None
+    if np.dtype(dtype) != np.float32:
+        reason = f"dtype {np.dtype(dtype)}"
+    elif not 1 <= channels <= 4:
+        reason = f"{channels} channels"
+    if reason is not None:
+        if (solver, reason) not in _FUSED_FALLBACK_LOGGED:
+            _FUSED_FALLBACK_LOGGED.add((solver, reason))
+            logger.info("%s: the fused native step handles float32 and 1-4 channels; %s runs "
+                        "on native products and NumPy vector work instead (slower)", solver, reason)
+        return None
+    return op.native_operator()
 
 
 def typed_operator(op, dtype):
@@ -261,6 +291,40 @@ def lipschitz_constant(operator, *, iterations: int = 50, seed: int = 0) -> floa
     return estimate
 
 
+def diagonal_majorizer(operator) -> np.ndarray | None:
+    """``D = P^T (P 1)``, the separable quadratic surrogate of ``P^T P``, or None.
+
+    For a nonnegative ``P`` the diagonal matrix ``D`` majorizes ``P^T P`` (Cauchy-Schwarz:
+    ``||P x||^2 = sum_i (sum_j P_ij x_j)^2 <= sum_i (sum_j P_ij) (sum_j P_ij x_j^2) = x^T D x``),
+    so per-column steps ``1 / D_j`` decrease the objective like ``1 / L`` does, and are larger
+    where a column is weakly coupled (Erdogan & Fessler 1999).
+
+    Parameters
+    ----------
+    operator : LinearOperator
+        With a sparse ``matrix`` (a :class:`~solvers.SparseOperator`, a scipy matrix's wrapper).
+
+    Returns
+    -------
+    ndarray of float64, shape (N, 1), or None
+        None where ``P``'s entries are not known to be nonnegative (no stored matrix, or a
+        negative entry): then only the scalar ``L`` is a safe step. Cached per operator.
+    """
+    if _weakable(operator) and operator in _MAJORIZER_CACHE:
+        return _MAJORIZER_CACHE[operator]
+    matrix = sparse_matrix(operator)
+    d = None
+    if matrix is not None and (matrix.nnz == 0 or float(matrix.data.min()) >= 0.0):
+        m, n = operator.shape
+        dtype = np.dtype(getattr(operator, "dtype", np.float64))
+        dtype = dtype if dtype in _FLOATS else np.dtype(np.float64)
+        row_sums = np.asarray(operator.matvec(np.ones((n, 1), dtype=dtype)), dtype=dtype)
+        d = read_only(np.asarray(operator.rmatvec(row_sums), dtype=np.float64).reshape(n, 1))
+    if _weakable(operator):
+        _MAJORIZER_CACHE[operator] = d
+    return d
+
+
 def _same(a: tuple, b: tuple) -> bool:
     """Whether two hyperparameter tuples are equal (False where ``==`` is not a plain bool)."""
     try:
@@ -332,6 +396,12 @@ class IterateState:
     def extras(self) -> dict:
         """Solver-specific values for the history entry of this state (none by default)."""
         return {}
+
+    def settled(self) -> "IterateState":
+        """This state with arrays of its own. A fused native step's state views its plan's
+        buffers (no copy per iteration), which the next step overwrites; :meth:`IterativeSolver.run`
+        settles the state it hands to a callback and the one it returns. Default: ``self``."""
+        return self
 
 
 class RunMonitor:
@@ -568,7 +638,11 @@ class IterativeSolver:
         if self.max_iter > 0:
             while True:
                 x, state = self.update(x, state, subproblem)
+                if callback is not None:  # the callback may keep the state
+                    state = state.settled()
+                    x = state.x
                 reason = monitor.step(state)
                 if reason is not None:
                     break
+        state = state.settled()
         return monitor.finish(problem, state, reason, self._info(state))

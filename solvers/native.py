@@ -69,6 +69,7 @@ __all__ = [
     "default_threads",
     "NativeCSR",
     "SARTPlan",
+    "ProjectedGradientPlan",
     "BLOCK_ROWS",
 ]
 
@@ -859,6 +860,13 @@ class SARTPlan:
         """The current iterate, (N, C) float32, a new array."""
         return self.get_x()
 
+    def view_x(self) -> np.ndarray:
+        """The current iterate as a read-only view of the plan's buffer, (N, C) float32: no
+        copy, and overwritten by the next :meth:`start` or :meth:`step`."""
+        view = self._x[:, : self.n_channels]
+        view.flags.writeable = False
+        return view
+
     @property
     def residual(self) -> np.ndarray:
         """``P x - r`` of the current iterate, (M, C) float32, a new array (needs
@@ -866,3 +874,110 @@ class SARTPlan:
         if self._res is None:
             raise OperatorError("SARTPlan was built without store_residual=True")
         return np.array(self._res[:, : self.n_channels])
+
+
+class ProjectedGradientPlan(SARTPlan):
+    """Fused accelerated projected-gradient (FISTA) iterations on a :class:`NativeCSR`.
+
+    :class:`SARTPlan`'s two passes with unit row weights are one projected-gradient step: the
+    column pass ``x <- fix(clip(x - step o P^T y))`` from ``y = P x - r``, then the row pass
+    ``y <- P x - r`` of the new iterate. This plan adds the momentum between steps, on its own
+    padded buffers: the iterate and the residual are extrapolated together (``P`` is linear, so
+    ``P y_k - r`` needs no product).
+
+    Parameters
+    ----------
+    operator : NativeCSR
+        ``P``, shape (M, N), with its transpose.
+    target : ndarray, shape (M, C) or (M,)
+        ``r``; 1 <= C <= 4.
+    step : ndarray, shape (N,) or (N, 1)
+        Per-column steps (``1 / L`` everywhere, or ``1 / D_j`` of a diagonal majorizer).
+    lower, upper, fixed_mask, fixed_values
+        As for :class:`SARTPlan`.
+
+    Notes
+    -----
+    One :meth:`step` with momentum ``beta`` from ``x_k`` (the plan keeps ``x_{k-1}`` and its
+    residual; after :meth:`start` they equal ``x_k``'s)::
+
+        y_k        = x_k + beta (x_k - x_{k-1})
+        P y_k - r  = (P x_k - r) + beta ((P x_k - r) - (P x_{k-1} - r))
+        x_{k+1}    = fix(clip(y_k - step o P^T (P y_k - r)))
+        P x_{k+1} - r, and its objective (row pass)
+
+    which is :class:`~solvers.ProjectedGradient`'s update in float32 (``tests/test_native.py``
+    compares both, and a dense transcription): the momentum is one C pass per buffer, the
+    change and the restart test's inner product float64 sums in fixed blocks.
+    """
+
+    def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
+                 fixed_mask=None, fixed_values=None):
+        super().__init__(operator, target, row_weights=np.ones(operator.shape[0], np.float32),
+                         step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
+                         fixed_values=fixed_values)
+        self._x_prev = np.zeros_like(self._x)
+        self._y_prev = np.zeros_like(self._y)
+        self._dx = np.zeros_like(self._x)
+        self.restart_dot = 0.0
+
+    def start(self, x, x_prev=None) -> float:
+        """Take ``x`` as the iterate (and ``x_prev`` as the one before it, default ``x``: no
+        momentum yet) and compute their residuals.
+
+        Returns
+        -------
+        float
+            The objective of ``x``.
+        """
+        if x_prev is not None:
+            super().start(x_prev)
+            np.copyto(self._x_prev, self._x)
+            np.copyto(self._y_prev, self._y)
+        objective = super().start(x)
+        if x_prev is None:
+            np.copyto(self._x_prev, self._x)
+            np.copyto(self._y_prev, self._y)
+        self.restart_dot = 0.0
+        return objective
+
+    def view_x_prev(self) -> np.ndarray:
+        """The iterate before the current one, as :meth:`view_x` views the current one."""
+        view = self._x_prev[:, : self.n_channels]
+        view.flags.writeable = False
+        return view
+
+    def step(self, beta: float = 0.0) -> tuple[float, float]:
+        """One accelerated projected-gradient iteration in place.
+
+        Parameters
+        ----------
+        beta : float, optional
+            The momentum ``(t_k - 1) / t_{k+1}`` (0: a plain projected-gradient step).
+
+        Returns
+        -------
+        objective : float
+            ``0.5 ||P x_{k+1} - r||_F^2``.
+        change : float
+            ``||x_{k+1} - x_k||_F / max(||x_k||_F, tiny)``. :attr:`sums` holds both squares and
+            :attr:`restart_dot` the gradient-restart test ``<y_k - x_{k+1}, x_{k+1} - x_k>``.
+        """
+        if self.objective is None:
+            raise OperatorError("ProjectedGradientPlan.step needs start(x) first")
+        beta = float(beta)
+        # x_prev <- x_k, x <- y_k, dx <- y_k - x_k; the residuals likewise
+        _kernels.momentum(self._x, self._x_prev, self._dx, beta)
+        _kernels.momentum(self._y, self._y_prev, None, beta)
+        _, _, sq = _kernels.sart_step(self._col_args, self._row_args)
+        # ||x_{k+1} - x_k||^2, ||x_k||^2 and <y_k - x_k, x_{k+1} - x_k>, in float64
+        diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
+        # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
+        self.restart_dot = dot - diff_sq
+        self.sums = (diff_sq, old_sq)
+        self.generation += 1
+        self.change = math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
+        self.objective = 0.5 * sq
+        self.iteration += 1
+        return self.objective, self.change
+

@@ -1,14 +1,17 @@
 """Accelerated projected gradient (FISTA with adaptive restart) for eq. S.4, on the own kernel.
 
-Minimises ``0.5 ||P m - r||^2`` over ``D m = d, lower <= m <= upper`` with steps ``1 / L``, ``L``
-a power-iteration estimate of ``||P||_2^2``. Fixed entries are kept fixed by the projection
-(clamp, then fix), so every iterate is feasible.
+Minimises ``0.5 ||P m - r||^2`` over ``D m = d, lower <= m <= upper`` with per-column steps
+``1 / D_j`` of the diagonal majorizer ``diag(P^T P 1)`` of ``P^T P`` (a nonnegative ``P``), or
+``1 / L``, ``L`` a power-iteration estimate of ``||P||_2^2``. Fixed entries are kept fixed by the
+projection (clamp, then fix), so every iterate is feasible. On the native backend in float32 an
+iteration is one fused two-pass step (:class:`~solvers.native.ProjectedGradientPlan`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,6 +22,8 @@ from .base import (
     check_choice,
     check_number,
     check_positive_int,
+    diagonal_majorizer,
+    fused_plan_operator,
     lipschitz_constant,
     native_of,
     residual_and_objective,
@@ -26,9 +31,16 @@ from .base import (
 )
 from .compaction import Subproblem
 from .constraints import Constraints, project
+from .native import ProjectedGradientPlan
 from .problem import Problem
 
 __all__ = ["ProjectedGradient", "PGState"]
+
+logger = logging.getLogger(__name__)
+
+_TINY32 = float(np.finfo(np.float32).tiny)
+# reasons a faster path was not taken, each said once
+_FALLBACK_LOGGED: set = set()
 
 
 @dataclass(kw_only=True)
@@ -40,15 +52,20 @@ class PGState(IterateState):
     ----------
     x_prev : ndarray, shape (n, C)
         The previous iterate (equal to ``x`` in an initial state).
-    residual_prev : ndarray, shape (M, C)
+    residual_prev : ndarray, shape (M, C), or None
         ``P x_prev - r``; with ``residual`` it gives ``P y - r`` of the extrapolated point
-        without another product.
+        without another product. None (with ``residual``) on the fused native step, whose
+        plan keeps both.
     t : float
         FISTA's momentum parameter (1 after a restart).
-    step : float
-        ``1 / L``.
+    step : float or ndarray of shape (n, 1)
+        ``1 / L``, or the per-column ``1 / D_j``.
     restarts : int
         Momentum restarts so far.
+    plan : solvers.native.ProjectedGradientPlan or None
+        The fused native step's buffers (None on the NumPy path).
+    generation : int
+        ``plan.generation`` when the plan's buffers held this state's iterate.
     """
 
     x_prev: np.ndarray
@@ -59,9 +76,29 @@ class PGState(IterateState):
     operator: Any
     target: np.ndarray
     constraints: Constraints
+    plan: Any = field(default=None, repr=False)
+    generation: int = -1
 
     def extras(self) -> dict:
         return {"restarts": self.restarts}
+
+    def previous_residual(self) -> np.ndarray:
+        """``P x_prev - r`` (:attr:`residual_prev`, computed once when the plan kept it)."""
+        if self.residual_prev is None:
+            self.residual_prev = (np.asarray(self.operator.matvec(self.x_prev), dtype=self.x.dtype)
+                                  - self.target)
+        return self.residual_prev
+
+    def settled(self) -> "PGState":
+        if self.plan is not None and np.may_share_memory(self.x, self.plan._x):
+            return replace(self, x=np.array(self.x), x_prev=np.array(self.plan.view_x_prev()))
+        return self
+
+    def __getstate__(self) -> dict:
+        # The plan's buffers stay in this process; an unpickled state continues on NumPy.
+        self.current_residual()
+        self.previous_residual()
+        return dict(self.__dict__, plan=None, generation=-1)
 
 
 @dataclass
@@ -88,6 +125,12 @@ class ProjectedGradient(IterativeSolver):
         Adaptive restart of the momentum (O'Donoghue & Candes 2015): 'gradient' (default)
         when ``<y_k - x_{k+1}, x_{k+1} - x_k> > 0``, 'function' when the objective rises,
         None never.
+    preconditioner : {'diagonal', None}, optional
+        'diagonal' (default): per-column steps ``1 / D_j``, ``D = diag(P^T P 1)``
+        (:func:`~solvers.base.diagonal_majorizer`, a majorizer of ``P^T P`` for a nonnegative
+        ``P``), which take a fifth fewer iterations than ``1 / L`` on the prototype; where ``P``
+        is not known to be nonnegative, or ``lipschitz`` is given, the scalar step is used
+        (said once in a log line). None: the scalar step ``1 / L``.
     lipschitz : float, optional
         ``L``, an upper bound of ``||P||_2^2``; default the power-iteration estimate times
         ``safety`` (cached per operator).
@@ -106,10 +149,12 @@ class ProjectedGradient(IterativeSolver):
 
         t_{k+1} = (1 + sqrt(1 + 4 t_k^2)) / 2
         y_k     = x_k + ((t_k - 1) / t_{k+1}) (x_k - x_{k-1})
-        x_{k+1} = fix(clip(y_k - P^T (P y_k - r) / L))
+        x_{k+1} = fix(clip(y_k - s o P^T (P y_k - r)))
 
-    ``P y_k`` is a combination of ``P x_k`` and ``P x_{k-1}``, so an iteration costs one
-    product with ``P^T`` and one with ``P``. Only the columns of ``P`` that carry weight are
+    with ``s = 1 / D`` per column (``preconditioner='diagonal'``) or ``1 / L``. ``P y_k`` is a
+    combination of ``P x_k`` and ``P x_{k-1}``, so an iteration costs one product with ``P^T``
+    and one with ``P``: on the native backend in float32 (1 to 4 channels), the two passes of
+    :class:`~solvers.native.ProjectedGradientPlan` with the momentum on padded buffers. Only the columns of ``P`` that carry weight are
     iterated (:class:`~solvers.compaction.Subproblem`); the others keep their start values.
 
     Warm start: ``run(problem, x0=result.x)`` restarts the momentum at ``result.x``;
@@ -139,6 +184,7 @@ class ProjectedGradient(IterativeSolver):
     dtype: Any = np.float32
     acceleration: bool = True
     restart: str | None = "gradient"
+    preconditioner: str | None = "diagonal"
     lipschitz: float | None = None
     power_iterations: int = 50
     safety: float = 1.02
@@ -146,6 +192,7 @@ class ProjectedGradient(IterativeSolver):
     def __post_init__(self):
         super().__post_init__()
         check_choice(self.restart, "restart", ("gradient", "function", None))
+        check_choice(self.preconditioner, "preconditioner", ("diagonal", None))
         self.power_iterations = check_positive_int(self.power_iterations, "power_iterations")
         if self.lipschitz is not None:
             self.lipschitz = check_number(self.lipschitz, "lipschitz", 0.0, strict=True)
@@ -160,6 +207,20 @@ class ProjectedGradient(IterativeSolver):
         estimate = lipschitz_constant(operator, iterations=self.power_iterations)
         return 1.0 / (self.safety * estimate) if estimate > 0 else 0.0
 
+    def steps(self, operator):
+        """The step of an iteration on ``operator``: per column ``1 / D_j`` (float64, shape
+        (n, 1); 0 for an empty column) with the diagonal preconditioner, else :meth:`step_size`."""
+        if self.preconditioner == "diagonal" and self.lipschitz is None:
+            d = diagonal_majorizer(operator)
+            if d is not None:
+                with np.errstate(divide="ignore"):
+                    return np.where(d > 0, 1.0 / d, 0.0)
+            if "majorizer" not in _FALLBACK_LOGGED:
+                _FALLBACK_LOGGED.add("majorizer")
+                logger.info("pg: P is not known to be nonnegative, so the diagonal preconditioner "
+                            "is off: steps 1 / L (more iterations)")
+        return self.step_size(operator)
+
     def _start(self, subproblem: Subproblem) -> PGState:
         """``P x0 - r`` and the step at the projected start of ``subproblem``."""
         p = subproblem.problem
@@ -167,13 +228,65 @@ class ProjectedGradient(IterativeSolver):
         op = typed_operator(p.operator, dt)
         target = p.cast("target", dt)
         x = subproblem.restrict(subproblem.template).astype(dt, copy=True)
+        step = self.steps(p.operator)
+        constraints = Constraints.of(p, dt)
+        fused = fused_plan_operator(op, dt, p.n_channels, "pg")
+        if fused is not None:
+            column_steps = np.broadcast_to(np.asarray(step, dtype=np.float64), (x.shape[0], 1))
+            plan = ProjectedGradientPlan(
+                fused, target, step=column_steps.astype(np.float32), lower=constraints.lower,
+                upper=constraints.upper, fixed_mask=constraints.fixed_mask,
+                fixed_values=constraints.fixed_values)
+            objective = plan.start(x)
+            return PGState(
+                iteration=0, x=x, residual=None, objective=objective, change=math.inf,
+                subproblem=subproblem, x_prev=x, residual_prev=None, t=1.0, step=step,
+                restarts=0, operator=op, target=target, constraints=constraints, plan=plan,
+                generation=plan.generation,
+            )
         residual, objective = residual_and_objective(op, x, target, dt)
         return PGState(
             iteration=0, x=x, residual=residual, objective=objective,
             change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
-            step=self.step_size(p.operator), restarts=0, operator=op, target=target,
-            constraints=Constraints.of(p, dt),
+            step=step, restarts=0, operator=op, target=target, constraints=constraints,
         )
+
+    def _momentum(self, t: float) -> tuple[float, float]:
+        """``(t_{k+1}, beta)`` after ``t_k = t``."""
+        if not self.acceleration:
+            return 1.0, 0.0
+        t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        return t_next, (t - 1.0) / t_next
+
+    def _restarted(self, t_next: float, rising: bool, restarts: int) -> tuple[float, int]:
+        """``(t_{k+1}, restarts)`` after the adaptive restart test (``rising``: the test fired)."""
+        if self.acceleration and self.restart is not None and rising:
+            return 1.0, restarts + 1
+        return t_next, restarts
+
+    def _fused_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
+        """:meth:`update` as the fused native step (:class:`~solvers.native.ProjectedGradientPlan`)."""
+        plan = state.plan
+        t_next, beta = self._momentum(state.t)
+        if x is not state.x:  # another iterate: restart the momentum there
+            plan.start(np.asarray(x, dtype=self.dtype))
+            t_next, beta = self._momentum(1.0)
+        elif plan.generation != state.generation:  # the plan moved on since this state
+            plan.start(state.x, state.x_prev)
+        objective, _ = plan.step(beta)
+        diff_sq, old_sq = plan.sums
+        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
+                                          _TINY32)
+        rising = (plan.restart_dot > 0.0 if self.restart == "gradient"
+                  else objective > state.objective)
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
+        x_new = plan.view_x()  # settled (copied) only when the run hands the state out
+        new_state = replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
+            change=change, x_prev=x, residual_prev=None, t=t_next,
+            restarts=restarts, generation=plan.generation,
+        )
+        return x_new, new_state
 
     def update(self, x, state: PGState, problem: Problem) -> tuple[np.ndarray, PGState]:
         """One accelerated projected-gradient iteration.
@@ -193,6 +306,8 @@ class ProjectedGradient(IterativeSolver):
         state : PGState
             Describing ``x_new``.
         """
+        if state.plan is not None:
+            return self._fused_update(x, state)
         dt = self.dtype
         op = state.operator
         if x is not state.x:  # not the iterate the state was made for: restart there
@@ -200,43 +315,40 @@ class ProjectedGradient(IterativeSolver):
             residual, objective = residual_and_objective(op, x, state.target, dt)
             state = replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual,
                             t=1.0, objective=objective)
-        t = state.t
-        if self.acceleration:
-            t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
-            beta = (t - 1.0) / t_next
-        else:
-            t_next, beta = 1.0, 0.0
+        residual = state.current_residual()
+        t_next, beta = self._momentum(state.t)
         if beta > 0.0:
             b = dt.type(beta)
             y = x + b * (x - state.x_prev)
-            residual_y = state.residual + b * (state.residual - state.residual_prev)
+            residual_prev = state.previous_residual()
+            residual_y = residual + b * (residual - residual_prev)
         else:
-            y, residual_y = x, state.residual
+            y, residual_y = x, residual
         native = native_of(op, dt)  # the native kernels' P^T pass and fused residual pass
         gradient = (native.rmatvec(residual_y) if native is not None
                     else np.asarray(op.rmatvec(residual_y), dtype=dt))
-        x_new = y - dt.type(state.step) * gradient
+        step = state.step
+        step = dt.type(step) if np.ndim(step) == 0 else np.asarray(step, dtype=dt)
+        x_new = y - step * gradient
         project(x_new, state.constraints, out=x_new)
         residual_new, objective = residual_and_objective(op, x_new, state.target, dt)
-
-        restarts = state.restarts
-        if self.acceleration and self.restart is not None:
-            if self.restart == "gradient":
-                rising = float(np.vdot((y - x_new).ravel(), (x_new - x).ravel())) > 0.0
-            else:
-                rising = objective > state.objective
-            if rising:
-                t_next = 1.0
-                restarts += 1
+        rising = False
+        if self.acceleration and self.restart == "gradient":
+            rising = float(np.vdot((y - x_new).ravel(), (x_new - x).ravel())) > 0.0
+        elif self.acceleration and self.restart == "function":
+            rising = objective > state.objective
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
         new_state = replace(
             state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
             objective=objective, change=state.subproblem.relative_change(x_new, x),
-            x_prev=x, residual_prev=state.residual, t=t_next, restarts=restarts,
+            x_prev=x, residual_prev=residual, t=t_next, restarts=restarts,
         )
         return x_new, new_state
 
     # ------------------------------------------------------------------ helpers
 
     def _info(self, state: PGState) -> dict:
-        return {"step": state.step, "restarts": state.restarts}
+        diagonal = np.ndim(state.step) > 0
+        return {"preconditioner": "diagonal" if diagonal else None,
+                "step": None if diagonal else state.step, "restarts": state.restarts}
 

@@ -25,6 +25,7 @@ from .base import (
     IterativeSolver,
     check_dtype,
     check_number,
+    fused_plan_operator,
     read_only,
     sqnorm,
     typed_operator,
@@ -38,7 +39,6 @@ from .problem import Problem
 __all__ = ["SART", "SARTKernel", "SARTState", "sart_weights", "fused_plan_operator"]
 
 logger = logging.getLogger(__name__)
-_FUSED_FALLBACK_LOGGED: set = set()
 _TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
@@ -77,29 +77,6 @@ def _row_col_sums(op, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
     rows = np.asarray(op.matvec(np.ones((n, 1))), dtype=np.float64).reshape(-1)
     cols = np.asarray(op.rmatvec(np.ones((m, 1))), dtype=np.float64).reshape(-1)
     return rows, cols
-
-
-def fused_plan_operator(op, dtype, channels: int):
-    """The :class:`~solvers.native.NativeCSR` SART's fused native step runs on, or None.
-
-    ``op`` must be a :class:`~solvers.SparseOperator` on the 'native' backend; the step handles
-    float32 and 1 to 4 channels. Outside that (float64, more channels) SART runs on products
-    and NumPy vector work, which is said once per reason in a log line (INFO).
-    """
-    if not isinstance(op, SparseOperator) or op.backend != "native":
-        return None
-    reason = None
-    if np.dtype(dtype) != np.float32:
-        reason = f"dtype {np.dtype(dtype)}"
-    elif not 1 <= channels <= 4:
-        reason = f"{channels} channels"
-    if reason is not None:
-        if reason not in _FUSED_FALLBACK_LOGGED:
-            _FUSED_FALLBACK_LOGGED.add(reason)
-            logger.info("SART: the fused native step handles float32 and 1-4 channels; %s runs "
-                        "on native products and NumPy vector work instead (slower)", reason)
-        return None
-    return op.native_operator()
 
 
 def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndarray, np.ndarray]:
@@ -182,6 +159,11 @@ class SARTState(IterateState):
     plan: Any = field(default=None, repr=False)
     generation: int = -1
     plan_lock: Any = field(default=None, repr=False)
+
+    def settled(self) -> "SARTState":
+        if self.plan is not None and np.may_share_memory(self.x, self.plan._x):
+            return replace(self, x=np.array(self.x))
+        return self
 
     def __getstate__(self) -> dict:
         # The plan's buffers stay in this process; an unpickled state continues on NumPy.
@@ -313,7 +295,7 @@ class SART(IterativeSolver):
             if state.plan_lock.acquire(blocking=False):
                 held.append(state.plan_lock)
             else:  # a plan of its own; the first update loads the state's iterate into it
-                fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1])
+                fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1], "SART")
                 plan, lock = self._plan(state.subproblem.problem, fused, state.target,
                                         state.row_weights, state.step, state.constraints)
                 state = replace(state, plan=plan, plan_lock=lock, generation=-1)
@@ -357,7 +339,7 @@ class SART(IterativeSolver):
         target = p.cast("target", dt)
         x = np.array(subproblem.restrict(subproblem.template), dtype=dt)
         constraints = Constraints.of(p, dt)
-        fused = fused_plan_operator(op, dt, p.n_channels)
+        fused = fused_plan_operator(op, dt, p.n_channels, "SART")
         if fused is not None:
             plan, lock = self._plan(p, fused, target, w, step, constraints)
             objective = plan.start(x)
@@ -426,7 +408,7 @@ class SART(IterativeSolver):
         # the change of the full iterate: dropped columns count in the denominator
         change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
                                           _TINY32)
-        x_new = plan.get_x()
+        x_new = plan.view_x()  # settled (copied) only when the run hands the state out
         new_state = replace(
             state, iteration=state.iteration + 1, x=x_new, residual=None,
             objective=objective if self.record_objective else None, change=change,

@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 import solvers
 import solvers.backends as backends
-import solvers.sart as sart_module
+import solvers.base as base_module
 from solvers import LBFGSB, SART, Problem, ProjectedGradient, SparseOperator, native
 
 
@@ -226,9 +226,9 @@ def test_fused_step_falls_back_for_float64_and_many_channels_with_one_log_line(c
                                                                              monkeypatch):
     if not native.available():
         pytest.skip("native kernels not built")
-    monkeypatch.setattr(sart_module, "_FUSED_FALLBACK_LOGGED", set())
+    monkeypatch.setattr(base_module, "_FUSED_FALLBACK_LOGGED", set())
     P, target, mask, values = _random_problem(7, channels=6)
-    with caplog.at_level(logging.INFO, logger="solvers.sart"):
+    with caplog.at_level(logging.INFO, logger="solvers.base"):
         for _ in range(2):
             wide = solvers.solve(_on("native", P, target, mask, values), "sart", max_iter=10,
                                  tol=0.0)

@@ -393,6 +393,153 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
 
+/* ------------------------------------------------------------------------------ vector kernels */
+
+/* The momentum of the accelerated projected gradient (native.ProjectedGradientPlan) on flat
+ * float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (partial sums per block, added in
+ * order: bit-identical for any thread count). Same operations, in the same order, as NumPy's
+ * delta = a - a_prev; delta *= beta; a += delta. */
+#define NATIVE_VBLOCK 8192
+#define NATIVE_MIN_PARALLEL_FLOATS (1 << 17)
+
+static void momentum_block(float *a, float *a_prev, float *delta, float beta, int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; i++) {
+        const float ai = a[i];
+        const float di = beta * (ai - a_prev[i]);
+        a_prev[i] = ai;
+        a[i] = ai + di;
+        if (delta) delta[i] = di;
+    }
+}
+
+/* moved = x - x_prev; out: ||moved||^2, ||x_prev||^2, <delta, moved> in float64 */
+static void moved_block(const float *x, const float *x_prev, const float *delta, int64_t i0, int64_t i1,
+                        double out[3]) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0;
+    for (int64_t i = i0; i < i1; i++) {
+        const double p = (double)x_prev[i], m = (double)x[i] - p;
+        s0 += m * m;
+        s1 += p * p;
+        s2 += (double)delta[i] * m;
+    }
+    out[0] = s0;
+    out[1] = s1;
+    out[2] = s2;
+}
+
+static int vector_threads(int64_t n) {
+    return n < NATIVE_MIN_PARALLEL_FLOATS ? 1 : g_threads;
+}
+
+/* Flat float32 buffers of n floats each (NULL allowed where optional). */
+static int vector_buffers(PyObject **objs, Py_buffer *v, int count, const int *writable, const int *optional,
+                          const char *const *names, int64_t *n) {
+    memset(v, 0, (size_t)count * sizeof(Py_buffer));
+    *n = -1;
+    for (int k = 0; k < count; k++) {
+        if (get_buffer(objs[k], &v[k], writable[k], optional[k], names[k], 0) < 0) return -1;
+        if (!v[k].buf) continue;
+        const int64_t len = (int64_t)(v[k].len / (Py_ssize_t)sizeof(float));
+        if (*n < 0) *n = len;
+        if (len != *n) {
+            PyErr_Format(PyExc_ValueError, "%s holds %lld floats, the first buffer %lld", names[k], (long long)len,
+                         (long long)*n);
+            return -1;
+        }
+    }
+    if (*n < 0) *n = 0;
+    return 0;
+}
+
+PyDoc_STRVAR(momentum_doc,
+             "momentum(a, a_prev, delta, beta) -> None\n\n"
+             "Flat float32 buffers of one length, in place: delta = beta (a - a_prev); a_prev = a; a += delta "
+             "(delta may be None).");
+
+static PyObject *py_momentum(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *objs[3];
+    double beta;
+    if (!PyArg_ParseTuple(args, "OOOd", &objs[0], &objs[1], &objs[2], &beta)) return NULL;
+    Py_buffer v[3];
+    static const int writable[3] = {1, 1, 1}, optional[3] = {0, 0, 1};
+    static const char *const names[3] = {"a", "a_prev", "delta"};
+    int64_t n;
+    if (vector_buffers(objs, v, 3, writable, optional, names, &n) < 0) {
+        release(v, 3);
+        return NULL;
+    }
+    float *a = (float *)v[0].buf, *ap = (float *)v[1].buf, *d = (float *)v[2].buf;
+    const float b = (float)beta;
+    const int64_t blocks = (n + NATIVE_VBLOCK - 1) / NATIVE_VBLOCK;
+    const int threads = vector_threads(n);
+    Py_BEGIN_ALLOW_THREADS
+#ifdef _OPENMP
+    if (threads > 1) {
+        g_omp_used = 1;
+#pragma omp parallel for num_threads(threads) schedule(static)
+        for (int64_t k = 0; k < blocks; k++)
+            momentum_block(a, ap, d, b, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n);
+    } else
+#endif
+    {
+        (void)threads;
+        momentum_block(a, ap, d, b, 0, n);
+    }
+    Py_END_ALLOW_THREADS
+    release(v, 3);
+    Py_RETURN_NONE;
+}
+
+PyDoc_STRVAR(moved_sums_doc,
+             "moved_sums(x, x_prev, delta) -> (||x - x_prev||^2, ||x_prev||^2, <delta, x - x_prev>)\n\n"
+             "Flat float32 buffers of one length; float64 sums, bit-identical for any thread count.");
+
+static PyObject *py_moved_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *objs[3];
+    if (!PyArg_ParseTuple(args, "OOO", &objs[0], &objs[1], &objs[2])) return NULL;
+    Py_buffer v[3];
+    static const int writable[3] = {0, 0, 0}, optional[3] = {0, 0, 0};
+    static const char *const names[3] = {"x", "x_prev", "delta"};
+    int64_t n;
+    if (vector_buffers(objs, v, 3, writable, optional, names, &n) < 0) {
+        release(v, 3);
+        return NULL;
+    }
+    const float *x = (const float *)v[0].buf, *xp = (const float *)v[1].buf, *d = (const float *)v[2].buf;
+    const int64_t blocks = (n + NATIVE_VBLOCK - 1) / NATIVE_VBLOCK;
+    double *part = (double *)calloc((size_t)(3 * blocks + 3), sizeof(double));
+    if (!part) {
+        release(v, 3);
+        return PyErr_NoMemory();
+    }
+    const int threads = vector_threads(n);
+    Py_BEGIN_ALLOW_THREADS
+#ifdef _OPENMP
+    if (threads > 1) {
+        g_omp_used = 1;
+#pragma omp parallel for num_threads(threads) schedule(static)
+        for (int64_t k = 0; k < blocks; k++)
+            moved_block(x, xp, d, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n,
+                        part + 3 * k);
+    } else
+#endif
+    {
+        (void)threads;
+        for (int64_t k = 0; k < blocks; k++)
+            moved_block(x, xp, d, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n,
+                        part + 3 * k);
+    }
+    Py_END_ALLOW_THREADS
+    double s[3] = {0.0, 0.0, 0.0};
+    for (int64_t k = 0; k < blocks; k++)
+        for (int j = 0; j < 3; j++) s[j] += part[3 * k + j];
+    free(part);
+    release(v, 3);
+    return Py_BuildValue("(ddd)", s[0], s[1], s[2]);
+}
+
 static PyObject *py_set_threads(PyObject *self, PyObject *arg) {
     (void)self;
     long n = PyLong_AsLong(arg);
@@ -444,6 +591,8 @@ static PyMethodDef methods[] = {
     {"rowpass", py_rowpass, METH_VARARGS, rowpass_doc},
     {"colpass", py_colpass, METH_VARARGS, colpass_doc},
     {"sart_step", py_sart_step, METH_VARARGS, sart_step_doc},
+    {"momentum", py_momentum, METH_VARARGS, momentum_doc},
+    {"moved_sums", py_moved_sums, METH_VARARGS, moved_sums_doc},
     {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
     {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
     {"set_isa", py_set_isa, METH_O, "set_isa(name) -> name; ValueError if this CPU lacks it"},

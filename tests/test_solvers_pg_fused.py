@@ -1,0 +1,242 @@
+"""Projected gradient's diagonal preconditioner and its fused native step, against references.
+
+References: a dense NumPy transcription of FISTA with adaptive (gradient) restart and
+per-column steps (the docstring of solvers.ProjectedGradient), NumPy's own float32 arithmetic
+for the momentum kernel, float64 NumPy sums, dense eigenvalues for the majorizer, and the same
+solver on the scipy backend (the NumPy vector path).
+"""
+
+import logging
+import math
+import pickle
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import solvers
+from solvers import Problem, ProjectedGradient, SparseOperator, native
+from solvers.base import diagonal_majorizer
+
+ISAS = native.isas() or ("baseline",)
+needs_native = pytest.mark.skipif(not native.available(), reason="native kernels not built")
+
+
+def _problem(seed=0, m=90, n=70, channels=3, density=0.08, fixed=0.1):
+    rng = np.random.default_rng(seed)
+    P = sp.random_array((m, n), density=density, rng=rng, format="csr")
+    P = sp.csr_array(P.astype(np.float32).astype(np.float64))  # exact in float32
+    target = P @ rng.random((n, channels)) + 0.05 * rng.standard_normal((m, channels))
+    mask = rng.random((n, channels)) < fixed
+    values = np.where(mask, rng.random((n, channels)), 0.0)
+    return P, target, mask, values
+
+
+def _dense_fista(P, r, mask, values, step, iterations, x0=None):
+    """FISTA with gradient restart, per-column steps, clamp to [0, 1] then fix (float64)."""
+    A = P.toarray()
+    x = np.zeros((A.shape[1], r.shape[1])) if x0 is None else np.array(x0, dtype=np.float64)
+    x = np.clip(x, 0, 1)
+    x[mask] = values[mask]
+    x_prev, t = x.copy(), 1.0
+    for _ in range(iterations):
+        t_next = 0.5 * (1 + math.sqrt(1 + 4 * t * t))
+        y = x + ((t - 1) / t_next) * (x - x_prev)
+        x_new = np.clip(y - step * (A.T @ (A @ y - r)), 0, 1)
+        x_new[mask] = values[mask]
+        if np.vdot(y - x_new, x_new - x) > 0:
+            t_next = 1.0
+        x_prev, x, t = x, x_new, t_next
+    return x
+
+
+@pytest.fixture(params=ISAS)
+def isa(request):
+    before = native.isa()
+    native.set_isa(request.param)
+    yield request.param
+    native.set_isa(before)
+
+
+@pytest.fixture(params=[1, 2])
+def nthreads(request):
+    before = native.threads()
+    native.set_threads(request.param)
+    yield request.param
+    native.set_threads(before)
+
+
+# ------------------------------------------------------------------------------ the majorizer
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(m=st.integers(1, 30), n=st.integers(1, 30), density=st.floats(0.05, 1.0),
+       seed=st.integers(0, 2**16))
+def test_diagonal_majorizer_bounds_PtP_for_nonnegative_P(m, n, density, seed):
+    P = sp.random_array((m, n), density=density, rng=seed, format="csr")
+    d = diagonal_majorizer(solvers.aslinearoperator(P))
+    A = P.toarray()
+    np.testing.assert_allclose(d.ravel(), A.T @ A.sum(axis=1), rtol=1e-12, atol=1e-12)
+    gap = np.linalg.eigvalsh(np.diag(d.ravel()) - A.T @ A)  # D - P^T P is positive semidefinite
+    assert gap.min() >= -1e-9 * max(1.0, d.max())
+
+
+def test_no_majorizer_for_a_P_with_negative_entries_and_the_scalar_step_is_used(caplog):
+    P, target, mask, values = _problem(1)
+    P = P.copy()
+    P.data[0] = -P.data[0]
+    op = SparseOperator(P, backend="scipy")
+    assert diagonal_majorizer(op) is None
+    with caplog.at_level(logging.INFO, logger="solvers.projected_gradient"):
+        result = solvers.solve(Problem(op, target, mask, values), "pg", max_iter=5, tol=0.0)
+        solvers.solve(Problem(op, target, mask, values), "pg", max_iter=5, tol=0.0)
+    assert result.info["preconditioner"] is None and result.info["step"] > 0
+    assert caplog.text.count("not known to be nonnegative") <= 1
+
+
+# ------------------------------------------------------------------------------ the solver
+
+
+@pytest.mark.parametrize("backend", ["scipy", "native"])
+def test_pg_with_the_diagonal_step_matches_a_dense_transcription(backend):
+    if backend == "native" and not native.available():
+        pytest.skip("native kernels not built")
+    P, target, mask, values = _problem(2)
+    op = SparseOperator(P, backend=backend)
+    result = solvers.solve(Problem(op, target, mask, values), "pg", max_iter=40, tol=0.0)
+    assert result.info["preconditioner"] == "diagonal"
+    assert (result.state.plan is not None) == (backend == "native")
+    A = P.toarray()
+    d = A.T @ A.sum(axis=1)
+    step = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)[:, None]
+    reference = _dense_fista(P, target, mask, values, step, 40)
+    np.testing.assert_allclose(result.x, reference, atol=2e-5)
+
+
+def test_the_diagonal_step_needs_fewer_iterations_than_1_over_L():
+    # an operator whose columns differ in weight by a factor 20, as a light field's do
+    P, target, mask, values = _problem(3, m=200, n=120, density=0.05, fixed=0.0)
+    P = sp.csr_array(P @ sp.diags_array(np.linspace(0.2, 4.0, P.shape[1])))
+    problem = Problem(SparseOperator(P, backend="scipy", dtype=np.float64), target, mask, values)
+    best = solvers.solve(problem, "pg", max_iter=3000, tol=0.0, dtype=np.float64).objective
+
+    def iterations(preconditioner):
+        for k in range(10, 3000, 10):
+            r = solvers.solve(problem, "pg", max_iter=k, tol=0.0, dtype=np.float64,
+                              preconditioner=preconditioner)
+            if r.objective <= best * (1 + 1e-4) + 1e-12:
+                return k
+        return 3000
+
+    assert iterations("diagonal") < iterations(None)
+
+
+@needs_native
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+@pytest.mark.parametrize("preconditioner", ["diagonal", None])
+def test_fused_step_equals_the_numpy_path(channels, preconditioner, isa, nthreads):
+    P, target, mask, values = _problem(4, channels=channels)
+    runs = {}
+    for backend in ("native", "scipy"):
+        problem = Problem(SparseOperator(P, backend=backend), target, mask, values)
+        runs[backend] = solvers.solve(problem, "pg", max_iter=30, tol=0.0,
+                                      preconditioner=preconditioner)
+    fused, plain = runs["native"], runs["scipy"]
+    assert fused.state.plan is not None and plain.state.plan is None
+    np.testing.assert_allclose(fused.x, plain.x, atol=2e-5)
+    objectives = [h["objective"] for h in fused.history]
+    np.testing.assert_allclose(objectives, [h["objective"] for h in plain.history], rtol=1e-4)
+    assert fused.info["restarts"] == plain.info["restarts"]
+
+
+@needs_native
+def test_fused_results_are_bit_identical_across_thread_counts():
+    P, target, mask, values = _problem(5, m=3000, n=2500, density=0.01)
+    out = []
+    before = native.threads()
+    try:
+        for threads in (1, 2, 3):
+            native.set_threads(threads)
+            problem = Problem(SparseOperator(P, backend="native"), target, mask, values)
+            out.append(solvers.solve(problem, "pg", max_iter=15, tol=0.0).x)
+    finally:
+        native.set_threads(before)
+    assert all(np.array_equal(out[0], o) for o in out[1:])
+
+
+@needs_native
+def test_warm_starts_continue_exactly_and_results_do_not_share_the_plan():
+    P, target, mask, values = _problem(6)
+    problem = Problem(SparseOperator(P, backend="native"), target, mask, values)
+    whole = solvers.solve(problem, "pg", max_iter=20, tol=0.0)
+    half = solvers.solve(problem, "pg", max_iter=10, tol=0.0)
+    x_half = half.state.x.copy()
+    first = solvers.solve(problem, "pg", x0=half, max_iter=10, tol=0.0)
+    again = solvers.solve(problem, "pg", x0=half, max_iter=10, tol=0.0)  # the plan moved on
+    np.testing.assert_array_equal(first.x, whole.x)
+    np.testing.assert_array_equal(again.x, whole.x)
+    np.testing.assert_array_equal(half.state.x, x_half)  # its state owns its iterate
+    assert not np.may_share_memory(half.state.x, half.state.plan._x)
+    restored = pickle.loads(pickle.dumps(half.state))  # continues on NumPy
+    assert restored.plan is None and restored.residual is not None
+
+
+@needs_native
+@pytest.mark.parametrize("method", ["pg", "sart"])
+def test_states_handed_to_a_callback_keep_their_iterates(method):
+    P, target, mask, values = _problem(7)
+    problem = Problem(SparseOperator(P, backend="native"), target, mask, values)
+    kept = []
+    solvers.solve(problem, method, max_iter=6, tol=0.0,
+                  callback=lambda info: kept.append((info["state"], info["state"].x.copy())))
+    assert len(kept) == 6
+    for state, x in kept:
+        np.testing.assert_array_equal(state.x, x)
+    assert not np.array_equal(kept[0][1], kept[-1][1])
+
+
+# ------------------------------------------------------------------------------ the C vector kernels
+
+
+@needs_native
+@pytest.mark.parametrize("n", [0, 1, 1000, 300_001])
+@pytest.mark.parametrize("beta", [0.0, 0.37])
+def test_momentum_kernel_is_numpys_float32_arithmetic(n, beta, nthreads):
+    from solvers._native import _kernels
+
+    rng = np.random.default_rng(n)
+    a, a_prev = rng.random(n, dtype=np.float32), rng.random(n, dtype=np.float32)
+    delta = np.empty_like(a)
+    expected_delta = (a - a_prev) * np.float32(beta)
+    expected_a = a + expected_delta
+    expected_prev = a.copy()
+    _kernels.momentum(a, a_prev, delta, beta)
+    np.testing.assert_array_equal(delta, expected_delta)
+    np.testing.assert_array_equal(a, expected_a)
+    np.testing.assert_array_equal(a_prev, expected_prev)
+    b = expected_prev.copy()
+    _kernels.momentum(b, a_prev.copy(), None, beta)  # no delta wanted
+    np.testing.assert_array_equal(b, expected_prev)  # a == a_prev: nothing moves
+
+
+@needs_native
+def test_moved_sums_are_float64_sums_and_thread_independent():
+    from solvers._native import _kernels
+
+    rng = np.random.default_rng(9)
+    x, x_prev, delta = (rng.standard_normal(400_003).astype(np.float32) for _ in range(3))
+    moved = x.astype(np.float64) - x_prev.astype(np.float64)
+    expected = (moved @ moved, x_prev.astype(np.float64) @ x_prev, delta.astype(np.float64) @ moved)
+    before, got = native.threads(), []
+    try:
+        for threads in (1, 2):
+            native.set_threads(threads)
+            got.append(_kernels.moved_sums(x, x_prev, delta))
+    finally:
+        native.set_threads(before)
+    assert got[0] == got[1]
+    np.testing.assert_allclose(got[0], expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="floats"):
+        _kernels.moved_sums(x, x_prev[:-1], delta)
