@@ -1,4 +1,5 @@
-"""Build of the one compiled part of the package: the native kernels ``solvers._native._kernels``.
+"""Build of the compiled parts of the package: the native kernels ``solvers._native._kernels`` and
+``solvers._native._build`` (building a new operator's sparse arrays).
 
 Everything else (metadata, dependencies, packages) lives in ``pyproject.toml``; setuptools reads
 both. ``pip install -e .`` (or a wheel build) compiles the extension with the C compiler Python
@@ -60,7 +61,13 @@ setup(
             sources=[os.path.join("solvers", "_native", name) for name in _SOURCES],
             depends=[os.path.join("solvers", "_native", name) for name in ("kernels.h", "kernels_impl.h")],
             optional=True,
-        )
+        ),
+        # the construction kernels of a new operator (pair runs, compaction + transpose)
+        Extension(
+            "solvers._native._build",
+            sources=[os.path.join("solvers", "_native", "build.c")],
+            optional=True,
+        ),
     ],
     cmdclass={"build_ext": BuildNative},
 )

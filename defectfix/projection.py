@@ -10,8 +10,10 @@ The builder has no loop per ray: for an unrotated lens grid the trace separates 
 (two small tables of landing columns and rows, combined by one integer add per ray); a rotated
 grid traces every ray. Rays are then grouped per retinal sample by a row-wise sort, chunks of
 ``_RAYS_PER_CHUNK`` rays run on all cores, and the pieces are copied into the CSR arrays as they
-are freed, so memory is the result plus a few chunks. :func:`build_eyebox_projection` stacks P
-over a grid of pupil positions.
+are freed, so memory is the result plus a few chunks. A caller may pass a ``binner`` that bins
+the separable tables in one call instead (the native one: per retinal sample a few popcounts of
+ray masks, no sort; the same P bit for bit). :func:`build_eyebox_projection` stacks P over a
+grid of pupil positions.
 """
 
 from __future__ import annotations
@@ -311,11 +313,24 @@ def _assemble(blocks: list, shape) -> sp.csr_array:
     return matrix
 
 
-def _trace(geometry: DisplayGeometry, sampling: RetinalSampling, progress) -> sp.csr_array:
+def _binned(binner, row_keys: np.ndarray, col_keys: np.ndarray, shape) -> sp.csr_array:
+    """P from a binner's CSR arrays of the separable trace (see :func:`build_projection`), with
+    the index dtype :func:`_assemble` gives."""
+    indptr, indices, values = binner(row_keys, col_keys)
+    index_dtype = np.int32 if max(indices.size, shape[1]) < np.iinfo(np.int32).max else np.int64
+    matrix = sp.csr_array((np.asarray(values, dtype=np.float32), indices.astype(index_dtype, copy=False),
+                           indptr.astype(index_dtype, copy=False)), shape=shape, copy=False)
+    matrix.has_sorted_indices = True
+    matrix.has_canonical_format = True
+    return matrix
+
+
+def _trace(geometry: DisplayGeometry, sampling: RetinalSampling, progress, binner=None) -> sp.csr_array:
     """P for one pupil, traced in chunks of about ``_RAYS_PER_CHUNK`` rays on all cores.
 
     Memory: the chunks in flight (a few MB each) plus the result, so any size fits that the
-    result fits. An unrotated lens grid uses the separable per-axis tables of :func:`_axis_keys`;
+    result fits. An unrotated lens grid uses the separable per-axis tables of :func:`_axis_keys`
+    (binned by ``binner`` in one call when one is given and the column indices fit int32);
     a rotated one traces every ray with :func:`_display_points`.
     """
     u = _pupil_points_mm(sampling)
@@ -324,6 +339,11 @@ def _trace(geometry: DisplayGeometry, sampling: RetinalSampling, progress) -> sp
     M, N = rows * cols, geometry.display_width_px * geometry.display_height_px
     if geometry.microlens_rotation_rad == 0.0:
         col_keys, row_keys = _axis_keys(geometry, sampling, u)
+        if binner is not None and N < np.iinfo(np.int32).max:
+            matrix = _binned(binner, row_keys, col_keys, (M, N))
+            if progress is not None:
+                progress(M, M)
+            return matrix
         step = max(1, _RAYS_PER_CHUNK // (S * cols))  # whole retinal rows per chunk
 
         def chunk(start):
@@ -364,6 +384,7 @@ def build_projection(
     cache: bool = True,
     cache_dir=None,
     progress=None,
+    binner=None,
 ) -> Projection:
     """Build (or load from the disk cache) the projection matrix P for one pupil.
 
@@ -388,6 +409,15 @@ def build_projection(
         Default :func:`default_cache_dir`.
     progress : callable(done_rows, total_rows), optional
         Called after each chunk of the trace.
+    binner : callable(row_keys, col_keys) -> (indptr, indices, values), optional
+        Bins the rays of an unrotated lens grid's separable trace in one call: ``row_keys``
+        (M_y, S) and ``col_keys`` (M_x, S) are the per-axis landing keys (negative: lost), and
+        row ``y M_x + x`` of the result holds every distinct pixel ``row_keys[y, s] +
+        col_keys[x, s]`` of the rays lost on neither axis with the count of its rays over S,
+        pixels ascending, values ``float32(count * (1.0 / S))``: what the NumPy sort here gives,
+        bit for bit. :func:`solvers.native.pair_runs_csr` is one (``defectfix.pupils.projection_for``
+        passes it when the native kernels are built). None: the NumPy sort. The result, and
+        the cache key, do not depend on it.
 
     Returns
     -------
@@ -411,7 +441,7 @@ def build_projection(
         except (OSError, ValueError) as exc:  # a damaged cache file is rebuilt, not fatal
             log.warning("ignoring unreadable projection cache %s: %s", path, exc)
     start = time.perf_counter()
-    matrix = _trace(geometry, sampling, progress)
+    matrix = _trace(geometry, sampling, progress, binner)
     seconds = time.perf_counter() - start
     log.info("built P %s with %d nonzeros in %.2f s", matrix.shape, matrix.nnz, seconds)
     if cache:
@@ -601,8 +631,8 @@ def build_eyebox_projection(geometry: DisplayGeometry, *, pupils=9, weights=None
     **options
         Keyword arguments of :func:`build_projection` other than ``pupil_offset_mm`` and
         ``progress`` (``retina_shape``, ``retina_oversample``, ``pupil_diameter_mm``,
-        ``accommodation_mm``, ``pupil_samples``, ``cache``, ``cache_dir``), the same for every
-        pupil; each block is cached on its own.
+        ``accommodation_mm``, ``pupil_samples``, ``cache``, ``cache_dir``, ``binner``), the same
+        for every pupil; each block is cached on its own.
 
     Returns
     -------

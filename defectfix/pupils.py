@@ -27,7 +27,7 @@ from .errors import ProjectionError
 from .optics import DisplayGeometry
 from .projection import EyeboxProjection, Projection, build_eyebox_projection, build_projection, eyebox_pupil_grid
 
-__all__ = ["PupilSpec", "parse_pupils", "projection_for", "PUPIL_FORMS"]
+__all__ = ["PupilSpec", "parse_pupils", "projection_for", "default_binner", "PUPIL_FORMS"]
 
 PUPIL_FORMS = "'center', 'grid:NxN' (e.g. 'grid:5x5'), a square number K, or offsets 'x,y;x,y' in mm"
 
@@ -208,6 +208,15 @@ def parse_pupils(value) -> PupilSpec:
     return _points_spec(value)
 
 
+def default_binner():
+    """The ray binner :func:`projection_for` gives the P builder: the native one
+    (:func:`solvers.native.pair_runs_csr`, a few ms for the prototype's P) when the kernels are
+    built, else None (the builder's NumPy sort). Both give the same P, bit for bit."""
+    from solvers import native
+
+    return native.pair_runs_csr if native.build_available() else None
+
+
 def projection_for(geometry: DisplayGeometry, pupils="center", *, cache_dir=None, progress=None,
                    weights=None, **options) -> Projection | EyeboxProjection:
     """P for a pupil spec: the one place P is built from pupils.
@@ -227,7 +236,8 @@ def projection_for(geometry: DisplayGeometry, pupils="center", *, cache_dir=None
     **options
         The other keyword arguments of :func:`defectfix.projection.build_projection`
         (``retina_shape``, ``retina_oversample``, ``pupil_diameter_mm``, ``accommodation_mm``,
-        ``pupil_samples``, ``cache``), the same for every pupil.
+        ``pupil_samples``, ``cache``, ``binner``: default :func:`default_binner`), the same for
+        every pupil.
 
     Returns
     -------
@@ -243,6 +253,7 @@ def projection_for(geometry: DisplayGeometry, pupils="center", *, cache_dir=None
     """
     if "pupil_offset_mm" in options:
         raise ProjectionError("give the pupil position as pupils=, not pupil_offset_mm=")
+    options.setdefault("binner", default_binner())
     spec = parse_pupils(pupils)
     offsets = spec.offsets_mm(geometry, pupil_diameter_mm=options.get("pupil_diameter_mm"))
     if spec.is_single and weights is None:

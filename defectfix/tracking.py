@@ -32,6 +32,7 @@ import logging
 import math
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -366,13 +367,19 @@ class PanelBank:
         weights = np.array([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
         return indices, weights
 
-    def blended_panel(self, pupil_mm) -> np.ndarray:
-        """The bilinear blend of the four panels around ``pupil_mm``, shape (H, W, 3)."""
+    def blended_panel(self, pupil_mm, *, threads: int | None = None) -> np.ndarray:
+        """The bilinear blend of the four panels around ``pupil_mm``, shape (H, W, 3) (``threads``:
+        of the native pass, default all)."""
+        from solvers import native
+
         indices, weights = self.blend(pupil_mm)
+        used = [(k, w) for k, w in zip(indices, weights) if w > 0]
+        if native.build_available() and self.panels.flags.c_contiguous:
+            # one pass over the four panels; the rounding of the loop below, bit for bit
+            return native.weighted_sum([self.panels[k] for k, _ in used], [w for _, w in used], threads=threads)
         out = np.zeros(self.panels.shape[1:], dtype=np.float32)
-        for k, w in zip(indices, weights):
-            if w > 0:
-                out += np.float32(w) * self.panels[k]
+        for k, w in used:
+            out += np.float32(w) * self.panels[k]
         return out
 
 
@@ -483,10 +490,40 @@ class SartStepper:
         return np.array(self._state.full_x(), dtype=np.float32)
 
 
-class _PupilCorrection:
-    """What both tracked solvers share: m0, the defects, the fallback, and eq. S.4 for a pupil."""
+class _WorkspaceStepper:
+    """:class:`SartStepper`'s interface on a :class:`solvers.kernels.SARTWorkspace` that has
+    just been given the pupil's P (``set_operator``); started from ``x0`` (N, C)."""
 
-    def __init__(self, panel, defects, geometry, *, fallback, projection_options: dict | None):
+    backend = "native workspace"
+
+    def __init__(self, workspace, x0):
+        self._workspace = workspace
+        self.shape = workspace.shape
+        workspace.start(x0)
+
+    def step(self, count: int = 1) -> None:
+        self._workspace.step(count)
+
+    def solution(self) -> np.ndarray:
+        """The current iterate, float32 (N, C) (a new array)."""
+        return self._workspace.solution()
+
+
+class _PupilCorrection:
+    """What both tracked solvers share: m0, the defects, the fallback, and eq. S.4 for a pupil.
+
+    With the native construction kernels built (:func:`solvers.native.build_available`) every
+    pupil's iteration is set up on one :class:`solvers.kernels.SARTWorkspace` (made from the
+    first pupil's validated problem): P is compacted, transposed and summed in one pass and
+    the buffers are kept from one fixation to the next. Else each pupil gets
+    :func:`panel_problem` (the first one's constraints reused) and a :class:`SartStepper`.
+    Both iterate the same eq. S.4 (``tests/test_tracking.py``).
+    """
+
+    def __init__(self, panel, defects, geometry, *, fallback, projection_options: dict | None,
+                 workspace: bool | None = None):
+        import solvers.native
+
         self.panel = np.asarray(panel, dtype=np.float32)
         self.fallback = fallback if isinstance(fallback, PanelBank) else np.asarray(fallback, dtype=np.float32)
         expected = (geometry.display_height_px, geometry.display_width_px, 3)
@@ -498,8 +535,14 @@ class _PupilCorrection:
         self.projection_options = {"cache": False, **(projection_options or {})}
         self.last_projection_nbytes = 0
         self._last_problem = None
+        available = solvers.native.build_available()
+        if workspace and not available:
+            raise DefectfixError("workspace=True needs the native kernels (pip install -e . with a C compiler)")
+        self.uses_workspace = available if workspace is None else bool(workspace)
+        self._workspace = None
+        self._blender = None  # a worker thread for the bank's blend, made on first use
 
-    def fallback_panel(self, pupil_mm) -> np.ndarray:
+    def fallback_panel(self, pupil_mm, *, threads: int | None = None) -> np.ndarray:
         """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
         robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
         if not isinstance(self.fallback, PanelBank):
@@ -507,23 +550,47 @@ class _PupilCorrection:
         bank = self.fallback
         if bank._axes is None:
             return bank.panels[bank.nearest(pupil_mm)]
-        return bank.blended_panel(pupil_mm)
+        return bank.blended_panel(pupil_mm, threads=threads)
 
-    def _problem(self, pupil_mm):
-        """(eq. S.4 for ``pupil_mm`` with target ``P m0``, seconds to build P, seconds to set up)."""
+    def _start_pupil(self, pupil_mm, x0):
+        """(a stepper on eq. S.4 for ``pupil_mm`` (target ``P m0``) started from ``x0``, seconds
+        to build P, seconds to set up the iteration). ``x0``: None for the fallback there."""
         from .pupils import projection_for
 
         point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
         check_pupils_in_eyebox(point, self.geometry)
         start = time.perf_counter()
+        blending = None
+        if x0 is None and isinstance(self.fallback, PanelBank):
+            # the bank's blend (the warm start) is memory-bound work of its own: on a worker
+            # thread while P is built and compacted here (both release the GIL)
+            if self._blender is None:
+                self._blender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="defectfix-blend")
+            blending = self._blender.submit(self.fallback_panel, pupil_mm, threads=1)
         projection = projection_for(self.geometry, point, **self.projection_options)
         built = time.perf_counter()
-        # the defects are this object's: after the first pupil only P and P m0 are new
-        problem = panel_problem(projection, self.panel, self.defects, like=self._last_problem)
-        self._last_problem = problem
+        H, W = self.panel.shape[:2]
+
+        def start_point():
+            x = self.fallback_panel(pupil_mm) if x0 is None and blending is None else \
+                blending.result() if x0 is None else x0
+            return np.asarray(x, dtype=np.float32).reshape(H * W, 3)
+
+        if self.uses_workspace:
+            if self._workspace is None:  # the constraints are validated once, with the first P
+                from solvers.kernels import SARTWorkspace
+
+                self._workspace = SARTWorkspace.of_problem(panel_problem(projection, self.panel, self.defects))
+            self._workspace.set_operator(projection.matrix, panel=self.panel.reshape(H * W, 3))
+            stepper = _WorkspaceStepper(self._workspace, start_point())
+        else:
+            # the defects are this object's: after the first pupil only P and P m0 are new
+            problem = panel_problem(projection, self.panel, self.defects, like=self._last_problem)
+            self._last_problem = problem
+            stepper = SartStepper(problem, start_point())
         matrix = projection.matrix
         self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
-        return problem, built - start, time.perf_counter() - built
+        return stepper, built - start, time.perf_counter() - built
 
 
 class FixationSolver(_PupilCorrection):
@@ -549,8 +616,9 @@ class FixationSolver(_PupilCorrection):
     """
 
     def __init__(self, panel, defects, geometry, *, fallback, iterations: int = 10,
-                 projection_options: dict | None = None, cache_panels: int = 8):
-        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options)
+                 projection_options: dict | None = None, cache_panels: int = 8, workspace: bool | None = None):
+        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options,
+                         workspace=workspace)
         if not isinstance(iterations, (int, np.integer)) or iterations < 1:
             raise DefectfixError(f"iterations must be an integer >= 1, got {iterations!r}")
         self.iterations = int(iterations)
@@ -569,16 +637,13 @@ class FixationSolver(_PupilCorrection):
         if key is not None and key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
-        problem, build_s, setup_s = self._problem(pupil_mm)
-        start = time.perf_counter()
-        H, W = self.panel.shape[:2]
-        stepper = SartStepper(problem, self.fallback_panel(pupil_mm).reshape(H * W, 3))
+        stepper, build_s, setup_s = self._start_pupil(pupil_mm, None)
         begun = time.perf_counter()
         stepper.step(self.iterations)
-        corrected = stepper.solution().reshape(H, W, 3)
+        corrected = stepper.solution().reshape(self.panel.shape)
         done = time.perf_counter()
-        self.timings.append(SolveTiming(build_s, setup_s + begun - start, done - begun))
-        log.debug("fixation solve at %s: %.3f s", tuple(pupil_mm), build_s + setup_s + done - start)
+        self.timings.append(SolveTiming(build_s, setup_s, done - begun))
+        log.debug("fixation solve at %s: %.3f s", tuple(pupil_mm), build_s + setup_s + done - begun)
         if key is not None and self._capacity:
             self._cache[key] = corrected
             while len(self._cache) > self._capacity:
@@ -610,8 +675,9 @@ class ProgressiveCorrection(_PupilCorrection):
     """
 
     def __init__(self, panel, defects, geometry, *, fallback, iterations_per_frame: int = 1,
-                 projection_options: dict | None = None):
-        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options)
+                 projection_options: dict | None = None, workspace: bool | None = None):
+        super().__init__(panel, defects, geometry, fallback=fallback, projection_options=projection_options,
+                         workspace=workspace)
         if not isinstance(iterations_per_frame, (int, np.integer)) or iterations_per_frame < 1:
             raise DefectfixError(f"iterations_per_frame must be an integer >= 1, got {iterations_per_frame!r}")
         self.iterations_per_frame = int(iterations_per_frame)
@@ -621,12 +687,8 @@ class ProgressiveCorrection(_PupilCorrection):
 
     def start(self, pupil_mm, x0=None) -> None:
         """Build P for ``pupil_mm`` and start iterating from ``x0`` (default the fallback there)."""
-        problem, build_s, setup_s = self._problem(pupil_mm)
-        H, W = self.panel.shape[:2]
-        x0 = self.fallback_panel(pupil_mm) if x0 is None else np.asarray(x0, dtype=np.float32)
-        begin = time.perf_counter()
-        self._stepper = SartStepper(problem, x0.reshape(H * W, 3))
-        self.start_timings.append(SolveTiming(build_s, setup_s + time.perf_counter() - begin, 0.0))
+        self._stepper, build_s, setup_s = self._start_pupil(pupil_mm, x0)
+        self.start_timings.append(SolveTiming(build_s, setup_s, 0.0))
 
     def stop(self) -> None:
         """Forget the current fixation (a saccade): the fallback is shown until the next start."""

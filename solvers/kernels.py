@@ -4,6 +4,8 @@
   column indices and weights padded to a common width, plus the same for ``P^T``), which needs
   only gather, multiply and sum, so it exports to ONNX. It was measured against CSR on this
   machine (``defectfix bench speed``) and is slower, so :func:`fast_operator` picks CSR.
+* :class:`SARTWorkspace`: SART on a sequence of operators sharing one panel's constraints (a
+  tracked display's new P per fixation), every buffer kept from one operator to the next.
 
 What used to live here moved to the module that owns the idea; the names stay importable from
 here: :func:`fast_operator`, :class:`TorchCSROperator` (:mod:`solvers.operators`, products on the
@@ -16,11 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import native
 from .backends import _torch, torch_available
 from .compaction import ColumnCompaction, canonical_csr, compact_columns, compact_problem
 from .errors import OperatorError
 from .operators import LinearOperator, TorchCSROperator, fast_operator
-from .sart import SARTKernel
+from .sart import SARTKernel, _reciprocal
 
 __all__ = [
     "ColumnCompaction",
@@ -30,6 +33,7 @@ __all__ = [
     "PaddedOperator",
     "padded_layout",
     "SARTKernel",
+    "SARTWorkspace",
     "fast_operator",
     "torch_available",
 ]
@@ -115,3 +119,221 @@ class PaddedOperator(LinearOperator):
 
     def _rmatvec(self, y: np.ndarray) -> np.ndarray:
         return self.compaction.expand(self._gather(self._layout[1], y))
+
+
+# -------------------------------------------------------------------------- operator sequences
+
+
+class SARTWorkspace:
+    """SART on a sequence of operators that share one panel's constraints, buffers kept.
+
+    A tracked display solves eq. S.4 for a new P at every fixation: the same panel, defects
+    and bounds, a new matrix. :class:`~solvers.SARTKernel` on each new problem makes every
+    array again (compaction, transpose, weights, restricted constraints, the plan's padded
+    buffers, the projected start: tens of full-size arrays). A workspace makes the
+    constraints' full-panel forms once, and per operator runs
+    :func:`~solvers.native.compact_transpose` and
+    gathers the restricted constraints into buffers it keeps (grown when a P needs more), so
+    a new operator costs its passes and nothing else. The iteration is the fused native step
+    of :class:`~solvers.native.SARTPlan` on the compacted P: the iterates are those of
+    :class:`~solvers.SARTKernel` on ``Problem(P, target, fixed_mask, fixed_values, lower,
+    upper)`` bit for bit when given the same target (``tests/test_native_setup.py``).
+
+    Parameters
+    ----------
+    fixed_mask : ndarray of bool, shape (N, C)
+    fixed_values : ndarray, shape (N, C)
+    lower, upper : float or ndarray broadcastable to (N, C)
+        The constraints, as a validated :class:`~solvers.Problem` holds them (use
+        :meth:`of_problem`); only shapes and dtypes are checked here.
+    relaxation : float
+        ``lambda`` in (0, 2).
+
+    Notes
+    -----
+    Memory: the full-panel forms (lane bits, padded fixed values, the projected start: about
+    25 bytes per panel pixel for C = 3) and the per-operator buffers (the compacted P's
+    indices and its transpose, 12 bytes per entry; the plan's padded vectors). Not
+    thread-safe; the arrays :meth:`set_operator` is given must not change while in use.
+    """
+
+    def __init__(self, fixed_mask, fixed_values, lower=0.0, upper=1.0, *, relaxation: float = 1.0):
+        native._require_build()
+        mask = np.asarray(fixed_mask)
+        if mask.dtype != np.bool_ or mask.ndim != 2 or not 1 <= mask.shape[1] <= 4:
+            raise OperatorError(f"fixed_mask must be a bool array (N, C) with 1 <= C <= 4, got "
+                                f"{mask.dtype} {mask.shape}")
+        values = np.asarray(fixed_values)
+        if values.shape != mask.shape or values.dtype.kind not in "fiub":
+            raise OperatorError(f"fixed_values must be a real array of shape {mask.shape}, got "
+                                f"{values.dtype} {values.shape}")
+        if not 0.0 < float(relaxation) < 2.0:
+            raise OperatorError(f"relaxation must lie in (0, 2), got {relaxation!r}")
+        n, c = mask.shape
+        self.shape = (n, c)
+        self.relaxation = float(relaxation)
+        self._ld = ld = 4 if c >= 3 else c
+        self._mask = mask
+        # fixed values as the iterate's dtype sees them, padded: lanes past C stay 0
+        self._values = np.zeros((n, ld), dtype=np.float32)
+        self._values[:, :c] = np.where(mask, values, 0)
+        lane_bits = mask.astype(np.uint8) << np.arange(c, dtype=np.uint8)
+        self._lanes = np.ascontiguousarray(lane_bits.sum(axis=1, dtype=np.uint8))
+        # the fixed entries of the full panel (flat), for projecting a start
+        self._fixed_flat = np.flatnonzero(mask)
+        self._fixed_flat_values = values.reshape(-1)[self._fixed_flat].astype(np.float32)
+        self._any_fixed = bool(self._fixed_flat.size)
+        self._bounds = tuple(self._full_bound(b, what) for b, what in ((lower, "lower"), (upper, "upper")))
+        self._template = np.empty((n, c), dtype=np.float32)  # the projected start, full panel
+        self._ws: dict = {}
+        self._plan = None
+        self.compaction = None  # CompactTranspose of the current operator
+        self.operator = None    # NativeCSR of the current compacted P
+
+    @classmethod
+    def of_problem(cls, problem, *, relaxation: float = 1.0) -> "SARTWorkspace":
+        """A workspace with the constraints of a validated :class:`~solvers.Problem`."""
+        return cls(problem.fixed_mask, problem.fixed_values, problem.lower, problem.upper,
+                   relaxation=relaxation)
+
+    def _full_bound(self, value, what: str):
+        """(scalar, None) for a scalar bound, (None, padded (N, ld) float32) for an array."""
+        b = np.asarray(value)
+        if b.dtype.kind not in "fiu":
+            raise OperatorError(f"{what} must be real, got dtype {b.dtype}")
+        if b.ndim == 0:
+            return float(b), None
+        n, c = self.shape
+        try:
+            full = np.broadcast_to(b, (n, c))
+        except ValueError:
+            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape "
+                                f"{b.shape}") from None
+        return None, native._padded(full.astype(np.float32), self._ld)
+
+    def _buffer(self, name: str, rows: int, width: int | None, dtype, *, zero: bool = False):
+        """Rows ``:rows`` of the kept buffer ``name`` (grown when too small)."""
+        shape = (rows,) if width is None else (rows, width)
+        old = self._ws.get(name)
+        if old is None or old.shape[0] < rows:
+            size = max(rows + rows // 8, 1)
+            old = np.zeros((size,) + shape[1:], dtype=dtype) if zero else np.empty((size,) + shape[1:], dtype)
+            self._ws[name] = old
+        return old[:rows]
+
+    def set_operator(self, matrix, *, panel=None, target=None) -> None:
+        """Iterate on a new P (M, N) from now on, with target ``target`` or ``P @ panel``.
+
+        Parameters
+        ----------
+        matrix : scipy sparse CSR, shape (M, N)
+            Float32 with int32 indices is used without copying its values.
+        panel : ndarray, shape (N, C), optional
+            The target is ``P @ panel`` (computed on the compacted P by the native row pass).
+        target : ndarray, shape (M, C), optional
+            The target itself (exactly one of ``panel`` and ``target``).
+
+        Call :meth:`start` next.
+        """
+        if (panel is None) == (target is None):
+            raise OperatorError("set_operator needs exactly one of panel= and target=")
+        n_full, c = self.shape
+        if matrix.shape[1] != n_full:
+            raise OperatorError(f"P must have the panel's {n_full} columns, got shape {matrix.shape}")
+        self._plan = None
+        ct = native.compact_transpose(matrix, workspace=self._ws)
+        (m, n), ld = ct.shape, self._ld
+        op = ct.native_operator()
+        columns = ct.columns
+
+        r = self._buffer("r", m, ld, np.float32, zero=True)
+        x = self._buffer("x", n, ld, np.float32, zero=True)
+        y = self._buffer("y", m, ld, np.float32, zero=True)
+        if target is not None:
+            t, _ = native._float_block(target, m, "SART target")
+            if t.shape[1] != c:
+                raise OperatorError(f"SART target must have shape ({m}, {c}), got {np.shape(target)}")
+            r[:, :c] = t
+        else:
+            p = np.asarray(panel)
+            if p.shape != (n_full, c) and p.size == n_full * c:
+                p = p.reshape(n_full, c)
+            if p.shape != (n_full, c) or p.dtype.kind != "f":
+                raise OperatorError(f"panel must be a real float array of shape {(n_full, c)}, got "
+                                    f"{p.dtype} {p.shape}")
+            native.move_rows(np.ascontiguousarray(p, dtype=np.float32), x, columns, channels=c, gather=True)
+            x[:, c:] = 0.0
+            op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
+
+        w = self._buffer("w", m, None, np.float32)
+        w[...] = _reciprocal(ct.row_sums, np.dtype(np.float32))
+        step = self._buffer("step", n, None, np.float32)
+        np.multiply(_reciprocal(ct.col_sums, np.dtype(np.float32)), np.float32(self.relaxation), out=step)
+        lanes = values = None
+        if self._any_fixed:
+            lanes = self._buffer("lanes", n, None, np.uint8)
+            np.take(self._lanes, columns, out=lanes)
+            values = self._buffer("values", n, ld, np.float32)
+            native.move_rows(self._values, values, columns, channels=c, gather=True)
+        bounds = []
+        for k, (scalar, full) in enumerate(self._bounds):
+            if full is None:
+                bounds.append((scalar, None))
+            else:
+                restricted = self._buffer(f"bound{k}", n, ld, np.float32)
+                native.move_rows(full, restricted, columns, channels=c, gather=True)
+                bounds.append((0.0, restricted))
+        self._plan = native._plan_on_buffers(op, r, w, step, bounds, lanes, values, x, y, c)
+        self.compaction, self.operator = ct, op
+
+    @property
+    def n_used(self) -> int:
+        """Columns of the current P that some row reaches."""
+        return 0 if self.compaction is None else self.compaction.n_used
+
+    def _require_plan(self) -> "native.SARTPlan":
+        if self._plan is None:
+            raise OperatorError("SARTWorkspace needs set_operator(P, ...) first")
+        return self._plan
+
+    def start(self, x0) -> float:
+        """Start from ``x0`` (N, C) of the full panel: clamped to the bounds and fixed (what
+        :func:`~solvers.base.start_point` does), restricted to the reached columns. Returns the
+        start's objective ``0.5 ||P x - r||^2``."""
+        plan = self._require_plan()
+        n_full, c = self.shape
+        x0 = np.asarray(x0)
+        if x0.shape != (n_full, c) and x0.size == n_full * c:
+            x0 = x0.reshape(n_full, c)
+        if x0.shape != (n_full, c) or x0.dtype.kind != "f":
+            raise OperatorError(f"x0 must be a real float array of shape {(n_full, c)}, got "
+                                f"{x0.dtype} {x0.shape}")
+        template = self._template
+        (lo, lower), (hi, upper) = self._bounds
+        np.clip(x0, lo if lower is None else lower[:, :c], hi if upper is None else upper[:, :c],
+                out=template, casting="unsafe")
+        if self._any_fixed:
+            template.reshape(-1)[self._fixed_flat] = self._fixed_flat_values
+        # straight into the plan's padded iterate (SARTPlan.start without its copy)
+        native.move_rows(template, plan._x, self.compaction.columns, channels=c, gather=True)
+        return native._plan_restart(plan)
+
+    def step(self, count: int = 1) -> None:
+        """``count`` SART iterations in place."""
+        plan = self._require_plan()
+        for _ in range(int(count)):
+            plan.step()
+
+    @property
+    def plan(self) -> "native.SARTPlan":
+        """The plan of the current operator (its iterate, objective and change)."""
+        return self._require_plan()
+
+    def solution(self) -> np.ndarray:
+        """The iterate on the full panel, (N, C) float32, a new array: the projected start where
+        P reaches no row (those pixels never change), the iterate elsewhere."""
+        plan = self._require_plan()
+        c = self.shape[1]
+        out = self._template.copy()
+        native.move_rows(plan._x, out, self.compaction.columns, channels=c, gather=False)
+        return out

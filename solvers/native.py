@@ -981,3 +981,330 @@ class ProjectedGradientPlan(SARTPlan):
         self.iteration += 1
         return self.objective, self.change
 
+
+# ------------------------------------------------------------------ building a new operator fast
+#
+# What a tracked display does for every new pupil (a new P of the same panel): bin a separable
+# ray trace into P, compact P's columns, transpose it, sum its rows and columns, and set up the
+# SART iteration on it with the panel's constraints. The C side is the separate extension
+# ``solvers._native._build`` (``build.c``); :class:`solvers.kernels.SARTWorkspace` keeps every
+# buffer from one operator to the next, so a new operator allocates (and page-faults) nothing
+# once the buffers are large enough.
+
+try:
+    from ._native import _build
+except ImportError as exc:  # not built: the NumPy / scipy paths of the callers run instead
+    _build = None
+    _BUILD_IMPORT_ERROR: str | None = f"{type(exc).__name__}: {exc}"
+else:
+    _BUILD_IMPORT_ERROR = None
+
+
+def build_available() -> bool:
+    """Whether the construction kernels (``solvers._native._build``) and the SART kernels are
+    both built: what :func:`pair_runs_csr`, :func:`compact_transpose` and
+    :class:`solvers.kernels.SARTWorkspace` need."""
+    return _build is not None and _kernels is not None
+
+
+def _require_build() -> None:
+    _require()
+    if _build is None:
+        raise OperatorError("the native construction kernels are not built (reinstall with a C "
+                            f"compiler: pip install -e .): {_BUILD_IMPORT_ERROR}")
+
+
+def _build_after_fork_in_child() -> None:
+    # the construction kernels' OpenMP pool is GNU OpenMP's too (see the module doc: Fork)
+    global _forked_child
+    if _build is not None and _kernels is not None and _build.omp_used():
+        _forked_child = True
+        _kernels.set_threads(1)
+
+
+if _build is not None and hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_build_after_fork_in_child)
+
+
+def pair_runs_csr(row_keys, col_keys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The CSR arrays of the runs of equal pair keys of two key tables (a separable ray trace).
+
+    Row ``a * C + b`` of the result (``a < R``, ``b < C``) holds, for every distinct key ``k``
+    among the S sums ``row_keys[a, s] + col_keys[b, s]`` whose two parts are both >= 0, the
+    entry ``(k, n_k / S)``, ``n_k`` the number of ``s`` that give ``k``, keys ascending: the
+    rows of P when the S rays of retinal sample (a, b) land on pixel row keys ``row_keys[a]``
+    and column keys ``col_keys[b]`` (negative: the ray is lost). The value is
+    ``float32(n_k * (1.0 / S))`` (the float64 product, rounded once).
+
+    Parameters
+    ----------
+    row_keys : ndarray of int, shape (R, S)
+    col_keys : ndarray of int, shape (C, S)
+        Every sum of two nonnegative keys must fit int32 (it is a column index).
+
+    Returns
+    -------
+    indptr : ndarray of int64, shape (R C + 1,)
+    indices : ndarray of int32, shape (nnz,)
+    data : ndarray of float32, shape (nnz,)
+
+    Raises
+    ------
+    OperatorError
+        If the kernels are not built, the tables are not 2-D integer arrays with the same S,
+        or a key sum does not fit int32.
+    """
+    _require_build()
+    a, b = np.asarray(row_keys), np.asarray(col_keys)
+    if (a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or a.shape[1] < 1
+            or a.dtype.kind not in "iu" or b.dtype.kind not in "iu"):
+        raise OperatorError("pair_runs_csr needs two 2-D integer key tables (R, S) and (C, S), got "
+                            f"{a.dtype} {a.shape} and {b.dtype} {b.shape}")
+    top = (int(a.max(initial=-1)) if a.size else -1) + (int(b.max(initial=-1)) if b.size else -1)
+    if top > _INT32_MAX:
+        raise OperatorError(f"pair_runs_csr: key sums up to {top} do not fit int32")
+    a = np.ascontiguousarray(a, dtype=np.int64)
+    b = np.ascontiguousarray(b, dtype=np.int64)
+    R, C, S = a.shape[0], b.shape[0], a.shape[1]
+    counts = np.empty(R * C, dtype=np.int64)
+    threads = int(_kernels.get_threads())
+    nnz = _build.pair_runs_count(a, b, R, C, S, counts, threads)
+    indptr = np.empty(R * C + 1, dtype=np.int64)
+    indptr[0] = 0
+    np.cumsum(counts, out=indptr[1:])
+    indices = np.empty(nnz, dtype=np.int32)
+    data = np.empty(nnz, dtype=np.float32)
+    _build.pair_runs_fill(a, b, R, C, S, indptr, indices, data, threads)
+    return indptr, indices, data
+
+
+class CompactTranspose:
+    """What :func:`compact_transpose` returns: a CSR matrix P (M, N) on its reached columns.
+
+    Attributes
+    ----------
+    shape : (int, int)
+        (M, n): P restricted to its reached columns.
+    columns : ndarray of int64, shape (n,)
+        The columns some entry of P reaches, ascending (an explicit zero counts).
+    indptr, indices, data : ndarray (int64 (M + 1,), int32 (nnz,), float32 (nnz,))
+        The CSR of ``P[:, columns]``: P's row pointers (as int64) and values, its column
+        indices renumbered onto ``columns``.
+    t_indptr, t_indices, t_data : ndarray (int64 (n + 1,), int32 (nnz,), float32 (nnz,))
+        The CSR of ``P[:, columns]^T``, every row's entries in ascending order of P's row.
+    row_sums : ndarray of float32, shape (M,)
+    col_sums : ndarray of float32, shape (n,)
+        Sums of P's rows and of its kept columns in float32, bit-identical to scipy's
+        ``csr.sum(axis=1)`` of P and of ``P^T`` (NumPy's ``add.reduceat`` order).
+    """
+
+    __slots__ = ("shape", "columns", "indptr", "indices", "data", "t_indptr", "t_indices", "t_data",
+                 "row_sums", "col_sums")
+
+    def __init__(self, columns, indptr, indices, data, t_indptr, t_indices, t_data, row_sums,
+                 col_sums):
+        self.shape = (int(indptr.size - 1), int(columns.size))
+        self.columns = columns
+        self.indptr, self.indices, self.data = indptr, indices, data
+        self.t_indptr, self.t_indices, self.t_data = t_indptr, t_indices, t_data
+        self.row_sums, self.col_sums = row_sums, col_sums
+
+    @property
+    def n_used(self) -> int:
+        """n, the number of kept columns."""
+        return int(self.columns.size)
+
+    def native_operator(self) -> "NativeCSR":
+        """``P[:, columns]`` with its transpose as a :class:`NativeCSR` on these arrays (no copy)."""
+        m, n = self.shape
+        op = NativeCSR.__new__(NativeCSR)
+        op.shape = (m, n)
+        op.matrix = sp.csr_array((self.data, self.indices, self.indptr), shape=(m, n), copy=False)
+        op._p = _CSR(self.indptr, self.indices, self.data, m, n)
+        op._pt = _CSR(self.t_indptr, self.t_indices, self.t_data, n, m)
+        return op
+
+
+def move_rows(src: np.ndarray, dst: np.ndarray, index: np.ndarray, *, channels: int,
+              gather: bool) -> None:
+    """``dst[i, :channels] = src[index[i], :channels]`` (``gather``) or
+    ``dst[index[i], :channels] = src[i, :channels]`` (scatter), float32 rows.
+
+    Parameters
+    ----------
+    src, dst : ndarray of float32, 2-D, C-contiguous (``dst`` writeable)
+        Rows of at least ``channels`` lanes (e.g. a panel (N, 3) and a plan's padded (n, 4)).
+    index : ndarray of int64, shape (n,)
+        Rows of ``src`` (gather) or of ``dst`` (scatter); checked to be in range.
+
+    Raises
+    ------
+    OperatorError
+        On other dtypes, layouts or shapes, or an index out of range.
+    """
+    _require_build()
+    for what, a in (("src", src), ("dst", dst)):
+        if (not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.ndim != 2
+                or not a.flags.c_contiguous or a.shape[1] < channels):
+            raise OperatorError(f"move_rows: {what} must be a C-contiguous float32 (rows, >= "
+                                f"{channels}) array, got {getattr(a, 'dtype', '')} {np.shape(a)}")
+    index = np.ascontiguousarray(index, dtype=np.int64)
+    moved = dst.shape[0] if gather else src.shape[0]
+    if index.shape != (moved,) or not 1 <= channels <= min(src.shape[1], dst.shape[1]):
+        raise OperatorError(f"move_rows: index must have shape ({moved},) and 1 <= channels <= the "
+                            f"rows' width, got {index.shape} and {channels}")
+    try:
+        _build.move_rows(src, src.shape[0], src.shape[1], dst, dst.shape[0], dst.shape[1],
+                         int(channels), index, bool(gather))
+    except ValueError as exc:
+        raise OperatorError(str(exc)) from None
+
+
+def weighted_sum(arrays, weights, *, out=None, threads: int | None = None) -> np.ndarray:
+    """``sum_k weights[k] * arrays[k]`` in float32, in one pass over the arrays.
+
+    Rounded term by term as NumPy's ``out = zeros; out += float32(w_k) * a_k`` (a float32
+    product, then a float32 sum, no fused multiply-add), so the result equals that loop bit
+    for bit, for any thread count.
+
+    Parameters
+    ----------
+    arrays : sequence of ndarray of float32, 1 to 16 of them, C-contiguous, one shape
+    weights : sequence of float, one per array (used as float32)
+    out : ndarray of float32 of that shape, optional
+    threads : int, optional
+        Threads of the pass (default :func:`threads`; 1 for a pass that runs beside others).
+
+    Returns
+    -------
+    ndarray of float32
+    """
+    _require_build()
+    arrays = tuple(arrays)
+    w = np.ascontiguousarray(weights, dtype=np.float32).reshape(-1)
+    if not 1 <= len(arrays) <= 16 or w.size != len(arrays):
+        raise OperatorError(f"weighted_sum takes 1 to 16 arrays and one weight each, got {len(arrays)} "
+                            f"arrays and {w.size} weights")
+    shape = np.shape(arrays[0])
+    for a in arrays:
+        if (not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.shape != shape
+                or not a.flags.c_contiguous):
+            raise OperatorError(f"weighted_sum needs C-contiguous float32 arrays of one shape {shape}, got "
+                                f"{getattr(a, 'dtype', type(a).__name__)} {np.shape(a)}")
+    if out is None:
+        out = np.empty(shape, dtype=np.float32)
+    elif (not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != shape
+          or not out.flags.c_contiguous or not out.flags.writeable):
+        raise OperatorError(f"out must be a writeable C-contiguous float32 array of shape {shape}")
+    if any(np.may_share_memory(out, a) for a in arrays):
+        raise OperatorError("out must not overlap the arrays")
+    count = int(_kernels.get_threads()) if threads is None else min(int(threads), int(_kernels.get_threads()))
+    _build.weighted_sum(arrays, w, out, out.size, max(1, count))
+    return out
+
+
+def _grown(buffer, size: int, dtype) -> np.ndarray:
+    """``buffer`` when it holds ``size`` elements, else a new one with some headroom."""
+    if buffer is not None and buffer.size >= size:
+        return buffer
+    return np.empty(max(size + size // 8, 1), dtype=dtype)
+
+
+def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTranspose:
+    """P on its reached columns, its transpose there, and its row and column sums: one pass.
+
+    The same as :class:`~solvers.compaction.ColumnCompaction` ``.of`` / ``.compact``, scipy's
+    transpose of the compacted P and its ``sum(axis=1)`` sums, bit for bit
+    (``tests/test_native_setup.py``), without their temporaries.
+
+    Parameters
+    ----------
+    matrix : scipy.sparse.csr_array or csr_matrix, shape (M, N)
+        Canonical float32 CSR with int32 column indices (as the P builder makes it); other
+        forms are converted first (:class:`NativeCSR`'s rules).
+    workspace : dict, optional
+        Buffers kept from an earlier call (filled in here): the results are then views of
+        them, valid until the next call with the same dict.
+
+    Returns
+    -------
+    CompactTranspose
+
+    Raises
+    ------
+    OperatorError
+        If the kernels are not built, or the matrix is malformed (row pointers not monotone,
+        column indices out of range) or too large for int32 indices.
+    """
+    _require_build()
+    csr = _canonical_csr(matrix)
+    m, n = (int(s) for s in csr.shape)
+    nnz = int(csr.indices.size)
+    if nnz > _INT32_MAX:
+        raise OperatorError(f"compact_transpose stores int32 indices: {nnz} entries are too many")
+    ws = {} if workspace is None else workspace
+    for name, size, dtype in (("indptr", m + 1, np.int64), ("colmap", n, np.int32),
+                              ("columns", n, np.int64), ("t_indptr", n + 1, np.int64),
+                              ("indices", nnz, np.int32), ("t_indices", nnz, np.int32),
+                              ("t_data", nnz, np.float32), ("row_sums", m, np.float32),
+                              ("col_sums", n, np.float32)):
+        ws[name] = _grown(ws.get(name), size, dtype)
+    indptr = ws["indptr"][: m + 1]
+    np.copyto(indptr, csr.indptr, casting="safe")
+    indices = np.ascontiguousarray(csr.indices, dtype=np.int32)
+    data = np.ascontiguousarray(csr.data, dtype=np.float32)
+    try:
+        used = _build.compact_transpose(indptr, indices, data, m, n, ws["colmap"], ws["columns"],
+                                        ws["indices"], ws["t_indptr"], ws["t_indices"],
+                                        ws["t_data"], ws["row_sums"], ws["col_sums"])
+    except ValueError as exc:
+        raise OperatorError(str(exc)) from None
+    return CompactTranspose(ws["columns"][:used], indptr, ws["indices"][:nnz], data,
+                            ws["t_indptr"][: used + 1], ws["t_indices"][:nnz], ws["t_data"][:nnz],
+                            ws["row_sums"][:m], ws["col_sums"][:used])
+
+
+def _plan_on_buffers(operator: NativeCSR, r, w, step, bounds, fixed_lanes, fixed_values, x, y,
+                     channels: int) -> SARTPlan:
+    """A :class:`SARTPlan` on buffers its caller prepared and keeps
+    (:class:`solvers.kernels.SARTWorkspace`):
+    ``r``, ``x``, ``y`` padded (rows, ld) float32 with zero padding lanes, ``w`` (M,) and
+    ``step`` (N,) float32, ``bounds`` ((lo, lower array or None), (hi, upper array or None)),
+    fixed lanes (N,) uint8 and padded values or None. Nothing is checked or copied."""
+    plan = SARTPlan.__new__(SARTPlan)
+    m, n = operator.shape
+    ld = r.shape[1]
+    plan.operator = operator
+    plan.shape = (n, channels)
+    plan.n_channels = channels
+    plan._ld = ld
+    plan._r, plan._w, plan._wmode, plan._step = r, w, 1, step
+    (plan._lo, plan._lower), (plan._hi, plan._upper) = bounds
+    plan._fixed_lanes, plan._fixed_values = fixed_lanes, fixed_values
+    plan._x, plan._y, plan._res = x, y, None
+    p, pt = operator._p, operator._pt
+    plan._row_args = (p.indptr, p.indices, p.data, p.rows, channels, x, p.cols, ld, r, ld, None, ld,
+                      w, 1, ld, y, ld, True)
+    plan._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, channels, y, pt.cols, ld, x, ld, step,
+                      plan._lo, plan._lower, ld, plan._hi, plan._upper, ld, fixed_lanes, fixed_values, ld)
+    plan.iteration = 0
+    plan.objective = None
+    plan.change = math.inf
+    plan.sums = (0.0, 0.0)
+    plan.generation = 0
+    return plan
+
+
+def _plan_restart(plan: SARTPlan) -> float:
+    """:meth:`SARTPlan.start` for an iterate already written into the plan's buffer (by
+    :func:`move_rows`): no copy. Returns the objective."""
+    plan.iteration = 0
+    plan.change = math.inf
+    plan.sums = (0.0, 0.0)
+    plan.generation += 1
+    plan._row_pass()
+    return plan.objective
+
+
+__all__ += ["build_available", "pair_runs_csr", "compact_transpose", "CompactTranspose", "move_rows",
+            "weighted_sum"]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import solvers
+import solvers.native
 from defectfix.defects import DefectMap
 from defectfix.errors import DefectfixError, ProjectionError
 from defectfix.gaze import GazeTrace
@@ -133,11 +134,16 @@ def small_problem(small_geometry):
     return panel, defects, defective
 
 
-def test_fixation_solve_is_eq_s4_for_that_pupil(small_geometry, small_problem):
+WORKSPACES = [False, pytest.param(True, marks=pytest.mark.skipif(
+    not solvers.native.build_available(), reason="native kernels not built"))]
+
+
+@pytest.mark.parametrize("workspace", WORKSPACES)
+def test_fixation_solve_is_eq_s4_for_that_pupil(small_geometry, small_problem, workspace):
     panel, defects, defective = small_problem
     options = {"retina_shape": (30, 50)}
     solver = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=6,
-                            projection_options=options)
+                            projection_options=options, workspace=workspace)
     pupil = (0.4, -0.3)
     corrected = solver.solve(pupil, key=(40, -30))
     # by hand: P of that pupil, target P m0, defects fixed, start at the fallback, 6 SART iterations
@@ -177,13 +183,14 @@ def test_follower_refuses_bad_samples():
         follower.update(0.1, (np.nan, 0.0))
 
 
-def test_progressive_frames_are_sart_iterations(small_geometry, small_problem):
+@pytest.mark.parametrize("workspace", WORKSPACES)
+def test_progressive_frames_are_sart_iterations(small_geometry, small_problem, workspace):
     from defectfix.tracking import ProgressiveCorrection
 
     panel, defects, defective = small_problem
     options = {"retina_shape": (30, 50)}
     progressive = ProgressiveCorrection(panel, defects, small_geometry, fallback=defective, iterations_per_frame=2,
-                                        projection_options=options)
+                                        projection_options=options, workspace=workspace)
     with pytest.raises(DefectfixError, match="start"):
         progressive.frame()
     pupil = (-0.5, 0.2)
@@ -207,7 +214,7 @@ def test_later_fixations_reuse_the_constraints_and_solve_the_same(small_geometry
     panel, defects, defective = small_problem
     options = {"retina_shape": (30, 50)}
     solver = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
-                            projection_options=options, cache_panels=0)
+                            projection_options=options, cache_panels=0, workspace=False)
     first = solver._last_problem
     solver.solve((0.2, 0.1))
     problem_of_first = solver._last_problem
@@ -218,6 +225,40 @@ def test_later_fixations_reuse_the_constraints_and_solve_the_same(small_geometry
         assert solver._last_problem.operator is not problem_of_first.operator
         # a fresh solver validates the whole problem for that pupil: the same panel, bit for bit
         fresh = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
-                               projection_options=options, cache_panels=0).solve(pupil)
+                               projection_options=options, cache_panels=0, workspace=False).solve(pupil)
         np.testing.assert_array_equal(reused, fresh)
     assert first is None
+
+
+@pytest.mark.skipif(not solvers.native.build_available(), reason="native kernels not built")
+def test_the_workspace_is_kept_across_fixations_and_solves_what_a_fresh_one_does(small_geometry, small_problem):
+    panel, defects, defective = small_problem
+    options = {"retina_shape": (30, 50)}
+    solver = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
+                            projection_options=options, cache_panels=0, workspace=True)
+    assert solver.uses_workspace
+    solver.solve((0.2, 0.1))
+    workspace = solver._workspace
+    buffers = {name: buffer for name, buffer in workspace._ws.items()}
+    for pupil in ((-0.3, 0.25), (0.45, -0.1), (0.2, 0.1)):
+        reused = solver.solve(pupil)
+        assert solver._workspace is workspace and solver._last_problem is None
+        fresh = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
+                               projection_options=options, cache_panels=0, workspace=True).solve(pupil)
+        np.testing.assert_array_equal(reused, fresh)
+        # the generic path on a fully validated problem: the same iteration (its target P m0 is
+        # scipy's product, the workspace's the native row pass: equal to float32 rounding)
+        generic = FixationSolver(panel, defects, small_geometry, fallback=defective, iterations=4,
+                                 projection_options=options, cache_panels=0, workspace=False).solve(pupil)
+        np.testing.assert_allclose(reused, generic, atol=2e-6)
+    # no buffer was made again for pupils of about the same size
+    kept = sum(workspace._ws.get(name) is buffer for name, buffer in buffers.items())
+    assert kept >= len(buffers) - 2
+
+
+def test_workspace_true_without_the_kernels_is_a_clear_error(small_geometry, small_problem, monkeypatch):
+    panel, defects, defective = small_problem
+    monkeypatch.setattr(solvers.native, "build_available", lambda: False)
+    with pytest.raises(DefectfixError, match="native kernels"):
+        FixationSolver(panel, defects, small_geometry, fallback=defective, workspace=True)
+    assert not FixationSolver(panel, defects, small_geometry, fallback=defective).uses_workspace
