@@ -28,13 +28,16 @@ _C1 = 0.01 ** 2
 _C2 = 0.03 ** 2
 
 
-def psnr(image_true: np.ndarray, image_test: np.ndarray) -> float:
-    """PSNR in dB (float64 accumulation); ``inf`` for identical images."""
-    a = np.asarray(image_true, dtype=np.float64)
-    b = np.asarray(image_test, dtype=np.float64)
+def _psnr64(a: np.ndarray, b: np.ndarray) -> float:
+    """:func:`psnr` of two float64 images."""
     if np.array_equal(a, b):
         return math.inf
     return float(peak_signal_noise_ratio(a, b, data_range=1.0))
+
+
+def psnr(image_true: np.ndarray, image_test: np.ndarray) -> float:
+    """PSNR in dB (float64 accumulation); ``inf`` for identical images."""
+    return _psnr64(np.asarray(image_true, dtype=np.float64), np.asarray(image_test, dtype=np.float64))
 
 
 def ssim(image_true: np.ndarray, image_test: np.ndarray) -> float:
@@ -55,25 +58,34 @@ def _ssim_terms(ux, uy, uxx, uyy, uxy):
 
 
 class ReferenceImage:
-    """A reference image whose PSNR and SSIM against many test images cost only where they differ.
+    """A reference image whose PSNR and SSIM against many test images cost less than :func:`compare`.
 
-    A conventional magnifier's defective view (:func:`defectfix.pipeline.magnifier_view`) differs
-    from its clean view at the defective pixels only, a few percent of a panel, and the clean
-    view is the same for every panel shown the same image. The reference's window means are
-    computed once; for a test image ``y = x + e`` with a sparse difference ``e`` the SSIM window
-    sums of ``y``, ``y^2`` and ``x y`` are the reference's plus the window sums of ``e``,
-    ``2 x e + e^2`` and ``x e``, which are scattered from the nonzeros of ``e`` alone. Where no
-    window touches a difference the SSIM map is 1 (numerator and denominator are the same
-    expression), so the mean needs only the windows that do. The result is scikit-image's
-    (:func:`ssim`, :func:`psnr`) up to float64 rounding (about 1e-12; tested against it).
+    What depends on the reference alone is computed once: its float64 copy and its SSIM window
+    means of ``x`` and ``x^2``. A test image then costs only the rest, in one of two ways.
+
+    *Dense* differences (a retinal image against its reference): the window means of ``y``,
+    ``y^2`` and ``x y`` per channel (three of scikit-image's five filters) and scikit-image's
+    own expressions in its order, so the result is :func:`compare`'s bit for bit.
+
+    *Sparse* differences: a conventional magnifier's defective view
+    (:func:`defectfix.pipeline.magnifier_view`) differs from its clean view at the defective
+    pixels only, a few percent of a panel. For ``y = x + e`` with a sparse difference ``e``
+    the SSIM window sums of ``y``, ``y^2`` and ``x y`` are the reference's plus the window sums
+    of ``e``, ``2 x e + e^2`` and ``x e``, which are scattered from the nonzeros of ``e`` alone.
+    Where no window touches a difference the SSIM map is 1 (numerator and denominator are the
+    same expression), so the mean needs only the windows that do. The result is
+    scikit-image's (:func:`ssim`, :func:`psnr`) up to float64 rounding (about 1e-12; tested
+    against it): scikit-image's filters are running sums along each line, whose rounding
+    depends on the whole line.
 
     Parameters
     ----------
     image : ndarray, shape (H, W, C)
         The reference (``image_true`` of :func:`compare`), at least 7 x 7.
     dense_fraction : float
-        When more than this fraction of the test image's values differ, :meth:`compare` falls
-        back to :func:`compare` (the scatter would cost more than the full filters).
+        When more than this fraction of the test image's values differ, :meth:`compare` takes
+        the dense way (the scatter would cost more than the filters); 0: always the dense way
+        (exactly :func:`compare`'s values).
     """
 
     def __init__(self, image: np.ndarray, *, dense_fraction: float = 0.1):
@@ -83,8 +95,10 @@ class ReferenceImage:
         if self.image.ndim != 3 or min(self.image.shape[:2]) < _WINDOW:
             raise ValueError(f"a reference image must have shape (H, W, C) with H, W >= {_WINDOW}, "
                              f"got {self.image.shape}")
-        x = self.image.astype(np.float64)
+        x = self._x = self.image.astype(np.float64)
         size = (_WINDOW, _WINDOW, 1)  # per channel, as scikit-image's channel_axis does
+        # the same values as scikit-image's per-channel 2-D filters: a size-1 axis is skipped
+        # and each line is filtered alone
         self._ux = uniform_filter(x, size=size)
         self._uxx = uniform_filter(x * x, size=size)
         self.dense_fraction = float(dense_fraction)
@@ -94,15 +108,53 @@ class ReferenceImage:
         y = np.asarray(image_test)
         if y.shape != self.image.shape:
             raise ValueError(f"test image has shape {y.shape}, the reference {self.image.shape}")
-        rows, cols, chans = np.nonzero(y != self.image)
+        changed = y != self.image
+        count = int(np.count_nonzero(changed))
+        if count == 0:
+            return ImageQuality(math.inf, 1.0)
+        if count > self.dense_fraction * y.size:
+            return self._compare_dense(y.astype(np.float64))
+        rows, cols, chans = np.nonzero(changed)
+        return self.compare_changes(rows, cols, chans, y[rows, cols, chans])
+
+    def compare_changes(self, rows, cols, chans, values) -> ImageQuality:
+        """PSNR and SSIM of the reference with ``values`` at ``(rows, cols, chans)`` (the sparse way).
+
+        What :meth:`compare` does for a test image that differs from the reference at those
+        places only, without the test image: a defect map's fixed sub-pixels and values, say.
+        The places must be distinct; places whose value equals the reference's change nothing.
+        """
+        rows, cols, chans = (np.asarray(v, dtype=np.intp).reshape(-1) for v in (rows, cols, chans))
+        x = self._x[rows, cols, chans]
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        differs = v != x
+        if not differs.all():
+            rows, cols, chans, x, v = rows[differs], cols[differs], chans[differs], x[differs], v[differs]
         if rows.size == 0:
             return ImageQuality(math.inf, 1.0)
-        if rows.size > self.dense_fraction * y.size:
-            return compare(self.image, y)
-        x = self.image[rows, cols, chans].astype(np.float64)
-        e = y[rows, cols, chans].astype(np.float64) - x
-        mse = float(np.sum(e * e)) / y.size
+        if rows.size > self.dense_fraction * self.image.size:  # as compare() decides
+            y = self._x.copy()
+            y[rows, cols, chans] = v
+            return self._compare_dense(y)
+        e = v - x
+        mse = float(np.sum(e * e)) / self.image.size
         return ImageQuality(10 * math.log10(1.0 / mse), self._ssim(rows, cols, chans, x, e))
+
+    def _compare_dense(self, y: np.ndarray) -> ImageQuality:
+        """:func:`compare` of a float64 test image, with the reference's filters reused."""
+        from scipy.ndimage import uniform_filter
+
+        x = self._x
+        channels = []
+        for c in range(x.shape[2]):  # scikit-image's channel_axis loop, on 2-D slices
+            xc, yc = x[..., c], y[..., c]
+            ux, uxx = self._ux[..., c], self._uxx[..., c]
+            uy = uniform_filter(yc, size=_WINDOW)
+            uyy = uniform_filter(yc * yc, size=_WINDOW)
+            uxy = uniform_filter(xc * yc, size=_WINDOW)
+            s_map = _ssim_terms(ux, uy, uxx, uyy, uxy)
+            channels.append(s_map[_PAD:-_PAD, _PAD:-_PAD].mean(dtype=np.float64))
+        return ImageQuality(_psnr64(x, y), float(np.array(channels, dtype=np.float64).mean()))
 
     def _ssim(self, rows, cols, chans, x, e) -> float:
         H, W, C = self.image.shape

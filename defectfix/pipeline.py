@@ -52,6 +52,13 @@ _MAGNIFIER_REFERENCES: OrderedDict = OrderedDict()
 _MAGNIFIER_LOCK = threading.Lock()
 _MAGNIFIER_CACHE_SIZE = 4
 
+# What every panel shown one view through one P shares (:class:`_ViewReference`), per
+# projection object (dropped with it, like _OPERATORS): a few (view, m0, geometry) entries
+# each, most recent last. An entry is used only for a view and m0 equal to its own copies.
+_VIEW_REFERENCES: dict = {}
+_VIEW_REFERENCES_LOCK = threading.Lock()
+_VIEW_REFERENCES_PER_PROJECTION = 4
+
 
 def solver_operator(projection):
     """The fast solvers operator of a projection's P, made once per projection object.
@@ -159,7 +166,9 @@ def magnifier_view(view, defects: DefectMap) -> tuple[np.ndarray, np.ndarray]:
 
 def defective_panel(defects: DefectMap, panel: np.ndarray) -> np.ndarray:
     """``panel`` with the defects' fixed values in place, float32 (what the panel shows uncorrected)."""
-    return np.where(defects.fixed_mask, defects.fixed_values, panel).astype(np.float32)
+    out = np.array(panel, dtype=np.float32)  # a new array: the caller's panel stays as it is
+    np.copyto(out, defects.fixed_values, where=defects.fixed_mask)
+    return out
 
 
 def _magnifier_reference(view: np.ndarray, height: int, width: int) -> tuple[np.ndarray, ReferenceImage]:
@@ -263,7 +272,36 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
     return result, x.reshape(H, W, 3)
 
 
-def pupil_metrics(view, geometry, projection: Projection, panels: dict) -> RetinalMetrics:
+@dataclass(frozen=True, eq=False)
+class _PupilReference:
+    """What one pupil's metrics take from the view and the defect-free panel m0 (not the defects).
+
+    ``region`` the lit box, ``ideal`` and ``defect_free`` the ideal retinal image and P m0
+    (read-only), ``panel`` and ``ideal_image`` their crops to the box as dense
+    :class:`~defectfix.metrics.ReferenceImage` (every comparison exactly :func:`compare`'s), and
+    ``defect_free_vs_ideal`` the one comparison that needs no defects.
+    """
+
+    region: tuple
+    ideal: np.ndarray
+    defect_free: np.ndarray
+    panel: ReferenceImage
+    ideal_image: ReferenceImage
+    defect_free_vs_ideal: ImageQuality
+
+
+def _pupil_reference(view, geometry, projection: Projection, panel: np.ndarray) -> _PupilReference:
+    ideal = ideal_retina(view, geometry, projection.sampling)
+    defect_free = projection.retina_image(panel)
+    for image in (ideal, defect_free):
+        image.flags.writeable = False  # shared by every correction of this view
+    box = lit_region(projection)
+    panel_ref = ReferenceImage(defect_free[box], dense_fraction=0.0)
+    ideal_ref = ReferenceImage(ideal[box], dense_fraction=0.0)
+    return _PupilReference(box, ideal, defect_free, panel_ref, ideal_ref, ideal_ref.compare(defect_free[box]))
+
+
+def pupil_metrics(view, geometry, projection: Projection, panels: dict, *, reference=None) -> RetinalMetrics:
     """Retinal images of panels seen from one pupil and their metrics over the lit region.
 
     Parameters
@@ -274,28 +312,94 @@ def pupil_metrics(view, geometry, projection: Projection, panels: dict) -> Retin
         One pupil's P.
     panels : dict of str to ndarray (H, W, 3)
         'defect_free' (the reference m0), 'defective' and 'corrected'.
+    reference : optional
+        What :func:`correct_panel` keeps per view for this pupil (the ideal and defect-free
+        retinal images and their window statistics); computed here from ``view`` and
+        ``panels['defect_free']`` when not given. The metrics are the same either way.
 
     Returns
     -------
     RetinalMetrics
         PSNR / SSIM against the defect-free panel's and the ideal retinal image, the region,
-        the pupil offset and the retinal images (``.retina``).
+        the pupil offset and the retinal images (``.retina``; the 'ideal' and 'defect_free'
+        ones are read-only, shared by the corrections of one view).
     """
-    retina = {"ideal": ideal_retina(view, geometry, projection.sampling)}
-    retina.update({k: projection.retina_image(p) for k, p in panels.items()})
-    box = lit_region(projection)
-    crop = {k: image[box] for k, image in retina.items()}
-    panel_ref, ideal_ref = crop["defect_free"], crop["ideal"]
+    if reference is None:
+        reference = _pupil_reference(as_image(view, name="view"), geometry, projection,
+                                     np.asarray(panels["defect_free"], dtype=np.float32))
+    retina = {"ideal": reference.ideal, "defect_free": reference.defect_free}
+    retina.update({k: projection.retina_image(panels[k]) for k in ("defective", "corrected")})
+    box = reference.region
+    defective, corrected = retina["defective"][box], retina["corrected"][box]
     return RetinalMetrics(
         pupil_offset_mm=tuple(projection.sampling.pupil_offset_mm),
         region=box,
-        against_panel=RetinalComparison(defective=compare(panel_ref, crop["defective"]),
-                                        corrected=compare(panel_ref, crop["corrected"])),
-        against_ideal=RetinalComparison(defect_free=compare(ideal_ref, crop["defect_free"]),
-                                        defective=compare(ideal_ref, crop["defective"]),
-                                        corrected=compare(ideal_ref, crop["corrected"])),
+        against_panel=RetinalComparison(defective=reference.panel.compare(defective),
+                                        corrected=reference.panel.compare(corrected)),
+        against_ideal=RetinalComparison(defect_free=reference.defect_free_vs_ideal,
+                                        defective=reference.ideal_image.compare(defective),
+                                        corrected=reference.ideal_image.compare(corrected)),
         retina=retina,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _ViewReference:
+    """What every correction of one view through one P shares: per pupil a
+    :class:`_PupilReference`, the target P m0 (read-only) and the magnifier's clean view's
+    :class:`~defectfix.metrics.ReferenceImage`. ``view``, ``panel`` and ``geometry_key`` are
+    what it was made from (private read-only copies): it serves only equal inputs."""
+
+    geometry_key: str
+    view: np.ndarray
+    panel: np.ndarray
+    pupils: tuple
+    panel_target: np.ndarray
+    magnifier: ReferenceImage
+
+    def serves(self, view: np.ndarray, panel: np.ndarray, geometry_key: str) -> bool:
+        """Whether it was made from this content (compared value by value, never by identity)."""
+        return (self.geometry_key == geometry_key and self.view.shape == view.shape
+                and self.panel.shape == panel.shape and np.array_equal(self.view, view)
+                and np.array_equal(self.panel, panel))
+
+
+def _view_reference(view: np.ndarray, geometry, projection, panel: np.ndarray) -> _ViewReference:
+    """The :class:`_ViewReference` of (view, m0, geometry) for ``projection``: made on first use,
+    then kept while the projection lives (a few views each, most recently used kept)."""
+    key, geometry_key = id(projection), geometry.key()
+    with _VIEW_REFERENCES_LOCK:
+        entry = _VIEW_REFERENCES.get(key)
+        entries = entry[1] if entry is not None and entry[0]() is projection else []
+        for i, reference in enumerate(entries):
+            if reference.serves(view, panel, geometry_key):
+                entries.append(entries.pop(i))
+                return reference
+    view_copy, panel_copy = view.copy(), panel.copy()
+    for array in (view_copy, panel_copy):
+        array.flags.writeable = False
+    H, W = panel.shape[:2]
+    pupils = tuple(_pupil_reference(view_copy, geometry, block, panel_copy) for block in _pupil_blocks(projection))
+    target = projection.matrix @ panel_copy.reshape(H * W, 3)
+    target.flags.writeable = False
+    reference = _ViewReference(geometry_key, view_copy, panel_copy, pupils, target,
+                               _magnifier_reference(view_copy, H, W)[1])
+    with _VIEW_REFERENCES_LOCK:
+        entry = _VIEW_REFERENCES.get(key)
+        if entry is None or entry[0]() is not projection:
+            entry = _VIEW_REFERENCES[key] = (weakref.ref(projection), [])
+            weakref.finalize(projection, _VIEW_REFERENCES.pop, key, None)
+        entry[1].append(reference)
+        del entry[1][:-_VIEW_REFERENCES_PER_PROJECTION]
+    return reference
+
+
+def _magnifier_metrics(reference: ReferenceImage, defects: DefectMap) -> ImageQuality:
+    """The magnifier baseline: its defective view against its clean one (``reference``), from
+    the defect map's fixed sub-pixels alone (:meth:`ReferenceImage.compare_changes`; the same
+    values as comparing ``magnifier_view``'s two images)."""
+    rows, cols, chans = np.nonzero(defects.fixed_mask)
+    return reference.compare_changes(rows, cols, chans, defects.fixed_values[rows, cols, chans])
 
 
 def _iteration_seconds(result, solve_seconds: float) -> float:
@@ -399,10 +503,12 @@ def correct_panel(
     mask = defects.fixed_mask
     values = defects.fixed_values
     defective = defective_panel(defects, panel)
+    # what does not depend on the defects: made for this view's first panel, then reused
+    reference = _view_reference(view, geometry, projection, panel)
     if target == "panel":
-        goal = projection.matrix @ panel.reshape(H * W, 3)
+        goal = reference.panel_target
     else:
-        ideals = [ideal_retina(view, geometry, block.sampling) for block in blocks]
+        ideals = [pupil.ideal for pupil in reference.pupils]
         goal = projection.stack(ideals) if len(blocks) > 1 else ideals[0].reshape(-1, 3)
 
     start = time.perf_counter()
@@ -419,13 +525,13 @@ def correct_panel(
     timings["solve"] = time.perf_counter() - start
 
     panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
-    per_pupil = tuple(pupil_metrics(view, geometry, block, panels) for block in blocks)
+    per_pupil = tuple(pupil_metrics(view, geometry, block, panels, reference=pupil)
+                      for block, pupil in zip(blocks, reference.pupils))
     seen = per_pupil[next(i for i, b in enumerate(blocks) if b is centre_pupil(projection))]
     # timings_s (not metrics.json): the solve split into its iterations and the one-time set-up
     timings["iterations"] = _iteration_seconds(result, timings["solve"])
     timings["kernel_setup"] = timings["operator_setup"] + timings["solve"] - timings["iterations"]
-    clean_view, magnifier_reference = _magnifier_reference(view, defects.height, defects.width)
-    magnifier = magnifier_reference.compare(defective_panel(defects, clean_view))
+    magnifier = _magnifier_metrics(reference.magnifier, defects)
     centre_dict = seen.to_dict()
     metrics = {
         "target": target,

@@ -78,3 +78,42 @@ def test_identical_images_and_bad_input():
         reference.compare(image[:8])
     with pytest.raises(ValueError, match="H, W >= 7"):
         ReferenceImage(image[:6])
+
+
+@settings(max_examples=30, deadline=None)
+@given(height=st.integers(7, 40), width=st.integers(7, 40), channels=st.integers(1, 3),
+       noise=st.floats(1e-4, 0.3), strided=st.booleans(), seed=st.integers(0, 2 ** 16))
+def test_dense_way_is_scikit_images_bit_for_bit(height, width, channels, noise, strided, seed):
+    """The dense way reuses the reference's filters: the same floats as compare(), not just close."""
+    rng = np.random.default_rng(seed)
+    image = rng.uniform(size=(height, width, channels)).astype(np.float32)
+    if strided:  # a view of another array: the layout must not change the sums
+        image = np.ascontiguousarray(np.repeat(image, 2, axis=1))[:, ::2]
+    test = np.clip(image + rng.normal(0, noise, image.shape), 0, 1).astype(np.float32)
+    reference = ReferenceImage(image, dense_fraction=0.0)
+    got = reference.compare(test)
+    assert got == compare(image, test)
+    psnr_want, ssim_want = _oracle(image, test)
+    assert got.psnr_db == psnr_want and got.ssim == ssim_want
+    assert reference.compare(test) == got  # the reference is not changed by a comparison
+
+
+@pytest.mark.parametrize("count, dense_fraction", [(40, 0.1), (2000, 0.1), (40, 0.0)])
+def test_compare_changes_is_compare_of_the_changed_image(count, dense_fraction):
+    """Changes given as places and values (a defect map's) give compare()'s result on the image
+    they make, the sparse way or, past dense_fraction, the dense way; places whose value is the
+    reference's own are no change."""
+    rng = np.random.default_rng(count)
+    image = rng.uniform(size=(40, 50, 3)).astype(np.float32)
+    flat = rng.choice(image.size, size=count, replace=False)
+    rows, cols, chans = np.unravel_index(flat, image.shape)
+    values = rng.uniform(size=count).astype(np.float32)
+    values[::5] = image[rows[::5], cols[::5], chans[::5]]  # unchanged places
+    test = image.copy()
+    test[rows, cols, chans] = values
+    reference = ReferenceImage(image, dense_fraction=dense_fraction)
+    assert reference.compare_changes(rows, cols, chans, values) == reference.compare(test)
+    if count > dense_fraction * image.size:  # the dense way: exactly scikit-image's
+        assert reference.compare(test) == compare(image, test)
+    same = reference.compare_changes(rows[::5], cols[::5], chans[::5], values[::5])
+    assert same.psnr_db == math.inf and same.ssim == 1.0

@@ -204,3 +204,75 @@ def test_write_correction_draws_the_figure_only_when_asked(small_case, tmp_path,
     assert names == {"corrected.png", "corrected.npy", "metrics.json"} | ({"retina.png"} if figure else set())
     assert set(paths) == {"corrected_png", "corrected_npy", "metrics"} | ({"retina_png"} if figure else set())
     assert np.array_equal(np.load(tmp_path / "corrected.npy"), result.corrected_panel)
+
+
+def _fresh_correction(view, defects, geometry, projection, **options):
+    """correct_panel with the per-view cache emptied first: what the cache must reproduce."""
+    from defectfix import pipeline
+
+    pipeline._VIEW_REFERENCES.clear()
+    return correct_panel(view, defects, geometry, projection=projection, **options)
+
+
+def _same_result(a, b):
+    assert _without_times(a.metrics) == _without_times(b.metrics)
+    assert np.array_equal(a.corrected_panel, b.corrected_panel)
+    for key in ("ideal", "defect_free", "defective", "corrected"):
+        assert np.array_equal(a.retina[key], b.retina[key]), key
+
+
+def _without_times(metrics):
+    solver = {k: v for k, v in metrics["solver"].items() if k not in ("seconds", "operator_setup_seconds")}
+    return {**metrics, "solver": solver}
+
+
+@pytest.mark.parametrize("target", ["panel", "ideal"])
+def test_per_view_cache_serves_only_the_same_view_panel_and_projection(small_case, target):
+    """What correct_panel keeps per view (ideal and defect-free retinal images, P m0, window
+    statistics, the magnifier's clean view) is never served for other content: a view changed
+    in place, another m0 for the same view, another P of the same geometry each get results
+    equal to a correction with the cache emptied, and the same content in new arrays reuses it."""
+    from defectfix import pipeline
+
+    geometry, projection, defects = small_case
+    other_defects = DefectMap.simulate(160, 90, density_multiplier=50, seed=8)
+    view = smooth_view()
+    options = dict(iterations=4, target=target)
+    first = _fresh_correction(view, defects, geometry, projection, **options)
+    # same content in new arrays, other defects: served from the cache, the same as fresh
+    cached = correct_panel(view.copy(), other_defects, geometry, projection=projection, **options)
+    assert len(pipeline._VIEW_REFERENCES[id(projection)][1]) == 1
+    _same_result(cached, _fresh_correction(view.copy(), other_defects, geometry, projection, **options))
+    _same_result(correct_panel(view, defects, geometry, projection=projection, **options), first)
+    # the caller's view changed in place: not the cached content any more
+    view[10:20, 30:60] = 1.0 - view[10:20, 30:60]
+    changed = correct_panel(view, defects, geometry, projection=projection, **options)
+    _same_result(changed, _fresh_correction(view, defects, geometry, projection, **options))
+    assert changed.metrics["magnifier"] != first.metrics["magnifier"]
+    # another m0 for the same view (the panel= of a caller): the reference follows m0
+    panel = first.panel * np.float32(0.5)
+    dimmed = correct_panel(smooth_view(), defects, geometry, projection=projection, panel=panel, **options)
+    _same_result(dimmed, _fresh_correction(smooth_view(), defects, geometry, projection, panel=panel, **options))
+    assert not np.array_equal(dimmed.retina["defect_free"], first.retina["defect_free"])
+    # another P object (equal or not) has its own entries
+    other = build_projection(geometry, retina_shape=(50, 90))
+    _same_result(correct_panel(smooth_view(), defects, geometry, projection=other, **options),
+                 _fresh_correction(smooth_view(), defects, geometry, other, **options))
+
+
+def test_cached_retinal_images_are_read_only_and_outlive_no_projection(small_case):
+    import gc
+
+    from defectfix import pipeline
+
+    geometry, _, defects = small_case
+    projection = build_projection(geometry, retina_shape=(40, 70))
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=2)
+    for key in ("ideal", "defect_free"):  # shared by the view's corrections: nobody may change them
+        with pytest.raises(ValueError, match="read-only"):
+            result.retina[key][0, 0, 0] = 0.5
+    key = id(projection)
+    assert key in pipeline._VIEW_REFERENCES
+    del projection, result
+    gc.collect()
+    assert key not in pipeline._VIEW_REFERENCES

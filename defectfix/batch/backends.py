@@ -31,7 +31,7 @@ from .. import executors
 from ..errors import DefectfixError
 from .jobs import DONE_FILE, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_sha256
 
-__all__ = ["BACKENDS", "JobContext", "figure_title", "run_job", "run_jobs"]
+__all__ = ["BACKENDS", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs"]
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +98,39 @@ def _commit(tmp: Path, final: Path) -> None:
         except OSError:
             if attempt == 2:
                 raise
+
+
+def draw_figure(job: Job, context: JobContext) -> bool:
+    """Draw a finished job's retina.png where the job did not (no ``figures``); True if drawn.
+
+    The figure is the one the job would have drawn: the centre pupil's retinal images of the
+    defect-free, defective and corrected panels (``corrected.npy``). It is not among the files
+    ``done.json`` lists, so drawing it does not disturb resume. Nothing is drawn when the
+    figure exists already or the job left no ``corrected.npy``.
+    """
+    import numpy as np
+
+    from ..defects import DefectMap
+    from ..headroom import apply_headroom
+    from ..pipeline import centre_pupil, defective_panel, pupil_metrics
+    from ..report import save_retina_figure
+
+    folder = Path(context.out_dir) / job.relative_dir
+    path = folder / "retina.png"
+    if path.exists() or not (folder / "corrected.npy").exists():
+        return False
+    geometry, headroom = context.settings.geometry, context.settings.headroom
+    defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
+                                   height=geometry.display_height_px)
+    panel = apply_headroom(context.panel(job.view), headroom)  # the job corrected the dimmed content
+    panels = {"defect_free": panel, "defective": defective_panel(defects, panel),
+              "corrected": np.load(folder / "corrected.npy")}
+    seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
+                         centre_pupil(context.projection), panels)
+    tmp = folder / f".retina{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}.png"
+    save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view))
+    os.replace(tmp, path)
+    return True
 
 
 def run_job(job: Job, context: JobContext) -> dict:
@@ -182,6 +215,11 @@ def _task(job: Job, context: JobContext | None) -> dict:
     return record
 
 
+def _figure_task(job: Job, context: JobContext | None) -> bool:
+    """:func:`draw_figure` on a worker (the context as for :func:`_task`)."""
+    return draw_figure(job, context if context is not None else _WORKER_CONTEXT)
+
+
 def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, dask_local, cache_dir):
     """The backend's executor and what every job takes as its context."""
     if backend == "serial":
@@ -201,7 +239,8 @@ def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, d
 
 
 def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local", workers: int | None = None,
-             scheduler: str | None = None, dask_local: int | None = None, cache_dir=None) -> dict:
+             scheduler: str | None = None, dask_local: int | None = None, cache_dir=None,
+             figures=None) -> dict:
     """Run ``jobs`` on a backend; ``on_done(job, record)`` as each one finishes.
 
     Parameters
@@ -214,11 +253,16 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
         record (the batch goes on).
     backend, workers, scheduler, dask_local, cache_dir :
         See :func:`defectfix.batch.run_batch`.
+    figures : callable() -> list of Job, optional
+        Called once every job is done: the jobs whose retina.png to draw (:func:`draw_figure`,
+        the report's worst panels), drawn by the same workers in parallel before they stop
+        (they hold P and the views already; the parent would draw them one after another).
 
     Returns
     -------
     dict
-        ``workers`` (processes that ran jobs) and ``ship_seconds`` (the Dask scatter).
+        ``workers`` (processes that ran jobs), ``ship_seconds`` (the Dask scatter),
+        ``figures`` (retina.png drawn) and ``figures_seconds`` (from the last job's end).
 
     Raises
     ------
@@ -238,6 +282,15 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
             except Exception as exc:  # a worker died (BrokenProcessPool, KilledWorker): report, go on
                 record = error_record(job.panel, job.view, job.map_path, f"worker failed: {exc!r}")
             on_done(job, record)
+        start = time.perf_counter()
+        info["figures"] = 0
+        for job, future in executors.as_completed_bounded(executor, _figure_task, figures() if figures else [],
+                                                          shipped):
+            try:
+                info["figures"] += bool(future.result())
+            except Exception:  # a report figure is no reason to fail the batch
+                log.exception("retina.png of %s/%s failed", job.panel, job.view)
+        info["figures_seconds"] = time.perf_counter() - start
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
     return info

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DefectfixError
-from .backends import BACKENDS, JobContext, figure_title, run_jobs
+from .backends import BACKENDS, JobContext, draw_figure, run_jobs
 from .jobs import (
-    TMP_MARK,
     BatchSettings,
     MapSource,
     discover_maps,
@@ -147,7 +145,7 @@ def run_batch(
         build_seconds = time.perf_counter() - start
         info = run_jobs(pending, context, on_done,
                         backend=backend, workers=workers, scheduler=scheduler, dask_local=dask_local,
-                        cache_dir=cache_dir)
+                        cache_dir=cache_dir, figures=lambda: _figure_jobs(records, worst, jobs))
 
     summary = summarise(records, rule, ran=len(records) - len(resumed), resumed=len(resumed),
                         removed_partial=removed, job_timings=job_timings, backend=backend,
@@ -161,10 +159,16 @@ def run_batch(
             context.projection = settings.build_projection(cache_dir)
         compile_lot(sources, settings, views, out_dir, context.projection, resume=resume, options=compiled)
         summary.timings["compiled_s"] = time.perf_counter() - start
-    start = time.perf_counter()
-    figures = _draw_report_figures(worst_records(records, worst), jobs, context, out_dir, cache_dir)
-    summary.timings["report_figures"] = figures
-    summary.timings["report_figures_s"] = time.perf_counter() - start
+    if pending:  # drawn by the workers before they stopped
+        summary.timings["report_figures"] = info["figures"]
+        summary.timings["report_figures_s"] = info["figures_seconds"]
+    else:  # every job was resumed: no worker started, draw here (P from the cache)
+        start = time.perf_counter()
+        figure_jobs = _figure_jobs(records, worst, jobs)
+        if figure_jobs:
+            context.projection = context.projection or settings.build_projection(cache_dir)
+        summary.timings["report_figures"] = sum(draw_figure(job, context) for job in figure_jobs)
+        summary.timings["report_figures_s"] = time.perf_counter() - start
     summary.timings["wall_s"] = time.perf_counter() - wall
     summary.paths = write_reports(summary, out_dir, worst, manifest(
         settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
@@ -174,38 +178,9 @@ def run_batch(
     return summary
 
 
-def _draw_report_figures(worst: list, jobs: list, context: JobContext, out_dir: Path, cache_dir) -> int:
-    """Draw retina.png for the report's worst panels where their job did not (no ``figures``).
-
-    The figure is the one the job would have drawn: the centre pupil's retinal images of the
-    defect-free, defective and corrected panels (``corrected.npy``). It is not among the files
-    ``done.json`` lists, so drawing it does not disturb resume. Returns how many were drawn.
-    """
-    from ..defects import DefectMap
-    from ..headroom import apply_headroom
-    from ..pipeline import centre_pupil, defective_panel, pupil_metrics
-    from ..report import save_retina_figure
-
+def _figure_jobs(records: list, worst: int, jobs: list) -> list:
+    """The jobs of the report's ``worst`` panels (:func:`worst_records`), whose retina.png the
+    batch draws after the jobs where a job did not (:func:`~defectfix.batch.backends.draw_figure`)."""
     by_name = {(job.panel, job.view): job for job in jobs}
-    geometry, drawn = context.settings.geometry, 0
-    for record in worst:
-        job = by_name.get((record["panel"], record["view"]))
-        folder = out_dir / "panels" / record["panel"] / record["view"]
-        path = folder / "retina.png"
-        if job is None or path.exists() or not (folder / "corrected.npy").exists():
-            continue
-        if context.projection is None:  # every job was resumed: P from the cache
-            context.projection = context.settings.build_projection(cache_dir)
-        defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
-                                       height=geometry.display_height_px)
-        headroom = context.settings.headroom  # the job corrected the dimmed content
-        panel = apply_headroom(context.panel(job.view), headroom)
-        panels = {"defect_free": panel, "defective": defective_panel(defects, panel),
-                  "corrected": np.load(folder / "corrected.npy")}
-        seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
-                             centre_pupil(context.projection), panels)
-        tmp = folder / f".retina{TMP_MARK}{os.getpid()}.png"
-        save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view))
-        os.replace(tmp, path)
-        drawn += 1
-    return drawn
+    found = (by_name.get((record["panel"], record["view"])) for record in worst_records(records, worst))
+    return [job for job in found if job is not None]
