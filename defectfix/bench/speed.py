@@ -115,12 +115,18 @@ def _csr_bytes(matrix) -> int:
     return int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
 
 
+def _p_plus_pt_bytes(matrix) -> int:
+    """Bytes of a CSR ``P`` and of its CSR transpose (values, indices, row pointers)."""
+    p = _csr_bytes(matrix)
+    return 2 * p - matrix.indptr.nbytes + (matrix.shape[1] + 1) * matrix.indptr.itemsize
+
+
 def floor_bytes(compact, channels: int = 3) -> dict:
     """Bytes one SART iteration must move on ``compact``, a P without unreached columns (see the
     module doc), e.g. ``operator.compacted()[0].matrix``."""
     M, n = compact.shape
     p = _csr_bytes(compact)
-    pt = p - compact.indptr.nbytes + (n + 1) * compact.indptr.itemsize
+    pt = _p_plus_pt_bytes(compact) - p
     vectors = 4 * (2 * n * channels + 2 * M * channels + M + n)
     return {"P": p, "PT": pt, "vectors": vectors, "total": p + pt + vectors, "n_used": int(n), "rows": int(M)}
 
@@ -471,7 +477,9 @@ def _correction_case(task: dict) -> dict:
     out = {"panel": task["panel"], "retina": task["retina"], "pupils": task["pupils"], "nnz": int(eyebox.matrix.nnz),
            "load_s": load, "setup_s": setup, "defective_db": quality(x0), "reference_db": reference_db,
            "reference": f"pg (native, float32), {task['reference_iterations']} iterations, or the best any run reached",
-           "p_plus_pt_gib": op.nbytes / _GIB, "backend": op.backend, "solvers": {}}
+           # P + P^T of the stored P, counted without building the full P^T (the solvers only
+           # transpose the compacted P; building it here would add it to the peak)
+           "p_plus_pt_gib": _p_plus_pt_bytes(op.matrix) / _GIB, "backend": op.backend, "solvers": {}}
     _reset_peak()
     for method, curve in curves.items():
         hit = next((k for k, db in curve if db >= reference_db - _PSNR_MARGIN_DB), None)
