@@ -32,7 +32,6 @@ import logging
 import math
 import time
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -367,16 +366,15 @@ class PanelBank:
         weights = np.array([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
         return indices, weights
 
-    def blended_panel(self, pupil_mm, *, threads: int | None = None) -> np.ndarray:
-        """The bilinear blend of the four panels around ``pupil_mm``, shape (H, W, 3) (``threads``:
-        of the native pass, default all)."""
+    def blended_panel(self, pupil_mm) -> np.ndarray:
+        """The bilinear blend of the four panels around ``pupil_mm``, shape (H, W, 3)."""
         from solvers import native
 
         indices, weights = self.blend(pupil_mm)
         used = [(k, w) for k, w in zip(indices, weights) if w > 0]
         if native.build_available() and self.panels.flags.c_contiguous:
             # one pass over the four panels; the rounding of the loop below, bit for bit
-            return native.weighted_sum([self.panels[k] for k, _ in used], [w for _, w in used], threads=threads)
+            return native.weighted_sum([self.panels[k] for k, _ in used], [w for _, w in used])
         out = np.zeros(self.panels.shape[1:], dtype=np.float32)
         for k, w in used:
             out += np.float32(w) * self.panels[k]
@@ -540,9 +538,8 @@ class _PupilCorrection:
             raise DefectfixError("workspace=True needs the native kernels (pip install -e . with a C compiler)")
         self.uses_workspace = available if workspace is None else bool(workspace)
         self._workspace = None
-        self._blender = None  # a worker thread for the bank's blend, made on first use
 
-    def fallback_panel(self, pupil_mm, *, threads: int | None = None) -> np.ndarray:
+    def fallback_panel(self, pupil_mm) -> np.ndarray:
         """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
         robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
         if not isinstance(self.fallback, PanelBank):
@@ -550,7 +547,7 @@ class _PupilCorrection:
         bank = self.fallback
         if bank._axes is None:
             return bank.panels[bank.nearest(pupil_mm)]
-        return bank.blended_panel(pupil_mm, threads=threads)
+        return bank.blended_panel(pupil_mm)
 
     def _start_pupil(self, pupil_mm, x0):
         """(a stepper on eq. S.4 for ``pupil_mm`` (target ``P m0``) started from ``x0``, seconds
@@ -560,34 +557,22 @@ class _PupilCorrection:
         point = np.asarray(pupil_mm, dtype=np.float64).reshape(1, 2)
         check_pupils_in_eyebox(point, self.geometry)
         start = time.perf_counter()
-        blending = None
-        if x0 is None and isinstance(self.fallback, PanelBank):
-            # the bank's blend (the warm start) is memory-bound work of its own: on a worker
-            # thread while P is built and compacted here (both release the GIL)
-            if self._blender is None:
-                self._blender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="defectfix-blend")
-            blending = self._blender.submit(self.fallback_panel, pupil_mm, threads=1)
         projection = projection_for(self.geometry, point, **self.projection_options)
         built = time.perf_counter()
         H, W = self.panel.shape[:2]
-
-        def start_point():
-            x = self.fallback_panel(pupil_mm) if x0 is None and blending is None else \
-                blending.result() if x0 is None else x0
-            return np.asarray(x, dtype=np.float32).reshape(H * W, 3)
-
+        x0 = np.asarray(self.fallback_panel(pupil_mm) if x0 is None else x0, dtype=np.float32).reshape(H * W, 3)
         if self.uses_workspace:
             if self._workspace is None:  # the constraints are validated once, with the first P
                 from solvers.kernels import SARTWorkspace
 
                 self._workspace = SARTWorkspace.of_problem(panel_problem(projection, self.panel, self.defects))
             self._workspace.set_operator(projection.matrix, panel=self.panel.reshape(H * W, 3))
-            stepper = _WorkspaceStepper(self._workspace, start_point())
+            stepper = _WorkspaceStepper(self._workspace, x0)
         else:
             # the defects are this object's: after the first pupil only P and P m0 are new
             problem = panel_problem(projection, self.panel, self.defects, like=self._last_problem)
             self._last_problem = problem
-            stepper = SartStepper(problem, start_point())
+            stepper = SartStepper(problem, x0)
         matrix = projection.matrix
         self.last_projection_nbytes = int(matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes)
         return stepper, built - start, time.perf_counter() - built
@@ -626,8 +611,18 @@ class FixationSolver(_PupilCorrection):
         self._capacity = max(0, int(cache_panels))
         self.timings: list[SolveTiming] = []
 
-    def solve(self, pupil_mm, *, key=None) -> np.ndarray:
+    def solve(self, pupil_mm, *, key=None, x0=None) -> np.ndarray:
         """The corrected panel for ``pupil_mm`` (from the cache when ``key`` was solved before).
+
+        Parameters
+        ----------
+        pupil_mm : (float, float)
+        key : hashable, optional
+            The cache key (the request's quantized pupil).
+        x0 : ndarray, shape (H, W, 3), optional
+            The warm start; default the fallback at that pupil. A runtime that shows the bank's
+            blend while it solves passes the panel on screen: the blend is then not made again
+            (a full pass over four panels).
 
         Raises
         ------
@@ -637,7 +632,7 @@ class FixationSolver(_PupilCorrection):
         if key is not None and key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
-        stepper, build_s, setup_s = self._start_pupil(pupil_mm, None)
+        stepper, build_s, setup_s = self._start_pupil(pupil_mm, x0)
         begun = time.perf_counter()
         stepper.step(self.iterations)
         corrected = stepper.solution().reshape(self.panel.shape)

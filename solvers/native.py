@@ -52,6 +52,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 
 import numpy as np
 import scipy.sparse as sp
@@ -1066,16 +1067,36 @@ def pair_runs_csr(row_keys, col_keys) -> tuple[np.ndarray, np.ndarray, np.ndarra
     a = np.ascontiguousarray(a, dtype=np.int64)
     b = np.ascontiguousarray(b, dtype=np.int64)
     R, C, S = a.shape[0], b.shape[0], a.shape[1]
-    counts = np.empty(R * C, dtype=np.int64)
     threads = int(_kernels.get_threads())
-    nnz = _build.pair_runs_count(a, b, R, C, S, counts, threads)
-    indptr = np.empty(R * C + 1, dtype=np.int64)
-    indptr[0] = 0
-    np.cumsum(counts, out=indptr[1:])
-    indices = np.empty(nnz, dtype=np.int32)
-    data = np.empty(nnz, dtype=np.float32)
-    _build.pair_runs_fill(a, b, R, C, S, indptr, indices, data, threads)
+    with _PAIR_SCRATCH_LOCK:
+        # one pass into a provisional layout (kept scratch: no new pages after the first P),
+        # then every row's entries moved to their place
+        scratch = _PAIR_SCRATCH
+        for name, size, dtype in (("offsets", R * C, np.int64), ("counts", R * C, np.int64),
+                                  ("indices", 0, np.int32), ("data", 0, np.float32)):
+            scratch[name] = _grown(scratch.get(name), size, dtype)
+        offsets, counts = scratch["offsets"][: R * C], scratch["counts"][: R * C]
+        while True:  # twice at most: the first call says how much room the provisional layout needs
+            room = _build.pair_runs_once(a, b, R, C, S, scratch["indices"], scratch["data"], offsets, counts,
+                                         threads)
+            if scratch["indices"].size >= room:
+                break
+            scratch["indices"] = _grown(None, room, np.int32)
+            scratch["data"] = _grown(None, room, np.float32)
+        indptr = np.empty(R * C + 1, dtype=np.int64)
+        indptr[0] = 0
+        np.cumsum(counts, out=indptr[1:])
+        nnz = int(indptr[-1])
+        indices = np.empty(nnz, dtype=np.int32)
+        data = np.empty(nnz, dtype=np.float32)
+        _build.gather_segments(scratch["indices"], scratch["data"], offsets, counts, R * C, indptr, indices,
+                               data, threads)
     return indptr, indices, data
+
+
+# pair_runs_csr's provisional arrays, kept between calls (one P after another)
+_PAIR_SCRATCH: dict = {}
+_PAIR_SCRATCH_LOCK = threading.Lock()
 
 
 class CompactTranspose:

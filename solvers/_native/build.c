@@ -3,14 +3,15 @@
  *
  * What a tracked display does for every new pupil, each in one or two passes over the entries:
  *
- * - pair_runs_count / pair_runs_fill: the CSR of the "runs of equal pair keys" of two key
+ * - pair_runs_once / gather_segments: the CSR of the "runs of equal pair keys" of two key
  *   tables. Row a * C + b (a < R, b < C) holds, for every distinct key k among the S sums
  *   row_keys[a, s] + col_keys[b, s] whose two parts are both >= 0, the entry (k, n_k / S) with
  *   n_k the number of s giving k, keys ascending: the rows of a separable ray trace (a
  *   retinal sample's S rays, binned by the pixel they land on). Each table row is ranked once
  *   (its distinct keys sorted, and per distinct key the mask of the rays that have it); the
  *   count of a pair of keys is then the popcount of the two masks' AND: per row a few
- *   popcounts instead of a sort of S keys.
+ *   popcounts instead of a sort of S keys. One pass writes every row into a provisional layout
+ *   (room for all its pairs), a second moves the rows into place.
  * - compact_transpose: from a CSR matrix P (M, N), in one pass over its entries, the columns
  *   some entry reaches, P's column indices renumbered onto them, the CSR of P^T restricted to
  *   them (rows of P^T in ascending order of P's row) and the row and column sums in float32,
@@ -189,11 +190,11 @@ BUILD_POPCNT_CLONES static int sample_runs(const ranked_table *ta, const ranked_
     return m;
 }
 
-/* mode 0: counts[a * C + b] = number of entries of that row (counts has R * C entries);
- * mode 1: fill indices / data at indptr (a row whose extent in indptr is not its count is not
- * written). Returns -1 when out of memory, -2 when indptr does not fit the tables. */
-static int pair_runs(const ranked_table *ta, const ranked_table *tb, int mode, int64_t *counts,
-                     const int64_t *indptr, int32_t *indices, float *data, int threads) {
+/* One pass over the samples: counts[row] = the entries of row a * C + b, written at offsets[row]
+ * (a provisional offset with room for nuniq_a * nuniq_b entries, see pair_runs_once). Returns -1
+ * when out of memory. */
+static int pair_runs(const ranked_table *ta, const ranked_table *tb, int64_t *counts, const int64_t *offsets,
+                     int32_t *indices, float *data, int threads) {
     const int S = ta->S;
     const double inv = 1.0 / (double)S;
     int failed = 0;
@@ -222,28 +223,18 @@ static int pair_runs(const ranked_table *ta, const ranked_table *tb, int mode, i
             for (int64_t b = 0; b < tb->rows; b++) {
                 const int64_t row = a * tb->rows + b;
                 const int n = sample_runs(ta, tb, a, b, keys, cnt);
-                if (mode == 0) {
-                    counts[row] = n;
-                } else {
-                    const int64_t at = indptr[row];
-                    if (indptr[row + 1] - at != n) { /* never write outside the row indptr gives it */
-#ifdef _OPENMP
-#pragma omp atomic write
-#endif
-                        failed = 2;
-                        continue;
-                    }
-                    for (int i = 0; i < n; i++) {
-                        indices[at + i] = (int32_t)keys[i];
-                        data[at + i] = (float)((double)cnt[i] * inv);
-                    }
+                counts[row] = n;
+                const int64_t at = offsets[row];
+                for (int i = 0; i < n; i++) {
+                    indices[at + i] = (int32_t)keys[i];
+                    data[at + i] = (float)((double)cnt[i] * inv);
                 }
             }
         }
         free(keys);
         free(cnt);
     }
-    return failed == 1 ? -1 : failed == 2 ? -2 : 0;
+    return failed ? -1 : 0;
 }
 
 /* Parse the two key tables (int64, (R, S) and (C, S)) and rank them. */
@@ -271,85 +262,109 @@ static int parse_tables(PyObject *o_a, PyObject *o_b, long long R, long long C, 
     return 0;
 }
 
-PyDoc_STRVAR(pair_runs_count_doc,
-             "pair_runs_count(row_keys, col_keys, R, C, S, counts, threads) -> nnz\n\n"
-             "counts[a * C + b] = entries of row a * C + b (int64 buffer of R * C); returns their sum.");
+PyDoc_STRVAR(pair_runs_once_doc,
+             "pair_runs_once(row_keys, col_keys, R, C, S, scratch_indices, scratch_data, offsets, counts, threads) "
+             "-> room\n\n"
+             "One pass of the pair runs into a provisional layout: row a * C + b at offsets[row] (int64, R * C), "
+             "with room for nuniq_a * nuniq_b entries, its count in counts (int64, R * C). Returns the room the "
+             "scratch arrays need; when they hold less nothing is written (call again with larger ones).");
 
-static PyObject *py_pair_runs_count(PyObject *self, PyObject *args) {
+static PyObject *py_pair_runs_once(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *o_a, *o_b, *o_counts;
+    PyObject *o_a, *o_b, *o_si, *o_sd, *o_off, *o_counts;
     long long R, C;
     int S, threads;
-    if (!PyArg_ParseTuple(args, "OOLLiOi", &o_a, &o_b, &R, &C, &S, &o_counts, &threads)) return NULL;
-    Py_buffer v[3];
+    if (!PyArg_ParseTuple(args, "OOLLiOOOOi", &o_a, &o_b, &R, &C, &S, &o_si, &o_sd, &o_off, &o_counts, &threads))
+        return NULL;
+    Py_buffer v[6];
     memset(v, 0, sizeof v);
     ranked_table ta, tb;
     if (parse_tables(o_a, o_b, R, C, S, v, &ta, &tb) < 0 ||
-        get_buffer(o_counts, &v[2], 1, "counts", (Py_ssize_t)(R * C * 8)) < 0) {
+        get_buffer(o_off, &v[2], 1, "offsets", (Py_ssize_t)(R * C * 8)) < 0 ||
+        get_buffer(o_counts, &v[3], 1, "counts", (Py_ssize_t)(R * C * 8)) < 0 ||
+        get_buffer(o_si, &v[4], 1, "scratch_indices", 0) < 0 || get_buffer(o_sd, &v[5], 1, "scratch_data", 0) < 0) {
         free_table(&ta);
         free_table(&tb);
-        release(v, 3);
+        release(v, 6);
         return NULL;
     }
-    int64_t *counts = (int64_t *)v[2].buf;
-    int rc;
-    Py_BEGIN_ALLOW_THREADS
-    rc = pair_runs(&ta, &tb, 0, counts, NULL, NULL, NULL, threads);
-    Py_END_ALLOW_THREADS
-    long long nnz = 0;
-    for (long long i = 0; i < R * C; i++) nnz += counts[i];
+    /* row (a, b) gets nuniq_a * nuniq_b slots: offsets from the prefix sums of both tables */
+    int64_t total_b = 0;
+    for (long long b = 0; b < C; b++) total_b += tb.nuniq[b];
+    int64_t *offsets = (int64_t *)v[2].buf;
+    int64_t room = 0;
+    for (long long a = 0; a < R; a++) {
+        int64_t within = 0;
+        for (long long b = 0; b < C; b++) {
+            offsets[a * C + b] = room + within;
+            within += (int64_t)ta.nuniq[a] * tb.nuniq[b];
+        }
+        room += (int64_t)ta.nuniq[a] * total_b;
+    }
+    int rc = 0;
+    if (v[4].len >= (Py_ssize_t)(room * 4) && v[5].len >= (Py_ssize_t)(room * 4)) {
+        Py_BEGIN_ALLOW_THREADS
+        rc = pair_runs(&ta, &tb, (int64_t *)v[3].buf, offsets, (int32_t *)v[4].buf, (float *)v[5].buf, threads);
+        Py_END_ALLOW_THREADS
+    }
     free_table(&ta);
     free_table(&tb);
-    release(v, 3);
+    release(v, 6);
     if (rc < 0) return PyErr_NoMemory();
-    return PyLong_FromLongLong(nnz);
+    return PyLong_FromLongLong(room);
 }
 
-PyDoc_STRVAR(pair_runs_fill_doc,
-             "pair_runs_fill(row_keys, col_keys, R, C, S, indptr, indices, data, threads)\n\n"
-             "Write every row's keys (int32) and count / S (float32) at indptr (int64, R * C + 1).");
+PyDoc_STRVAR(gather_segments_doc,
+             "gather_segments(src_indices, src_data, offsets, counts, rows, indptr, indices, data, threads)\n\n"
+             "Row i's counts[i] entries from offsets[i] of the provisional arrays to indptr[i] (int64, rows + 1) of "
+             "the final ones.");
 
-static PyObject *py_pair_runs_fill(PyObject *self, PyObject *args) {
+static PyObject *py_gather_segments(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *o_a, *o_b, *o_indptr, *o_indices, *o_data;
-    long long R, C;
-    int S, threads;
-    if (!PyArg_ParseTuple(args, "OOLLiOOOi", &o_a, &o_b, &R, &C, &S, &o_indptr, &o_indices, &o_data, &threads))
+    PyObject *o[7];
+    long long rows;
+    int threads;
+    if (!PyArg_ParseTuple(args, "OOOOLOOOi", &o[0], &o[1], &o[2], &o[3], &rows, &o[4], &o[5], &o[6], &threads))
         return NULL;
-    Py_buffer v[5];
+    Py_buffer v[7];
     memset(v, 0, sizeof v);
-    ranked_table ta, tb;
-    int ok = parse_tables(o_a, o_b, R, C, S, v, &ta, &tb) == 0 &&
-             get_buffer(o_indptr, &v[2], 0, "indptr", (Py_ssize_t)((R * C + 1) * 8)) == 0;
-    int64_t nnz = 0;
-    if (ok) {
-        const int64_t *p = (const int64_t *)v[2].buf;
-        nnz = p[R * C];
-        for (long long i = 0; ok && i < R * C; i++)
-            if (p[i] > p[i + 1] || p[0] != 0) ok = 0;
-        if (!ok) PyErr_SetString(PyExc_ValueError, "indptr is not monotone from 0");
-    }
-    ok = ok && get_buffer(o_indices, &v[3], 1, "indices", (Py_ssize_t)(nnz * 4)) == 0 &&
-         get_buffer(o_data, &v[4], 1, "data", (Py_ssize_t)(nnz * 4)) == 0;
-    if (!ok) {
-        free_table(&ta);
-        free_table(&tb);
-        release(v, 5);
+    if (rows < 0 || get_buffer(o[0], &v[0], 0, "src_indices", 0) < 0 || get_buffer(o[1], &v[1], 0, "src_data", 0) < 0 ||
+        get_buffer(o[2], &v[2], 0, "offsets", (Py_ssize_t)(rows * 8)) < 0 ||
+        get_buffer(o[3], &v[3], 0, "counts", (Py_ssize_t)(rows * 8)) < 0 ||
+        get_buffer(o[4], &v[4], 0, "indptr", (Py_ssize_t)((rows + 1) * 8)) < 0 ||
+        get_buffer(o[5], &v[5], 1, "indices", 0) < 0 || get_buffer(o[6], &v[6], 1, "data", 0) < 0) {
+        if (rows < 0) PyErr_SetString(PyExc_ValueError, "negative rows");
+        release(v, 7);
         return NULL;
     }
-    const int64_t *indptr = (const int64_t *)v[2].buf;
-    int rc;
+    const int64_t *off = (const int64_t *)v[2].buf, *cnt = (const int64_t *)v[3].buf, *ip = (const int64_t *)v[4].buf;
+    const int64_t src_n = (int64_t)(v[0].len / 4 < v[1].len / 4 ? v[0].len / 4 : v[1].len / 4);
+    const int64_t dst_n = (int64_t)(v[5].len / 4 < v[6].len / 4 ? v[5].len / 4 : v[6].len / 4);
+    int bad = ip[0] != 0;
+    for (long long i = 0; !bad && i < rows; i++)
+        bad = cnt[i] < 0 || ip[i + 1] - ip[i] != cnt[i] || off[i] < 0 || off[i] + cnt[i] > src_n;
+    bad = bad || ip[rows] > dst_n;
+    if (bad) {
+        release(v, 7);
+        PyErr_SetString(PyExc_ValueError, "gather_segments: offsets, counts and indptr do not fit the arrays");
+        return NULL;
+    }
+    const int32_t *si = (const int32_t *)v[0].buf;
+    const float *sd = (const float *)v[1].buf;
+    int32_t *di = (int32_t *)v[5].buf;
+    float *dd = (float *)v[6].buf;
+    if (ip[rows] < BUILD_MIN_PARALLEL_RAYS) threads = 1;
     Py_BEGIN_ALLOW_THREADS
-    rc = pair_runs(&ta, &tb, 1, NULL, indptr, (int32_t *)v[3].buf, (float *)v[4].buf, threads);
-    Py_END_ALLOW_THREADS
-    free_table(&ta);
-    free_table(&tb);
-    release(v, 5);
-    if (rc == -2) {
-        PyErr_SetString(PyExc_ValueError, "indptr does not match these key tables (use pair_runs_count)");
-        return NULL;
+#ifdef _OPENMP
+    if (threads > 1) g_omp_used = 1;
+#pragma omp parallel for schedule(static) num_threads(threads > 1 ? threads : 1) if (threads > 1)
+#endif
+    for (long long i = 0; i < rows; i++) {
+        memcpy(di + ip[i], si + off[i], sizeof(int32_t) * (size_t)cnt[i]);
+        memcpy(dd + ip[i], sd + off[i], sizeof(float) * (size_t)cnt[i]);
     }
-    if (rc < 0) return PyErr_NoMemory();
+    Py_END_ALLOW_THREADS
+    release(v, 7);
     Py_RETURN_NONE;
 }
 
@@ -619,8 +634,8 @@ static PyObject *py_omp_used(PyObject *self, PyObject *unused) {
 
 static PyMethodDef methods[] = {
     {"omp_used", py_omp_used, METH_NOARGS, "omp_used() -> whether a multi-threaded pass has run"},
-    {"pair_runs_count", py_pair_runs_count, METH_VARARGS, pair_runs_count_doc},
-    {"pair_runs_fill", py_pair_runs_fill, METH_VARARGS, pair_runs_fill_doc},
+    {"pair_runs_once", py_pair_runs_once, METH_VARARGS, pair_runs_once_doc},
+    {"gather_segments", py_gather_segments, METH_VARARGS, gather_segments_doc},
     {"compact_transpose", py_compact_transpose, METH_VARARGS, compact_transpose_doc},
     {"move_rows", py_move_rows, METH_VARARGS, move_rows_doc},
     {"weighted_sum", py_weighted_sum, METH_VARARGS, weighted_sum_doc},
