@@ -47,14 +47,47 @@ def ssim(image_true: np.ndarray, image_test: np.ndarray) -> float:
     return float(structural_similarity(a, b, data_range=1.0, channel_axis=-1))
 
 
+# Elements per block of :func:`_ssim_terms`: its dozen temporaries of a block stay in cache.
+_TERMS_BLOCK = 16384
+
+
 def _ssim_terms(ux, uy, uxx, uyy, uxy):
-    """scikit-image's SSIM map from the window means (the same expressions, in its order)."""
-    vx = _COV_NORM * (uxx - ux * ux)
-    vy = _COV_NORM * (uyy - uy * uy)
-    vxy = _COV_NORM * (uxy - ux * uy)
-    a1, a2 = 2 * ux * uy + _C1, 2 * vxy + _C2
-    b1, b2 = ux ** 2 + uy ** 2 + _C1, vx + vy + _C2
-    return (a1 * a2) / (b1 * b2)
+    """scikit-image's SSIM map from the window means (the same expressions, in its order).
+
+    Each element's value is the same IEEE operations on the same operands as scikit-image's
+    ``2 * ux * uy + C1`` ... ``(A1 * A2) / D``; they are only evaluated in place, a block of
+    elements at a time, so that the temporaries stay in cache (the map of a magnifier view has
+    hundreds of thousands of elements).
+    """
+    shape = np.broadcast_shapes(ux.shape, uy.shape, uxx.shape, uyy.shape, uxy.shape)
+    out = np.empty(shape, dtype=np.float64)
+    flat_out = out.reshape(-1)
+    inputs = [np.broadcast_to(a, shape).reshape(-1) for a in (ux, uy, uxx, uyy, uxy)]  # copies if strided
+    for start in range(0, flat_out.size, _TERMS_BLOCK):
+        block = slice(start, start + _TERMS_BLOCK)
+        x, y, xx, yy, xy = (a[block] for a in inputs)
+        vx = x * x                      # vx = cov_norm * (uxx - ux * ux)
+        np.subtract(xx, vx, out=vx)
+        vx *= _COV_NORM
+        vy = y * y                      # vy = cov_norm * (uyy - uy * uy)
+        np.subtract(yy, vy, out=vy)
+        vy *= _COV_NORM
+        a1 = x * y                      # vxy = cov_norm * (uxy - ux * uy)
+        a2 = xy - a1
+        a2 *= _COV_NORM
+        a2 *= 2                         # A2 = 2 * vxy + C2
+        a2 += _C2
+        np.multiply(2 * x, y, out=a1)   # A1 = 2 * ux * uy + C1
+        a1 += _C1
+        b1 = x * x                      # B1 = ux ** 2 + uy ** 2 + C1
+        b1 += y * y
+        b1 += _C1
+        vx += vy                        # B2 = vx + vy + C2
+        vx += _C2
+        a1 *= a2                        # S = (A1 * A2) / (B1 * B2)
+        b1 *= vx
+        np.divide(a1, b1, out=flat_out[block])
+    return out
 
 
 class ReferenceImage:
