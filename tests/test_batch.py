@@ -337,3 +337,36 @@ def test_cli_figures_flag_draws_or_omits_every_jobs_figure(lot, tmp_path, flag):
     folders = [f for f in (tmp_path / "panels").glob("panel*/view") if (f / "done.json").exists()]
     assert len(folders) == GOOD_MAPS
     assert all((f / "retina.png").exists() == (flag == "--figures") for f in folders)
+
+
+def test_resume_verifies_older_sha256_records_and_refuses_an_unknown_digest(reference, lot, views, settings, tmp_path):
+    """done.json names its files' digest (BLAKE2b); a record without the entry (an older batch)
+    holds SHA-256 digests and still resumes, and a record naming an unknown digest, or a digest
+    that does not match, is redone."""
+    import hashlib
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(reference[0], out)
+    records = sorted(out.glob("panels/*/view/done.json"))
+    assert len(records) == GOOD_MAPS
+    for path in records:
+        done = json.loads(path.read_text())
+        assert done["digest"] == "blake2b"
+        for name, digest in done["files"].items():
+            assert digest == hashlib.blake2b((path.parent / name).read_bytes()).hexdigest()
+    old, unknown, wrong = records[0], records[1], records[2]
+    done = json.loads(old.read_text())  # as an older batch wrote it: SHA-256, no "digest"
+    del done["digest"]
+    done["files"] = {name: hashlib.sha256((old.parent / name).read_bytes()).hexdigest() for name in done["files"]}
+    old.write_text(json.dumps(done))
+    done = json.loads(unknown.read_text())
+    done["digest"] = "crc32"
+    unknown.write_text(json.dumps(done))
+    done = json.loads(wrong.read_text())
+    del done["digest"]  # BLAKE2b digests read as SHA-256: they do not match
+    wrong.write_text(json.dumps(done))
+    summary = run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(40.0))
+    assert summary.counts["resumed"] == GOOD_MAPS - 2 and summary.counts["ran"] == 3  # 2 redone + the bad map
+    _assert_same(out, reference[0])
+    assert json.loads(old.read_text()).get("digest") is None  # resumed as it was

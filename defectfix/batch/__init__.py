@@ -21,7 +21,9 @@ its share of the cores.
 Resume
 ------
 Each finished job directory holds ``done.json``: the job's key (SHA-256 of the map's bytes, the
-view's pixels, the geometry and the solver settings) and the SHA-256 of every file written. A
+view's pixels, the geometry and the solver settings) and the digest of every file written
+(BLAKE2b, named in its ``"digest"`` entry; a record without one, from an older batch, holds
+SHA-256 digests and is verified with them). A
 rerun skips a job whose ``done.json`` has the same key and whose files still hash to the
 recorded values, and redoes any other one. A job is written into a hidden temporary directory
 and renamed into place only when complete, so a batch killed half way leaves no half-written

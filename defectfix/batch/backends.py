@@ -29,7 +29,7 @@ from pathlib import Path
 
 from .. import executors
 from ..errors import DefectfixError
-from .jobs import DONE_FILE, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_sha256
+from .jobs import DONE_FILE, FILE_DIGEST, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_digest
 
 __all__ = ["BACKENDS", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs"]
 
@@ -177,8 +177,8 @@ def run_job(job: Job, context: JobContext) -> dict:
     tmp = final.parent / f".{final.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}"
     written = write_correction(result, tmp, title=figure_title(job.panel, job.view), figure=settings.figures)
     record = _record(job, json_safe(result.metrics))
-    files = {path.name: file_sha256(path) for path in written.values()}
-    done = {"format": FORMAT, "key": job.key, "files": files, "record": record}
+    files = {path.name: file_digest(path) for path in written.values()}
+    done = {"format": FORMAT, "key": job.key, "digest": FILE_DIGEST, "files": files, "record": record}
     (tmp / DONE_FILE).write_text(json.dumps(done, indent=1) + "\n")
     _commit(tmp, final)
     timings["write_s"] = time.perf_counter() - start

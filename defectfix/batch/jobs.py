@@ -1,8 +1,8 @@
 """Batch planning and resume: settings, map discovery, views, jobs, finished-job records, manifest.
 
 A job's key is the SHA-256 of the map's bytes, the view's pixels, the geometry and the solver
-settings; ``done.json`` in a finished job's directory records it with the SHA-256 of every file
-written (see :mod:`defectfix.batch`).
+settings; ``done.json`` in a finished job's directory records it with the digest (BLAKE2b,
+:data:`FILE_DIGEST`) of every file written (see :mod:`defectfix.batch`).
 """
 
 from __future__ import annotations
@@ -136,9 +136,18 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
+#: The digest ``done.json`` records of every file a job wrote (its ``"digest"`` entry): BLAKE2b
+#: hashes a job's 17 MB of outputs in about 60 % of SHA-256's time on CPUs without SHA
+#: instructions. Records without the entry (older batches) are SHA-256 and still verify.
+FILE_DIGEST = "blake2b"
+_FILE_DIGESTS = ("blake2b", "sha256")
+
+
+def file_digest(path: Path, algorithm: str = FILE_DIGEST) -> str:
+    """Hex digest of a file's bytes (``'blake2b'`` or ``'sha256'``), read in 1 MiB blocks."""
+    if algorithm not in _FILE_DIGESTS:
+        raise ValueError(f"unknown file digest {algorithm!r}; known: {', '.join(_FILE_DIGESTS)}")
+    digest = hashlib.new(algorithm)
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
@@ -303,8 +312,9 @@ def finished_record(out_dir: Path, job: Job) -> dict | None:
         done = json.loads((folder / DONE_FILE).read_text())
         if done.get("format") != FORMAT or done.get("key") != job.key:
             return None
+        algorithm = done.get("digest", "sha256")  # records written before the entry are SHA-256
         for name, digest in done["files"].items():
-            if file_sha256(folder / name) != digest:
+            if file_digest(folder / name, algorithm) != digest:
                 return None
         return {**done["record"], "map": job.map_path}  # the same content may have moved
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
