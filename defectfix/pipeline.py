@@ -473,6 +473,16 @@ def correct_panel(
     Returns
     -------
     CorrectionResult
+
+    Notes
+    -----
+    What does not depend on the defects is computed for the first panel of a view and kept
+    while the projection object lives (a few views per P): the ideal and the defect-free
+    retinal image of every pupil, the target P m0, the lit region, the reference statistics of
+    the metrics (and the defect-free image's own metrics against the ideal one) and the
+    magnifier baseline's clean view. It serves a later call only when its view, m0 and
+    geometry equal the first call's value by value, so a caller may change or reuse its arrays
+    freely. The metrics are the same as without it, bit for bit.
     """
     geometry = geometry or DisplayGeometry.prototype()
     check_target(target)

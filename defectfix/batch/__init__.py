@@ -10,13 +10,15 @@ defects are corrected for that view with :func:`defectfix.pipeline.correct_panel
 with :func:`defectfix.report.write_correction` under ``OUT/panels/<panel>/<view>/``
 (``corrected.png`` 16-bit, ``corrected.npy``, ``metrics.json``). The matplotlib figure of the
 retinal images (``retina.png``) costs more than a job's other files together, so a job draws it
-only with ``BatchSettings(figures=True)`` (``defectfix batch --figures``); otherwise the batch
-draws it after the jobs for the worst panels its report shows, the same figure a job would draw.
+only with ``BatchSettings(figures=True)`` (``defectfix batch --figures``); otherwise the batch's
+workers draw it after the jobs, in parallel, for the worst panels its report shows: the same
+figure a job would draw.
 
 Each worker process keeps what every job shares: P and its solver operator (transpose, SART
-weights), the view resampled into m0, the resampler's per-geometry lookup and the magnifier
-baseline's clean view; a process-pool or local Dask worker runs the solvers' native kernels on
-its share of the cores.
+weights), the view resampled into m0, the resampler's per-geometry lookup and what
+:func:`~defectfix.pipeline.correct_panel` keeps per view and P (the ideal and defect-free
+retinal images, the metrics' reference statistics, the magnifier baseline's clean view); a
+process-pool or local Dask worker runs the solvers' native kernels on its share of the cores.
 
 Resume
 ------

@@ -15,7 +15,7 @@ a long lot runs at). Stages per panel (ms wall, mean over the jobs, measured in 
 read (parse the map), resample (the view into m0: once per view and worker process, so spread
 over its jobs), solve (SART; of it the iterations and the per-solve set-up), retina + metrics
 (retinal images, PSNR / SSIM, the magnifier baseline) and outputs (corrected.png 16-bit, .npy,
-metrics.json, hashing them for resume; retina.png only with ``figures``). P: the parent's load
+metrics.json, hashing them (BLAKE2b) for resume; retina.png only with ``figures``). P: the parent's load
 of the cached P, the Dask scatter and each worker's one-time load and operator set-up, spread
 over the panels.
 """
@@ -35,7 +35,8 @@ __all__ = ["run_batch_benchmark", "profile_panel"]
 _COLUMNS = ("variant", "backend", "workers", "panels", "rounds", "load_1min", "wall_s", "panels_per_min",
             "span_panels_per_min", "speedup_vs_1", "p_reuse_ms_per_panel", "p_ms_if_per_task", "read_ms",
             "resample_ms", "solve_ms", "iterations_ms", "solver_setup_ms", "metrics_ms", "outputs_ms",
-            "panel_ms", "figure_ms", "cpu_s_per_panel", "cpu_bound_panels_per_min")
+            "panel_ms", "figure_ms", "cpu_s_per_panel", "cpu_bound_panels_per_min", "outside_span_s",
+            "report_figures_s")
 
 #: The ``backend`` of the one-panel, in-process stage profile's row.
 PROFILE_ROW = "one panel, in process"
@@ -73,6 +74,10 @@ def _row(name, workers, summary, panels, per_task_s, load) -> dict:
     # what the workers would reach with a core each and nothing else running: the shared
     # machine's load moves wall times much more than CPU times
     row["cpu_bound_panels_per_min"] = workers * 60 / row["cpu_s_per_panel"] if row["cpu_s_per_panel"] else None
+    # the fixed costs of the call: all but the jobs' span (start, P, report), and of it the
+    # report's worst-panel figures
+    row["outside_span_s"] = wall - span
+    row["report_figures_s"] = summary.timings.get("report_figures_s")
     return row
 
 
@@ -240,8 +245,8 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         *(f"{note}" for note in notes),
         "",
         "| variant | backend | load | wall s | panels/min | panels/min (jobs' span) | CPU s per panel "
-        "| panels/min if CPU-bound |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| panels/min if CPU-bound | outside the span s | of it: report figures s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         cpu_bound = r.get("cpu_bound_panels_per_min")
@@ -249,7 +254,8 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
             cpu_bound = float(r["workers"]) * 60 / r["cpu_s_per_panel"]
         lines.append(f"| {r['variant']} | {r['backend']} | {_fmt(r.get('load_1min'), 1)} | {_fmt(r['wall_s'], 1)} | "
                      f"{_fmt(r['panels_per_min'], 1)} | {_fmt(r['span_panels_per_min'], 1)} | "
-                     f"{_fmt(r['cpu_s_per_panel'], 2)} | {_fmt(cpu_bound, 0)} |")
+                     f"{_fmt(r['cpu_s_per_panel'], 2)} | {_fmt(cpu_bound, 0)} | {_fmt(r.get('outside_span_s'), 1)} | "
+                     f"{_fmt(r.get('report_figures_s'), 1)} |")
     lines += [
         "",
         "Cost per panel by stage (ms wall, mean over the jobs, measured inside the workers):",
@@ -280,16 +286,18 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "included); over the jobs' span (first job's start to last job's end, the steady state of a long "
         "lot); if CPU-bound: workers x 60 / CPU s per panel, what the workers would reach with a core each "
         "on an otherwise idle machine (an estimate: the load of other work moves wall times far more than "
-        "CPU times).",
+        "CPU times). Outside the span: the whole call's wall time less the jobs' span (pool or cluster start "
+        "and each worker's imports, P, the report); of it the report figures: retina.png of the report's "
+        "6 worst panels, drawn by the workers after the jobs.",
         "",
         "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
         "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view and "
         "worker process, spread over its jobs. Solve: the whole `solvers.solve` call; iterations: its "
         "iterations without the per-solve set-up (problem checks, compaction, the final objective and KKT "
         "residual). Retina + metrics: the rest of `correct_panel` (retinal images, PSNR / SSIM over the lit "
-        "region, the magnifier baseline). Outputs: corrected.png (16-bit), corrected.npy, metrics.json and "
-        "hashing them for resume; a batch draws retina.png only with `--figures` (and for the report's "
-        "worst panels, after the jobs). 'before' rows (if any) come from an earlier batch.csv, measured in "
+        "region, the magnifier baseline; what does not depend on the defects is kept per view and P). Outputs: "
+        "corrected.png (16-bit), corrected.npy, metrics.json and hashing them (BLAKE2b) for resume; a batch "
+        "draws retina.png only with `--figures` (and for the report's worst panels, after the jobs). 'before' rows (if any) come from an earlier batch.csv, measured in "
         "its own run: their stage split is the same jobs' timings under the older column names (solve = "
         "SART, retina + metrics = the rest of the correction, outputs = writing, retina.png included).",
         "",
