@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -44,6 +45,7 @@ __all__ = [
     "check_dtype",
     "check_number",
     "check_positive_int",
+    "cached_plan",
     "diagonal_majorizer",
     "fused_plan_operator",
     "lipschitz_constant",
@@ -65,6 +67,12 @@ _TYPED_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary
 _LIPSCHITZ_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 # reasons a fused native step was not used, each said once
 _FUSED_FALLBACK_LOGGED: set = set()
+# (restricted) problem -> {key: (plan, lock)}: a fused step's padded buffers, made once per
+# problem and solver settings and reused by its later solves. A run holds the lock of the plan
+# it steps until it ends; a run that finds the plan busy makes its own.
+_PLAN_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+# per thread: the depth of the runs in progress and the plan locks they hold
+_RUNS = threading.local()
 # operator -> D of diagonal_majorizer (or None where P is not known to be nonnegative)
 _MAJORIZER_CACHE: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 
@@ -187,6 +195,40 @@ def fused_plan_operator(op, dtype, channels: int, solver: str):
                         "on native products and NumPy vector work instead (slower)", solver, reason)
         return None
     return op.native_operator()
+
+
+def _held_locks() -> list:
+    """The plan locks held by the runs in progress in this thread."""
+    if not hasattr(_RUNS, "held"):
+        _RUNS.held = []
+    return _RUNS.held
+
+
+def cached_plan(problem, key, build: Callable[[], Any]) -> tuple[Any, threading.Lock]:
+    """A fused step's plan for ``problem``: its cached one when no run holds it, else a new one
+    from ``build()`` (cached when no other is).
+
+    Inside :meth:`IterativeSolver.run` the plan's lock is held until the run ends; outside
+    (``init_state``) the state keeps the plan for itself. ``key`` names the solver settings the
+    plan depends on.
+    """
+    in_run = getattr(_RUNS, "depth", 0) > 0
+    try:
+        per_problem = _PLAN_CACHE.setdefault(problem, {}) if in_run else {}
+    except TypeError:
+        per_problem = {}
+    cached = per_problem.get(key)
+    if cached is not None and cached[1].acquire(blocking=False):
+        plan, lock = cached
+    else:
+        plan = build()
+        lock = threading.Lock()
+        lock.acquire()
+        if cached is None or cached[1].locked():
+            per_problem[key] = (plan, lock)
+    if in_run:
+        _held_locks().append(lock)
+    return plan, lock
 
 
 def typed_operator(op, dtype):
@@ -369,6 +411,12 @@ class IterateState:
     subproblem : Subproblem
     resume_key : tuple
         The hyperparameters of the solver that made it (see :meth:`IterativeSolver.run`).
+    plan : object or None
+        A fused native step's buffers (:class:`~solvers.native.SARTPlan`,
+        :class:`~solvers.native.ProjectedGradientPlan`; None on the NumPy path), made by
+        :func:`cached_plan`, with its ``plan_lock``.
+    generation : int
+        ``plan.generation`` when the plan's buffers held this state's iterate.
     """
 
     iteration: int
@@ -379,6 +427,9 @@ class IterateState:
     halt: str | None = None
     subproblem: Subproblem = field(repr=False)
     resume_key: tuple = field(default=(), repr=False)
+    plan: Any = field(default=None, repr=False)
+    generation: int = -1
+    plan_lock: Any = field(default=None, repr=False)
 
     def full_x(self) -> np.ndarray:
         """The full iterate (N, C), a new array."""
@@ -591,11 +642,24 @@ class IterativeSolver:
         """Where :meth:`run` starts: a previous result's state when it can be continued, else
         the projected start on the coupled columns."""
         state = getattr(x0, "state", None) if isinstance(x0, SolverResult) else None
-        if (isinstance(state, IterateState) and x0.method == self.name
+        if not (isinstance(state, IterateState) and x0.method == self.name
                 and state.subproblem.belongs_to(problem) and state.halt is None
                 and _same(state.resume_key, self._resume_key())):
-            return state
-        return self._begin(self._subproblem(problem, x0))
+            return self._begin(self._subproblem(problem, x0))
+        held = _held_locks()
+        if state.plan is not None and not any(lock is state.plan_lock for lock in held):
+            # continuing a previous run's state: its plan may since be stepping another run
+            if state.plan_lock.acquire(blocking=False):
+                held.append(state.plan_lock)
+            else:  # a plan of its own; the first update loads the state's iterate into it
+                plan, lock = self._replan(state)
+                state = dataclasses.replace(state, plan=plan, plan_lock=lock, generation=-1)
+        return state
+
+    def _replan(self, state: IterateState) -> tuple[Any, threading.Lock]:  # pragma: no cover
+        """A plan (and its lock) for continuing ``state`` when its own plan is busy; solvers
+        with a fused step implement it (with :func:`cached_plan`)."""
+        raise NotImplementedError
 
     def _info(self, state) -> dict:
         """Extra values for :attr:`SolverResult.info` (none by default)."""
@@ -630,6 +694,18 @@ class IterativeSolver:
             is returned) or 'max_iter'. ``objective`` and ``kkt_residual`` are evaluated on the
             final ``x`` in float64.
         """
+        # A run may reuse the problem's cached plan (cached_plan); it gives it back when it ends.
+        held = _held_locks()
+        mark = len(held)
+        _RUNS.depth = getattr(_RUNS, "depth", 0) + 1
+        try:
+            return self._run(problem, x0, callback)
+        finally:
+            _RUNS.depth -= 1
+            while len(held) > mark:
+                held.pop().release()
+
+    def _run(self, problem: Problem, x0, callback) -> SolverResult:
         monitor = RunMonitor(self, callback)
         state = self._initial_state(problem, x0)
         subproblem = state.subproblem.problem

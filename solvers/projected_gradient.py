@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,6 +19,7 @@ import numpy as np
 from .base import (
     IterateState,
     IterativeSolver,
+    cached_plan,
     check_choice,
     check_number,
     check_positive_int,
@@ -62,10 +63,9 @@ class PGState(IterateState):
         ``1 / L``, or the per-column ``1 / D_j``.
     restarts : int
         Momentum restarts so far.
-    plan : solvers.native.ProjectedGradientPlan or None
-        The fused native step's buffers (None on the NumPy path).
-    generation : int
-        ``plan.generation`` when the plan's buffers held this state's iterate.
+
+    With a ``plan`` (:class:`~solvers.native.ProjectedGradientPlan`), ``residual`` and
+    ``residual_prev`` are None (the plan keeps both).
     """
 
     x_prev: np.ndarray
@@ -76,8 +76,6 @@ class PGState(IterateState):
     operator: Any
     target: np.ndarray
     constraints: Constraints
-    plan: Any = field(default=None, repr=False)
-    generation: int = -1
 
     def extras(self) -> dict:
         return {"restarts": self.restarts}
@@ -98,7 +96,7 @@ class PGState(IterateState):
         # The plan's buffers stay in this process; an unpickled state continues on NumPy.
         self.current_residual()
         self.previous_residual()
-        return dict(self.__dict__, plan=None, generation=-1)
+        return dict(self.__dict__, plan=None, generation=-1, plan_lock=None)
 
 
 @dataclass
@@ -232,17 +230,13 @@ class ProjectedGradient(IterativeSolver):
         constraints = Constraints.of(p, dt)
         fused = fused_plan_operator(op, dt, p.n_channels, "pg")
         if fused is not None:
-            column_steps = np.broadcast_to(np.asarray(step, dtype=np.float64), (x.shape[0], 1))
-            plan = ProjectedGradientPlan(
-                fused, target, step=column_steps.astype(np.float32), lower=constraints.lower,
-                upper=constraints.upper, fixed_mask=constraints.fixed_mask,
-                fixed_values=constraints.fixed_values)
+            plan, lock = self._plan(p, fused, target, step, constraints)
             objective = plan.start(x)
             return PGState(
                 iteration=0, x=x, residual=None, objective=objective, change=math.inf,
                 subproblem=subproblem, x_prev=x, residual_prev=None, t=1.0, step=step,
                 restarts=0, operator=op, target=target, constraints=constraints, plan=plan,
-                generation=plan.generation,
+                generation=plan.generation, plan_lock=lock,
             )
         residual, objective = residual_and_objective(op, x, target, dt)
         return PGState(
@@ -250,6 +244,25 @@ class ProjectedGradient(IterativeSolver):
             change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
             step=step, restarts=0, operator=op, target=target, constraints=constraints,
         )
+
+    def _plan(self, problem: Problem, fused, target, step, constraints):
+        """A plan of the fused step for ``problem`` (:func:`~solvers.base.cached_plan`)."""
+        n = problem.x_shape[0]
+
+        def build():
+            steps = np.broadcast_to(np.asarray(step, dtype=np.float64), (n, 1)).astype(np.float32)
+            return ProjectedGradientPlan(
+                fused, target, step=steps, lower=constraints.lower, upper=constraints.upper,
+                fixed_mask=constraints.fixed_mask, fixed_values=constraints.fixed_values)
+
+        key = ("pg", self.dtype, self.preconditioner, self.lipschitz, self.power_iterations,
+               self.safety)
+        return cached_plan(problem, key, build)
+
+    def _replan(self, state: PGState):
+        fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1], "pg")
+        return self._plan(state.subproblem.problem, fused, state.target, state.step,
+                          state.constraints)
 
     def _momentum(self, t: float) -> tuple[float, float]:
         """``(t_{k+1}, beta)`` after ``t_k = t``."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import weakref
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
@@ -24,6 +23,7 @@ from .base import (
     IterateState,
     IterativeSolver,
     check_dtype,
+    cached_plan,
     check_number,
     fused_plan_operator,
     read_only,
@@ -43,20 +43,6 @@ _TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
-# (restricted) problem -> {(dtype, relaxation, weights): (plan, lock)}: the fused step's padded
-# buffers, made once per problem and reused by its later solves. A run holds the lock of the
-# plan it steps until it ends; a run that finds the plan busy makes its own.
-_PLAN_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
-# per thread: the plan locks the runs in progress hold (released when their run ends)
-_RUNS = threading.local()
-
-
-def _held_locks() -> list:
-    """The plan locks held by the runs in progress in this thread."""
-    if not hasattr(_RUNS, "held"):
-        _RUNS.held = []
-    return _RUNS.held
-
 
 def _reciprocal(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """``1 / sums`` where the result is finite in ``dtype`` and ``sums > 0``, else 0."""
@@ -144,11 +130,9 @@ class SARTState(IterateState):
         ``r`` in the solver's dtype.
     constraints : Constraints
         Bounds and fixed values in the solver's dtype.
-    plan : solvers.native.SARTPlan or None
-        The fused native step's buffers (None on the NumPy path); then ``residual`` is None
-        (see :meth:`~solvers.base.IterateState.current_residual`).
-    generation : int
-        ``plan.generation`` when the plan's buffers held this state's iterate.
+
+    With a ``plan`` (:class:`~solvers.native.SARTPlan`), ``residual`` is None (see
+    :meth:`~solvers.base.IterateState.current_residual`).
     """
 
     row_weights: np.ndarray
@@ -156,9 +140,6 @@ class SARTState(IterateState):
     operator: Any = field(repr=False)
     target: np.ndarray = field(repr=False)
     constraints: Constraints = field(repr=False)
-    plan: Any = field(default=None, repr=False)
-    generation: int = -1
-    plan_lock: Any = field(default=None, repr=False)
 
     def settled(self) -> "SARTState":
         if self.plan is not None and np.may_share_memory(self.x, self.plan._x):
@@ -275,56 +256,17 @@ class SART(IterativeSolver):
 
     # ------------------------------------------------------------------ solver API
 
-    def run(self, problem: Problem, x0=None, callback=None):
-        # A run may reuse the problem's cached plan (see _plan); it gives it back when it ends.
-        held = _held_locks()
-        mark = len(held)
-        _RUNS.depth = getattr(_RUNS, "depth", 0) + 1
-        try:
-            return super().run(problem, x0, callback)
-        finally:
-            _RUNS.depth -= 1
-            while len(held) > mark:
-                held.pop().release()
-
-    def _initial_state(self, problem: Problem, x0):
-        state = super()._initial_state(problem, x0)
-        held = _held_locks()
-        if state.plan is not None and not any(lock is state.plan_lock for lock in held):
-            # continuing a previous run's state: its plan may since be stepping another run
-            if state.plan_lock.acquire(blocking=False):
-                held.append(state.plan_lock)
-            else:  # a plan of its own; the first update loads the state's iterate into it
-                fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1], "SART")
-                plan, lock = self._plan(state.subproblem.problem, fused, state.target,
-                                        state.row_weights, state.step, state.constraints)
-                state = replace(state, plan=plan, plan_lock=lock, generation=-1)
-        return state
+    def _replan(self, state: SARTState):
+        fused = fused_plan_operator(state.operator, self.dtype, state.x.shape[1], "SART")
+        return self._plan(state.subproblem.problem, fused, state.target, state.row_weights,
+                          state.step, state.constraints)
 
     def _plan(self, problem: Problem, fused, target, w, step, constraints):
-        """A plan of the fused step for ``problem``: its cached one when no run holds it, else
-        a new one (cached when no other is). Inside :meth:`run` the plan's lock is held until
-        the run ends; outside (``init_state``) the state keeps the plan for itself."""
-        in_run = getattr(_RUNS, "depth", 0) > 0
-        key = (self.dtype, self.relaxation, self.weights)
-        try:
-            per_problem = _PLAN_CACHE.setdefault(problem, {}) if in_run else {}
-        except TypeError:
-            per_problem = {}
-        cached = per_problem.get(key)
-        if cached is not None and cached[1].acquire(blocking=False):
-            plan, lock = cached
-        else:
-            plan = fused.sart(target, row_weights=w, step=step, lower=constraints.lower,
-                              upper=constraints.upper, fixed_mask=constraints.fixed_mask,
-                              fixed_values=constraints.fixed_values)
-            lock = threading.Lock()
-            lock.acquire()
-            if cached is None or cached[1].locked():
-                per_problem[key] = (plan, lock)
-        if in_run:
-            _held_locks().append(lock)
-        return plan, lock
+        """A plan of the fused step for ``problem`` (:func:`~solvers.base.cached_plan`)."""
+        key = ("sart", self.dtype, self.relaxation, self.weights)
+        return cached_plan(problem, key, lambda: fused.sart(
+            target, row_weights=w, step=step, lower=constraints.lower, upper=constraints.upper,
+            fixed_mask=constraints.fixed_mask, fixed_values=constraints.fixed_values))
 
     def _start(self, subproblem: Subproblem) -> SARTState:
         """Weights, typed data and ``P x0 - r`` at the projected start of ``subproblem``."""
