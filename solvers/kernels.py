@@ -173,7 +173,6 @@ class SARTWorkspace:
         self.shape = (n, c)
         self.relaxation = float(relaxation)
         self._ld = ld = 4 if c >= 3 else c
-        self._mask = mask
         # fixed values as the iterate's dtype sees them, padded: lanes past C stay 0
         self._values = np.zeros((n, ld), dtype=np.float32)
         self._values[:, :c] = np.where(mask, values, 0)

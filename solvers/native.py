@@ -1136,14 +1136,26 @@ class CompactTranspose:
         return int(self.columns.size)
 
     def native_operator(self) -> "NativeCSR":
-        """``P[:, columns]`` with its transpose as a :class:`NativeCSR` on these arrays (no copy)."""
+        """``P[:, columns]`` with its transpose as a :class:`NativeCSR` on these arrays (no copy;
+        its ``matrix`` is made when first read)."""
         m, n = self.shape
-        op = NativeCSR.__new__(NativeCSR)
+        op = _CompactNativeCSR.__new__(_CompactNativeCSR)
         op.shape = (m, n)
-        op.matrix = sp.csr_array((self.data, self.indices, self.indptr), shape=(m, n), copy=False)
         op._p = _CSR(self.indptr, self.indices, self.data, m, n)
         op._pt = _CSR(self.t_indptr, self.t_indices, self.t_data, n, m)
         return op
+
+
+class _CompactNativeCSR(NativeCSR):
+    """A :class:`NativeCSR` on :class:`CompactTranspose`'s arrays, whose scipy ``matrix`` is made
+    on first use (a tracked display's per-pupil operator never needs it)."""
+
+    @property
+    def matrix(self) -> sp.csr_array:
+        p = self._p
+        out = sp.csr_array((p.data, p.indices, p.indptr), shape=self.shape, copy=False)
+        out.has_sorted_indices = True
+        return out
 
 
 def move_rows(src: np.ndarray, dst: np.ndarray, index: np.ndarray, *, channels: int,
@@ -1231,6 +1243,17 @@ def _grown(buffer, size: int, dtype) -> np.ndarray:
     return np.empty(max(size + size // 8, 1), dtype=dtype)
 
 
+def _as_built_csr(matrix):
+    """``matrix`` itself when it is float32 CSR with int32 indices whose canonical flag is already
+    set (what the P builder returns: no new scipy object, no O(nnz) format check); else
+    :class:`NativeCSR`'s conversion."""
+    if (isinstance(matrix, (sp.csr_array, sp.csr_matrix)) and matrix.dtype == np.float32
+            and matrix.indices.dtype == np.int32 and getattr(matrix, "_has_canonical_format", False)
+            and matrix.shape[0] <= _INT32_MAX and matrix.shape[1] <= _INT32_MAX):
+        return matrix
+    return _canonical_csr(matrix)
+
+
 def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTranspose:
     """P on its reached columns, its transpose there, and its row and column sums: one pass.
 
@@ -1258,7 +1281,7 @@ def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTransp
         column indices out of range) or too large for int32 indices.
     """
     _require_build()
-    csr = _canonical_csr(matrix)
+    csr = _as_built_csr(matrix)
     m, n = (int(s) for s in csr.shape)
     nnz = int(csr.indices.size)
     if nnz > _INT32_MAX:
