@@ -151,32 +151,45 @@ def _fused_problem(seed=4):
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
-def test_sart_reuses_the_plan_of_a_problem_and_a_continued_result_is_exact():
+@pytest.mark.parametrize("method", ["sart", "pg"])
+def test_a_fused_solver_reuses_the_plan_of_a_problem_and_a_continued_result_is_exact(method):
     problem = _fused_problem()
-    straight = solvers.solve(problem, "sart", max_iter=20, tol=0.0)
-    first = solvers.solve(problem, "sart", max_iter=10, tol=0.0)
+    straight = solvers.solve(problem, method, max_iter=20, tol=0.0)
+    first = solvers.solve(problem, method, max_iter=10, tol=0.0)
     assert first.state.plan is straight.state.plan  # the buffers are made once per problem
-    other = solvers.solve(problem, "sart", x0=np.full(problem.x_shape, 0.3), max_iter=3, tol=0.0)
+    other = solvers.solve(problem, method, x0=np.full(problem.x_shape, 0.3), max_iter=3, tol=0.0)
     assert other.state.plan is first.state.plan  # it moved the plan on...
-    resumed = solvers.solve(problem, "sart", x0=first, max_iter=10, tol=0.0)
+    resumed = solvers.solve(problem, method, x0=first, max_iter=10, tol=0.0)
     np.testing.assert_array_equal(resumed.x, straight.x)  # ...and the continuation reloads
     assert resumed.objective == straight.objective
+    # continuing it inside another run's callback (the same thread, which holds the plan):
+    # both runs stay exact, the outer one reloading its iterate after the callback
+    inner = []
+
+    def callback(info):
+        if not inner:
+            inner.append(solvers.solve(problem, method, x0=first, max_iter=10, tol=0.0))
+
+    outer = solvers.solve(problem, method, max_iter=3, tol=0.0, callback=callback)
+    np.testing.assert_array_equal(inner[0].x, straight.x)
+    np.testing.assert_array_equal(outer.x, solvers.solve(problem, method, max_iter=3, tol=0.0).x)
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
-def test_a_solve_while_another_holds_the_plan_gets_its_own():
+@pytest.mark.parametrize("method", ["sart", "pg"])
+def test_a_solve_while_another_holds_the_plan_gets_its_own(method):
     problem = _fused_problem(seed=5)
-    plain = solvers.solve(problem, "sart", max_iter=6, tol=0.0)
+    plain = solvers.solve(problem, method, max_iter=6, tol=0.0)
     inner = []
 
     def callback(info):  # a second solve of the same problem while the first steps its plan
-        inner.append(solvers.solve(problem, "sart", max_iter=2, tol=0.0))
+        inner.append(solvers.solve(problem, method, max_iter=2, tol=0.0))
 
-    outer = solvers.solve(problem, "sart", max_iter=6, tol=0.0, callback=callback)
+    outer = solvers.solve(problem, method, max_iter=6, tol=0.0, callback=callback)
     np.testing.assert_array_equal(outer.x, plain.x)
     assert all(r.state.plan is not outer.state.plan for r in inner)
-    np.testing.assert_array_equal(inner[-1].x, solvers.solve(problem, "sart", max_iter=2,
+    np.testing.assert_array_equal(inner[-1].x, solvers.solve(problem, method, max_iter=2,
                                                              tol=0.0).x)
     # by hand (init_state) a state keeps a plan of its own
-    state = solvers.SART().init_state(problem)
-    assert state.plan is not solvers.solve(problem, "sart", max_iter=1, tol=0.0).state.plan
+    state = {"sart": solvers.SART, "pg": solvers.ProjectedGradient}[method]().init_state(problem)
+    assert state.plan is not solvers.solve(problem, method, max_iter=1, tol=0.0).state.plan
