@@ -192,6 +192,8 @@ def _panel_problem(geometry, seed: int = 0):
 FUSED_NATIVE = "fused native step (SARTKernel, native, {threads} threads, {isa})"
 PUBLIC_API = "solvers.solve(Problem(P, ...), 'sart') on a scipy P (public API), per iteration"
 PUBLIC_SOLVE = "the same, one whole solve of 1 iteration (per-solve cost: start, compaction, final evaluation)"
+PG_API = "solvers.solve(Problem(P, ...), 'pg') on a scipy P (accelerated projected gradient), per iteration"
+PG_SOLVE = "the same, one whole solve of 1 iteration (pg)"
 ASTRA = "ASTRA toolbox 2.5 CPU SIRT, 3 channels (the peer)"
 FLOOR = "memory floor, 1 thread (NumPy sum over the same bytes, in this run)"
 BASELINE = "scipy baseline (eq. S.5 on full P)"
@@ -301,6 +303,9 @@ def kernel_table(matrix, *, repeats: int, bandwidth: float, label: str, panel_sh
     variants[PUBLIC_API] = (lambda: solvers.solve(public, "sart", x0=start, max_iter=public_iterations + 1,
                                                   tol=0.0), 1)
     variants[PUBLIC_SOLVE] = (lambda: solvers.solve(public, "sart", x0=start, max_iter=1, tol=0.0), 1)
+    variants[PG_API] = (lambda: solvers.solve(public, "pg", x0=start, max_iter=public_iterations + 1,
+                                              tol=0.0), 1)
+    variants[PG_SOLVE] = (lambda: solvers.solve(public, "pg", x0=start, max_iter=1, tol=0.0), 1)
     op = fast_operator(matrix)
     compact, compaction = compact_problem(solvers.Problem(op, target, mask, values))
     floor = floor_bytes(compact.operator.matrix)
@@ -331,6 +336,7 @@ def kernel_table(matrix, *, repeats: int, bandwidth: float, label: str, panel_sh
     times = {name: t / variants[name][1] for name, t in times.items()}
     # per iteration: the marginal cost of `public_iterations` more iterations in one solve
     times[PUBLIC_API] = max(times[PUBLIC_API] - times[PUBLIC_SOLVE], 0.0) / public_iterations
+    times[PG_API] = max(times[PG_API] - times[PG_SOLVE], 0.0) / public_iterations
     diff = None
     if agreement:
         on_scipy = solvers.Problem(solvers.SparseOperator(matrix, backend="scipy"), target, mask, values)
@@ -707,8 +713,13 @@ def _profile(results: dict) -> list[str]:
                          "only where the other helpers leave it some)")
         solve = kernel.get((problem, PUBLIC_SOLVE))
         parts.append(f"; an iteration of the public solve costs {public['ms'] - fused['ms']:+.2f} ms against the "
-                     f"fused step ({public['x_floor']:.2f}x floor): the copy of the iterate out of the padded "
-                     "buffer and the loop's state and history")
+                     f"fused step ({public['x_floor']:.2f}x floor): the loop's state and history (the iterate "
+                     "stays in the plan's buffer; differences within a few tenths of a ms are this run's noise)")
+        pg = kernel.get((problem, PG_API))
+        if pg:
+            parts.append(f"; an iteration of pg costs {pg['ms']:.2f} ms ({pg['x_floor']:.2f}x the SART floor, "
+                         f"{pg['ms'] / fused['ms']:.2f}x the fused SART step): the same two passes plus the momentum "
+                         "of the iterate and of the residual, and the change and restart sums")
         if solve:
             its = solve["ms"] / fused["ms"]
             parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (= {its:.1f} fused steps: the projected "
