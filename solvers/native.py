@@ -822,6 +822,10 @@ class SARTPlan:
             raise OperatorError("SARTPlan.step needs start(x) first")
         # the column pass, then the row pass the next step starts from: one parallel region
         diff_sq, old_sq, sq = _kernels.sart_step(self._col_args, self._row_args)
+        return self._stepped(diff_sq, old_sq, sq)
+
+    def _stepped(self, diff_sq: float, old_sq: float, sq: float) -> tuple[float, float]:
+        """Record a step's sums (change, objective, counters); returns (objective, change)."""
         self.sums = (diff_sq, old_sq)
         self.generation += 1
         self.change = math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
@@ -975,12 +979,7 @@ class ProjectedGradientPlan(SARTPlan):
         diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
         # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
         self.restart_dot = dot - diff_sq
-        self.sums = (diff_sq, old_sq)
-        self.generation += 1
-        self.change = math.sqrt(diff_sq) / max(math.sqrt(old_sq), _TINY32)
-        self.objective = 0.5 * sq
-        self.iteration += 1
-        return self.objective, self.change
+        return self._stepped(diff_sq, old_sq, sq)
 
 
 # ------------------------------------------------------------------ building a new operator fast

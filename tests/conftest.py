@@ -21,6 +21,34 @@ def _isolated_cache(tmp_path_factory):
         os.environ["DEFECTFIX_CACHE_DIR"] = old
 
 
+def _native_isas() -> tuple:
+    from solvers import native
+
+    return native.isas() or ("baseline",)
+
+
+@pytest.fixture(params=_native_isas())
+def isa(request):
+    """Each instruction-set path of the native kernels this CPU offers, restored afterwards."""
+    from solvers import native
+
+    before = native.isa()
+    native.set_isa(request.param)
+    yield request.param
+    native.set_isa(before)
+
+
+@pytest.fixture(params=[1, 2])
+def nthreads(request):
+    """The native kernels on 1 and on 2 threads, restored afterwards."""
+    from solvers import native
+
+    before = native.threads()
+    native.set_threads(request.param)
+    yield request.param
+    native.set_threads(before)
+
+
 @pytest.fixture(scope="session")
 def prototype():
     return DisplayGeometry.prototype()

@@ -22,7 +22,6 @@ from hypothesis import strategies as st
 
 from solvers import OperatorError, OptionError, native
 
-ISAS = native.isas() or ("baseline",)
 
 
 def _compiler_present() -> bool:
@@ -41,22 +40,6 @@ def _require_native(request):
 def test_extension_is_built_where_a_compiler_exists():
     # A silent fallback to scipy would hide a broken build.
     assert native.available(), native.unavailable_reason()
-
-
-@pytest.fixture(params=ISAS)
-def isa(request):
-    before = native.isa()
-    native.set_isa(request.param)
-    yield request.param
-    native.set_isa(before)
-
-
-@pytest.fixture(params=[1, 2])
-def nthreads(request):
-    before = native.threads()
-    native.set_threads(request.param)
-    yield request.param
-    native.set_threads(before)
 
 
 @pytest.fixture

@@ -20,7 +20,6 @@ import solvers
 from solvers import Problem, ProjectedGradient, SparseOperator, native
 from solvers.base import diagonal_majorizer
 
-ISAS = native.isas() or ("baseline",)
 needs_native = pytest.mark.skipif(not native.available(), reason="native kernels not built")
 
 
@@ -50,22 +49,6 @@ def _dense_fista(P, r, mask, values, step, iterations, x0=None):
             t_next = 1.0
         x_prev, x, t = x, x_new, t_next
     return x
-
-
-@pytest.fixture(params=ISAS)
-def isa(request):
-    before = native.isa()
-    native.set_isa(request.param)
-    yield request.param
-    native.set_isa(before)
-
-
-@pytest.fixture(params=[1, 2])
-def nthreads(request):
-    before = native.threads()
-    native.set_threads(request.param)
-    yield request.param
-    native.set_threads(before)
 
 
 # ------------------------------------------------------------------------------ the majorizer

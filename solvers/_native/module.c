@@ -427,6 +427,11 @@ static void moved_block(const float *x, const float *x_prev, const float *delta,
     out[2] = s2;
 }
 
+static int64_t vblock_end(int64_t k, int64_t n) {
+    const int64_t end = (k + 1) * NATIVE_VBLOCK;
+    return end < n ? end : n;
+}
+
 static int vector_threads(int64_t n) {
     return n < NATIVE_MIN_PARALLEL_FLOATS ? 1 : g_threads;
 }
@@ -479,7 +484,7 @@ static PyObject *py_momentum(PyObject *self, PyObject *args) {
         g_omp_used = 1;
 #pragma omp parallel for num_threads(threads) schedule(static)
         for (int64_t k = 0; k < blocks; k++)
-            momentum_block(a, ap, d, b, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n);
+            momentum_block(a, ap, d, b, k * NATIVE_VBLOCK, vblock_end(k, n));
     } else
 #endif
     {
@@ -521,15 +526,13 @@ static PyObject *py_moved_sums(PyObject *self, PyObject *args) {
         g_omp_used = 1;
 #pragma omp parallel for num_threads(threads) schedule(static)
         for (int64_t k = 0; k < blocks; k++)
-            moved_block(x, xp, d, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n,
-                        part + 3 * k);
+            moved_block(x, xp, d, k * NATIVE_VBLOCK, vblock_end(k, n), part + 3 * k);
     } else
 #endif
     {
         (void)threads;
         for (int64_t k = 0; k < blocks; k++)
-            moved_block(x, xp, d, k * NATIVE_VBLOCK, k * NATIVE_VBLOCK + NATIVE_VBLOCK < n ? k * NATIVE_VBLOCK + NATIVE_VBLOCK : n,
-                        part + 3 * k);
+            moved_block(x, xp, d, k * NATIVE_VBLOCK, vblock_end(k, n), part + 3 * k);
     }
     Py_END_ALLOW_THREADS
     double s[3] = {0.0, 0.0, 0.0};
