@@ -80,13 +80,18 @@ class RetinalSampling:
     pupil_diameter_mm: float
     pupil_samples: int
 
-    def directions_tan(self) -> np.ndarray:
-        """Direction tangents (tan x, tan y) of every retinal sample, shape (M_y, M_x, 2)."""
+    def axis_tans(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grid's direction tangents per axis: tan x of every column (M_x,), tan y of every
+        row (M_y,)."""
         rows, cols = self.shape
         tx, ty = self.half_field_tan
         x = (2 * (np.arange(cols) + 0.5) / cols - 1) * tx
         y = (1 - 2 * (np.arange(rows) + 0.5) / rows) * ty
-        return np.stack(np.meshgrid(x, y), axis=-1)
+        return x, y
+
+    def directions_tan(self) -> np.ndarray:
+        """Direction tangents (tan x, tan y) of every retinal sample, shape (M_y, M_x, 2)."""
+        return np.stack(np.meshgrid(*self.axis_tans()), axis=-1)
 
     def focus_points_mm(self) -> np.ndarray:
         """Points q on the focus plane z = d_a, shape (M, 2)."""
@@ -261,9 +266,14 @@ def _axis_keys(geometry: DisplayGeometry, sampling: RetinalSampling, u: np.ndarr
     """
     dtype, lost = _key_dtype(geometry)
     focus = sampling.focus_distance_mm
-    q = np.asarray(sampling.pupil_offset_mm) + focus * sampling.directions_tan()  # as focus_points_mm
-    x_cols = _display_points(geometry, q[0], u, focus)  # (M_x, S, 2): only x is used
-    x_rows = _display_points(geometry, q[:, 0], u, focus)  # (M_y, S, 2): only y is used
+    # the first row and the first column of focus_points_mm (the same arithmetic per element),
+    # without the whole grid
+    tan_x, tan_y = sampling.axis_tans()
+    offset = np.asarray(sampling.pupil_offset_mm)
+    first_row = offset + focus * np.stack([tan_x, np.full_like(tan_x, tan_y[0])], axis=-1)
+    first_col = offset + focus * np.stack([np.full_like(tan_y, tan_x[0]), tan_y], axis=-1)
+    x_cols = _display_points(geometry, first_row, u, focus)  # (M_x, S, 2): only x is used
+    x_rows = _display_points(geometry, first_col, u, focus)  # (M_y, S, 2): only y is used
     # pixel_index on points whose other coordinate is the display centre: each axis alone.
     x_cols[..., 1] = 0.0
     x_rows[..., 0] = 0.0

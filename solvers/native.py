@@ -1253,7 +1253,7 @@ def _as_built_csr(matrix):
     return _canonical_csr(matrix)
 
 
-def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTranspose:
+def compact_transpose(matrix, *, workspace: dict | None = None, threads: int = 1) -> CompactTranspose:
     """P on its reached columns, its transpose there, and its row and column sums: one pass.
 
     The same as :class:`~solvers.compaction.ColumnCompaction` ``.of`` / ``.compact``, scipy's
@@ -1268,6 +1268,11 @@ def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTransp
     workspace : dict, optional
         Buffers kept from an earlier call (filled in here): the results are then views of
         them, valid until the next call with the same dict.
+    threads : int
+        Threads of the pass (at most :func:`threads`); the same result for any number. Each
+        thread reads all of P's entries and handles its share of the columns, so a second
+        thread only pays on an idle machine: on this 2-core shared one the prototype's P took
+        9 to 11 ms on 1 thread and 14 to 19 ms on 2 (load average 3), hence the default 1.
 
     Returns
     -------
@@ -1290,7 +1295,7 @@ def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTransp
                               ("columns", n, np.int64), ("t_indptr", n + 1, np.int64),
                               ("indices", nnz, np.int32), ("t_indices", nnz, np.int32),
                               ("t_data", nnz, np.float32), ("row_sums", m, np.float32),
-                              ("col_sums", n, np.float32)):
+                              ("col_sums", n, np.float32), ("cursor", n, np.int64)):
         ws[name] = _grown(ws.get(name), size, dtype)
     indptr = ws["indptr"][: m + 1]
     np.copyto(indptr, csr.indptr, casting="safe")
@@ -1299,7 +1304,8 @@ def compact_transpose(matrix, *, workspace: dict | None = None) -> CompactTransp
     try:
         used = _build.compact_transpose(indptr, indices, data, m, n, ws["colmap"], ws["columns"],
                                         ws["indices"], ws["t_indptr"], ws["t_indices"],
-                                        ws["t_data"], ws["row_sums"], ws["col_sums"])
+                                        ws["t_data"], ws["row_sums"], ws["col_sums"], ws["cursor"],
+                                        max(1, min(int(threads), int(_kernels.get_threads()))))
     except ValueError as exc:
         raise OperatorError(str(exc)) from None
     return CompactTranspose(ws["columns"][:used], indptr, ws["indices"][:nnz], data,

@@ -94,11 +94,12 @@ def _matrix(m, n, density, seed, *, long_rows=False):
 
 
 @pytest.mark.parametrize("shape,density,long_rows", [((300, 500), 0.02, False), ((400, 300), 0.05, True),
-                                                     ((50, 2000), 0.001, False), ((1, 1), 1.0, False)])
-def test_compact_transpose_is_scipys(shape, density, long_rows):
+                                                     ((50, 2000), 0.001, False), ((1, 1), 1.0, False),
+                                                     ((3000, 5000), 0.01, False)])  # threads split it
+def test_compact_transpose_is_scipys(shape, density, long_rows, nthreads):
     P = _matrix(*shape, density, 3, long_rows=long_rows)
     P.has_canonical_format = True
-    ct = native.compact_transpose(P)
+    ct = native.compact_transpose(P, threads=nthreads)
     columns = np.flatnonzero(np.bincount(P.indices, minlength=P.shape[1]) > 0)
     np.testing.assert_array_equal(ct.columns, columns)
     reduced = sp.csr_array(P[:, columns])

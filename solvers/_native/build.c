@@ -17,15 +17,16 @@
  *   them (rows of P^T in ascending order of P's row) and the row and column sums in float32,
  *   summed the way NumPy's add.reduceat sums a segment of float32 (the first value plus
  *   NumPy's pairwise sum of the rest), so the sums are bit-identical to scipy's
- *   csr.sum(axis=1) of P and of P^T.
+ *   csr.sum(axis=1) of P and of P^T. Threads split the columns (each reads all entries and
+ *   handles its columns'), so the result does not depend on their number.
  *
  * - weighted_sum: a blend of a few panels in one pass (a bank's bilinear blend).
  * - move_rows: gather or scatter float32 rows by an index (restricting a panel-sized array to
  *   the kept columns, padded for the SART plan, and back).
  *
- * Buffers are allocated by the caller (native.py) and checked here for their lengths. The
- * pair-run passes run row blocks on OpenMP threads (each output row is written by one thread,
- * so results do not depend on the thread count); compact_transpose is serial.
+ * Buffers are allocated by the caller (native.py) and checked here for their lengths. Every pass
+ * runs on OpenMP threads with each output written by one thread, so results do not depend on
+ * the thread count.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -402,21 +403,122 @@ static float segment_sum_f32(const float *a, int64_t n) {
     return out;
 }
 
-#define COMPACT_BUFFERS 11
+#define COMPACT_BUFFERS 12
+#define COMPACT_MAX_THREADS 64
+
+/* The work of thread t of T: the columns [N t / T, N (t + 1) / T). Every thread reads all of P's
+ * column indices and handles the entries of its columns, so no two threads write one column's
+ * counts, slots or transpose row, and every transpose row is filled in P's row order: the result
+ * is the serial one for any T. Rows and kept columns are split for the sums. */
+static int compact_pass(const int64_t *indptr, const int32_t *indices, const float *data, int64_t M, int64_t N,
+                        int32_t *colmap, int64_t *columns, int32_t *c_indices, int64_t *t_indptr, int32_t *t_indices,
+                        float *t_data, float *row_sums, float *col_sums, int64_t *cursor, int T, int64_t *n_used_out) {
+    const int64_t nnz = indptr[M];
+    int64_t used_t[COMPACT_MAX_THREADS], entries_t[COMPACT_MAX_THREADS];
+    int bad_t[COMPACT_MAX_THREADS];
+    int64_t n_used = 0;
+    int team = 1; /* the threads OpenMP gave the region (at most T) */
+#ifdef _OPENMP
+#pragma omp parallel num_threads(T) if (T > 1)
+#endif
+    {
+#ifdef _OPENMP
+        const int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+        const int t = 0, nt = 1;
+#endif
+        const int64_t lo = N * t / nt, hi = N * (t + 1) / nt;
+        int bad = 0;
+        if (t == 0) team = nt;
+        memset(colmap + lo, 0, sizeof(int32_t) * (size_t)(hi - lo));
+        for (int64_t k = 0; k < nnz; k++) {
+            const int32_t c = indices[k];
+            if (c >= lo && c < hi) colmap[c]++;
+            else if (c < 0 || c >= N) bad = 1;
+        }
+        int64_t used = 0, entries = 0;
+        if (nt > 1) /* one thread starts at 0: no need to know its totals first */
+            for (int64_t c = lo; c < hi; c++) { /* branch-free: a fifth of the columns are used */
+                used += colmap[c] > 0;
+                entries += colmap[c];
+            }
+        used_t[t] = used;
+        entries_t[t] = entries;
+        bad_t[t] = bad;
+#ifdef _OPENMP
+#pragma omp barrier
+#endif
+        int64_t j = 0, e = 0;
+        for (int i = 0; i < t; i++) {
+            j += used_t[i];
+            e += entries_t[i];
+        }
+        /* slot j is written for every column and kept only for a used one (no branch on the
+         * fifth of columns that are used); j <= c < N keeps it inside the buffers, and j_end
+         * keeps a thread off the next thread's slots */
+        const int64_t j_end = nt > 1 ? j + used : INT64_MAX;
+        for (int64_t c = lo; c < hi; c++) {
+            const int32_t count = colmap[c];
+            const int used_c = count > 0;
+            if (j < j_end) {
+                columns[j] = c;
+                t_indptr[j] = e;
+                cursor[j] = e;
+            }
+            colmap[c] = used_c ? (int32_t)j : -1;
+            e += count;
+            j += used_c;
+        }
+        if (t == nt - 1) {
+            t_indptr[j] = e;
+            n_used = j;
+        }
+#ifdef _OPENMP
+#pragma omp barrier
+#endif
+        for (int64_t i = 0; i < M; i++) {
+            const int64_t end = indptr[i + 1];
+            for (int64_t k = indptr[i]; k < end; k++) {
+                const int32_t c = indices[k];
+                if (c < lo || c >= hi) continue;
+                const int32_t nc = colmap[c];
+                c_indices[k] = nc;
+                const int64_t at = cursor[nc]++;
+                t_indices[at] = (int32_t)i;
+                t_data[at] = data[k];
+            }
+        }
+#ifdef _OPENMP
+#pragma omp barrier
+#pragma omp for schedule(static)
+#endif
+        for (int64_t i = 0; i < M; i++) row_sums[i] = segment_sum_f32(data + indptr[i], indptr[i + 1] - indptr[i]);
+#ifdef _OPENMP
+#pragma omp for schedule(static)
+#endif
+        for (int64_t q = 0; q < n_used; q++)
+            col_sums[q] = segment_sum_f32(t_data + t_indptr[q], t_indptr[q + 1] - t_indptr[q]);
+    }
+    for (int i = 0; i < team; i++)
+        if (bad_t[i]) return -2;
+    *n_used_out = n_used;
+    return 0;
+}
 
 PyDoc_STRVAR(compact_transpose_doc,
              "compact_transpose(indptr, indices, data, M, N, colmap, columns, c_indices, t_indptr, t_indices, "
-             "t_data, row_sums, col_sums) -> n_used\n\n"
+             "t_data, row_sums, col_sums, cursor, threads) -> n_used\n\n"
              "The reached columns of a CSR matrix, its renumbered column indices, the CSR of its transpose on them "
-             "and its row / column sums (float32, as scipy sums them). -1 in n_used's place never: a malformed "
-             "matrix raises ValueError.");
+             "and its row / column sums (float32, as scipy sums them); a malformed matrix raises ValueError. The "
+             "same result for any thread count.");
 
 static PyObject *py_compact_transpose(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *o[COMPACT_BUFFERS];
     long long M, N;
-    if (!PyArg_ParseTuple(args, "OOOLLOOOOOOOO", &o[0], &o[1], &o[2], &M, &N, &o[3], &o[4], &o[5], &o[6], &o[7],
-                          &o[8], &o[9], &o[10]))
+    int threads;
+    if (!PyArg_ParseTuple(args, "OOOLLOOOOOOOOOi", &o[0], &o[1], &o[2], &M, &N, &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9], &o[10], &o[11], &threads))
         return NULL;
     if (M < 0 || N < 0 || N > INT32_MAX || M > INT32_MAX) {
         PyErr_SetString(PyExc_ValueError, "need 0 <= M, N <= 2^31 - 1");
@@ -443,67 +545,30 @@ static PyObject *py_compact_transpose(PyObject *self, PyObject *args) {
         get_buffer(o[7], &v[7], 1, "t_indices", (Py_ssize_t)(nnz * 4)) < 0 ||
         get_buffer(o[8], &v[8], 1, "t_data", (Py_ssize_t)(nnz * 4)) < 0 ||
         get_buffer(o[9], &v[9], 1, "row_sums", (Py_ssize_t)(M * 4)) < 0 ||
-        get_buffer(o[10], &v[10], 1, "col_sums", (Py_ssize_t)(N * 4)) < 0) {
+        get_buffer(o[10], &v[10], 1, "col_sums", (Py_ssize_t)(N * 4)) < 0 ||
+        get_buffer(o[11], &v[11], 1, "cursor", (Py_ssize_t)(N * 8)) < 0) {
         release(v, COMPACT_BUFFERS);
         return NULL;
     }
-    const int32_t *indices = (const int32_t *)v[1].buf;
-    const float *data = (const float *)v[2].buf;
-    int32_t *colmap = (int32_t *)v[3].buf;
-    int64_t *columns = (int64_t *)v[4].buf, *t_indptr = (int64_t *)v[6].buf;
-    int32_t *c_indices = (int32_t *)v[5].buf, *t_indices = (int32_t *)v[7].buf;
-    float *t_data = (float *)v[8].buf, *row_sums = (float *)v[9].buf, *col_sums = (float *)v[10].buf;
+    int T = threads < 1 ? 1 : threads > COMPACT_MAX_THREADS ? COMPACT_MAX_THREADS : threads;
+    if (nnz < BUILD_MIN_PARALLEL_RAYS) T = 1;
+#ifdef _OPENMP
+    if (T > 1) g_omp_used = 1;
+#else
+    T = 1;
+#endif
     int64_t n_used = 0;
-    int rc = 0;
+    int rc;
     Py_BEGIN_ALLOW_THREADS
-    memset(colmap, 0, sizeof(int32_t) * (size_t)N);
-    for (int64_t k = 0; k < nnz; k++) {
-        const int32_t c = indices[k];
-        if (c < 0 || c >= N) {
-            rc = -2;
-            break;
-        }
-        colmap[c]++;
-    }
-    int64_t *cursor = NULL;
-    if (rc == 0) {
-        t_indptr[0] = 0;
-        for (int64_t c = 0; c < N; c++) {
-            if (colmap[c] > 0) {
-                columns[n_used] = c;
-                t_indptr[n_used + 1] = t_indptr[n_used] + colmap[c];
-                colmap[c] = (int32_t)n_used++;
-            } else {
-                colmap[c] = -1;
-            }
-        }
-        cursor = (int64_t *)malloc(sizeof(int64_t) * (size_t)(n_used + 1));
-        if (!cursor) rc = -1;
-    }
-    if (rc == 0) {
-        memcpy(cursor, t_indptr, sizeof(int64_t) * (size_t)n_used);
-        for (int64_t i = 0; i < M; i++) {
-            const int64_t e = indptr[i + 1];
-            row_sums[i] = segment_sum_f32(data + indptr[i], e - indptr[i]);
-            for (int64_t k = indptr[i]; k < e; k++) {
-                const int32_t nc = colmap[indices[k]];
-                c_indices[k] = nc;
-                const int64_t at = cursor[nc]++;
-                t_indices[at] = (int32_t)i;
-                t_data[at] = data[k];
-            }
-        }
-        for (int64_t j = 0; j < n_used; j++)
-            col_sums[j] = segment_sum_f32(t_data + t_indptr[j], t_indptr[j + 1] - t_indptr[j]);
-    }
-    free(cursor);
+    rc = compact_pass(indptr, (const int32_t *)v[1].buf, (const float *)v[2].buf, M, N, (int32_t *)v[3].buf,
+                      (int64_t *)v[4].buf, (int32_t *)v[5].buf, (int64_t *)v[6].buf, (int32_t *)v[7].buf,
+                      (float *)v[8].buf, (float *)v[9].buf, (float *)v[10].buf, (int64_t *)v[11].buf, T, &n_used);
     Py_END_ALLOW_THREADS
     release(v, COMPACT_BUFFERS);
     if (rc == -2) {
         PyErr_Format(PyExc_ValueError, "malformed CSR matrix: column indices outside [0, %lld)", N);
         return NULL;
     }
-    if (rc < 0) return PyErr_NoMemory();
     return PyLong_FromLongLong(n_used);
 }
 
