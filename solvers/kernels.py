@@ -273,7 +273,10 @@ class SARTWorkspace:
             lanes = self._buffer("lanes", n, None, np.uint8)
             np.take(self._lanes, columns, out=lanes)
             values = self._buffer("values", n, ld, np.float32)
-            native.move_rows(self._values, values, columns, channels=c, gather=True)
+            # the step reads a fixed value only where a lane is fixed: move those rows alone
+            # (a few percent), the others may hold anything
+            fixed_rows = np.flatnonzero(lanes)
+            values[fixed_rows] = self._values[columns[fixed_rows]]
         bounds = []
         for k, (scalar, full) in enumerate(self._bounds):
             if full is None:
