@@ -1,4 +1,4 @@
-"""Image-quality metrics of retinal images (PSNR and SSIM from scikit-image, data range 1).
+"""Image-quality metrics of retinal images (scikit-image's PSNR and SSIM, data range 1).
 
 :func:`psnr`, :func:`ssim` and :func:`compare` measure one image against a reference;
 :class:`RetinalMetrics` holds what :func:`defectfix.pipeline.correct_panel` measures from one
@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+from skimage.metrics import structural_similarity
 
 __all__ = ["psnr", "ssim", "compare", "ReferenceImage", "ImageQuality", "RetinalComparison",
            "RetinalMetrics"]
@@ -29,15 +29,25 @@ _C2 = 0.03 ** 2
 
 
 def _psnr64(a: np.ndarray, b: np.ndarray) -> float:
-    """:func:`psnr` of two float64 images."""
+    """:func:`psnr` of two float64 images of one shape.
+
+    scikit-image's ``peak_signal_noise_ratio(a, b, data_range=1.0)``, its expressions in its
+    order (the same float; tested against it): importing it imports ``scipy.stats``, about a
+    second of every batch worker's start.
+    """
     if np.array_equal(a, b):
         return math.inf
-    return float(peak_signal_noise_ratio(a, b, data_range=1.0))
+    mse = np.mean((a - b) ** 2, dtype=np.float64)
+    return float(10 * np.log10((1.0 ** 2) / mse))
 
 
 def psnr(image_true: np.ndarray, image_test: np.ndarray) -> float:
-    """PSNR in dB (float64 accumulation); ``inf`` for identical images."""
-    return _psnr64(np.asarray(image_true, dtype=np.float64), np.asarray(image_test, dtype=np.float64))
+    """PSNR in dB (float64 accumulation, data range 1); ``inf`` for identical images."""
+    a = np.asarray(image_true, dtype=np.float64)
+    b = np.asarray(image_test, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"images of different shapes: {a.shape} and {b.shape}")
+    return _psnr64(a, b)
 
 
 def ssim(image_true: np.ndarray, image_test: np.ndarray) -> float:

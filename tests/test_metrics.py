@@ -117,3 +117,21 @@ def test_compare_changes_is_compare_of_the_changed_image(count, dense_fraction):
         assert reference.compare(test) == compare(image, test)
     same = reference.compare_changes(rows[::5], cols[::5], chans[::5], values[::5])
     assert same.psnr_db == math.inf and same.ssim == 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(shape=st.tuples(st.integers(1, 30), st.integers(1, 30), st.integers(1, 3)), noise=st.floats(1e-6, 0.5),
+       seed=st.integers(0, 2 ** 16))
+def test_psnr_is_scikit_images_bit_for_bit(shape, noise, seed):
+    from defectfix.metrics import psnr
+
+    rng = np.random.default_rng(seed)
+    image = rng.uniform(size=shape).astype(np.float32)
+    test = np.clip(image + rng.normal(0, noise, shape), 0, 1).astype(np.float32)
+    if np.array_equal(image, test):
+        assert psnr(image, test) == math.inf
+    else:
+        assert psnr(image, test) == peak_signal_noise_ratio(image.astype(np.float64), test.astype(np.float64),
+                                                            data_range=1.0)
+    with pytest.raises(ValueError, match="shape"):
+        psnr(image, test[:, :1] if shape[1] > 1 else np.concatenate([test, test], axis=1))
