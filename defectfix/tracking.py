@@ -647,10 +647,11 @@ class FixationSolver(_PupilCorrection):
 
     @property
     def state_nbytes(self) -> int:
-        """Memory the tracked runtime holds: fallback (panel or bank), current panel, its P and the
-        panel cache."""
+        """Memory the tracked runtime holds: fallback (panel or bank), current panel, its P, the
+        panel cache and the set-up workspace (when used)."""
         panel = self.panel.nbytes
-        return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel)
+        workspace = self._workspace.nbytes if self._workspace is not None else 0
+        return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel + workspace)
 
 
 class ProgressiveCorrection(_PupilCorrection):

@@ -151,10 +151,12 @@ class SARTWorkspace:
 
     Notes
     -----
-    Memory: the full-panel forms (lane bits, padded fixed values, the projected start: about
-    25 bytes per panel pixel for C = 3) and the per-operator buffers (the compacted P's
-    indices and its transpose, 12 bytes per entry; the plan's padded vectors). Not
-    thread-safe; the arrays :meth:`set_operator` is given must not change while in use.
+    Memory (:attr:`nbytes`): the full-panel forms (lane bits, the projected start: 13 bytes per
+    panel pixel for C = 3, and the fixed rows' values), the compaction's panel-sized index
+    buffers (about 33 bytes per pixel) and the per-operator buffers (the compacted P's indices
+    and its transpose, 12 bytes per entry; the plan's padded vectors): 60 MiB for the
+    prototype at 1280 x 720. Not thread-safe; the arrays :meth:`set_operator` is given must not
+    change while in use.
     """
 
     def __init__(self, fixed_mask, fixed_values, lower=0.0, upper=1.0, *, relaxation: float = 1.0):
@@ -173,11 +175,13 @@ class SARTWorkspace:
         self.shape = (n, c)
         self.relaxation = float(relaxation)
         self._ld = ld = 4 if c >= 3 else c
-        # fixed values as the iterate's dtype sees them, padded: lanes past C stay 0
-        self._values = np.zeros((n, ld), dtype=np.float32)
-        self._values[:, :c] = np.where(mask, values, 0)
         lane_bits = mask.astype(np.uint8) << np.arange(c, dtype=np.uint8)
         self._lanes = np.ascontiguousarray(lane_bits.sum(axis=1, dtype=np.uint8))
+        # the panel rows with a fixed lane and their values as the iterate's dtype sees them,
+        # padded (lanes past C and unfixed lanes 0): a few percent of the panel's rows
+        self._fixed_rows = np.flatnonzero(self._lanes)
+        self._row_values = np.zeros((self._fixed_rows.size, ld), dtype=np.float32)
+        self._row_values[:, :c] = np.where(mask[self._fixed_rows], values[self._fixed_rows], 0)
         # the fixed entries of the full panel (flat), for projecting a start
         self._fixed_flat = np.flatnonzero(mask)
         self._fixed_flat_values = values.reshape(-1)[self._fixed_flat].astype(np.float32)
@@ -276,7 +280,7 @@ class SARTWorkspace:
             # the step reads a fixed value only where a lane is fixed: move those rows alone
             # (a few percent), the others may hold anything
             fixed_rows = np.flatnonzero(lanes)
-            values[fixed_rows] = self._values[columns[fixed_rows]]
+            values[fixed_rows] = self._row_values[np.searchsorted(self._fixed_rows, columns[fixed_rows])]
         bounds = []
         for k, (scalar, full) in enumerate(self._bounds):
             if full is None:
@@ -287,6 +291,14 @@ class SARTWorkspace:
                 bounds.append((0.0, restricted))
         self._plan = native._plan_on_buffers(op, r, w, step, bounds, lanes, values, x, y, c)
         self.compaction, self.operator = ct, op
+
+    @property
+    def nbytes(self) -> int:
+        """Memory the workspace holds: its full-panel forms and every kept buffer."""
+        arrays = [self._row_values, self._fixed_rows, self._lanes, self._template, self._fixed_flat,
+                  self._fixed_flat_values,
+                  *self._ws.values(), *(full for _, full in self._bounds if full is not None)]
+        return int(sum(a.nbytes for a in arrays))
 
     @property
     def n_used(self) -> int:

@@ -1098,6 +1098,12 @@ _PAIR_SCRATCH: dict = {}
 _PAIR_SCRATCH_LOCK = threading.Lock()
 
 
+def build_scratch_nbytes() -> int:
+    """Memory :func:`pair_runs_csr` keeps between calls (its provisional layout)."""
+    with _PAIR_SCRATCH_LOCK:
+        return int(sum(a.nbytes for a in _PAIR_SCRATCH.values()))
+
+
 class CompactTranspose:
     """What :func:`compact_transpose` returns: a CSR matrix P (M, N) on its reached columns.
 
@@ -1355,5 +1361,5 @@ def _plan_restart(plan: SARTPlan) -> float:
     return plan.objective
 
 
-__all__ += ["build_available", "pair_runs_csr", "compact_transpose", "CompactTranspose", "move_rows",
+__all__ += ["build_available", "build_scratch_nbytes", "pair_runs_csr", "compact_transpose", "CompactTranspose", "move_rows",
             "weighted_sum"]
