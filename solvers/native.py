@@ -911,9 +911,10 @@ class ProjectedGradientPlan(SARTPlan):
         x_{k+1}    = fix(clip(y_k - step o P^T (P y_k - r)))
         P x_{k+1} - r, and its objective (row pass)
 
-    which is :class:`~solvers.ProjectedGradient`'s update in float32 (``tests/test_native.py``
-    compares both, and a dense transcription): the momentum is one C pass per buffer, the
-    change and the restart test's inner product float64 sums in fixed blocks.
+    which is :class:`~solvers.ProjectedGradient`'s update in float32
+    (``tests/test_solvers_pg_fused.py`` compares both, and a dense transcription): the momentum
+    is one C pass per buffer, the change and the restart test's inner product float64 sums in
+    fixed blocks.
     """
 
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
