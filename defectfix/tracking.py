@@ -539,6 +539,11 @@ class _PupilCorrection:
         self.uses_workspace = available if workspace is None else bool(workspace)
         self._workspace = None
 
+    @property
+    def workspace_nbytes(self) -> int:
+        """Memory of the set-up workspace (0 on the generic path or before the first pupil)."""
+        return self._workspace.nbytes if self._workspace is not None else 0
+
     def fallback_panel(self, pupil_mm) -> np.ndarray:
         """What to show for ``pupil_mm`` while its panel is not ready (and the warm start): the
         robust panel, or the bank's blend (nearest entry on an irregular bank) at that pupil."""
@@ -650,8 +655,8 @@ class FixationSolver(_PupilCorrection):
         """Memory the tracked runtime holds: fallback (panel or bank), current panel, its P, the
         panel cache and the set-up workspace (when used)."""
         panel = self.panel.nbytes
-        workspace = self._workspace.nbytes if self._workspace is not None else 0
-        return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel + workspace)
+        return int(self.fallback.nbytes + panel + self.last_projection_nbytes + len(self._cache) * panel
+                   + self.workspace_nbytes)
 
 
 class ProgressiveCorrection(_PupilCorrection):

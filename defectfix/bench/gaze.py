@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import time
 from pathlib import Path
 
@@ -36,6 +37,14 @@ _MiB = 1 << 20
 
 def _percent(values) -> float:
     return 100.0 * float(np.mean(values))
+
+
+def _load_average() -> tuple | None:
+    """The 1, 5 and 15 minute load averages now (None where the OS has none)."""
+    try:
+        return tuple(os.getloadavg())
+    except (AttributeError, OSError):  # pragma: no cover - not Unix
+        return None
 
 
 def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, seed: int = 0,
@@ -75,10 +84,12 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     from ..pipeline import correct_panel, lit_region
     from ..projection import eyebox_pupil_grid
     from ..pupils import projection_for
-    from ..tracking import FALLBACK, FixationSolver, PanelBank, ProgressiveCorrection, plan_fixations, shown_panels
+    from ..tracking import (FALLBACK, FixationSolver, PanelBank, ProgressiveCorrection, _same_fixation,
+                            plan_fixations, shown_panels)
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    load_at_start = _load_average()
     geometry = DisplayGeometry.prototype()
     options = {"retina_oversample": retina_oversample}
     view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
@@ -114,12 +125,20 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                                  projection_options=options, cache_panels=0)
     bank = PanelBank(bank_offsets, np.stack([bank_solver.solve(p) for p in bank_offsets]))
     bank_seconds = time.perf_counter() - start
-    # Both designs at once: the bank's blend while a fixation's panel is not ready, and as its warm start.
+    # Both designs at once: the bank's blend while a fixation's panel is not ready, and as its warm
+    # start. The runtime shows that blend (at the measured pupil) when the request is made, so the
+    # solve starts from the panel on screen instead of blending again; a re-solve within a
+    # fixation starts from the fixation's previous panel.
+    measured = gaze.measured.pupil_mm
     both_solver = FixationSolver(m0, defects, geometry, fallback=bank, iterations=fixation_iterations,
                                  projection_options=options)
-    both_panels = [both_solver.solve(r.pupil_mm, key=r.key) for r in plan.requests]
+    both_panels = []
+    for k, r in enumerate(plan.requests):
+        on_screen = (both_panels[k - 1] if k > 0 and _same_fixation(plan, k - 1, k)
+                     else bank.blended_panel(measured[r.frame]))
+        both_panels.append(both_solver.solve(r.pupil_mm, key=r.key, x0=on_screen))
     both_state_nbytes = both_solver.state_nbytes
-    measured = gaze.measured.pupil_mm
+    both_latency_s = float(np.median([t.total_s for t in both_solver.timings])) if both_solver.timings else 0.0
     start = time.perf_counter()
     nearest = np.array([bank.nearest(p) for p in measured])
     nearest_ms = 1e3 * (time.perf_counter() - start) / len(measured)
@@ -130,7 +149,10 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     compiled = _compiled_cost(projection_for(geometry, "center", **options), defects, m0, hops=fixation_iterations)
 
     latencies = {"measured here": measured_latency_s, **{f"{ms:g} ms": ms / 1e3 for ms in latencies_ms}}
-    shown = {name: shown_panels(plan, int(math.ceil(seconds * rate - 1e-9))) for name, seconds in latencies.items()}
+    both_latencies = {**latencies, "measured here": both_latency_s}
+    frames_of = lambda seconds: int(math.ceil(seconds * rate - 1e-9))  # noqa: E731
+    shown = {name: shown_panels(plan, frames_of(seconds)) for name, seconds in latencies.items()}
+    both_shown = {name: shown_panels(plan, frames_of(seconds)) for name, seconds in both_latencies.items()}
 
     # Per-frame iterations: P built and the iteration set up when a fixation is confirmed (this
     # machine's median for the bank-started solves, or the given frames), then k SART iterations
@@ -172,6 +194,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         for name in latencies:
             k = int(shown[name][i])
             scores[f"re-solve per fixation ({name})"][i] = score(k, robust if k == FALLBACK else fixation_panels[k])
+            k = int(both_shown[name][i])
             scores[f"re-solve + bank fallback ({name})"][i] = (scores[names[4]][i] if k == FALLBACK
                                                                else score(("both", k), both_panels[k]))
         for name, run in progressive_runs.items():
@@ -181,8 +204,11 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                 run["session"] = run["panel"] = None
                 scores[name][i] = scores[names[4]][i]
                 continue
-            if run["session"] != k:  # a new fixation, or a re-solve continuing from the panel shown
-                run["corrector"].start(plan.requests[k].pupil_mm, run["panel"])
+            if run["session"] != k:  # a new fixation from the blend on screen at its request, or a
+                # re-solve continuing from the panel shown
+                request = plan.requests[k]
+                warm = bank.blended_panel(measured[request.frame]) if run["panel"] is None else run["panel"]
+                run["corrector"].start(request.pupil_mm, warm)
                 run["session"] = k
             run["panel"] = run["corrector"].frame()
             scores[name][i] = psnr(reference, P.retina_image(run["panel"])[box])
@@ -210,8 +236,9 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                "p5_minus_robust_p5_db": float(np.percentile(values, 5)) - robust_p5}
         if name.startswith("re-solve"):
             key = name[name.index("(") + 1:-1]
-            row["fallback_frames_percent"] = _percent(shown[key] == FALLBACK)
-            row["latency_ms"] = 1e3 * latencies[key]
+            bank_fallback = name.startswith("re-solve + bank")
+            row["fallback_frames_percent"] = _percent((both_shown if bank_fallback else shown)[key] == FALLBACK)
+            row["latency_ms"] = 1e3 * (both_latencies if bank_fallback else latencies)[key]
         elif name in progressive_runs:
             row["fallback_frames_percent"] = _percent(progressive_runs[name]["shown"] == FALLBACK)
             row["latency_ms"] = 1e3 * progressive_runs[name]["latency_s"]
@@ -242,9 +269,11 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "scoring_seconds": scoring_seconds,
         "fixations": len(gaze.fixations()), "saccades": len(gaze.saccades()), "requests": len(plan.requests),
         "timings": fixation_timings, "measured_latency_s": measured_latency_s,
+        "both_timings": list(both_solver.timings), "load_average": (load_at_start, _load_average()),
         "nearest_ms": nearest_ms, "blend_ms": blend_ms, "panel_mib": panel_bytes / _MiB,
         "bank_mib": bank.nbytes / _MiB, "projection_mib": projection_nbytes / _MiB,
         "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank,
+        "workspace_mib": solver.workspace_nbytes / _MiB,
         "error_rows": error_rows,
         "moving_percent": _percent(plan.moving), "saccade_percent": _percent(gaze.in_saccade),
         "compiled": compiled,
@@ -279,10 +308,18 @@ def _compiled_cost(projection, defects, m0, *, hops: int):
             "hops": hops}
 
 
+def _load_text(loads) -> str:
+    """'a at the start, b at the end' of the 1-minute load averages, or 'unknown'."""
+    first, last = loads
+    if first is None or last is None:
+        return "unknown"
+    return f"{first[0]:.1f} at the start of the run, {last[0]:.1f} at its end"
+
+
 def _markdown(rows, info) -> str:
     m = info["model"]
     t = info["timings"]
-    med = lambda attr: 1e3 * float(np.median([getattr(x, attr) for x in t])) if t else 0.0  # noqa: E731
+    med = lambda attr, x=t: 1e3 * float(np.median([getattr(v, attr) for v in x])) if x else 0.0  # noqa: E731
     lines = [
         "# Eye-tracked correction along a simulated gaze trace",
         "",
@@ -299,10 +336,14 @@ def _markdown(rows, info) -> str:
         "",
         f"Centre-only and robust ({info['robust_pupils']} pupils): SART {info['iterations']} iterations from the "
         f"defective panel. Every tracked panel (bank entries, fixations): SART {info['fixation_iterations']} "
-        "iterations warm-started from the robust panel, for P of that pupil. Per-frame iterations: P is built when "
+        "iterations for P of that pupil, warm-started from the robust panel, or with the bank as fallback from the "
+        "panel on screen when the fixation is confirmed (the bank's blend at the measured pupil; a re-solve within a "
+        "fixation from its previous panel). Per-frame iterations: P is built when "
         "a fixation is confirmed (its 'solve latency' is the time until P is built and the iteration set up), then "
         "every frame shows the "
-        "iterate after k more SART iterations, started from the bank's blend; the bank's blend on fallback frames.",
+        "iterate after k more SART iterations, started from the panel on screen; the bank's blend on fallback "
+        "frames. A 'measured here' latency is the median over this run's fixation solves on this machine "
+        f"(load average {_load_text(info['load_average'])}).",
         "",
         "| method | solve latency | mean | 5th percentile | worst frame | mean gain vs uncorrected | "
         "5th pct vs robust | frames on fallback |",
@@ -340,7 +381,8 @@ def _markdown(rows, info) -> str:
     total = float(np.sum([x.total_s for x in t])) if t else 0.0
     lines += [
         "",
-        "## Cost of following the pupil (this machine: 2 shared CPU cores)",
+        f"## Cost of following the pupil (this machine: 2 shared CPU cores, load average "
+        f"{_load_text(info['load_average'])})",
         "",
         "| design | per-frame work | time | memory |",
         "|---|---|---:|---:|",
@@ -357,7 +399,7 @@ def _markdown(rows, info) -> str:
         f"(median: build {med('build_s'):.0f}, "
         f"setup {med('setup_s'):.0f}, solve {med('solve_s'):.0f}); {1e3 * total / info['frames']:.0f} ms per frame "
         f"amortized | {info['state_mib']:.0f} MiB state (robust + current panel, P {info['projection_mib']:.1f} MiB, "
-        "panel cache) |",
+        f"panel cache, set-up workspace {info['workspace_mib']:.0f} MiB) |",
         *([f"| bank of compiled corrections (`defectfix.compiled`, {c['hops']} hops; serves video) | gather, one "
            f"sparse product, clamp | {c['apply_ms']:.0f} ms per frame; {c['compile_s']:.1f} s to compile an entry | "
            f"{c['mib']:.1f} MiB per entry; {info['fine_bank'] * c['mib'] / 1024:.1f} GiB at 0.1 mm spacing |"]
@@ -366,8 +408,11 @@ def _markdown(rows, info) -> str:
           f"iteration(s) every frame | {p['step_ms']:.0f} ms per frame here (a frame is "
           f"{1e3 / info['frame_rate_hz']:.1f} ms) | as re-solve + bank fallback |"
           for name, p in info["progressive"].items()],
-        f"| re-solve + bank fallback | as above, and the bank's blend on fallback frames | as above, plus the blend "
-        f"on fallback frames | {info['both_state_mib']:.0f} MiB state (bank, current panel, P, panel cache) |",
+        f"| re-solve + bank fallback | as above from the panel on screen, and the bank's blend on fallback frames | "
+        f"{med('total_s', info['both_timings']):.0f} ms per solve (median: build "
+        f"{med('build_s', info['both_timings']):.0f}, setup {med('setup_s', info['both_timings']):.0f}, solve "
+        f"{med('solve_s', info['both_timings']):.0f}), plus the blend on fallback frames | "
+        f"{info['both_state_mib']:.0f} MiB state (bank, current panel, P, panel cache, set-up workspace) |",
         "",
         f"Setup here: centre-only solve {info['centre_seconds']:.1f} s, robust {info['robust_seconds']:.1f} s, "
         f"bank {info['bank_seconds']:.1f} s ({info['bank_pupils']} warm solves); {info['requests']} fixation solves; "
