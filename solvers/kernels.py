@@ -23,7 +23,7 @@ from .backends import _torch, torch_available
 from .compaction import ColumnCompaction, canonical_csr, compact_columns, compact_problem
 from .errors import OperatorError
 from .operators import LinearOperator, TorchCSROperator, fast_operator
-from .sart import SARTKernel, _reciprocal
+from .sart import SARTKernel, reciprocal_weights
 
 __all__ = [
     "ColumnCompaction",
@@ -269,9 +269,9 @@ class SARTWorkspace:
             op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
 
         w = self._buffer("w", m, None, np.float32)
-        w[...] = _reciprocal(ct.row_sums, np.dtype(np.float32))
+        w[...] = reciprocal_weights(ct.row_sums, np.dtype(np.float32))
         step = self._buffer("step", n, None, np.float32)
-        np.multiply(_reciprocal(ct.col_sums, np.dtype(np.float32)), np.float32(self.relaxation), out=step)
+        np.multiply(reciprocal_weights(ct.col_sums, np.dtype(np.float32)), np.float32(self.relaxation), out=step)
         lanes = values = None
         if self._any_fixed:
             lanes = self._buffer("lanes", n, None, np.uint8)

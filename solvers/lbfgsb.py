@@ -15,7 +15,6 @@ from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
-import scipy.optimize
 
 from .base import (
     IterateState,
@@ -285,6 +284,8 @@ class LBFGSB(IterativeSolver):
 
     def _minimize(self, objective: _Objective, state: LBFGSBState, *, max_iter: int, callback,
                   maxfun: int | None = None):
+        import scipy.optimize  # on use: importing it costs every batch worker ~0.4 s at start
+
         z0 = state.x[state.free]
         maxfun = max(1, self._maxfun() if maxfun is None else maxfun)
         return scipy.optimize.minimize(

@@ -141,7 +141,10 @@ class Problem:
                 raise ProblemError(
                     f"fixed_values must have shape {expect}{where}, got {values.shape}"
                 )
-            values = np.where(mask, np.asarray(values, dtype=np.float64), 0.0)
+            # only the fixed entries are read: convert and check those, not a panel of them
+            fixed = np.asarray(values[mask], dtype=np.float64)
+            values = np.zeros((n, c))
+            values[mask] = fixed
 
         lower = self._bound(self.lower, "lower", n, c)
         upper = self._bound(self.upper, "upper", n, c)
@@ -149,12 +152,16 @@ class Problem:
             raise ProblemError("lower must not exceed upper anywhere")
         lo_b = np.broadcast_to(lower, (n, c))
         hi_b = np.broadcast_to(upper, (n, c))
-        bad = mask & ~((values >= lo_b) & (values <= hi_b))
+        fixed = values[mask]
+        lo_fixed, hi_fixed = lo_b[mask], hi_b[mask]
+        bad = ~((fixed >= lo_fixed) & (fixed <= hi_fixed))
         if bad.any():
-            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            first = int(np.flatnonzero(bad)[0])
+            idx = tuple(int(i) for i in np.unravel_index(np.flatnonzero(mask)[first], (n, c)))
             raise ProblemError(
                 f"{int(bad.sum())} fixed value(s) lie outside the bounds, e.g. fixed_values{idx} "
-                f"= {float(values[idx])!r} is not in [{float(lo_b[idx])!r}, {float(hi_b[idx])!r}]"
+                f"= {float(fixed[first])!r} is not in [{float(lo_fixed[first])!r}, "
+                f"{float(hi_fixed[first])!r}]"
             )
 
         set_(self, "target", _readonly(target))

@@ -14,7 +14,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import lsq_linear
 
 from .base import RunMonitor, check_choice, check_positive_int, sqnorm
 from .compaction import coupled_columns
@@ -110,6 +109,8 @@ class Reference(ProjectedGradient):
         return result
 
     def _run_direct(self, problem: Problem, x0, callback) -> SolverResult:
+        from scipy.optimize import lsq_linear  # on use: importing it costs ~0.4 s at start
+
         monitor = RunMonitor(self, callback)
         state = self._initial_state(problem, x0)
         if self.max_iter == 0:

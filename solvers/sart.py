@@ -36,7 +36,7 @@ from .errors import OperatorError, OptionError
 from .operators import SparseOperator
 from .problem import Problem
 
-__all__ = ["SART", "SARTKernel", "SARTState", "sart_weights", "fused_plan_operator"]
+__all__ = ["SART", "SARTKernel", "SARTState", "sart_weights", "reciprocal_weights", "fused_plan_operator"]
 
 logger = logging.getLogger(__name__)
 _TINY32 = float(np.finfo(np.float32).tiny)
@@ -44,8 +44,9 @@ _TINY32 = float(np.finfo(np.float32).tiny)
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 
-def _reciprocal(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """``1 / sums`` where the result is finite in ``dtype`` and ``sums > 0``, else 0."""
+def reciprocal_weights(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``1 / sums`` where the result is finite in ``dtype`` and ``sums > 0``, else 0: SART's
+    weights rule (eq. S.6), for ``w`` from row sums and ``v`` from column sums."""
     sums = np.asarray(sums, dtype=np.float64)
     out = np.zeros(sums.shape, dtype=np.float64)
     ok = sums > 1.0 / float(np.finfo(dtype).max)
@@ -101,8 +102,8 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     cached = per_op.get(dtype)
     if cached is None:
         rows, cols = _row_col_sums(operator, dtype)
-        cached = (read_only(_reciprocal(rows, dtype)[:, None]),
-                  read_only(_reciprocal(cols, dtype)[:, None]))
+        cached = (read_only(reciprocal_weights(rows, dtype)[:, None]),
+                  read_only(reciprocal_weights(cols, dtype)[:, None]))
         per_op[dtype] = cached
     w, v = cached
     if free_mask is None:
@@ -111,7 +112,7 @@ def sart_weights(operator, *, dtype=np.float32, free_mask=None) -> tuple[np.ndar
     if free.ndim == 1:
         free = free[:, None]
     free_rows = np.asarray(operator.matvec(free), dtype=np.float64)
-    return read_only(_reciprocal(free_rows, dtype)), v
+    return read_only(reciprocal_weights(free_rows, dtype)), v
 
 
 @dataclass(kw_only=True)
