@@ -339,12 +339,16 @@ class DisplayGeometry:
         """
         scale = {"lens": 1.0, "display": self.elemental_image_pitch_mm / self.microlens_pitch_mm}[plane]
         rel = points_mm - scale * np.asarray(self.microlens_offset_mm)
-        local = rel @ self._rotation().T  # R (x - offset)
+        # R (x - offset); R = I is skipped (the same values: a matmul wakes BLAS threads)
+        local = rel if self.microlens_rotation_rad == 0 else rel @ self._rotation().T
         return np.rint(local / (scale * self.microlens_pitch_mm)).astype(np.int64)
 
     def lens_center(self, index: np.ndarray) -> np.ndarray:
         """Lens centre on the lens plane (mm), R^T w_l k + offset, for indices of shape (..., 2)."""
-        return (self.microlens_pitch_mm * index) @ self._rotation() + np.asarray(self.microlens_offset_mm)
+        scaled = self.microlens_pitch_mm * np.asarray(index)
+        if self.microlens_rotation_rad != 0:  # R = I is skipped, as in lens_index
+            scaled = scaled @ self._rotation()
+        return scaled + np.asarray(self.microlens_offset_mm)
 
     def elemental_image_inside(self, index: np.ndarray) -> np.ndarray:
         """True where lens ``index``'s elemental image lies wholly on the display."""

@@ -52,7 +52,11 @@ def save_retina_figure(result, path, *, title: str | None = None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.2), constrained_layout=True)
+    # Fixed panel positions: a constrained layout measured every hidden axis's ticks and cost
+    # more than the drawing (about 0.5 s of 0.8 s per figure).
+    fig = plt.figure(figsize=(16, 3.2))
+    top = 0.78 if title else 0.84  # room for the two-line titles (and the suptitle)
+    axes = [fig.add_axes((0.0025 + 0.25 * i, 0.01, 0.245, top - 0.01)) for i in range(4)]
     seen = getattr(result, "retinal_metrics", None) or result
     against = seen.against_panel
     scores = {"defective": against.defective, "corrected": against.corrected}
