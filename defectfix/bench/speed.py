@@ -709,8 +709,8 @@ def _profile(results: dict) -> list[str]:
         parts = [f"**{problem}** (floor {floor['ms']:.2f} ms for {floor['floor_bytes'] / 1e6:.0f} MB):",
                  f"fused native step {fused['ms']:.2f} ms = {fused['x_floor']:.2f}x floor"]
         if one:
-            parts.append(f"(on 1 thread {one['ms']:.2f} ms = {one['x_floor']:.2f}x: the second core adds bandwidth "
-                         "only where the other helpers leave it some)")
+            parts.append(f"(on 1 thread {one['ms']:.2f} ms = {one['x_floor']:.2f}x: the second thread adds the "
+                         "bandwidth its core can get on this shared machine)")
         solve = kernel.get((problem, PUBLIC_SOLVE))
         parts.append(f"; an iteration of the public solve costs {public['ms'] - fused['ms']:+.2f} ms against the "
                      f"fused step ({public['x_floor']:.2f}x floor): the loop's state and history (the iterate "
