@@ -201,18 +201,7 @@ class SARTWorkspace:
 
     def _full_bound(self, value, what: str):
         """(scalar, None) for a scalar bound, (None, padded (N, ld) float32) for an array."""
-        b = np.asarray(value)
-        if b.dtype.kind not in "fiu":
-            raise OperatorError(f"{what} must be real, got dtype {b.dtype}")
-        if b.ndim == 0:
-            return float(b), None
-        n, c = self.shape
-        try:
-            full = np.broadcast_to(b, (n, c))
-        except ValueError:
-            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape "
-                                f"{b.shape}") from None
-        return None, native._padded(full.astype(np.float32), self._ld)
+        return native.padded_bound(value, what, self.shape, self._ld)
 
     def _buffer(self, name: str, rows: int, width: int | None, dtype, *, zero: bool = False):
         """Rows ``:rows`` of the kept buffer ``name`` (grown when too small)."""

@@ -297,6 +297,29 @@ def _padded(a: np.ndarray, ld: int) -> np.ndarray:
     return out
 
 
+
+def padded_bound(value, what: str, shape: tuple[int, int], ld: int):
+    """A bound for the fused kernels: ``(float, None)`` for a scalar, ``(None, padded (N, ld)
+    float32)`` for an array broadcast to ``shape`` (N, C).
+
+    Raises
+    ------
+    OperatorError
+        If the bound is not real or does not broadcast to ``shape``.
+    """
+    b = np.asarray(value)
+    if b.dtype.kind not in "fiu":
+        raise OperatorError(f"{what} must be real, got dtype {b.dtype}")
+    if b.ndim == 0:
+        return float(b), None
+    n, c = shape
+    try:
+        full = np.broadcast_to(b, (n, c))
+    except ValueError:
+        raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape "
+                            f"{b.shape}") from None
+    return None, _padded(full.astype(np.float32), ld)
+
 class _CSR:
     """indptr (int64), indices (int32), data (float32) of one stored matrix, C-contiguous."""
 
@@ -734,18 +757,8 @@ class SARTPlan:
 
     def _bound(self, value, what: str):
         """(scalar, None) for a scalar bound, (0, padded (N, ld) float32) for an array."""
-        b = np.asarray(value)
-        if b.dtype.kind not in "fiu":
-            raise OperatorError(f"{what} must be real, got dtype {b.dtype}")
-        if b.ndim == 0:
-            return float(b), None
-        n, c = self.shape
-        try:
-            full = np.broadcast_to(b, (n, c))
-        except ValueError:
-            raise OperatorError(f"{what} must be a scalar or broadcast to ({n}, {c}), got shape "
-                                f"{b.shape}") from None
-        return 0.0, _padded(full.astype(np.float32), self._ld)
+        scalar, padded = padded_bound(value, what, self.shape, self._ld)
+        return (0.0 if scalar is None else scalar), padded
 
     # ------------------------------------------------------------------ passes
 

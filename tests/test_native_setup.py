@@ -20,14 +20,6 @@ from solvers.kernels import SARTKernel, SARTWorkspace
 pytestmark = pytest.mark.skipif(not native.build_available(), reason="native construction kernels not built")
 
 
-@pytest.fixture(params=[1, 2])
-def nthreads(request):
-    before = native.threads()
-    native.set_threads(request.param)
-    yield request.param
-    native.set_threads(before)
-
-
 # ------------------------------------------------------------------------------------ pair runs
 
 
