@@ -319,7 +319,7 @@ class SARTWorkspace:
             template.reshape(-1)[self._fixed_flat] = self._fixed_flat_values
         # straight into the plan's padded iterate (SARTPlan.start without its copy)
         native.move_rows(template, plan._x, self.compaction.columns, channels=c, gather=True)
-        return native._plan_restart(plan)
+        return plan._restart()  # the start is already in the plan's buffer (move_rows)
 
     def step(self, count: int = 1) -> None:
         """``count`` SART iterations in place."""

@@ -784,6 +784,11 @@ class SARTPlan:
         if x2.shape[1] != self.n_channels:
             raise OperatorError(f"SART start must have shape {self.shape}, got {np.shape(x)}")
         self._x[:, : self.n_channels] = x2
+        return self._restart()
+
+    def _restart(self) -> float:
+        """:meth:`start` for an iterate already in the plan's buffer (no copy): reset the
+        counters, compute ``w o (P x - r)``; returns the objective."""
         self.iteration = 0
         self.change = math.inf
         self.sums = (0.0, 0.0)
@@ -1362,17 +1367,6 @@ def _plan_on_buffers(operator: NativeCSR, r, w, step, bounds, fixed_lanes, fixed
     plan.sums = (0.0, 0.0)
     plan.generation = 0
     return plan
-
-
-def _plan_restart(plan: SARTPlan) -> float:
-    """:meth:`SARTPlan.start` for an iterate already written into the plan's buffer (by
-    :func:`move_rows`): no copy. Returns the objective."""
-    plan.iteration = 0
-    plan.change = math.inf
-    plan.sums = (0.0, 0.0)
-    plan.generation += 1
-    plan._row_pass()
-    return plan.objective
 
 
 __all__ += ["build_available", "build_scratch_nbytes", "pair_runs_csr", "compact_transpose", "CompactTranspose", "move_rows",
