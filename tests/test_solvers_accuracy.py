@@ -538,3 +538,34 @@ def test_small_panel_benchmark_every_solver_within_0p1_db_of_the_reference(tmp_p
     for path in result["paths"].values():
         assert path.stat().st_size > 0
     assert "| 10x IV | pg |" in result["summary"]
+
+
+def test_benchmark_solver_times_are_on_the_solvers_clock(monkeypatch):
+    # Time spent before a run starts (here a 50 ms sleep in front of solvers.solve) is neither
+    # solver time nor callback overhead: iteration times stay nonnegative, nondecreasing and
+    # within the solver's own wall time.
+    import time as time_module
+    import types
+
+    import solvers as solvers_module
+    from defectfix.bench import accuracy
+
+    P = sp.random_array((60, 40), density=0.2, rng=3, format="csr")
+    problem = solvers_module.Problem(P, P @ np.full((40, 3), 0.5), None, None)
+    scene = types.SimpleNamespace(problem=problem, x0=np.zeros((40, 3)), start=(1.0, 0.0, 0.0),
+                                  retina=lambda residual: residual,
+                                  psnr=lambda retina: (time_module.sleep(0.002) or 0.0, 0.0),
+                                  ssim=lambda retina: 0.0)
+    real_solve = solvers_module.solve
+
+    def slow_start(*args, **kwargs):
+        time_module.sleep(0.05)
+        return real_solve(*args, **kwargs)
+
+    monkeypatch.setattr(solvers_module, "solve", slow_start)
+    result, trace = accuracy._timed_run(scene, "pg", {}, max_iter=8, time_limit_s=30.0,
+                                        stop_psnr=None)
+    seconds = np.array(trace.seconds)
+    assert len(seconds) == 9 and seconds.min() >= 0.0
+    assert np.all(np.diff(seconds) >= 0.0)
+    assert seconds[-1] <= result.wall_time_s

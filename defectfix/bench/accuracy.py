@@ -165,7 +165,8 @@ def _timed_run(scene: _Scene, method: str, options: dict, *, max_iter: int, time
 
     Solver time of iteration k is the solver's ``elapsed_s`` minus the time spent from each
     earlier iteration's time stamp to the return of the callback (building the callback's
-    arguments and the benchmark's own metrics).
+    arguments and the benchmark's own metrics), both on the solver's clock (what happens before
+    its run starts is neither: counting it as overhead made later times negative under load).
     """
     import solvers
 
@@ -177,9 +178,11 @@ def _timed_run(scene: _Scene, method: str, options: dict, *, max_iter: int, time
     trace.psnr_panel.append(start_panel)
     trace.psnr_ideal.append(start_ideal)
     overhead = [0.0]  # callback time up to the previous iteration
-    start = [0.0]
+    origin = [None]  # the solver's own clock origin (its elapsed_s counts from there)
 
     def callback(info):
+        if origin[0] is None:  # measure from the solver's origin, not from before the call
+            origin[0] = time.perf_counter() - info["elapsed_s"]
         seconds = info["elapsed_s"] - overhead[0]
         retina = scene.retina(info["residual"])
         p_panel, p_ideal = scene.psnr(retina)
@@ -192,10 +195,9 @@ def _timed_run(scene: _Scene, method: str, options: dict, *, max_iter: int, time
         if k in _SSIM_AT:
             trace.ssim[k] = scene.ssim(retina)
         stop = seconds >= time_limit_s or (stop_psnr is not None and p_panel >= stop_psnr)
-        overhead[0] = time.perf_counter() - start[0] - seconds
+        overhead[0] = time.perf_counter() - origin[0] - seconds
         return stop
 
-    start[0] = time.perf_counter()
     result = solvers.solve(scene.problem, method=method, x0=scene.x0, max_iter=max_iter, tol=0.0,
                            callback=callback, **options)
     return result, trace
