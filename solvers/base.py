@@ -24,6 +24,7 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass, field
+from collections.abc import Mapping
 from typing import Any, Callable, ClassVar
 
 import numpy as np
@@ -37,6 +38,7 @@ from .problem import Problem
 from .result import SolverResult
 
 __all__ = [
+    "CallbackInfo",
     "IterativeSolver",
     "IterateState",
     "RunMonitor",
@@ -455,6 +457,45 @@ class IterateState:
         return self
 
 
+class CallbackInfo(Mapping):
+    """What a run's callback receives: the iteration's history entry, ``state``, and ``x`` (the
+    read-only full iterate, shape (N, C)) and ``residual`` (read-only ``P x - r``), a read-only
+    mapping.
+
+    ``x`` and ``residual`` are made when first read: a full-panel copy and, after a fused native
+    step, a product with ``P``, which a callback that only counts iterations (a progress bar)
+    should not pay for. The state is settled (its arrays are its own), so they can be read
+    later too.
+    """
+
+    _LAZY = ("x", "residual")
+
+    def __init__(self, entry: dict, state: "IterateState"):
+        self._items = dict(entry, state=state)
+        self._state = state
+
+    def __getitem__(self, key):
+        if key in self._items:
+            return self._items[key]
+        if key == "x":
+            value = self._items["x"] = read_only(self._state.full_x())
+        elif key == "residual":
+            value = self._items["residual"] = read_only(self._state.current_residual())
+        else:
+            raise KeyError(key)
+        return value
+
+    def __contains__(self, key) -> bool:
+        return key in self._items or key in self._LAZY
+
+    def __iter__(self):
+        yield from self._items
+        yield from (k for k in self._LAZY if k not in self._items)
+
+    def __len__(self) -> int:
+        return len(self._items) + sum(k not in self._items for k in self._LAZY)
+
+
 class RunMonitor:
     """History, callback and stopping rule of one run, shared by every solver.
 
@@ -506,10 +547,7 @@ class RunMonitor:
         self.history.append(entry)
         stop_requested = False
         if self.callback is not None:
-            info = dict(entry, x=read_only(state.full_x()),
-                        residual=read_only(state.current_residual()),
-                        state=state)
-            stop_requested = bool(self.callback(info))
+            stop_requested = bool(self.callback(CallbackInfo(entry, state)))
         if state.halt == "non_finite":
             return "non_finite"
         if state.change < s.tol:
@@ -679,10 +717,11 @@ class IterativeSolver:
             state exactly (momentum and memory included); any other result starts from its
             ``x``.
         callback : callable, optional
-            Called after every iteration with a dict: ``iteration`` (1-based in this run),
-            ``x`` (read-only full iterate, shape (N, C)), ``objective``, ``change``,
-            ``elapsed_s``, ``residual`` (read-only ``P x - r``, shape (M, C)), ``state`` (and
-            ``kkt_residual`` when recorded, plus solver-specific entries). A truthy return
+            Called after every iteration with a read-only mapping (:class:`CallbackInfo`):
+            ``iteration`` (1-based in this run), ``x`` (read-only full iterate, shape (N, C)),
+            ``objective``, ``change``, ``elapsed_s``, ``residual`` (read-only ``P x - r``, shape
+            (M, C)), ``state`` (and ``kkt_residual`` when recorded, plus solver-specific
+            entries); ``x`` and ``residual`` are computed when first read. A truthy return
             value stops the run after that iteration with ``stop_reason='callback'``.
 
         Returns

@@ -223,3 +223,34 @@ def test_moved_sums_are_float64_sums_and_thread_independent():
     np.testing.assert_allclose(got[0], expected, rtol=1e-12)
     with pytest.raises(ValueError, match="floats"):
         _kernels.moved_sums(x, x_prev[:-1], delta)
+
+
+@pytest.mark.parametrize("method", ["sart", "pg", "lbfgsb"])
+def test_callback_info_computes_x_and_residual_only_when_read(method, monkeypatch):
+    from solvers.base import IterateState
+
+    P, target, mask, values = _problem(8)
+    problem = Problem(P, target, mask, values)
+    calls = {"full_x": 0}
+    full_x = IterateState.full_x
+
+    def counting_full_x(self):
+        calls["full_x"] += 1
+        return full_x(self)
+
+    monkeypatch.setattr(IterateState, "full_x", counting_full_x)
+    counted = []
+    solvers.solve(problem, method, max_iter=4, tol=0.0, callback=lambda info: counted.append(len(info)))
+    assert calls["full_x"] == 1  # only the result's
+    kept = []
+    plain = solvers.solve(problem, method, max_iter=4, tol=0.0, callback=kept.append)
+    final = kept[-1]
+    assert {"iteration", "objective", "change", "x", "residual", "state"} <= set(final)
+    assert len(final) == counted[-1] == len(dict(final))
+    np.testing.assert_array_equal(final["x"], plain.x)  # read after the run: still its iterate
+    A = P.toarray()
+    np.testing.assert_allclose(final["residual"], A @ np.asarray(final["x"], np.float64) - target,
+                               atol=1e-4)
+    assert not final["x"].flags.writeable and not final["residual"].flags.writeable
+    with pytest.raises(KeyError):
+        final["nothing"]
