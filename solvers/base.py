@@ -51,6 +51,7 @@ __all__ = [
     "diagonal_majorizer",
     "fused_plan_operator",
     "lipschitz_constant",
+    "log_once",
     "native_of",
     "read_only",
     "residual_and_objective",
@@ -67,8 +68,8 @@ _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 _TYPED_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 # operator -> {iterations: L}
 _LIPSCHITZ_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
-# reasons a fused native step was not used, each said once
-_FUSED_FALLBACK_LOGGED: set = set()
+# keys of the log lines said once per process (log_once)
+_SAID_ONCE: set = set()
 # (restricted) problem -> {key: (plan, lock)}: a fused step's padded buffers, made once per
 # problem and solver settings and reused by its later solves. A run holds the lock of the plan
 # it steps until it ends; a run that finds the plan busy makes its own.
@@ -175,6 +176,14 @@ def residual_and_objective(op, x: np.ndarray, target: np.ndarray,
     return residual, 0.5 * sqnorm(residual)
 
 
+def log_once(log: logging.Logger, key, message: str, *args) -> None:
+    """Say ``message`` (INFO, on ``log``) the first time ``key`` comes up in this process: a
+    slower fallback is worth one line, not one per solve."""
+    if key not in _SAID_ONCE:
+        _SAID_ONCE.add(key)
+        log.info(message, *args)
+
+
 def fused_plan_operator(op, dtype, channels: int, solver: str):
     """The :class:`~solvers.native.NativeCSR` a solver's fused native step runs on, or None.
 
@@ -191,10 +200,9 @@ def fused_plan_operator(op, dtype, channels: int, solver: str):
     elif not 1 <= channels <= 4:
         reason = f"{channels} channels"
     if reason is not None:
-        if (solver, reason) not in _FUSED_FALLBACK_LOGGED:
-            _FUSED_FALLBACK_LOGGED.add((solver, reason))
-            logger.info("%s: the fused native step handles float32 and 1-4 channels; %s runs "
-                        "on native products and NumPy vector work instead (slower)", solver, reason)
+        log_once(logger, ("fused", solver, reason),
+                 "%s: the fused native step handles float32 and 1-4 channels; %s runs on native "
+                 "products and NumPy vector work instead (slower)", solver, reason)
         return None
     return op.native_operator()
 

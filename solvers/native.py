@@ -627,9 +627,9 @@ class SARTPlan:
         ``P``, shape (M, N).
     target : ndarray, shape (M, C) or (M,)
         ``r``; 1 <= C <= 4.
-    row_weights : ndarray, shape (M,), (M, 1) or (M, C)
+    row_weights : ndarray, shape (M,), (M, 1) or (M, C), or None
         ``w`` (eq. S.6: ``1 / sum_n P_mn``, 0 for an empty row; per channel for SART's 'free'
-        weights).
+        weights); None: no weights (``y = P x - r``, a projected-gradient step).
     step : ndarray, shape (N,) or (N, 1)
         ``lambda v`` (relaxation times eq. S.6's ``v = 1 / sum_m P_mn``, 0 for an empty column).
     lower, upper : float or array_like broadcastable to (N, C), optional
@@ -701,10 +701,12 @@ class SARTPlan:
         self._ld = ld = 4 if c >= 3 else c
         self._r = _padded(r, ld)
 
-        w = np.asarray(row_weights)
-        if w.dtype.kind != "f":
+        w = None if row_weights is None else np.asarray(row_weights)
+        if w is None:
+            self._w, self._wmode = None, 0
+        elif w.dtype.kind != "f":
             raise OperatorError(f"row_weights must be real floats, got dtype {w.dtype}")
-        if w.shape in ((m,), (m, 1)):
+        elif w.shape in ((m,), (m, 1)):
             self._w, self._wmode = np.ascontiguousarray(w.reshape(m), dtype=np.float32), 1
         elif w.shape == (m, c):
             self._w, self._wmode = _padded(w.astype(np.float32, copy=False), ld), 2
@@ -902,7 +904,7 @@ class SARTPlan:
 class ProjectedGradientPlan(SARTPlan):
     """Fused accelerated projected-gradient (FISTA) iterations on a :class:`NativeCSR`.
 
-    :class:`SARTPlan`'s two passes with unit row weights are one projected-gradient step: the
+    :class:`SARTPlan`'s two passes without row weights are one projected-gradient step: the
     column pass ``x <- fix(clip(x - step o P^T y))`` from ``y = P x - r``, then the row pass
     ``y <- P x - r`` of the new iterate. This plan adds the momentum between steps, on its own
     padded buffers: the iterate and the residual are extrapolated together (``P`` is linear, so
@@ -937,7 +939,7 @@ class ProjectedGradientPlan(SARTPlan):
 
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
                  fixed_mask=None, fixed_values=None):
-        super().__init__(operator, target, row_weights=np.ones(operator.shape[0], np.float32),
+        super().__init__(operator, target, row_weights=None,
                          step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
                          fixed_values=fixed_values)
         self._x_prev = np.zeros_like(self._x)

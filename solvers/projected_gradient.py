@@ -26,6 +26,7 @@ from .base import (
     diagonal_majorizer,
     fused_plan_operator,
     lipschitz_constant,
+    log_once,
     native_of,
     residual_and_objective,
     typed_operator,
@@ -40,8 +41,6 @@ __all__ = ["ProjectedGradient", "PGState"]
 logger = logging.getLogger(__name__)
 
 _TINY32 = float(np.finfo(np.float32).tiny)
-# reasons a faster path was not taken, each said once
-_FALLBACK_LOGGED: set = set()
 
 
 @dataclass(kw_only=True)
@@ -213,10 +212,8 @@ class ProjectedGradient(IterativeSolver):
             if d is not None:
                 with np.errstate(divide="ignore"):
                     return np.where(d > 0, 1.0 / d, 0.0)
-            if "majorizer" not in _FALLBACK_LOGGED:
-                _FALLBACK_LOGGED.add("majorizer")
-                logger.info("pg: P is not known to be nonnegative, so the diagonal preconditioner "
-                            "is off: steps 1 / L (more iterations)")
+            log_once(logger, ("pg", "majorizer"), "pg: P is not known to be nonnegative, so the "
+                     "diagonal preconditioner is off: steps 1 / L (more iterations)")
         return self.step_size(operator)
 
     def _start(self, subproblem: Subproblem) -> PGState:

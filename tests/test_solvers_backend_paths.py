@@ -226,7 +226,7 @@ def test_fused_step_falls_back_for_float64_and_many_channels_with_one_log_line(c
                                                                              monkeypatch):
     if not native.available():
         pytest.skip("native kernels not built")
-    monkeypatch.setattr(base_module, "_FUSED_FALLBACK_LOGGED", set())
+    monkeypatch.setattr(base_module, "_SAID_ONCE", set())
     P, target, mask, values = _random_problem(7, channels=6)
     with caplog.at_level(logging.INFO, logger="solvers.base"):
         for _ in range(2):

@@ -254,3 +254,17 @@ def test_callback_info_computes_x_and_residual_only_when_read(method, monkeypatc
     assert not final["x"].flags.writeable and not final["residual"].flags.writeable
     with pytest.raises(KeyError):
         final["nothing"]
+
+
+@needs_native
+def test_a_sart_plan_without_row_weights_steps_as_with_unit_weights(isa, nthreads):
+    P, target, mask, values = _problem(9)
+    op = native.NativeCSR(P)
+    step = np.full(P.shape[1], 0.05, np.float32)
+    plans = [op.sart(target, row_weights=w, step=step, fixed_mask=mask, fixed_values=values)
+             for w in (None, np.ones(P.shape[0], np.float32))]
+    for plan in plans:
+        plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+        plan.run(5)
+    np.testing.assert_array_equal(plans[0].get_x(), plans[1].get_x())
+    assert plans[0].objective == plans[1].objective
