@@ -247,12 +247,7 @@ class SARTWorkspace:
                 raise OperatorError(f"SART target must have shape ({m}, {c}), got {np.shape(target)}")
             r[:, :c] = t
         else:
-            p = np.asarray(panel)
-            if p.shape != (n_full, c) and p.size == n_full * c:
-                p = p.reshape(n_full, c)
-            if p.shape != (n_full, c) or p.dtype.kind != "f":
-                raise OperatorError(f"panel must be a real float array of shape {(n_full, c)}, got "
-                                    f"{p.dtype} {p.shape}")
+            p = self._full_panel(panel, "panel")
             native.move_rows(np.ascontiguousarray(p, dtype=np.float32), x, columns, channels=c, gather=True)
             x[:, c:] = 0.0
             op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
@@ -294,6 +289,17 @@ class SARTWorkspace:
         """Columns of the current P that some row reaches."""
         return 0 if self.compaction is None else self.compaction.n_used
 
+    def _full_panel(self, a, what: str) -> np.ndarray:
+        """``a`` as a real float array of the panel's shape (N, C) (a flat one reshaped)."""
+        n_full, c = self.shape
+        a = np.asarray(a)
+        if a.shape != (n_full, c) and a.size == n_full * c:
+            a = a.reshape(n_full, c)
+        if a.shape != (n_full, c) or a.dtype.kind != "f":
+            raise OperatorError(f"{what} must be a real float array of shape {(n_full, c)}, got "
+                                f"{a.dtype} {a.shape}")
+        return a
+
     def _require_plan(self) -> "native.SARTPlan":
         if self._plan is None:
             raise OperatorError("SARTWorkspace needs set_operator(P, ...) first")
@@ -304,13 +310,8 @@ class SARTWorkspace:
         :func:`~solvers.base.start_point` does), restricted to the reached columns. Returns the
         start's objective ``0.5 ||P x - r||^2``."""
         plan = self._require_plan()
-        n_full, c = self.shape
-        x0 = np.asarray(x0)
-        if x0.shape != (n_full, c) and x0.size == n_full * c:
-            x0 = x0.reshape(n_full, c)
-        if x0.shape != (n_full, c) or x0.dtype.kind != "f":
-            raise OperatorError(f"x0 must be a real float array of shape {(n_full, c)}, got "
-                                f"{x0.dtype} {x0.shape}")
+        c = self.shape[1]
+        x0 = self._full_panel(x0, "x0")
         template = self._template
         (lo, lower), (hi, upper) = self._bounds
         np.clip(x0, lo if lower is None else lower[:, :c], hi if upper is None else upper[:, :c],
