@@ -11,7 +11,7 @@ import numpy as np
 
 from .images import save_png16
 
-__all__ = ["write_correction", "save_retina_figure", "summary_rows", "json_safe"]
+__all__ = ["write_correction", "save_retina_figure", "native_dpi", "summary_rows", "json_safe"]
 
 _RETINA_TITLES = {
     "ideal": "ideal retina",
@@ -37,7 +37,24 @@ def json_safe(value):
     return value
 
 
-def save_retina_figure(result, path, *, title: str | None = None) -> None:
+#: The retina figure's size (inches) and the width of each of its four panels (a fraction of it).
+_FIGURE_SIZE_IN = (16.0, 3.2)
+_PANEL_WIDTH = 0.245
+
+
+def native_dpi(result) -> float:
+    """The dpi at which :func:`save_retina_figure` draws each retinal image pixel for pixel.
+
+    A retinal image is much smaller than the default figure's panels (294 px wide for the
+    prototype against 431 px at 110 dpi): at this dpi nothing is interpolated and the file holds
+    no more pixels than the images, which a batch's report figures use (about half the time).
+    """
+    seen = getattr(result, "retinal_metrics", None) or result
+    width = seen.retina["ideal"].shape[1]
+    return width / (_PANEL_WIDTH * _FIGURE_SIZE_IN[0])
+
+
+def save_retina_figure(result, path, *, title: str | None = None, dpi: float | str = 110) -> None:
     """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel.
 
     Parameters
@@ -46,34 +63,41 @@ def save_retina_figure(result, path, *, title: str | None = None) -> None:
         A correction (its centre pupil is drawn) or one pupil's metrics with their images.
     path : path
     title : str, optional
+    dpi : float or 'native'
+        Resolution of the 16 x 3.2 inch figure; 'native' (:func:`native_dpi`) draws the images
+        pixel for pixel (what a batch draws).
     """
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    # Fixed panel positions: a constrained layout measured every hidden axis's ticks and cost
-    # more than the drawing (about 0.5 s of 0.8 s per figure).
-    fig = plt.figure(figsize=(16, 3.2))
-    top = 0.78 if title else 0.84  # room for the two-line titles (and the suptitle)
-    axes = [fig.add_axes((0.0025 + 0.25 * i, 0.01, 0.245, top - 0.01)) for i in range(4)]
+    # A bare Figure on the Agg canvas: no pyplot (its import and global figure manager cost a
+    # worker ~0.3 s before its first figure). Fixed panel positions, and the labels as figure
+    # text rather than axes titles: a constrained layout, and an axes title's placement, measure
+    # every hidden axis's ticks, which cost more than the drawing.
     seen = getattr(result, "retinal_metrics", None) or result
+    dpi = native_dpi(seen) if dpi == "native" else float(dpi)
+    fig = Figure(figsize=_FIGURE_SIZE_IN)
+    FigureCanvasAgg(fig)
+    top = 0.78 if title else 0.84  # room for the two-line labels (and the suptitle)
     against = seen.against_panel
     scores = {"defective": against.defective, "corrected": against.corrected}
-    for ax, key in zip(axes, _RETINA_TITLES):
+    for i, key in enumerate(_RETINA_TITLES):
+        left = 0.0025 + 0.25 * i
+        ax = fig.add_axes((left, 0.01, _PANEL_WIDTH, top - 0.01))
         ax.imshow(np.clip(seen.retina[key], 0, 1))
+        ax.set_axis_off()
         label = _RETINA_TITLES[key]
         if key in scores:
             label += f"\n{scores[key].psnr_db:.2f} dB vs defect-free"
-        ax.set_title(label, fontsize=10)
-        ax.axis("off")
+        fig.text(left + _PANEL_WIDTH / 2, top + 0.02, label, ha="center", va="bottom", fontsize=10)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    # zlib level 1: the same pixels (PNG is lossless) in about a third of level 6's time
+    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": 1})
 
 
-def write_correction(result, out_dir, *, title: str | None = None, figure: bool = True) -> dict:
+def write_correction(result, out_dir, *, title: str | None = None, figure: bool = True,
+                     dpi: float | str = 110) -> dict:
     """Write corrected.png (16-bit RGB), corrected.npy, metrics.json and retina.png to ``out_dir``.
 
     Parameters
@@ -87,6 +111,8 @@ def write_correction(result, out_dir, *, title: str | None = None, figure: bool 
         Draw retina.png (:func:`save_retina_figure`). A matplotlib figure costs more than the
         rest of the files together, so a batch draws it only on request (``--figures``) and for
         the panels its report shows; ``defectfix correct`` and ``demo`` always draw it.
+    dpi : float or 'native'
+        The figure's resolution (:func:`save_retina_figure`).
 
     Returns
     -------
@@ -106,7 +132,7 @@ def write_correction(result, out_dir, *, title: str | None = None, figure: bool 
     paths["metrics"].write_text(json.dumps(json_safe(result.metrics), indent=2) + "\n")
     if figure:
         paths["retina_png"] = out / "retina.png"
-        save_retina_figure(result, paths["retina_png"], title=title)
+        save_retina_figure(result, paths["retina_png"], title=title, dpi=dpi)
     return paths
 
 

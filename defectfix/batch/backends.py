@@ -31,11 +31,15 @@ from .. import executors
 from ..errors import DefectfixError
 from .jobs import DONE_FILE, FILE_DIGEST, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_digest
 
-__all__ = ["BACKENDS", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs"]
+__all__ = ["BACKENDS", "FIGURE_DPI", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs"]
 
 log = logging.getLogger(__name__)
 
 BACKENDS = ("serial", "local", "dask")
+
+#: The resolution of a batch's retina.png (:func:`defectfix.report.save_retina_figure`): each
+#: retinal image pixel for pixel, a third of the default figure's time.
+FIGURE_DPI = "native"
 
 
 @dataclass
@@ -128,7 +132,7 @@ def draw_figure(job: Job, context: JobContext) -> bool:
     seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
                          centre_pupil(context.projection), panels)
     tmp = folder / f".retina{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}.png"
-    save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view))
+    save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view), dpi=FIGURE_DPI)
     os.replace(tmp, path)
     return True
 
@@ -175,7 +179,8 @@ def run_job(job: Job, context: JobContext) -> dict:
     final = Path(context.out_dir) / job.relative_dir
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.parent / f".{final.name}{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    written = write_correction(result, tmp, title=figure_title(job.panel, job.view), figure=settings.figures)
+    written = write_correction(result, tmp, title=figure_title(job.panel, job.view), figure=settings.figures,
+                               dpi=FIGURE_DPI)
     record = _record(job, json_safe(result.metrics))
     files = {path.name: file_digest(path) for path in written.values()}
     done = {"format": FORMAT, "key": job.key, "digest": FILE_DIGEST, "files": files, "record": record}
@@ -215,9 +220,13 @@ def _task(job: Job, context: JobContext | None) -> dict:
     return record
 
 
-def _figure_task(job: Job, context: JobContext | None) -> bool:
-    """:func:`draw_figure` on a worker (the context as for :func:`_task`)."""
-    return draw_figure(job, context if context is not None else _WORKER_CONTEXT)
+def _after_task(item, context: JobContext | None) -> bool:
+    """One task of the batch's end on a worker: a Job's :func:`draw_figure` (the context as for
+    :func:`_task`), or a report file's callable (True once it has run)."""
+    if isinstance(item, Job):
+        return draw_figure(item, context if context is not None else _WORKER_CONTEXT)
+    item()
+    return True
 
 
 def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, dask_local, cache_dir):
@@ -240,7 +249,7 @@ def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, d
 
 def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local", workers: int | None = None,
              scheduler: str | None = None, dask_local: int | None = None, cache_dir=None,
-             figures=None) -> dict:
+             after=None) -> dict:
     """Run ``jobs`` on a backend; ``on_done(job, record)`` as each one finishes.
 
     Parameters
@@ -253,16 +262,19 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
         record (the batch goes on).
     backend, workers, scheduler, dask_local, cache_dir :
         See :func:`defectfix.batch.run_batch`.
-    figures : callable() -> list of Job, optional
-        Called once every job is done: the jobs whose retina.png to draw (:func:`draw_figure`,
-        the report's worst panels), drawn by the same workers in parallel before they stop
-        (they hold P and the views already; the parent would draw them one after another).
+    after : callable() -> list, optional
+        Called once every job is done: what the same workers do, in parallel, before they
+        stop. A Job: draw its retina.png (:func:`draw_figure`: the report's worst panels; the
+        workers hold P and the views already, the parent would draw them one after another).
+        Anything else: a picklable callable of no argument (a report file, such as the PSNR
+        histogram: the workers have matplotlib loaded for the figures; the parent need not).
 
     Returns
     -------
     dict
         ``workers`` (processes that ran jobs), ``ship_seconds`` (the Dask scatter),
-        ``figures`` (retina.png drawn) and ``figures_seconds`` (from the last job's end).
+        ``figures`` (retina.png drawn), ``failed`` (the ``after`` items that raised; logged)
+        and ``figures_seconds`` (the ``after`` tasks, from the last job's end).
 
     Raises
     ------
@@ -283,14 +295,23 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
                 record = error_record(job.panel, job.view, job.map_path, f"worker failed: {exc!r}")
             on_done(job, record)
         start = time.perf_counter()
-        info["figures"] = 0
-        for job, future in executors.as_completed_bounded(executor, _figure_task, figures() if figures else [],
-                                                          shipped):
+        info["figures"], info["failed"] = 0, []
+        for item, future in executors.as_completed_bounded(executor, _after_task, after() if after else [], shipped):
             try:
-                info["figures"] += bool(future.result())
+                drawn = future.result()
             except Exception:  # a report figure is no reason to fail the batch
-                log.exception("retina.png of %s/%s failed", job.panel, job.view)
+                log.exception("report task %s failed", _describe(item))
+                info["failed"].append(item)
+                continue
+            info["figures"] += isinstance(item, Job) and bool(drawn)
         info["figures_seconds"] = time.perf_counter() - start
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
     return info
+
+
+def _describe(item) -> str:
+    """An ``after`` task for a log line: the job's panel and view, or the callable's name."""
+    if isinstance(item, Job):
+        return f"retina.png of {item.panel}/{item.view}"
+    return getattr(getattr(item, "func", item), "__name__", repr(item))

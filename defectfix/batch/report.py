@@ -16,7 +16,7 @@ from ..errors import DefectfixError
 from ..report import json_safe
 from .jobs import atomic_write
 
-__all__ = ["YieldRule", "BatchSummary", "summarise", "worst_records", "write_reports"]
+__all__ = ["YieldRule", "BatchSummary", "summarise", "worst_records", "histogram_png", "write_reports"]
 
 
 @dataclass(frozen=True)
@@ -204,19 +204,24 @@ def _psnr_stats(records, key) -> dict:
             "identical": int(values.size - finite.size)}
 
 
-def _histogram_png(records, rule: YieldRule, path: Path) -> None:
-    import matplotlib
+def histogram_png(records, rule: YieldRule, path) -> None:
+    """psnr_histogram.png: the jobs' retinal PSNR before and after correction, and the rule's threshold.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    A bare matplotlib Figure on the Agg canvas with a fixed layout (no pyplot, no constrained
+    layout: either cost more than the drawing), written with zlib level 1 (lossless, faster).
+    """
     import matplotlib.ticker
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     ok = [r for r in records if r["status"] == "ok"]
     before = np.array([_psnr_value(r["psnr_defective_db"]) for r in ok])
     after = np.array([_psnr_value(r["psnr_corrected_db"]) for r in ok])
     finite = np.concatenate([before[np.isfinite(before)], after[np.isfinite(after)], [rule.min_psnr_db]])
     bins = np.linspace(np.floor(finite.min()) - 1, np.ceil(finite.max()) + 1, 31)
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    fig = Figure(figsize=(7, 3.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.09, 0.14, 0.89, 0.77))
     ax.hist(before[np.isfinite(before)], bins=bins, alpha=0.6, label="uncorrected")
     ax.hist(after[np.isfinite(after)], bins=bins, alpha=0.6, label="corrected")
     ax.axvline(rule.min_psnr_db, color="k", linestyle="--", label=f"pass >= {rule.min_psnr_db:g} dB")
@@ -226,8 +231,7 @@ def _histogram_png(records, rule: YieldRule, path: Path) -> None:
     identical = int((~np.isfinite(before)).sum())
     ax.set_title(f"PSNR distribution, {len(ok)} jobs" + (f" ({identical} defect-free, not shown)" if identical else ""))
     ax.legend()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    fig.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
 
 
 def _markdown(summary: BatchSummary, worst) -> str:
@@ -302,9 +306,14 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}figure img{{max-w
 """
 
 
-def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict) -> dict:
+def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict, *,
+                  histogram: bool = True) -> dict:
     """Write summary.csv, summary.md, report.html, psnr_histogram.png (if any job ran) and
-    manifest.json into ``out_dir``; returns their paths by role."""
+    manifest.json into ``out_dir``; returns their paths by role.
+
+    ``histogram=False``: psnr_histogram.png was drawn already (:func:`histogram_png`, by a
+    batch's workers beside the report figures) and is only named here.
+    """
     worst = worst_records(summary.records, worst_count)
     paths = {
         "summary_csv": out_dir / "summary.csv",
@@ -316,10 +325,9 @@ def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manife
     atomic_write(paths["summary_csv"], _csv_text(summary.records))
     atomic_write(paths["summary_md"], _markdown(summary, worst))
     atomic_write(paths["report_html"], _html(summary, worst))
-    if any(r["status"] == "ok" for r in summary.records):
-        _histogram_png(summary.records, summary.rule, paths["histogram_png"])
-    else:
+    if not any(r["status"] == "ok" for r in summary.records):
         paths.pop("histogram_png")
+    elif histogram:
+        histogram_png(summary.records, summary.rule, paths["histogram_png"])
     atomic_write(paths["manifest"], json.dumps(json_safe(manifest), indent=1) + "\n")
     return paths
-

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from pathlib import Path
@@ -20,7 +21,7 @@ from .jobs import (
     safe_name,
     split_finished,
 )
-from .report import BatchSummary, YieldRule, summarise, worst_records, write_reports
+from .report import BatchSummary, YieldRule, histogram_png, summarise, worst_records, write_reports
 
 __all__ = ["run_batch"]
 
@@ -139,13 +140,23 @@ def run_batch(
         if progress:
             progress(len(records), total, record)
 
+    histogram = []  # the histogram task, once made: drawn by a worker beside the report figures
+
+    def after() -> list:
+        tasks = _figure_jobs(records, worst, jobs)
+        if any(r["status"] == "ok" for r in records):
+            histogram.append(functools.partial(histogram_png, list(records), rule,
+                                               out_dir / "psnr_histogram.png"))
+            tasks.insert(0, histogram[0])  # the longest task first
+        return tasks
+
     if pending:
         start = time.perf_counter()
         context.projection = settings.build_projection(cache_dir)
         build_seconds = time.perf_counter() - start
         info = run_jobs(pending, context, on_done,
                         backend=backend, workers=workers, scheduler=scheduler, dask_local=dask_local,
-                        cache_dir=cache_dir, figures=lambda: _figure_jobs(records, worst, jobs))
+                        cache_dir=cache_dir, after=after)
 
     summary = summarise(records, rule, ran=len(records) - len(resumed), resumed=len(resumed),
                         removed_partial=removed, job_timings=job_timings, backend=backend,
@@ -170,9 +181,10 @@ def run_batch(
         summary.timings["report_figures"] = sum(draw_figure(job, context) for job in figure_jobs)
         summary.timings["report_figures_s"] = time.perf_counter() - start
     summary.timings["wall_s"] = time.perf_counter() - wall
+    drawn = bool(histogram) and histogram[0] not in info.get("failed", [])
     summary.paths = write_reports(summary, out_dir, worst, manifest(
         settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
-        timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings))
+        timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings), histogram=not drawn)
     if compiled is not None:
         summary.paths["compiled_csv"] = out_dir / "compiled.csv"
     return summary
