@@ -23,7 +23,7 @@ from .backends import _torch, torch_available
 from .compaction import ColumnCompaction, canonical_csr, compact_columns, compact_problem
 from .errors import OperatorError
 from .operators import LinearOperator, TorchCSROperator, fast_operator
-from .sart import SARTKernel, reciprocal_weights
+from .sart import SARTKernel
 
 __all__ = [
     "ColumnCompaction",
@@ -190,6 +190,8 @@ class SARTWorkspace:
         self._template = np.empty((n, c), dtype=np.float32)  # the projected start, full panel
         self._ws: dict = {}
         self._plan = None
+        self._fixed_local = self._fixed_local_mask = None  # the fixed rows among the reached columns
+        self._start_source, self._template_ready = None, False  # x0 until the projected start is made
         self.compaction = None  # CompactTranspose of the current operator
         self.operator = None    # NativeCSR of the current compacted P
 
@@ -252,11 +254,14 @@ class SARTWorkspace:
             x[:, c:] = 0.0
             op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
 
+        # SART's weights (sart.reciprocal_weights, times the relaxation for the step) in one
+        # native pass each, bit for bit, without the float64 temporaries
         w = self._buffer("w", m, None, np.float32)
-        w[...] = reciprocal_weights(ct.row_sums, np.dtype(np.float32))
+        native._build.reciprocal_weights(ct.row_sums, w, m, 1.0)
         step = self._buffer("step", n, None, np.float32)
-        np.multiply(reciprocal_weights(ct.col_sums, np.dtype(np.float32)), np.float32(self.relaxation), out=step)
+        native._build.reciprocal_weights(ct.col_sums, step, n, self.relaxation)
         lanes = values = None
+        self._fixed_local = self._fixed_local_mask = None
         if self._any_fixed:
             lanes = self._buffer("lanes", n, None, np.uint8)
             np.take(self._lanes, columns, out=lanes)
@@ -265,12 +270,16 @@ class SARTWorkspace:
             # (a few percent), the others may hold anything
             fixed_rows = np.flatnonzero(lanes)
             values[fixed_rows] = self._row_values[np.searchsorted(self._fixed_rows, columns[fixed_rows])]
+            # and the start fixes those rows' fixed lanes only (start())
+            self._fixed_local = fixed_rows
+            self._fixed_local_mask = ((lanes[fixed_rows, None] >> np.arange(c, dtype=np.uint8)) & 1).astype(bool)
         bounds = []
         for k, (scalar, full) in enumerate(self._bounds):
             if full is None:
                 bounds.append((scalar, None))
             else:
-                restricted = self._buffer(f"bound{k}", n, ld, np.float32)
+                # zero padding lanes (move_rows writes C lanes): _project_rows clips all ld
+                restricted = self._buffer(f"bound{k}", n, ld, np.float32, zero=True)
                 native.move_rows(full, restricted, columns, channels=c, gather=True)
                 bounds.append((0.0, restricted))
         self._plan = native._plan_on_buffers(op, r, w, step, bounds, lanes, values, x, y, c)
@@ -308,19 +317,59 @@ class SARTWorkspace:
     def start(self, x0) -> float:
         """Start from ``x0`` (N, C) of the full panel: clamped to the bounds and fixed (what
         :func:`~solvers.base.start_point` does), restricted to the reached columns. Returns the
-        start's objective ``0.5 ||P x - r||^2``."""
+        start's objective ``0.5 ||P x - r||^2``.
+
+        Only the reached columns are moved and projected here (a fifth of a tracked display's
+        panel). The other pixels never change, and :meth:`solution` gives them the projected
+        ``x0``, made from ``x0`` when first asked for: ``x0`` is kept (not copied) until then,
+        so it must not change before the first :meth:`solution` after this start.
+        """
         plan = self._require_plan()
         c = self.shape[1]
         x0 = self._full_panel(x0, "x0")
-        template = self._template
-        (lo, lower), (hi, upper) = self._bounds
-        np.clip(x0, lo if lower is None else lower[:, :c], hi if upper is None else upper[:, :c],
-                out=template, casting="unsafe")
-        if self._any_fixed:
-            template.reshape(-1)[self._fixed_flat] = self._fixed_flat_values
-        # straight into the plan's padded iterate (SARTPlan.start without its copy)
-        native.move_rows(template, plan._x, self.compaction.columns, channels=c, gather=True)
+        # float32 first: clamping commutes with rounding to float32 (both monotone; the bounds
+        # are float32), so this is the old clamp-then-cast bit for bit
+        source = np.ascontiguousarray(x0, dtype=np.float32)
+        # straight into the plan's padded iterate, then projected there (the n reached rows)
+        native.move_rows(source, plan._x, self.compaction.columns, channels=c, gather=True)
+        self._project_rows(plan._x)
+        self._start_source, self._template_ready = source, False
         return plan._restart()  # the start is already in the plan's buffer (move_rows)
+
+    def _project_rows(self, padded) -> None:
+        """Clamp the plan's padded iterate (n, ld) to the bounds on its C lanes and set its fixed
+        lanes (the start's projection, on the reached columns only)."""
+        c = self.shape[1]
+        n = padded.shape[0]
+        (lo, lower), (hi, upper) = self._bounds
+        low = lo if lower is None else self._ws["bound0"][:n]
+        high = hi if upper is None else self._ws["bound1"][:n]
+        # NumPy clips a (n, 3) view of (n, 4) rows 3 values per inner loop (14x slower here
+        # than the contiguous buffer): clip all ld lanes where that leaves the zero padding
+        # lanes alone (array bounds are zero-padded; a scalar range that holds 0)
+        keeps_padding = c == self._ld or ((lower is not None or lo <= 0.0) and (upper is not None or hi >= 0.0))
+        if keeps_padding:
+            np.clip(padded, low, high, out=padded)
+        else:
+            x = padded[:, :c]
+            np.clip(x, low if lower is None else low[:, :c], high if upper is None else high[:, :c], out=x)
+        if self._fixed_local is not None and self._fixed_local.size:
+            rows = self._fixed_local
+            x = padded[rows, :c]
+            padded[rows, :c] = np.where(self._fixed_local_mask, self._ws["values"][rows, :c], x)
+
+    def _projected_start(self) -> np.ndarray:
+        """The projected start on the full panel (N, C): made once per start, on first use."""
+        template = self._template
+        if not self._template_ready:
+            c = self.shape[1]
+            (lo, lower), (hi, upper) = self._bounds
+            np.clip(self._start_source, lo if lower is None else lower[:, :c],
+                    hi if upper is None else upper[:, :c], out=template)
+            if self._any_fixed:
+                template.reshape(-1)[self._fixed_flat] = self._fixed_flat_values
+            self._start_source, self._template_ready = None, True
+        return template
 
     def step(self, count: int = 1) -> None:
         """``count`` SART iterations in place."""
@@ -337,7 +386,9 @@ class SARTWorkspace:
         """The iterate on the full panel, (N, C) float32, a new array: the projected start where
         P reaches no row (those pixels never change), the iterate elsewhere."""
         plan = self._require_plan()
+        if plan.objective is None:
+            raise OperatorError("SARTWorkspace.solution needs start(x0) first")
         c = self.shape[1]
-        out = self._template.copy()
+        out = self._projected_start().copy()
         native.move_rows(plan._x, out, self.compaction.columns, channels=c, gather=False)
         return out

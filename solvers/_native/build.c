@@ -20,6 +20,7 @@
  *   csr.sum(axis=1) of P and of P^T. Threads split the columns (each reads all entries and
  *   handles its columns'), so the result does not depend on their number.
  *
+ * - reciprocal_weights: SART's row and column weights from those sums, in one pass.
  * - weighted_sum: a blend of a few panels in one pass (a bank's bilinear blend).
  * - move_rows: gather or scatter float32 rows by an index (restricting a panel-sized array to
  *   the kept columns, padded for the SART plan, and back).
@@ -31,6 +32,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <float.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -395,11 +397,19 @@ static float pairwise_sum_f32(const float *a, int64_t n) {
     return pairwise_sum_f32(a, n2) + pairwise_sum_f32(a + n2, n - n2);
 }
 
-/* add.reduceat of one nonempty float32 segment: its first value, then the pairwise sum of the rest. */
-static float segment_sum_f32(const float *a, int64_t n) {
+/* add.reduceat of one nonempty float32 segment: its first value, then the pairwise sum of the rest.
+ * Inline, with pairwise_sum_f32's short case (a plain sum from 0) written out: most of P's rows
+ * and columns hold fewer than 9 entries, and a call per segment was a third of the sums' time. */
+static inline float segment_sum_f32(const float *a, int64_t n) {
     if (n <= 0) return 0.0f;
     float out = a[0];
-    if (n > 1) out += pairwise_sum_f32(a + 1, n - 1);
+    if (n - 1 >= 8) {
+        out += pairwise_sum_f32(a + 1, n - 1);
+    } else if (n > 1) {
+        float rest = 0.0f;
+        for (int64_t i = 1; i < n; i++) rest += a[i];
+        out += rest;
+    }
     return out;
 }
 
@@ -409,10 +419,12 @@ static float segment_sum_f32(const float *a, int64_t n) {
 /* The work of thread t of T: the columns [N t / T, N (t + 1) / T). Every thread reads all of P's
  * column indices and handles the entries of its columns, so no two threads write one column's
  * counts, slots or transpose row, and every transpose row is filled in P's row order: the result
- * is the serial one for any T. Rows and kept columns are split for the sums. */
+ * is the serial one for any T. Rows and kept columns are split for the sums. The fill cursors are
+ * int32 (nnz <= 2^31 - 1, checked by the caller) in the first half of the caller's int64 buffer:
+ * half the bytes touched by the scatter's random increments. */
 static int compact_pass(const int64_t *indptr, const int32_t *indices, const float *data, int64_t M, int64_t N,
                         int32_t *colmap, int64_t *columns, int32_t *c_indices, int64_t *t_indptr, int32_t *t_indices,
-                        float *t_data, float *row_sums, float *col_sums, int64_t *cursor, int T, int64_t *n_used_out) {
+                        float *t_data, float *row_sums, float *col_sums, int32_t *cursor, int T, int64_t *n_used_out) {
     const int64_t nnz = indptr[M];
     int64_t used_t[COMPACT_MAX_THREADS], entries_t[COMPACT_MAX_THREADS];
     int bad_t[COMPACT_MAX_THREADS];
@@ -453,21 +465,26 @@ static int compact_pass(const int64_t *indptr, const int32_t *indices, const flo
             j += used_t[i];
             e += entries_t[i];
         }
-        /* slot j is written for every column and kept only for a used one (no branch on the
-         * fifth of columns that are used); j <= c < N keeps it inside the buffers, and j_end
-         * keeps a thread off the next thread's slots */
-        const int64_t j_end = nt > 1 ? j + used : INT64_MAX;
-        for (int64_t c = lo; c < hi; c++) {
-            const int32_t count = colmap[c];
-            const int used_c = count > 0;
-            if (j < j_end) {
+        /* the used columns (a fifth, in runs: the part of each elemental image the pupil
+         * sees) get their slot; blocks of 8 unused columns are skipped with one test. An
+         * unused column's colmap entry stays 0: no entry of P reads it. */
+        for (int64_t c0 = lo; c0 < hi; c0 += 8) {
+            const int64_t c1 = c0 + 8 < hi ? c0 + 8 : hi;
+            if (c1 - c0 == 8) {
+                int32_t any = 0;
+                for (int q = 0; q < 8; q++) any |= colmap[c0 + q];
+                if (!any) continue;
+            }
+            for (int64_t c = c0; c < c1; c++) {
+                const int32_t count = colmap[c];
+                if (!count) continue;
                 columns[j] = c;
                 t_indptr[j] = e;
-                cursor[j] = e;
+                cursor[j] = (int32_t)e;
+                colmap[c] = (int32_t)j;
+                e += count;
+                j++;
             }
-            colmap[c] = used_c ? (int32_t)j : -1;
-            e += count;
-            j += used_c;
         }
         if (t == nt - 1) {
             t_indptr[j] = e;
@@ -483,7 +500,7 @@ static int compact_pass(const int64_t *indptr, const int32_t *indices, const flo
                 if (c < lo || c >= hi) continue;
                 const int32_t nc = colmap[c];
                 c_indices[k] = nc;
-                const int64_t at = cursor[nc]++;
+                const int32_t at = cursor[nc]++;
                 t_indices[at] = (int32_t)i;
                 t_data[at] = data[k];
             }
@@ -562,7 +579,7 @@ static PyObject *py_compact_transpose(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     rc = compact_pass(indptr, (const int32_t *)v[1].buf, (const float *)v[2].buf, M, N, (int32_t *)v[3].buf,
                       (int64_t *)v[4].buf, (int32_t *)v[5].buf, (int64_t *)v[6].buf, (int32_t *)v[7].buf,
-                      (float *)v[8].buf, (float *)v[9].buf, (float *)v[10].buf, (int64_t *)v[11].buf, T, &n_used);
+                      (float *)v[8].buf, (float *)v[9].buf, (float *)v[10].buf, (int32_t *)v[11].buf, T, &n_used);
     Py_END_ALLOW_THREADS
     release(v, COMPACT_BUFFERS);
     if (rc == -2) {
@@ -570,6 +587,47 @@ static PyObject *py_compact_transpose(PyObject *self, PyObject *args) {
         return NULL;
     }
     return PyLong_FromLongLong(n_used);
+}
+
+/* ------------------------------------------------------------------------------ weights */
+
+PyDoc_STRVAR(reciprocal_weights_doc,
+             "reciprocal_weights(sums, out, n, scale)\n\n"
+             "SART's weights from float32 sums in one pass: out[i] = float32(1 / sums[i]) (the float64 quotient, "
+             "rounded once) where sums[i] > 1 / FLT_MAX, else 0, times float32(scale) (a float32 product): "
+             "solvers.sart.reciprocal_weights(sums, float32) * float32(scale) bit for bit, without its float64 "
+             "temporaries.");
+
+static PyObject *py_reciprocal_weights(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_sums, *o_out;
+    long long n;
+    double scale;
+    if (!PyArg_ParseTuple(args, "OOLd", &o_sums, &o_out, &n, &scale)) return NULL;
+    if (n < 0) {
+        PyErr_SetString(PyExc_ValueError, "negative length");
+        return NULL;
+    }
+    Py_buffer v[2];
+    memset(v, 0, sizeof v);
+    if (get_buffer(o_sums, &v[0], 0, "sums", (Py_ssize_t)(n * 4)) < 0 ||
+        get_buffer(o_out, &v[1], 1, "out", (Py_ssize_t)(n * 4)) < 0) {
+        release(v, 2);
+        return NULL;
+    }
+    const float *sums = (const float *)v[0].buf;
+    float *out = (float *)v[1].buf;
+    const double tiny = 1.0 / (double)FLT_MAX; /* NumPy's 1.0 / finfo(float32).max */
+    const float f = (float)scale;
+    Py_BEGIN_ALLOW_THREADS
+    for (long long i = 0; i < n; i++) {
+        const double s = (double)sums[i];
+        const float r = s > tiny ? (float)(1.0 / s) : 0.0f;
+        out[i] = r * f;
+    }
+    Py_END_ALLOW_THREADS
+    release(v, 2);
+    Py_RETURN_NONE;
 }
 
 /* ------------------------------------------------------------------------------ row moves */
@@ -703,6 +761,7 @@ static PyMethodDef methods[] = {
     {"gather_segments", py_gather_segments, METH_VARARGS, gather_segments_doc},
     {"compact_transpose", py_compact_transpose, METH_VARARGS, compact_transpose_doc},
     {"move_rows", py_move_rows, METH_VARARGS, move_rows_doc},
+    {"reciprocal_weights", py_reciprocal_weights, METH_VARARGS, reciprocal_weights_doc},
     {"weighted_sum", py_weighted_sum, METH_VARARGS, weighted_sum_doc},
     {NULL, NULL, 0, NULL},
 };
