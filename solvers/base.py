@@ -458,6 +458,12 @@ class IterateState:
         """Solver-specific values for the history entry of this state (none by default)."""
         return {}
 
+    def final_evaluation(self) -> tuple[float, float]:
+        """Objective and KKT residual of this state's iterate on its subproblem (a run's final
+        evaluation, :meth:`Problem.evaluate`); a solver whose fused step keeps the residual
+        may evaluate from it instead."""
+        return self.subproblem.problem.evaluate(self.x)
+
     def settled(self) -> "IterateState":
         """This state with arrays of its own. A fused native step's state views its plan's
         buffers (no copy per iteration), which the next step overwrites; :meth:`IterativeSolver.run`
@@ -579,7 +585,7 @@ class RunMonitor:
         a zero gradient, nothing to the KKT residual) for a fraction of the vector work.
         """
         x = state.full_x()
-        objective, kkt = state.subproblem.problem.evaluate(state.x)
+        objective, kkt = state.final_evaluation()
         wall = self.elapsed()
         name = self.solver.name
         logger.info("%s: %d iterations, stop=%s, objective=%.6g, kkt=%.3g, %.3f s", name,

@@ -946,6 +946,8 @@ class ProjectedGradientPlan(SARTPlan):
         self._y_prev = np.zeros_like(self._y)
         self._dx = np.zeros_like(self._x)
         self.restart_dot = 0.0
+        # the beta whose momentum the last step already applied to the residuals (see step)
+        self._pending_beta: float | None = None
 
     def start(self, x, x_prev=None) -> float:
         """Take ``x`` as the iterate (and ``x_prev`` as the one before it, default ``x``: no
@@ -965,6 +967,7 @@ class ProjectedGradientPlan(SARTPlan):
             np.copyto(self._x_prev, self._x)
             np.copyto(self._y_prev, self._y)
         self.restart_dot = 0.0
+        self._pending_beta = None
         return objective
 
     def view_x_prev(self) -> np.ndarray:
@@ -973,13 +976,19 @@ class ProjectedGradientPlan(SARTPlan):
         view.flags.writeable = False
         return view
 
-    def step(self, beta: float = 0.0) -> tuple[float, float]:
+    def step(self, beta: float = 0.0, following=None) -> tuple[float, float]:
         """One accelerated projected-gradient iteration in place.
 
         Parameters
         ----------
         beta : float, optional
             The momentum ``(t_k - 1) / t_{k+1}`` (0: a plain projected-gradient step).
+        following : callable, optional
+            ``following(restart_dot) -> float``: the momentum of the *next* step, decided from
+            this step's restart test. Given, the residuals' momentum for the next step is
+            applied block by block right after the row pass writes them (one pass over the
+            residual buffers fewer per iteration, same values), and the next call must pass
+            that momentum as ``beta``.
 
         Returns
         -------
@@ -988,19 +997,59 @@ class ProjectedGradientPlan(SARTPlan):
         change : float
             ``||x_{k+1} - x_k||_F / max(||x_k||_F, tiny)``. :attr:`sums` holds both squares and
             :attr:`restart_dot` the gradient-restart test ``<y_k - x_{k+1}, x_{k+1} - x_k>``.
+
+        Raises
+        ------
+        OperatorError
+            Without :meth:`start`, or when ``beta`` is not the momentum the previous step's
+            ``following`` returned.
         """
         if self.objective is None:
             raise OperatorError("ProjectedGradientPlan.step needs start(x) first")
         beta = float(beta)
-        # x_prev <- x_k, x <- y_k, dx <- y_k - x_k; the residuals likewise
+        pending, self._pending_beta = self._pending_beta, None
+        if pending is None:  # y <- P y_k - r (y_prev <- P x_k - r)
+            _kernels.momentum(self._y, self._y_prev, None, beta)
+        elif pending != beta:
+            self.objective = None  # the residual buffers hold another extrapolation
+            raise OperatorError(f"ProjectedGradientPlan.step: the previous step prepared momentum "
+                                f"{pending!r}, got {beta!r}; call start() to change it")
+        # x_prev <- x_k, x <- y_k, dx <- y_k - x_k
         _kernels.momentum(self._x, self._x_prev, self._dx, beta)
-        _kernels.momentum(self._y, self._y_prev, None, beta)
-        _, _, sq = _kernels.sart_step(self._col_args, self._row_args)
-        # ||x_{k+1} - x_k||^2, ||x_k||^2 and <y_k - x_k, x_{k+1} - x_k>, in float64
-        diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
-        # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
-        self.restart_dot = dot - diff_sq
+        if following is None:
+            _, _, sq = _kernels.sart_step(self._col_args, self._row_args)
+            diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
+            self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
+        else:
+            # the column pass, the restart test, then the row pass with the next momentum
+            _kernels.colpass(*self._col_args)
+            diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
+            self.restart_dot = dot - diff_sq
+            following_beta = float(following(self.restart_dot))
+            sq = _kernels.rowpass_momentum(self._row_args, self._y.reshape(-1), self._y_prev.reshape(-1),
+                                           following_beta)
+            self._pending_beta = following_beta
         return self._stepped(diff_sq, old_sq, sq)
+
+    def view_residual(self) -> np.ndarray:
+        """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
+        float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
+        buffer = self._y if self._pending_beta is None else self._y_prev
+        view = buffer[:, : self.n_channels]
+        view.flags.writeable = False
+        return view
+
+    def gradient(self) -> np.ndarray:
+        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array: one pass over
+        ``P^T`` on the residual the plan holds (no row pass)."""
+        if self.objective is None:
+            raise OperatorError("ProjectedGradientPlan.gradient needs start(x) first")
+        pt = self.operator._transposed("ProjectedGradientPlan.gradient")
+        n, c = self.shape
+        out = np.zeros((n, self._ld), dtype=np.float32)
+        buffer = self._y if self._pending_beta is None else self._y_prev
+        pt.rowpass(c, buffer, self._ld, y=out, ldy=self._ld)
+        return out[:, :c].copy()
 
 
 # ------------------------------------------------------------------ building a new operator fast

@@ -402,6 +402,11 @@ class Problem:
         product = np.float32 if x.dtype == np.float32 == np.dtype(self.operator.dtype) else None
         return 0.5 * float(np.sum(res * res)), self._kkt(x.astype(np.float64), res, product)
 
+    def kkt_from_gradient(self, x, gradient) -> float:
+        """:meth:`kkt_residual` of ``x`` from its gradient ``P^T (P x - r)``, computed elsewhere
+        (e.g. by a fused step from the residual it holds), in ``x``'s dtype."""
+        return self._kkt_of_gradient(self._check_x(x), np.asarray(gradient))
+
     def _kkt(self, x: np.ndarray, res: np.ndarray, product_dtype=None) -> float:
         if not self._free_mask.any():
             return 0.0

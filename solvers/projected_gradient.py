@@ -86,6 +86,15 @@ class PGState(IterateState):
                                   - self.target)
         return self.residual_prev
 
+    def final_evaluation(self) -> tuple[float, float]:
+        """With the plan still holding this iterate: its objective, and the KKT residual from one
+        ``P^T`` pass over the residual the plan keeps (no row pass); else
+        :meth:`IterateState.final_evaluation`."""
+        plan = self.plan
+        if plan is None or plan.generation != self.generation or self.objective is None:
+            return super().final_evaluation()
+        return self.objective, self.subproblem.problem.kkt_from_gradient(self.x, plan.gradient())
+
     def settled(self) -> "PGState":
         if self.plan is not None and np.may_share_memory(self.x, self.plan._x):
             return replace(self, x=np.array(self.x), x_prev=np.array(self.plan.view_x_prev()))
@@ -283,7 +292,11 @@ class ProjectedGradient(IterativeSolver):
             t_next, beta = self._momentum(1.0)
         elif plan.generation != state.generation:  # the plan moved on since this state
             plan.start(state.x, state.x_prev)
-        objective, _ = plan.step(beta)
+        following = None
+        if self.restart != "function":  # the next momentum is known before the row pass
+            def following(restart_dot):
+                return self._momentum(self._restarted(t_next, restart_dot > 0.0, 0)[0])[1]
+        objective, _ = plan.step(beta, following)
         diff_sq, old_sq = plan.sums
         change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
                                           _TINY32)

@@ -268,3 +268,83 @@ def test_a_sart_plan_without_row_weights_steps_as_with_unit_weights(isa, nthread
         plan.run(5)
     np.testing.assert_array_equal(plans[0].get_x(), plans[1].get_x())
     assert plans[0].objective == plans[1].objective
+
+
+# ------------------------------------------------------------------------------ the next momentum in the row pass
+
+
+def _pg_plan(P, target, mask, values):
+    op = native.NativeCSR(P)
+    step = (1.0 / np.maximum(diagonal_majorizer(solvers.aslinearoperator(P)).ravel(), 1e-12)).astype(np.float32)
+    return op.matrix, ProjectedGradientPlan(op, target, step=step, fixed_mask=mask, fixed_values=values)
+
+
+ProjectedGradientPlan = native.ProjectedGradientPlan
+
+
+@needs_native
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_following_momentum_steps_bit_identically_to_a_separate_momentum_pass(isa, nthreads, channels):
+    # large enough for several row blocks and for the 2-thread path (>= 65536 entries)
+    P, target, mask, values = _problem(10, m=2600, n=1800, channels=channels, density=0.03)
+    assert P.nnz >= 65536
+    betas = [0.0, 0.3, 0.5, 0.0, 0.7, 0.1, 0.9, 0.0]  # zeros: restarts
+
+    def run(fused):
+        _, plan = _pg_plan(P, target, mask, values)
+        plan.start(np.full((P.shape[1], channels), 0.5, np.float32))
+        seen = []
+        for k, beta in enumerate(betas):
+            following = (lambda dot, k=k: betas[k + 1] if k + 1 < len(betas) else 0.0) if fused else None
+            seen.append(plan.step(beta, following) + (plan.restart_dot,) + plan.sums)
+        return plan, seen
+
+    plain, plain_seen = run(False)
+    fused, fused_seen = run(True)
+    assert fused_seen == plain_seen
+    np.testing.assert_array_equal(fused.get_x(), plain.get_x())
+    np.testing.assert_array_equal(fused.view_residual(), plain.view_residual())
+    np.testing.assert_array_equal(fused.view_x_prev(), plain.view_x_prev())
+
+
+@needs_native
+def test_the_plan_refuses_a_momentum_other_than_the_one_it_prepared():
+    P, target, mask, values = _problem(11)
+    _, plan = _pg_plan(P, target, mask, values)
+    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+    plan.step(0.0, lambda dot: 0.4)
+    with pytest.raises(solvers.OperatorError, match="prepared momentum 0.4"):
+        plan.step(0.2)
+    with pytest.raises(solvers.OperatorError, match="start"):  # its buffers are not trusted now
+        plan.step(0.4)
+    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+    plan.step(0.2)  # after a start any momentum goes
+
+
+@needs_native
+@pytest.mark.parametrize("fused", [False, True])
+def test_the_plan_residual_and_gradient_match_dense_products(fused):
+    P, target, mask, values = _problem(12)
+    matrix, plan = _pg_plan(P, target, mask, values)
+    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+    for beta in (0.0, 0.6, 0.6):
+        plan.step(beta, (lambda dot: 0.6) if fused else None)
+    A = P.toarray()
+    x = plan.get_x().astype(np.float64)
+    residual = A @ x - target
+    np.testing.assert_allclose(plan.view_residual(), residual, atol=2e-5)
+    np.testing.assert_allclose(plan.gradient(), A.T @ residual, atol=2e-4)
+    assert plan.objective == pytest.approx(0.5 * np.sum(residual**2), rel=1e-5)
+
+
+@needs_native
+def test_a_pg_run_evaluates_its_result_from_the_plan_as_the_problem_does():
+    P, target, mask, values = _problem(13, m=400, n=300)
+    problem = Problem(P, target, mask, values)
+    result = solvers.solve(problem, "pg", max_iter=25, tol=0.0)
+    objective, kkt = problem.evaluate(result.x.astype(np.float32))
+    assert result.objective == pytest.approx(objective, rel=1e-6)
+    assert result.kkt_residual == pytest.approx(kkt, rel=1e-3, abs=1e-6)
+    exact_objective, exact_kkt = problem.objective(result.x), problem.kkt_residual(result.x)
+    assert result.objective == pytest.approx(exact_objective, rel=1e-5)
+    assert result.kkt_residual == pytest.approx(exact_kkt, rel=1e-2, abs=1e-5)

@@ -115,6 +115,24 @@ static int check_csr(Py_buffer *indptr, Py_buffer *indices, Py_buffer *data, int
 
 /* ------------------------------------------------------------------------------ drivers */
 
+/* The momentum of the accelerated projected gradient (native.ProjectedGradientPlan) on flat
+ * float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (partial sums per block, added in
+ * order: bit-identical for any thread count). Same operations, in the same order, as NumPy's
+ * delta = a - a_prev; delta *= beta; a += delta. */
+#define NATIVE_VBLOCK 8192
+#define NATIVE_MIN_PARALLEL_FLOATS (1 << 17)
+
+static void momentum_block(float *a, float *a_prev, float *delta, float beta, int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; i++) {
+        const float ai = a[i];
+        const float di = beta * (ai - a_prev[i]);
+        a_prev[i] = ai;
+        a[i] = ai + di;
+        if (delta) delta[i] = di;
+    }
+}
+
+
 typedef struct {
     const native_isa_table *table;
     native_csr A;
@@ -174,7 +192,28 @@ static void colpass_block(const colpass_args *a, int64_t b, double *part) {
  * implicit barrier of the first loop orders the passes. Each block's partial sums go to their own
  * slot and are added in block order: the result does not depend on the thread count.
  * out[0], out[1]: the column pass's sums; out[2]: the row pass's. Returns -1 when out of memory. */
-static int drive(const colpass_args *cp, const rowpass_args *rp, int threads, double out[3]) {
+/* The momentum that follows a row pass (ProjectedGradientPlan with the next step's beta known):
+ * each block's rows of y get momentum_block right after the row pass wrote them, while they are
+ * still in cache, instead of in a separate pass over the whole of y and y_prev. The same
+ * function on the same values as momentum(): bit-identical. */
+typedef struct {
+    float *a;      /* y, rows * ld floats (the row pass's output) */
+    float *a_prev; /* y_prev, as many */
+    int64_t ld;
+    float beta;
+} row_momentum;
+
+static double rowpass_block_then(const rowpass_args *rp, const row_momentum *mom, int64_t b) {
+    const double sq = rowpass_block(rp, b);
+    if (mom) {
+        const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < rp->rows ? r0 + NATIVE_BLOCK : rp->rows;
+        momentum_block(mom->a, mom->a_prev, NULL, mom->beta, r0 * mom->ld, r1 * mom->ld);
+    }
+    return sq;
+}
+
+static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momentum *mom, int threads,
+                 double out[3]) {
     const int64_t nc_blocks = cp ? n_blocks(cp->rows) : 0, nr_blocks = rp ? n_blocks(rp->rows) : 0;
     double *cpart = (double *)calloc((size_t)(2 * nc_blocks + nr_blocks + 1), sizeof(double));
     if (!cpart) return -1;
@@ -189,14 +228,14 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, int threads, do
 #pragma omp for schedule(dynamic, 4)
             for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
 #pragma omp for schedule(dynamic, 4)
-            for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
+            for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
         }
     } else
 #endif
     {
         (void)threads; /* one thread: no OpenMP region at all (fork safety, see native.py) */
         for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
-        for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
+        for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
     }
     out[0] = out[1] = out[2] = 0.0;
     for (int64_t b = 0; b < nc_blocks; b++) {
@@ -333,7 +372,7 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
     double out[3];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(NULL, &a, threads, out);
+    rc = drive(NULL, &a, NULL, threads, out);
     Py_END_ALLOW_THREADS
     release(v, ROWPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
@@ -357,7 +396,7 @@ static PyObject *py_colpass(PyObject *self, PyObject *args) {
     double out[3];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(&a, NULL, threads, out);
+    rc = drive(&a, NULL, NULL, threads, out);
     Py_END_ALLOW_THREADS
     release(v, COLPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
@@ -385,7 +424,7 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
     double out[3];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(&ca, &ra, threads, out);
+    rc = drive(&ca, &ra, NULL, threads, out);
     Py_END_ALLOW_THREADS
     release(cv, COLPASS_BUFFERS);
     release(rv, ROWPASS_BUFFERS);
@@ -394,23 +433,6 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
 }
 
 /* ------------------------------------------------------------------------------ vector kernels */
-
-/* The momentum of the accelerated projected gradient (native.ProjectedGradientPlan) on flat
- * float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (partial sums per block, added in
- * order: bit-identical for any thread count). Same operations, in the same order, as NumPy's
- * delta = a - a_prev; delta *= beta; a += delta. */
-#define NATIVE_VBLOCK 8192
-#define NATIVE_MIN_PARALLEL_FLOATS (1 << 17)
-
-static void momentum_block(float *a, float *a_prev, float *delta, float beta, int64_t i0, int64_t i1) {
-    for (int64_t i = i0; i < i1; i++) {
-        const float ai = a[i];
-        const float di = beta * (ai - a_prev[i]);
-        a_prev[i] = ai;
-        a[i] = ai + di;
-        if (delta) delta[i] = di;
-    }
-}
 
 /* moved = x - x_prev; out: ||moved||^2, ||x_prev||^2, <delta, moved> in float64 */
 static void moved_block(const float *x, const float *x_prev, const float *delta, int64_t i0, int64_t i1,
@@ -543,6 +565,47 @@ static PyObject *py_moved_sums(PyObject *self, PyObject *args) {
     return Py_BuildValue("(ddd)", s[0], s[1], s[2]);
 }
 
+PyDoc_STRVAR(rowpass_momentum_doc,
+             "rowpass_momentum(rowpass_args, a, a_prev, beta) -> sq\n\n"
+             "rowpass(*rowpass_args), each block of rows then followed by momentum(a, a_prev, None, beta) on its "
+             "rows (a is the row pass's y: flat float32 of rows * ldy floats, a_prev the same length).");
+
+static PyObject *py_rowpass_momentum(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *r_args, *objs[2];
+    double beta;
+    if (!PyArg_ParseTuple(args, "O!OOd", &PyTuple_Type, &r_args, &objs[0], &objs[1], &beta)) return NULL;
+    Py_buffer rv[ROWPASS_BUFFERS], mv[2];
+    rowpass_args ra;
+    memset(mv, 0, sizeof mv);
+    static const int writable[2] = {1, 1}, optional[2] = {0, 0};
+    static const char *const names[2] = {"a", "a_prev"};
+    int64_t n;
+    if (parse_rowpass(r_args, &ra, rv) < 0 || vector_buffers(objs, mv, 2, writable, optional, names, &n) < 0) {
+        release(rv, ROWPASS_BUFFERS);
+        release(mv, 2);
+        return NULL;
+    }
+    /* the momentum runs on the rows the pass writes: a must be exactly y's rows */
+    if (!ra.y || mv[0].buf != (void *)ra.y || n != ra.rows * ra.ldy) {
+        PyErr_SetString(PyExc_ValueError, "rowpass_momentum: a must be the row pass's y buffer (rows * ldy floats)");
+        release(rv, ROWPASS_BUFFERS);
+        release(mv, 2);
+        return NULL;
+    }
+    const row_momentum mom = {(float *)mv[0].buf, (float *)mv[1].buf, ra.ldy, (float)beta};
+    const int threads = g_threads;
+    double out[3];
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = drive(NULL, &ra, &mom, threads, out);
+    Py_END_ALLOW_THREADS
+    release(rv, ROWPASS_BUFFERS);
+    release(mv, 2);
+    if (rc < 0) return PyErr_NoMemory();
+    return PyFloat_FromDouble(out[2]);
+}
+
 static PyObject *py_set_threads(PyObject *self, PyObject *arg) {
     (void)self;
     long n = PyLong_AsLong(arg);
@@ -596,6 +659,7 @@ static PyMethodDef methods[] = {
     {"sart_step", py_sart_step, METH_VARARGS, sart_step_doc},
     {"momentum", py_momentum, METH_VARARGS, momentum_doc},
     {"moved_sums", py_moved_sums, METH_VARARGS, moved_sums_doc},
+    {"rowpass_momentum", py_rowpass_momentum, METH_VARARGS, rowpass_momentum_doc},
     {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
     {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
     {"set_isa", py_set_isa, METH_O, "set_isa(name) -> name; ValueError if this CPU lacks it"},
