@@ -18,6 +18,7 @@ grid of pupil positions.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -104,11 +105,17 @@ def pupil_samples_unit_disk(count: int) -> np.ndarray:
 
     Cell centres of an n x n grid (count = n^2) mapped by Shirley and Chiu's concentric map,
     which preserves area, so every sample stands for the same share of the pupil; the pattern is
-    symmetric under x -> -x and y -> -y.
+    symmetric under x -> -x and y -> -y. A new array each call (the pattern is made once per count).
     """
     n = math.isqrt(count)
     if count < 1 or n * n != count:
         raise ProjectionError(f"pupil_samples must be a positive square number, got {count}")
+    return _unit_disk_pattern(n).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_disk_pattern(n: int) -> np.ndarray:
+    """:func:`pupil_samples_unit_disk` for n^2 samples (read-only; every P build asks twice)."""
     a, b = np.meshgrid(2 * (np.arange(n) + 0.5) / n - 1, 2 * (np.arange(n) + 0.5) / n - 1)
     a, b = a.ravel(), b.ravel()
     wide = np.abs(a) > np.abs(b)
@@ -116,7 +123,9 @@ def pupil_samples_unit_disk(count: int) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         phi = np.where(wide, (np.pi / 4) * (b / a), np.pi / 2 - (np.pi / 4) * (a / b))
     phi = np.nan_to_num(phi)
-    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+    pattern = np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+    pattern.flags.writeable = False
+    return pattern
 
 
 @dataclass(frozen=True)
@@ -442,7 +451,8 @@ def build_projection(
     sampling = _sampling_for(geometry, retina_shape, pupil_offset_mm, pupil_diameter_mm,
                              accommodation_mm, pupil_samples, retina_oversample)
     panel_shape = (geometry.display_height_px, geometry.display_width_px)
-    path = _cache_path(Path(cache_dir) if cache_dir else default_cache_dir(), geometry, sampling)
+    # the key hashes every input: only made when the cache is used (a tracker builds uncached)
+    path = _cache_path(Path(cache_dir) if cache_dir else default_cache_dir(), geometry, sampling) if cache else None
     if cache and path.exists():
         try:
             matrix = sp.load_npz(path)

@@ -683,12 +683,20 @@ class ProgressiveCorrection(_PupilCorrection):
             raise DefectfixError(f"iterations_per_frame must be an integer >= 1, got {iterations_per_frame!r}")
         self.iterations_per_frame = int(iterations_per_frame)
         self._stepper = None
+        self._fresh = False  # no frame since the last start
         self.start_timings: list[SolveTiming] = []
         self.step_seconds: list[float] = []
+        self.first_frame_seconds: list[float] = []  # the frames right after a start (in step_seconds too)
 
     def start(self, pupil_mm, x0=None) -> None:
-        """Build P for ``pupil_mm`` and start iterating from ``x0`` (default the fallback there)."""
+        """Build P for ``pupil_mm`` and start iterating from ``x0`` (default the fallback there).
+
+        With the workspace the start's pixels that P does not reach are projected with the first
+        :meth:`frame` (:meth:`solvers.kernels.SARTWorkspace.start`): that frame costs about one
+        more pass over the panel (:attr:`first_frame_seconds`), and ``x0`` must not change before it.
+        """
         self._stepper, build_s, setup_s = self._start_pupil(pupil_mm, x0)
+        self._fresh = True
         self.start_timings.append(SolveTiming(build_s, setup_s, 0.0))
 
     def stop(self) -> None:
@@ -713,4 +721,7 @@ class ProgressiveCorrection(_PupilCorrection):
         self._stepper.step(self.iterations_per_frame)
         panel = self._stepper.solution().reshape(self.panel.shape)
         self.step_seconds.append(time.perf_counter() - begin)
+        if self._fresh:
+            self.first_frame_seconds.append(self.step_seconds[-1])
+            self._fresh = False
         return panel

@@ -279,6 +279,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "compiled": compiled,
         "progressive": {name: {"per_frame": run["corrector"].iterations_per_frame,
                                "step_ms": 1e3 * float(np.median(run["corrector"].step_seconds or [0.0])),
+                               "first_ms": 1e3 * float(np.median(run["corrector"].first_frame_seconds or [0.0])),
                                "start_ms": 1e3 * float(np.median([t.total_s for t in run["corrector"].start_timings]
                                                                  or [0.0]))}
                         for name, run in progressive_runs.items()},
@@ -405,7 +406,8 @@ def _markdown(rows, info) -> str:
            f"{c['mib']:.1f} MiB per entry; {info['fine_bank'] * c['mib'] / 1024:.1f} GiB at 0.1 mm spacing |"]
           if (c := info["compiled"]) else []),
         *[f"| {name} | build P and set up once per fixation ({p['start_ms']:.0f} ms here), then {p['per_frame']} SART "
-          f"iteration(s) every frame | {p['step_ms']:.0f} ms per frame here (a frame is "
+          f"iteration(s) every frame | {p['step_ms']:.0f} ms per frame here, {p['first_ms']:.0f} ms for the first "
+          f"frame of a fixation (it also projects the start's unreached pixels; a frame is "
           f"{1e3 / info['frame_rate_hz']:.1f} ms) | as re-solve + bank fallback |"
           for name, p in info["progressive"].items()],
         f"| re-solve + bank fallback | as above from the panel on screen, and the bank's blend on fallback frames | "
