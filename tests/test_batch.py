@@ -72,16 +72,20 @@ def reference(lot, views, settings, tmp_path_factory):
 
 
 def _outputs(out: Path) -> dict:
-    """Bytes of every panel's NPY and PNG, its metrics without wall-clock times, and summary.csv."""
-    result = {"summary.csv": (out / "summary.csv").read_bytes()}
+    """Bytes of every panel's NPY and PNG, its metrics without wall-clock times, its retina.png
+    (the report's worst panels: drawn by this process or a worker), summary.csv and the PSNR
+    histogram."""
+    result = {name: (out / name).read_bytes() for name in ("summary.csv", "psnr_histogram.png")}
     for folder in sorted((out / "panels").glob("*/*")):
         if not (folder / "done.json").exists():
             continue
         name = f"{folder.parent.name}/{folder.name}"
+        figure = folder / "retina.png"
         result[name] = (
             (folder / "corrected.npy").read_bytes(),
             (folder / "corrected.png").read_bytes(),
             stable_metrics(json.loads((folder / "metrics.json").read_text())),
+            figure.read_bytes() if figure.exists() else None,
         )
     return result
 

@@ -31,7 +31,8 @@ from .. import executors
 from ..errors import DefectfixError
 from .jobs import DONE_FILE, FILE_DIGEST, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_digest
 
-__all__ = ["BACKENDS", "FIGURE_DPI", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs"]
+__all__ = ["BACKENDS", "FIGURE_DPI", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs",
+           "save_figure"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,10 @@ class JobContext:
     out_dir: str
     projection: object = None
     init_seconds: float = 0.0
+    #: Return every job's centre-pupil :class:`~defectfix.metrics.RetinalMetrics` (its four
+    #: retinal images, 2.4 MB for the prototype) with its record, so that the parent draws the
+    #: report's figures from them (:func:`save_figure`) instead of a worker recomputing them.
+    send_retina: bool = False
     _panels: dict = field(default_factory=dict, repr=False)
 
     def panel(self, view: str):
@@ -117,11 +122,9 @@ def draw_figure(job: Job, context: JobContext) -> bool:
     from ..defects import DefectMap
     from ..headroom import apply_headroom
     from ..pipeline import centre_pupil, defective_panel, pupil_metrics
-    from ..report import save_retina_figure
 
     folder = Path(context.out_dir) / job.relative_dir
-    path = folder / "retina.png"
-    if path.exists() or not (folder / "corrected.npy").exists():
+    if (folder / "retina.png").exists() or not (folder / "corrected.npy").exists():
         return False
     geometry, headroom = context.settings.geometry, context.settings.headroom
     defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
@@ -131,10 +134,18 @@ def draw_figure(job: Job, context: JobContext) -> bool:
               "corrected": np.load(folder / "corrected.npy")}
     seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
                          centre_pupil(context.projection), panels)
+    save_figure(folder, seen, job)
+    return True
+
+
+def save_figure(folder: Path, seen, job: Job) -> None:
+    """Write ``folder/retina.png`` of ``job`` from its centre pupil's metrics ``seen`` (through a
+    temporary file): the figure the job draws with ``figures``, and the report's."""
+    from ..report import save_retina_figure
+
     tmp = folder / f".retina{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}.png"
     save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view), dpi=FIGURE_DPI)
-    os.replace(tmp, path)
-    return True
+    os.replace(tmp, folder / "retina.png")
 
 
 def run_job(job: Job, context: JobContext) -> dict:
@@ -189,7 +200,10 @@ def run_job(job: Job, context: JobContext) -> dict:
     timings["write_s"] = time.perf_counter() - start
     timings["end_unix"] = time.time()
     timings["cpu_s"] = time.process_time() - cpu  # this process, all its threads
-    return {**record, "timings": timings, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    out = {**record, "timings": timings, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    if context.send_retina and not settings.figures:  # (with figures the job drew its own)
+        out["retina"] = result.retinal_metrics
+    return out
 
 # --------------------------------------------------------------------------------------------
 # Backends
@@ -220,13 +234,9 @@ def _task(job: Job, context: JobContext | None) -> dict:
     return record
 
 
-def _after_task(item, context: JobContext | None) -> bool:
-    """One task of the batch's end on a worker: a Job's :func:`draw_figure` (the context as for
-    :func:`_task`), or a report file's callable (True once it has run)."""
-    if isinstance(item, Job):
-        return draw_figure(item, context if context is not None else _WORKER_CONTEXT)
-    item()
-    return True
+def _figure_task(job: Job, context: JobContext | None) -> bool:
+    """:func:`draw_figure` on a worker (the context as for :func:`_task`)."""
+    return draw_figure(job, context if context is not None else _WORKER_CONTEXT)
 
 
 def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, dask_local, cache_dir):
@@ -262,19 +272,18 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
         record (the batch goes on).
     backend, workers, scheduler, dask_local, cache_dir :
         See :func:`defectfix.batch.run_batch`.
-    after : callable() -> list, optional
-        Called once every job is done: what the same workers do, in parallel, before they
-        stop. A Job: draw its retina.png (:func:`draw_figure`: the report's worst panels; the
-        workers hold P and the views already, the parent would draw them one after another).
-        Anything else: a picklable callable of no argument (a report file, such as the PSNR
-        histogram: the workers have matplotlib loaded for the figures; the parent need not).
+    after : callable() -> (list of Job, callable), optional
+        Called once every job is done: the jobs whose retina.png the same workers draw, in
+        parallel, before they stop (:func:`draw_figure`: the report's worst panels whose
+        retinal images this process does not hold; the workers hold P and the views already),
+        and what this process does meanwhile (draws the others from the images the jobs sent
+        back, :attr:`JobContext.send_retina`), returning how many it drew.
 
     Returns
     -------
     dict
         ``workers`` (processes that ran jobs), ``ship_seconds`` (the Dask scatter),
-        ``figures`` (retina.png drawn), ``failed`` (the ``after`` items that raised; logged)
-        and ``figures_seconds`` (the ``after`` tasks, from the last job's end).
+        ``figures`` (retina.png drawn) and ``figures_seconds`` (from the last job's end).
 
     Raises
     ------
@@ -295,23 +304,21 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
                 record = error_record(job.panel, job.view, job.map_path, f"worker failed: {exc!r}")
             on_done(job, record)
         start = time.perf_counter()
-        info["figures"], info["failed"] = 0, []
-        for item, future in executors.as_completed_bounded(executor, _after_task, after() if after else [], shipped):
+        tasks, local = after() if after else ([], None)
+        futures = {}
+        for job in tasks:  # a few: no window
             try:
-                drawn = future.result()
-            except Exception:  # a report figure is no reason to fail the batch
-                log.exception("report task %s failed", _describe(item))
-                info["failed"].append(item)
-                continue
-            info["figures"] += isinstance(item, Job) and bool(drawn)
+                futures[executor.submit(_figure_task, job, shipped)] = job
+            except Exception:  # a broken pool: a report figure is no reason to fail the batch
+                log.exception("retina.png of %s/%s failed", job.panel, job.view)
+        info["figures"] = local() if local else 0
+        for future in futures:
+            try:
+                info["figures"] += bool(future.result())
+            except Exception:
+                job = futures[future]
+                log.exception("retina.png of %s/%s failed", job.panel, job.view)
         info["figures_seconds"] = time.perf_counter() - start
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
     return info
-
-
-def _describe(item) -> str:
-    """An ``after`` task for a log line: the job's panel and view, or the callable's name."""
-    if isinstance(item, Job):
-        return f"retina.png of {item.panel}/{item.view}"
-    return getattr(getattr(item, "func", item), "__name__", repr(item))

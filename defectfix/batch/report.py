@@ -306,14 +306,9 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}figure img{{max-w
 """
 
 
-def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict, *,
-                  histogram: bool = True) -> dict:
+def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manifest: dict) -> dict:
     """Write summary.csv, summary.md, report.html, psnr_histogram.png (if any job ran) and
-    manifest.json into ``out_dir``; returns their paths by role.
-
-    ``histogram=False``: psnr_histogram.png was drawn already (:func:`histogram_png`, by a
-    batch's workers beside the report figures) and is only named here.
-    """
+    manifest.json into ``out_dir``; returns their paths by role."""
     worst = worst_records(summary.records, worst_count)
     paths = {
         "summary_csv": out_dir / "summary.csv",
@@ -325,9 +320,9 @@ def write_reports(summary: BatchSummary, out_dir: Path, worst_count: int, manife
     atomic_write(paths["summary_csv"], _csv_text(summary.records))
     atomic_write(paths["summary_md"], _markdown(summary, worst))
     atomic_write(paths["report_html"], _html(summary, worst))
-    if not any(r["status"] == "ok" for r in summary.records):
-        paths.pop("histogram_png")
-    elif histogram:
+    if any(r["status"] == "ok" for r in summary.records):
         histogram_png(summary.records, summary.rule, paths["histogram_png"])
+    else:
+        paths.pop("histogram_png")
     atomic_write(paths["manifest"], json.dumps(json_safe(manifest), indent=1) + "\n")
     return paths

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import functools
 import logging
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DefectfixError
-from .backends import BACKENDS, JobContext, draw_figure, run_jobs
+from .backends import BACKENDS, JobContext, draw_figure, run_jobs, save_figure
 from .jobs import (
     BatchSettings,
     MapSource,
@@ -21,7 +21,7 @@ from .jobs import (
     safe_name,
     split_finished,
 )
-from .report import BatchSummary, YieldRule, histogram_png, summarise, worst_records, write_reports
+from .report import BatchSummary, YieldRule, summarise, worst_records, write_reports
 
 __all__ = ["run_batch"]
 
@@ -129,26 +129,32 @@ def run_batch(
         progress(len(records), total, None)
 
     info, job_timings, build_seconds = {"workers": None, "ship_seconds": 0.0}, {}, 0.0
-    context = JobContext(settings, views, str(out_dir))
+    # the jobs send their retinal images back, and this process keeps those of the panels that
+    # may still be among the report's worst: it draws their figures itself at the end, while
+    # the workers draw those it lacks (resumed jobs)
+    context = JobContext(settings, views, str(out_dir), send_retina=worst > 0 and not settings.figures)
+    retinas = _WorstRetinas(worst)
 
     def on_done(job, record):
         if "timings" in record:
             job_timings[f"{job.panel}/{job.view}"] = {**record.pop("timings"), "worker": record.pop("worker")}
+        retinas.add(job, record.pop("retina", None), records)
         records.append(record)
         if record["status"] != "ok":
             log.warning("%s / %s: %s", record["panel"], record["view"], record["error"])
         if progress:
             progress(len(records), total, record)
 
-    histogram = []  # the histogram task, once made: drawn by a worker beside the report figures
+    def after():
+        figure_jobs = _figure_jobs(records, worst, jobs)
+        here = [job for job in figure_jobs if retinas.has(job)]
 
-    def after() -> list:
-        tasks = _figure_jobs(records, worst, jobs)
-        if any(r["status"] == "ok" for r in records):
-            histogram.append(functools.partial(histogram_png, list(records), rule,
-                                               out_dir / "psnr_histogram.png"))
-            tasks.insert(0, histogram[0])  # the longest task first
-        return tasks
+        def draw_here() -> int:
+            for job in here:
+                save_figure(out_dir / job.relative_dir, retinas.get(job), job)
+            return len(here)
+
+        return [job for job in figure_jobs if not retinas.has(job)], draw_here
 
     if pending:
         start = time.perf_counter()
@@ -181,10 +187,9 @@ def run_batch(
         summary.timings["report_figures"] = sum(draw_figure(job, context) for job in figure_jobs)
         summary.timings["report_figures_s"] = time.perf_counter() - start
     summary.timings["wall_s"] = time.perf_counter() - wall
-    drawn = bool(histogram) and histogram[0] not in info.get("failed", [])
     summary.paths = write_reports(summary, out_dir, worst, manifest(
         settings, rule, backend=backend, workers=info["workers"], counts=summary.counts,
-        timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings), histogram=not drawn)
+        timings=summary.timings, jobs=jobs, resumed=resumed, job_timings=job_timings))
     if compiled is not None:
         summary.paths["compiled_csv"] = out_dir / "compiled.csv"
     return summary
@@ -196,3 +201,45 @@ def _figure_jobs(records: list, worst: int, jobs: list) -> list:
     by_name = {(job.panel, job.view): job for job in jobs}
     found = (by_name.get((record["panel"], record["view"])) for record in worst_records(records, worst))
     return [job for job in found if job is not None]
+
+
+class _WorstRetinas:
+    """The retinal images (centre pupil's :class:`~defectfix.metrics.RetinalMetrics`) the jobs
+    sent back, kept only for the jobs that may still be among the report's ``worst`` panels.
+
+    A job that has dropped out of :func:`worst_records` of the records so far never comes back
+    (later records can only push it further down, or replace it as its panel's worst view), so
+    the held images are pruned to those whenever they exceed a few times ``worst``: memory stays
+    bounded however long the lot. The first ``add`` also starts importing matplotlib in a
+    background thread (the figures' cost beyond drawing, ~0.3 s), while the workers are busy.
+    """
+
+    def __init__(self, worst: int):
+        self.worst = worst
+        self._held: dict = {}
+        self._limit = max(4 * worst, 32)
+
+    def add(self, job, seen, records: list) -> None:
+        if seen is None or self.worst <= 0:
+            return
+        if not self._held:
+            threading.Thread(target=_import_matplotlib, name="defectfix-matplotlib", daemon=True).start()
+        self._held[(job.panel, job.view)] = seen
+        if len(self._held) > self._limit:
+            keep = {(r["panel"], r["view"]) for r in worst_records(records, self.worst)} | {(job.panel, job.view)}
+            self._held = {key: value for key, value in self._held.items() if key in keep}
+
+    def has(self, job) -> bool:
+        return (job.panel, job.view) in self._held
+
+    def get(self, job):
+        return self._held[(job.panel, job.view)]
+
+
+def _import_matplotlib() -> None:
+    """What the report's figures import (:func:`defectfix.report.save_retina_figure`)."""
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.figure  # noqa: F401
+    except Exception:  # the figure's own import says what is wrong
+        pass
