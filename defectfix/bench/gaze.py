@@ -142,9 +142,12 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     start = time.perf_counter()
     nearest = np.array([bank.nearest(p) for p in measured])
     nearest_ms = 1e3 * (time.perf_counter() - start) / len(measured)
-    start = time.perf_counter()
-    bank.blended_panel(measured[0])
-    blend_ms = 1e3 * (time.perf_counter() - start)
+    blend_times = []  # the median of blends at pupils along the trace (one call's time is noise here)
+    for pupil in measured[:: max(1, len(measured) // 15)]:
+        start = time.perf_counter()
+        bank.blended_panel(pupil)
+        blend_times.append(time.perf_counter() - start)
+    blend_ms = 1e3 * float(np.median(blend_times))
 
     compiled = _compiled_cost(projection_for(geometry, "center", **options), defects, m0, hops=fixation_iterations)
 
@@ -270,7 +273,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
         "fixations": len(gaze.fixations()), "saccades": len(gaze.saccades()), "requests": len(plan.requests),
         "timings": fixation_timings, "measured_latency_s": measured_latency_s,
         "both_timings": list(both_solver.timings), "load_average": (load_at_start, _load_average()),
-        "nearest_ms": nearest_ms, "blend_ms": blend_ms, "panel_mib": panel_bytes / _MiB,
+        "nearest_ms": nearest_ms, "blend_ms": blend_ms, "blend_count": len(blend_times), "panel_mib": panel_bytes / _MiB,
         "bank_mib": bank.nbytes / _MiB, "projection_mib": projection_nbytes / _MiB,
         "state_mib": state_nbytes / _MiB, "both_state_mib": both_state_nbytes / _MiB, "fine_bank": fine_bank,
         "workspace_mib": solver.workspace_nbytes / _MiB,
@@ -285,8 +288,9 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
                         for name, run in progressive_runs.items()},
     }
     (out_dir / "gaze.md").write_text(_markdown(rows, info))
+    shown_latency = f"({latencies_ms[min(2, len(latencies_ms) - 1)]:g} ms)" if latencies_ms else "(measured here)"
     plotted = [*names[:3], names[4], *(n for n in names if n.startswith("re-solve") and
-                                        (n.endswith("(measured here)") or n.endswith(f"({latencies_ms[2]:g} ms)"))),
+                                        (n.endswith("(measured here)") or n.endswith(shown_latency))),
                *list(progressive_runs)[:1]]
     _plot(gaze, scores, plotted, out_dir / "gaze.png", title=f"Retinal PSNR along a simulated gaze trace, {label}")
     return {"rows": rows, "info": info}
@@ -390,7 +394,8 @@ def _markdown(rows, info) -> str:
         f"| bank of panels, nearest ({info['bank_pupils']} entries) | pick an index | "
         f"{1e3 * info['nearest_ms']:.1f} us "
         f"per frame | {info['bank_mib']:.0f} MiB ({info['panel_mib']:.1f} MiB per panel) |",
-        f"| bank of panels, blended | 4 weighted panel sums | {info['blend_ms']:.1f} ms per frame | "
+        f"| bank of panels, blended | 4 weighted panel sums | {info['blend_ms']:.1f} ms per frame (median of "
+        f"{info['blend_count']} pupils) | "
         f"{info['bank_mib']:.0f} MiB |",
         f"| bank at 0.1 mm spacing (keeps the gain) | as above | as above | {info['fine_bank']} entries: "
         f"{info['fine_bank'] * info['panel_mib'] / 1024:.1f} GiB of panels, or "
