@@ -22,6 +22,7 @@ import logging
 import os
 import shutil
 import socket
+import tempfile
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -56,15 +57,40 @@ class JobContext:
     #: retinal images, 2.4 MB for the prototype) with its record, so that the parent draws the
     #: report's figures from them (:func:`save_figure`) instead of a worker recomputing them.
     send_retina: bool = False
+    #: A directory the parent fills with every view's m0 (:meth:`share_panels`) while its pool
+    #: processes start: their first job loads it instead of resampling (the lookup's set-up and
+    #: the resampling, 0.2-0.4 s a process).
+    panels_dir: str | None = None
     _panels: dict = field(default_factory=dict, repr=False)
 
     def panel(self, view: str):
-        """The view resampled into the panel image m0, once per view and process."""
+        """The view resampled into the panel image m0, once per view and process (loaded from
+        :attr:`panels_dir` where the parent left it there)."""
         if view not in self._panels:
-            from ..resample import resample_view
+            shared = Path(self.panels_dir) / f"{view}.npy" if self.panels_dir else None
+            if shared is not None and shared.exists():
+                import numpy as np
 
-            self._panels[view] = resample_view(self.views[view], self.settings.geometry)
+                self._panels[view] = np.load(shared)
+            else:
+                from ..resample import resample_view
+
+                self._panels[view] = resample_view(self.views[view], self.settings.geometry)
         return self._panels[view]
+
+    def share_panels(self) -> None:
+        """Resample every view here (kept in this context) and, with :attr:`panels_dir`, write
+        each m0 there for the workers, through a temporary name and a rename: a worker sees a
+        whole file or none (and then resamples itself, to the same values)."""
+        import numpy as np
+
+        for view in self.views:
+            panel = self.panel(view)
+            if self.panels_dir:
+                path = Path(self.panels_dir) / f"{view}.npy"
+                tmp = path.with_name(f".{view}{TMP_MARK}{os.getpid()}.npy")
+                np.save(tmp, panel)
+                os.replace(tmp, path)
 
 
 def figure_title(panel: str, view: str) -> str:
@@ -246,11 +272,14 @@ def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, d
     if backend == "local":
         count = max(1, min(workers or os.cpu_count() or 1, jobs))
         projection = context.projection
+        # started now: they import and load P while this process resamples the views for them
+        # (JobContext.share_panels into panels_dir, which their copy of the context names)
+        context.panels_dir = tempfile.mkdtemp(prefix=f".warm{TMP_MARK}", dir=context.out_dir)
         pool = executors.process_pool(
             count, initializer=_pool_init,
-            initargs=(dataclasses.replace(context, projection=None), str(cache_dir),
+            initargs=(dataclasses.replace(context, projection=None, _panels={}), str(cache_dir),
                       projection.build_seconds, projection.from_cache),
-            threads_per_worker=max(1, (os.cpu_count() or 1) // count))
+            threads_per_worker=max(1, (os.cpu_count() or 1) // count), prestart=True)
         return pool, None
     if backend == "dask":
         return executors.DaskExecutor(scheduler, workers=dask_local or 1, wait_for_workers=60), context
@@ -293,6 +322,8 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
     executor, shared = _open(backend, context, jobs=len(jobs), workers=workers, scheduler=scheduler,
                              dask_local=dask_local, cache_dir=cache_dir)
     try:
+        # m0 of every view, once: here, in the pool's panels_dir, or in the context Dask ships
+        context.share_panels()
         start = time.perf_counter()
         shipped = executors.share(executor, shared)  # Dask: P goes to each worker once
         info = {"workers": executors.worker_count(executor),
@@ -321,4 +352,7 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
         info["figures_seconds"] = time.perf_counter() - start
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
+        if context.panels_dir:
+            shutil.rmtree(context.panels_dir, ignore_errors=True)
+            context.panels_dir = None
     return info

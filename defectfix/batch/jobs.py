@@ -334,9 +334,13 @@ def split_finished(out_dir: Path, jobs) -> tuple[list[Job], list[dict]]:
 
 
 def remove_partial(out_dir: Path) -> int:
-    """Delete temporary job directories a killed run left behind; returns how many."""
+    """Delete temporary job directories a killed run left behind; returns how many.
+
+    A killed run's other temporary directories (``out_dir/.warm.tmp-*``, the views' panel
+    images shared with its workers) go too, uncounted.
+    """
     stale = [p for p in out_dir.glob(f"panels/*/.*{TMP_MARK}*") if p.is_dir()]
-    for path in stale:
+    for path in [*stale, *(p for p in out_dir.glob(f".*{TMP_MARK}*") if p.is_dir())]:
         shutil.rmtree(path, ignore_errors=True)
     return len(stale)
 
