@@ -1,5 +1,6 @@
-"""Batch throughput benchmark: ``python benchmarks/batch.py [--panels N] [--rounds R] [--small]
-[--baseline OLD_BATCH_CSV]`` (``defectfix bench batch`` without ``--baseline``)."""
+"""Batch throughput benchmark: ``python benchmarks/batch.py [--panels N[,N...]] [--rounds R] [--small]
+[--baseline OLD_BATCH_CSV]`` (``defectfix bench batch`` without ``--baseline``; ``--panels 16,48``
+runs both lot sizes into one table)."""
 
 import argparse
 import sys
@@ -7,7 +8,8 @@ from pathlib import Path
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--panels", type=int, default=8)
+    parser.add_argument("--panels", type=lambda text: [int(n) for n in text.split(",")], default=[8],
+                        help="lot size, or several separated by commas")
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--small", action="store_true", help="a 160 x 90 panel instead of the prototype")
