@@ -281,13 +281,15 @@ def _axis_keys(geometry: DisplayGeometry, sampling: RetinalSampling, u: np.ndarr
     offset = np.asarray(sampling.pupil_offset_mm)
     first_row = offset + focus * np.stack([tan_x, np.full_like(tan_x, tan_y[0])], axis=-1)
     first_col = offset + focus * np.stack([np.full_like(tan_y, tan_x[0]), tan_y], axis=-1)
-    x_cols = _display_points(geometry, first_row, u, focus)  # (M_x, S, 2): only x is used
-    x_rows = _display_points(geometry, first_col, u, focus)  # (M_y, S, 2): only y is used
+    # both tables in one trace (elementwise, so the same values; half the NumPy calls, which
+    # dominate at these sizes): the first M_x points give x, the others y
+    m_x = first_row.shape[0]
+    landed = _display_points(geometry, np.concatenate([first_row, first_col]), u, focus)
     # pixel_index on points whose other coordinate is the display centre: each axis alone.
-    x_cols[..., 1] = 0.0
-    x_rows[..., 0] = 0.0
-    col = geometry.pixel_index(x_cols)[1]
-    row = geometry.pixel_index(x_rows)[0]
+    landed[:m_x, :, 1] = 0.0
+    landed[m_x:, :, 0] = 0.0
+    rows, cols = geometry.pixel_index(landed)
+    col, row = cols[:m_x], rows[m_x:]
     col_keys = np.where(col >= 0, col, lost).astype(dtype)
     row_keys = np.where(row >= 0, row * geometry.display_width_px, lost).astype(dtype)
     return col_keys, row_keys

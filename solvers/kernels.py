@@ -243,16 +243,7 @@ class SARTWorkspace:
         r = self._buffer("r", m, ld, np.float32, zero=True)
         x = self._buffer("x", n, ld, np.float32, zero=True)
         y = self._buffer("y", m, ld, np.float32, zero=True)
-        if target is not None:
-            t, _ = native._float_block(target, m, "SART target")
-            if t.shape[1] != c:
-                raise OperatorError(f"SART target must have shape ({m}, {c}), got {np.shape(target)}")
-            r[:, :c] = t
-        else:
-            p = self._full_panel(panel, "panel")
-            native.move_rows(np.ascontiguousarray(p, dtype=np.float32), x, columns, channels=c, gather=True)
-            x[:, c:] = 0.0
-            op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
+        self._write_target(op, columns, r, x, panel, target)
 
         # SART's weights (sart.reciprocal_weights, times the relaxation for the step) in one
         # native pass each, bit for bit, without the float64 temporaries
@@ -268,7 +259,7 @@ class SARTWorkspace:
             values = self._buffer("values", n, ld, np.float32)
             # the step reads a fixed value only where a lane is fixed: move those rows alone
             # (a few percent), the others may hold anything
-            fixed_rows = np.flatnonzero(lanes)
+            fixed_rows = np.flatnonzero(lanes != 0)  # (a bool mask: 2.5x faster than uint8's nonzero)
             values[fixed_rows] = self._row_values[np.searchsorted(self._fixed_rows, columns[fixed_rows])]
             # and the start fixes those rows' fixed lanes only (start())
             self._fixed_local = fixed_rows
@@ -284,6 +275,34 @@ class SARTWorkspace:
                 bounds.append((0.0, restricted))
         self._plan = native._plan_on_buffers(op, r, w, step, bounds, lanes, values, x, y, c)
         self.compaction, self.operator = ct, op
+
+    def _write_target(self, op, columns, r, x, panel, target) -> None:
+        """The target into ``r`` (M, ld): ``target``, or ``P @ panel`` by the native row pass on
+        the compacted P (the panel's reached rows moved into ``x`` first, then overwritten by
+        the start)."""
+        m, ld = r.shape
+        c = self.shape[1]
+        if target is not None:
+            t, _ = native._float_block(target, m, "SART target")
+            if t.shape[1] != c:
+                raise OperatorError(f"SART target must have shape ({m}, {c}), got {np.shape(target)}")
+            r[:, :c] = t
+        else:
+            p = self._full_panel(panel, "panel")
+            native.move_rows(np.ascontiguousarray(p, dtype=np.float32), x, columns, channels=c, gather=True)
+            x[:, c:] = 0.0
+            op._p.rowpass(c, x, ld, None, 0, None, 0, None, 0, 0, r, ld, False)
+
+    def set_target(self, *, panel=None, target=None) -> None:
+        """A new target on the current P (new content on a still pupil): ``target`` or
+        ``P @ panel``, written into the plan's buffer; the compaction, weights and constraints
+        are kept. Call :meth:`start` next."""
+        plan = self._require_plan()
+        if (panel is None) == (target is None):
+            raise OperatorError("set_target needs exactly one of panel= and target=")
+        self._write_target(self.operator, self.compaction.columns, plan._r, plan._x, panel, target)
+        plan.generation += 1  # as SARTPlan.set_target: the iterate no longer matches
+        plan.objective = None  # step() and solution() refuse until start()
 
     @property
     def nbytes(self) -> int:

@@ -110,14 +110,36 @@ def test_changing_content_under_one_pupil_retargets_the_kernel(small_geometry, d
     with TrackedLoop(small_geometry, defects, lambda t: FIRST, iterations=3, frame_rate_hz=RATE,
                      warm_start="none", projection_options={"retina_shape": RETINA}) as loop:
         frames = [loop.process(views[0]), loop.process(views[1])]
-        stepper = loop._fixation._stepper  # set up for frame 1's content
+        # set up for frame 1's content: the workspace's compacted P, or the stepper
+        kept = loop._fixation._operator if loop._workspace is not None else loop._fixation._stepper
+        assert kept is not None
         frames += [loop.process(view) for view in views[2:]]
-        assert loop._fixation._stepper is stepper  # frames 2, 3: the same stepper, retargeted
+        # frames 2, 3: the same set-up, retargeted
+        assert (loop._workspace.operator if loop._workspace is not None else loop._fixation._stepper) is kept
     P = build_projection(small_geometry, pupil_offset_mm=FIRST, retina_shape=RETINA).matrix
     assert [f.mode for f in frames] == ["fallback"] + ["tracked"] * 3
     for k in (1, 2, 3):
         m0 = resample_view(views[k], small_geometry)
         np.testing.assert_allclose(frames[k].corrected, _sart(P, m0, defects, m0, 3), atol=1e-4)
+
+
+def test_fixations_share_one_workspace_and_a_stale_corrector_sets_its_P_up_again(small_geometry, defects):
+    view = smooth_view()
+    with TrackedLoop(small_geometry, defects, _jump, iterations=2, frame_rate_hz=RATE, measure=False,
+                     projection_options={"retina_shape": RETINA}) as loop:
+        if loop._workspace is None:
+            pytest.skip("native construction kernels not built")
+        frames = [loop.process(view) for _ in range(3)]
+        first = loop._fixation
+        frames += [loop.process(view) for _ in range(10)]
+        second = loop._fixation
+        assert first is not second and first._workspace is second._workspace is loop._workspace
+        assert loop._workspace.operator is second._operator  # the workspace moved on
+        m0 = resample_view(view, small_geometry)
+        start = frames[-1].corrected
+        again, _, _ = first.correct(m0, start, 3)  # set up on the first pupil's P again
+    P = build_projection(small_geometry, pupil_offset_mm=first.pupil_mm, retina_shape=RETINA).matrix
+    np.testing.assert_allclose(again, _sart(P, m0, defects, start, 3), atol=1e-4)
 
 
 def test_headroom_dims_every_frame(small_geometry, defects):

@@ -155,3 +155,31 @@ def test_solution_needs_a_start_after_each_operator():
     workspace.start(np.full((n, c), 0.75))  # the projected start is made again for the new x0
     unreached = np.setdiff1d(np.arange(n), workspace.compaction.columns)
     np.testing.assert_array_equal(workspace.solution()[unreached][~mask[unreached]], 0.75)
+
+
+def test_set_target_is_a_fresh_set_up_on_the_new_panel_bit_for_bit(nthreads):
+    n, c = 900, 3
+    mask, values = _constraints(n, c, 4)
+    P = _clustered_matrix(400, n, 9)
+    rng = np.random.default_rng(2)
+    first, second = rng.random((n, c), dtype=np.float32), rng.random((n, c), dtype=np.float32)
+    x0 = rng.random((n, c), dtype=np.float32)
+    kept, fresh = SARTWorkspace(mask, values), SARTWorkspace(mask, values)
+    kept.set_operator(P, panel=first)
+    kept.start(x0)
+    kept.step(2)
+    operator = kept.operator
+    kept.set_target(panel=second)
+    assert kept.operator is operator  # no new compaction
+    with pytest.raises(Exception, match="start"):
+        kept.solution()
+    fresh.set_operator(P, panel=second)
+    for ws in (kept, fresh):
+        ws.start(x0)
+        ws.step(3)
+    np.testing.assert_array_equal(kept.solution(), fresh.solution())
+    target = (P @ first).astype(np.float32)
+    kept.set_target(target=target)
+    np.testing.assert_allclose(kept.plan._r[:, :c], P.astype(np.float64) @ first, rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match="exactly one"):
+        kept.set_target()

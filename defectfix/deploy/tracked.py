@@ -10,8 +10,8 @@ position per frame. Each frame
    estimate, solve requests);
 3. resamples the view into m0 (the bundle's GLSL shaders, or eq. S.1 on the CPU), dimmed into
    ``[0, 1 - H]`` for a brightness headroom H;
-4. runs SART iterations (the native kernel when built, :class:`~defectfix.tracking.SartStepper`)
-   warm-started like the bundle runtime (m0 plus the last frame's correction) on
+4. runs SART iterations warm-started like the bundle runtime (m0 plus the last frame's
+   correction) on
 
    - P of the current fixation's pupil, built by :func:`defectfix.pupils.projection_for` (the one
      P builder) when the follower asks for it, or
@@ -23,11 +23,17 @@ The ONNX models of a bundle bake one P as a weight, so following the pupil needs
 kernels: this loop imports solvers and the projection builder (the plain
 :class:`~defectfix.deploy.runtime.FrameLoop` does not).
 
+The iterations run on the native kernels when built: a fixation's P on one
+:class:`solvers.kernels.SARTWorkspace` that every fixation shares (its P compacted and
+transposed in one pass on kept buffers, as :class:`~defectfix.tracking.FixationSolver` does),
+the robust stack on a :class:`~defectfix.tracking.SartStepper` (set up once); without the
+native construction kernels both use a SartStepper (torch, or the generic stepping API).
+
 Cost per frame: the iterations on P of the fixation (``nnz(P)`` of one pupil) or of the robust
-stack (K pupils' rows); a confirmed fixation adds one P build and one problem set-up
+stack (K pupils' rows); a confirmed fixation adds one P build and one set-up
 (``timings_ms['build']`` and ``['setup']``; with ``background=True`` the build runs on a worker
 thread and the fallback is shown until it is done). Every frame whose content differs from the
-last one sets the problem up again, since its target ``P m0`` changes (see docs/tracking.md).
+last one gets a new target ``P m0`` on the same set-up (see docs/tracking.md).
 """
 
 from __future__ import annotations
@@ -88,15 +94,30 @@ class TrackedFrame:
 
 
 class _Corrector:
-    """One P (a pupil, or the robust stack) and its SART stepper for the current content."""
+    """One P (a pupil, or the robust stack) and its SART stepper for the current content.
 
-    def __init__(self, projection, defects, pupil_mm=None):
+    ``workspace``: a :class:`solvers.kernels.SARTWorkspace` shared by the fixations' correctors
+    (a fixation's P is set up on its kept buffers, see :meth:`correct`); None: a
+    :class:`~defectfix.tracking.SartStepper` on :func:`~defectfix.tracking.panel_problem`.
+    """
+
+    def __init__(self, projection, defects, pupil_mm=None, *, workspace=None):
         self.projection, self.defects = projection, defects
         self.pupil_mm = pupil_mm
         self._stepper = None
         self._problem = None  # the last eq. S.4 set up (its validated constraints are reused)
         self._content = None  # the m0 the stepper's target P m0 was formed from
         self._lit = {}
+        self._workspace = workspace
+        self._operator = None  # the workspace's operator when this corrector set it up
+
+    @property
+    def backend(self) -> str | None:
+        """'native' (the workspace, or SartStepper's native kernel), 'torch', 'sart'; None before
+        the first frame."""
+        if self._workspace is not None:
+            return "native" if self._operator is not None else None
+        return None if self._stepper is None else self._stepper.backend
 
     @property
     def nbytes(self) -> int:
@@ -114,6 +135,8 @@ class _Corrector:
         """
         from ..tracking import SartStepper, panel_problem
 
+        if self._workspace is not None:
+            return self._correct_on_workspace(panel, start, iterations, resume=resume)
         begin = time.perf_counter()
         H, W = panel.shape[:2]
         if self._stepper is None or not np.array_equal(panel, self._content):
@@ -131,6 +154,30 @@ class _Corrector:
         ready = time.perf_counter()
         self._stepper.step(iterations)
         corrected = self._stepper.solution().reshape(H, W, 3)
+        return corrected, ready - begin, time.perf_counter() - ready
+
+    def _correct_on_workspace(self, panel, start, iterations: int, *, resume: bool):
+        """:meth:`correct` on the shared workspace: a new P (this corrector's first frame, or the
+        workspace moved on to another P since) is compacted and transposed on its kept buffers,
+        new content under the same P only gets its target ``P m0`` (``set_target``)."""
+        ws = self._workspace
+        begin = time.perf_counter()
+        H, W = panel.shape[:2]
+        flat, start = panel.reshape(H * W, 3), start.reshape(H * W, 3)
+        if self._operator is None or ws.operator is not self._operator:
+            ws.set_operator(self.projection.matrix, panel=flat)
+            self._operator = ws.operator
+            self._content = panel.copy()
+            ws.start(start)
+        elif not np.array_equal(panel, self._content):
+            ws.set_target(panel=flat)
+            self._content = panel.copy()
+            ws.start(start)
+        elif not resume:
+            ws.start(start)
+        ready = time.perf_counter()
+        ws.step(iterations)
+        corrected = ws.solution().reshape(H, W, 3)
         return corrected, ready - begin, time.perf_counter() - ready
 
     def measure_projection(self, measured_mm):
@@ -271,6 +318,7 @@ class TrackedLoop:
         begin = time.perf_counter()
         self.fallback = _Corrector(projection_for(geometry, fallback_pupils, **self._options), defects)
         self.fallback_build_s = time.perf_counter() - begin
+        self._workspace = self._make_workspace(geometry, defects)
         self._fixation: _Corrector | None = None
         self._pending: Future | None = None
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="defectfix-pupil") if background else None
@@ -357,7 +405,7 @@ class TrackedLoop:
         """Where the last frame's SART ran: 'native' or 'torch' (the fused kernel), 'sart' (the
         generic stepping API); None before the first frame."""
         corrector = self._last_corrector
-        return None if corrector is None or corrector._stepper is None else corrector._stepper.backend
+        return None if corrector is None else corrector.backend
 
     @property
     def state_nbytes(self) -> int:
@@ -370,7 +418,26 @@ class TrackedLoop:
         begin = time.perf_counter()
         projection = projection_for(self.geometry, [pupil_mm], **{"cache": False, **self._options})
         self.build_seconds.append(time.perf_counter() - begin)
-        return _Corrector(projection, self.defects, tuple(pupil_mm))
+        return _Corrector(projection, self.defects, tuple(pupil_mm), workspace=self._fixation_workspace())
+
+    @staticmethod
+    def _make_workspace(geometry, defects):
+        """A :class:`solvers.kernels.SARTWorkspace` on the defects' constraints (the box [0, 1],
+        the stuck sub-pixels: the constraints the fallback's problem validates), or None without
+        the native construction kernels."""
+        import solvers.native
+
+        if not solvers.native.build_available():
+            return None
+        from solvers.kernels import SARTWorkspace
+
+        n = geometry.display_height_px * geometry.display_width_px
+        return SARTWorkspace(defects.fixed_mask.reshape(n, 3), defects.fixed_values.reshape(n, 3), 0.0, 1.0)
+
+    def _fixation_workspace(self):
+        """The set-up workspace every fixation's P shares (made once, at start-up), or None
+        without the native construction kernels."""
+        return self._workspace
 
     def _follow(self, time_s: float, measured) -> float:
         """Update the fixation from the tracker's sample; seconds spent building P here."""
