@@ -23,6 +23,7 @@ import os
 import shutil
 import socket
 import tempfile
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -85,7 +86,11 @@ class JobContext:
         import numpy as np
 
         for view in self.views:
-            panel = self.panel(view)
+            try:
+                panel = self.panel(view)
+            except Exception:  # left to the jobs, which report it as theirs
+                log.debug("view %s not resampled ahead", view, exc_info=True)
+                continue
             if self.panels_dir:
                 path = Path(self.panels_dir) / f"{view}.npy"
                 tmp = path.with_name(f".{view}{TMP_MARK}{os.getpid()}.npy")
@@ -274,7 +279,6 @@ def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, d
         projection = context.projection
         # started now: they import and load P while this process resamples the views for them
         # (JobContext.share_panels into panels_dir, which their copy of the context names)
-        context.panels_dir = tempfile.mkdtemp(prefix=f".warm{TMP_MARK}", dir=context.out_dir)
         pool = executors.process_pool(
             count, initializer=_pool_init,
             initargs=(dataclasses.replace(context, projection=None, _panels={}), str(cache_dir),
@@ -319,11 +323,21 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
     DefectfixError
         For an unknown backend, or a Dask scheduler that cannot be reached or has no worker.
     """
-    executor, shared = _open(backend, context, jobs=len(jobs), workers=workers, scheduler=scheduler,
-                             dask_local=dask_local, cache_dir=cache_dir)
+    if backend == "local":
+        context.panels_dir = tempfile.mkdtemp(prefix=f".warm{TMP_MARK}", dir=context.out_dir)
+    # m0 of every view, once, while the pool or the cluster starts (this thread mostly waits
+    # for them): kept here, left in the pool's panels_dir, or in the context Dask scatters
+    sharing = threading.Thread(target=context.share_panels, name="defectfix-share-panels", daemon=True)
+    sharing.start()
     try:
-        # m0 of every view, once: here, in the pool's panels_dir, or in the context Dask ships
-        context.share_panels()
+        executor, shared = _open(backend, context, jobs=len(jobs), workers=workers, scheduler=scheduler,
+                                 dask_local=dask_local, cache_dir=cache_dir)
+    except BaseException:
+        sharing.join()
+        _remove_panels_dir(context)
+        raise
+    try:
+        sharing.join()
         start = time.perf_counter()
         shipped = executors.share(executor, shared)  # Dask: P goes to each worker once
         info = {"workers": executors.worker_count(executor),
@@ -352,7 +366,11 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
         info["figures_seconds"] = time.perf_counter() - start
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
-        if context.panels_dir:
-            shutil.rmtree(context.panels_dir, ignore_errors=True)
-            context.panels_dir = None
+        _remove_panels_dir(context)
     return info
+
+
+def _remove_panels_dir(context: JobContext) -> None:
+    if context.panels_dir:
+        shutil.rmtree(context.panels_dir, ignore_errors=True)
+        context.panels_dir = None
