@@ -398,8 +398,7 @@ def _magnifier_metrics(reference: ReferenceImage, defects: DefectMap) -> ImageQu
     """The magnifier baseline: its defective view against its clean one (``reference``), from
     the defect map's fixed sub-pixels alone (:meth:`ReferenceImage.compare_changes`; the same
     values as comparing ``magnifier_view``'s two images)."""
-    rows, cols, chans = np.nonzero(defects.fixed_mask)
-    return reference.compare_changes(rows, cols, chans, defects.fixed_values[rows, cols, chans])
+    return reference.compare_changes(*defects.fixed_subpixels())
 
 
 def _iteration_seconds(result, solve_seconds: float) -> float:

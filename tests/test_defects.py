@@ -1111,3 +1111,38 @@ def test_numbers_too_long_for_int_conversion_are_a_defect_map_error(fmt, text, m
     with pytest.raises(DefectMapError) as caught:
         DefectMap.from_bytes(text.encode(), fmt)
     assert message in str(caught.value)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(width=st.integers(1, 40), height=st.integers(1, 30), multiplier=st.sampled_from([0, 500, 5000, 50000]),
+       seed=st.integers(0, 2 ** 16), clusters=st.integers(0, 3))
+def test_fixed_subpixels_are_the_masks_nonzero_places_and_values(width, height, multiplier, seed, clusters):
+    """The oracle: np.nonzero of the panel-sized mask (raster order) and fixed_values there."""
+    from hypothesis import assume
+
+    try:
+        defect_map = DefectMap.simulate(width, height, density_multiplier=multiplier, seed=seed, clusters=clusters)
+    except DefectMapError:  # more defects or clusters than the panel holds
+        assume(False)
+    rows, cols, chans, values = defect_map.fixed_subpixels()
+    want = np.nonzero(defect_map.fixed_mask)
+    for got, expected in zip((rows, cols, chans), want):
+        np.testing.assert_array_equal(got, expected)
+    assert values.dtype == np.float32
+    np.testing.assert_array_equal(values, defect_map.fixed_values[want])
+    assert not any(array.flags.writeable for array in (rows, cols, chans, values))
+
+
+def test_fixed_subpixels_of_mixed_types_and_after_pickling():
+    import pickle
+
+    defect_map = DefectMap(5, 4, [Defect.stuck(4, 3, "b", 1), Defect.dead(0, 0), Defect.hot(2, 1),
+                                  Defect.stuck(3, 1, "r", 0)])
+    rows, cols, chans, values = defect_map.fixed_subpixels()
+    assert list(zip(rows.tolist(), cols.tolist(), chans.tolist(), values.tolist())) == [
+        (0, 0, 0, 0.0), (0, 0, 1, 0.0), (0, 0, 2, 0.0), (1, 2, 0, 1.0), (1, 2, 1, 1.0), (1, 2, 2, 1.0),
+        (1, 3, 0, 0.0), (3, 4, 2, 1.0)]
+    again = pickle.loads(pickle.dumps(defect_map))
+    assert "_subpixel_cache" not in again.__dict__  # a cache, rebuilt rather than shipped
+    for got, want in zip(again.fixed_subpixels(), (rows, cols, chans, values)):
+        np.testing.assert_array_equal(got, want)

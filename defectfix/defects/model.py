@@ -418,6 +418,7 @@ class DefectMap:
         # The fixed arrays are a cache (11 MB for a 1280 x 720 panel): rebuilt, not pickled.
         state = dict(self.__dict__)
         state.pop("_array_cache", None)
+        state.pop("_subpixel_cache", None)
         return state
 
     def __setstate__(self, state):
@@ -434,20 +435,24 @@ class DefectMap:
 
     # ---- arrays -----------------------------------------------------------------------------
 
+    def _flat_fixed(self):
+        """Flat sub-pixel indices ``(y * W + x) * 3 + channel`` of the stuck sub-pixels (whole
+        pixels first, then type 3, each in raster order) and their values as bools (stuck at 1)."""
+        c = self._columns
+        whole = c["type"] != TYPE_STUCK
+        whole_first = (c["y"][whole] * self.width + c["x"][whole]) * 3
+        stuck = ~whole
+        stuck_index = (c["y"][stuck] * self.width + c["x"][stuck]) * 3 + c["channel"][stuck]
+        index = np.concatenate([(whole_first[:, None] + np.arange(3)).ravel(), stuck_index])
+        stuck_at = np.concatenate([np.repeat(c["type"][whole] == TYPE_HOT, 3), c["state"][stuck] == 1])
+        return index, stuck_at
+
     def _arrays(self):
         """The (mask, values) pair, built on first use and kept: the map is immutable."""
         cached = self.__dict__.get("_array_cache")
         if cached is None:
-            c = self._columns
             n_pixels = self.height * self.width
-            whole = c["type"] != TYPE_STUCK
-            # Flat sub-pixel indices (y * W + x) * 3 + channel: one scatter per array.
-            whole_first = (c["y"][whole] * self.width + c["x"][whole]) * 3
-            stuck = ~whole
-            stuck_index = (c["y"][stuck] * self.width + c["x"][stuck]) * 3 + c["channel"][stuck]
-            index = np.concatenate([(whole_first[:, None] + np.arange(3)).ravel(), stuck_index])
-            stuck_at = np.concatenate([np.repeat(c["type"][whole] == TYPE_HOT, 3),
-                                       c["state"][stuck] == 1])
+            index, stuck_at = self._flat_fixed()  # one scatter per array
             mask = np.zeros(n_pixels * 3, dtype=bool)
             values = np.zeros(n_pixels * 3, dtype=np.float32)
             mask[index] = True
@@ -458,6 +463,27 @@ class DefectMap:
             values.setflags(write=False)
             cached = (mask, values)
             object.__setattr__(self, "_array_cache", cached)
+        return cached
+
+    def fixed_subpixels(self):
+        """The stuck sub-pixels as coordinates: ``(rows, columns, channels, values)``.
+
+        The same as ``np.nonzero(self.fixed_mask)`` and :attr:`fixed_values` at those places,
+        in that order (raster order: row, column, channel), from the defects themselves rather
+        than a scan of the panel-sized mask (10 ms for a prototype panel). Read-only arrays
+        (int64 coordinates, float32 values), built on first use and kept.
+        """
+        cached = self.__dict__.get("_subpixel_cache")
+        if cached is None:
+            index, stuck_at = self._flat_fixed()
+            order = np.argsort(index, kind="stable")  # the indices are distinct
+            flat = index[order]
+            pixel, channel = np.divmod(flat, 3)
+            row, column = np.divmod(pixel, self.width)
+            cached = (row, column, channel, stuck_at[order].astype(np.float32))
+            for array in cached:
+                array.setflags(write=False)
+            object.__setattr__(self, "_subpixel_cache", cached)
         return cached
 
     @property
