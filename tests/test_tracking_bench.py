@@ -23,7 +23,9 @@ def test_the_gaze_benchmark_writes_its_tables(tmp_path):
     assert measured["latency_ms"] == pytest.approx(1e3 * np.median(solves))
     starts = [t.build_s + t.setup_s for t in info["both_timings"]]
     frames = max(1, int(np.ceil(np.median(starts) * info["frame_rate_hz"])))
-    assert f"per-frame iterations (1/frame, first after {frames} frames)" in methods
+    assert f"per-frame iterations (1/frame, measured here: first after {frames} frames)" in methods
+    row = next(r for r in rows if r["method"].startswith("per-frame iterations (1/frame, measured"))
+    assert row["measured_setup_ms"] == pytest.approx(1e3 * np.median(starts))
     for p in info["progressive"].values():
         assert p["step_ms"] > 0 and p["first_ms"] > 0
     assert info["blend_count"] >= 1 and info["blend_ms"] > 0

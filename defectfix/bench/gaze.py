@@ -161,15 +161,19 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     # machine's median for the bank-started solves, or the given frames), then k SART iterations
     # per frame from the bank's blend.
     starts = [t.build_s + t.setup_s for t in both_solver.timings]
-    build_frames = max(1, int(math.ceil(float(np.median(starts)) * rate))) if starts else 1
+    start_s = float(np.median(starts)) if starts else 0.0
+    build_frames = max(1, int(math.ceil(start_s * rate)))
     progressive_runs = {}
     for per_frame, frames in progressive:
-        frames = build_frames if frames is None else int(frames)
-        name = f"per-frame iterations ({per_frame}/frame, first after {frames} frames)"
+        measured_here = frames is None
+        frames = build_frames if measured_here else int(frames)
+        name = (f"per-frame iterations ({per_frame}/frame, measured here: first after {frames} frames)" if measured_here
+                else f"per-frame iterations ({per_frame}/frame, first after {frames} frames)")
         progressive_runs[name] = {
             "corrector": ProgressiveCorrection(m0, defects, geometry, fallback=bank, iterations_per_frame=per_frame,
                                                projection_options=options),
-            "shown": shown_panels(plan, frames), "latency_s": frames / rate, "session": None, "panel": None}
+            "shown": shown_panels(plan, frames), "latency_s": frames / rate, "session": None, "panel": None,
+            "measured_s": start_s if measured_here else None}
 
     # Score every frame from the true pupil; each distinct panel once per frame.
     names = ["uncorrected", "centre-only", f"eye-box robust ({robust_pupils} pupils)",
@@ -243,11 +247,14 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
             row["fallback_frames_percent"] = _percent((both_shown if bank_fallback else shown)[key] == FALLBACK)
             row["latency_ms"] = 1e3 * (both_latencies if bank_fallback else latencies)[key]
         elif name in progressive_runs:
-            row["fallback_frames_percent"] = _percent(progressive_runs[name]["shown"] == FALLBACK)
-            row["latency_ms"] = 1e3 * progressive_runs[name]["latency_s"]
+            run = progressive_runs[name]
+            row["fallback_frames_percent"] = _percent(run["shown"] == FALLBACK)
+            row["latency_ms"] = 1e3 * run["latency_s"]  # whole frames: the first iterate's frame
+            if run["measured_s"] is not None:  # the median build + set-up it was counted from
+                row["measured_setup_ms"] = 1e3 * run["measured_s"]
         rows.append(row)
     fields = ["density", "method", "latency_ms", "psnr_db_mean", "psnr_db_p5", "psnr_db_worst", "gain_db_mean",
-              "p5_minus_robust_p5_db", "fallback_frames_percent"]
+              "p5_minus_robust_p5_db", "fallback_frames_percent", "measured_setup_ms"]
     with open(out_dir / "gaze.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=fields, restval="")
         writer.writeheader()
@@ -344,10 +351,11 @@ def _markdown(rows, info) -> str:
         "iterations for P of that pupil, warm-started from the robust panel, or with the bank as fallback from the "
         "panel on screen when the fixation is confirmed (the bank's blend at the measured pupil; a re-solve within a "
         "fixation from its previous panel). Per-frame iterations: P is built when "
-        "a fixation is confirmed (its 'solve latency' is the time until P is built and the iteration set up), then "
-        "every frame shows the "
+        "a fixation is confirmed and the iteration set up, then every frame from the next whole frame on shows the "
         "iterate after k more SART iterations, started from the panel on screen; the bank's blend on fallback "
-        "frames. A 'measured here' latency is the median over this run's fixation solves on this machine "
+        "frames (their 'solve latency' is those whole frames; 'measured here': the median build + set-up of this "
+        "run's bank-fallback solves, rounded up to whole 90 Hz frames). A 'measured here' latency is the median over "
+        "this run's fixation solves on this machine "
         f"(load average {_load_text(info['load_average'])}).",
         "",
         "| method | solve latency | mean | 5th percentile | worst frame | mean gain vs uncorrected | "
@@ -356,6 +364,8 @@ def _markdown(rows, info) -> str:
     ]
     for r in rows:
         latency = f"{r['latency_ms']:.0f} ms" if "latency_ms" in r else "-"
+        if "measured_setup_ms" in r:
+            latency += f" (set-up {r['measured_setup_ms']:.0f} ms)"
         fallback = f"{r['fallback_frames_percent']:.0f} %" if r["fallback_frames_percent"] != "" else "-"
         lines.append(f"| {r['method']} | {latency} | {r['psnr_db_mean']:.2f} | {r['psnr_db_p5']:.2f} | "
                      f"{r['psnr_db_worst']:.2f} | {r['gain_db_mean']:+.2f} | {r['p5_minus_robust_p5_db']:+.2f} | "
@@ -367,7 +377,7 @@ def _markdown(rows, info) -> str:
             continue
         gain_ok = r["gain_db_mean"] >= 6.0
         p5_ok = r["p5_minus_robust_p5_db"] >= 0.0
-        lines.append(f"- {r['method']}, latency {r['latency_ms']:.0f} ms: mean gain {r['gain_db_mean']:+.2f} dB "
+        lines.append(f"- {r['method']}, latency {r['latency_ms']:.0f} ms: mean gain {r['gain_db_mean']:+.3f} dB "
                      f"({'met' if gain_ok else 'NOT met'}, target >= +6 dB); 5th percentile "
                      f"{r['p5_minus_robust_p5_db']:+.2f} dB vs the robust panel's "
                      f"({'met' if p5_ok else 'NOT met'}, target >= 0)")
