@@ -409,8 +409,10 @@ class TrackedLoop:
 
     @property
     def state_nbytes(self) -> int:
-        """Memory of the operators held: the robust P and the current fixation's P."""
-        return self.fallback.nbytes + (self._fixation.nbytes if self._fixation is not None else 0)
+        """Memory of the operators held: the robust P, the current fixation's P and the set-up
+        workspace (its kept buffers)."""
+        workspace = self._workspace.nbytes if self._workspace is not None else 0
+        return self.fallback.nbytes + (self._fixation.nbytes if self._fixation is not None else 0) + workspace
 
     def _build(self, pupil_mm) -> _Corrector:
         from ..pupils import projection_for
