@@ -932,9 +932,10 @@ class ProjectedGradientPlan(SARTPlan):
         P x_{k+1} - r, and its objective (row pass)
 
     which is :class:`~solvers.ProjectedGradient`'s update in float32
-    (``tests/test_solvers_pg_fused.py`` compares both, and a dense transcription): the momentum
-    is one C pass per buffer, the change and the restart test's inner product float64 sums in
-    fixed blocks.
+    (``tests/test_solvers_pg_fused.py`` compares both, and a dense transcription). The
+    iterate's momentum, the change and the restart test's inner product (float64 sums in fixed
+    blocks) are computed inside the column pass; the residual's momentum is one C pass, or part
+    of the previous row pass (see :meth:`step`).
     """
 
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
@@ -944,7 +945,6 @@ class ProjectedGradientPlan(SARTPlan):
                          fixed_values=fixed_values)
         self._x_prev = np.zeros_like(self._x)
         self._y_prev = np.zeros_like(self._y)
-        self._dx = np.zeros_like(self._x)
         self.restart_dot = 0.0
         # the beta whose momentum the last step already applied to the residuals (see step)
         self._pending_beta: float | None = None
@@ -1014,16 +1014,15 @@ class ProjectedGradientPlan(SARTPlan):
             self.objective = None  # the residual buffers hold another extrapolation
             raise OperatorError(f"ProjectedGradientPlan.step: the previous step prepared momentum "
                                 f"{pending!r}, got {beta!r}; call start() to change it")
-        # x_prev <- x_k, x <- y_k, dx <- y_k - x_k
-        _kernels.momentum(self._x, self._x_prev, self._dx, beta)
+        # the column pass from y_k = x_k + beta (x_k - x_{k-1}) (x_prev <- x_k in the same pass),
+        # with ||x_{k+1} - x_k||^2, ||x_k||^2 and <y_k - x_k, x_{k+1} - x_k>
+        col_args = self._col_args + (self._x_prev, beta)
         if following is None:
-            _, _, sq = _kernels.sart_step(self._col_args, self._row_args)
-            diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
+            diff_sq, old_sq, sq, dot = _kernels.sart_step(col_args, self._row_args)
             self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
         else:
             # the column pass, the restart test, then the row pass with the next momentum
-            _kernels.colpass(*self._col_args)
-            diff_sq, old_sq, dot = _kernels.moved_sums(self._x, self._x_prev, self._dx)
+            diff_sq, old_sq, dot = _kernels.colpass(*col_args)
             self.restart_dot = dot - diff_sq
             following_beta = float(following(self.restart_dot))
             sq = _kernels.rowpass_momentum(self._row_args, self._y.reshape(-1), self._y_prev.reshape(-1),

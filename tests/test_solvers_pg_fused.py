@@ -205,24 +205,32 @@ def test_momentum_kernel_is_numpys_float32_arithmetic(n, beta, nthreads):
 
 
 @needs_native
-def test_moved_sums_are_float64_sums_and_thread_independent():
-    from solvers._native import _kernels
-
-    rng = np.random.default_rng(9)
-    x, x_prev, delta = (rng.standard_normal(400_003).astype(np.float32) for _ in range(3))
-    moved = x.astype(np.float64) - x_prev.astype(np.float64)
-    expected = (moved @ moved, x_prev.astype(np.float64) @ x_prev, delta.astype(np.float64) @ moved)
-    before, got = native.threads(), []
-    try:
-        for threads in (1, 2):
-            native.set_threads(threads)
-            got.append(_kernels.moved_sums(x, x_prev, delta))
-    finally:
-        native.set_threads(before)
-    assert got[0] == got[1]
-    np.testing.assert_allclose(got[0], expected, rtol=1e-12)
-    with pytest.raises(ValueError, match="floats"):
-        _kernels.moved_sums(x, x_prev[:-1], delta)
+def test_one_step_takes_the_momentum_and_sums_inside_the_column_pass(isa, nthreads):
+    # large enough for several blocks and the 2-thread path; dense NumPy transcription
+    P, target, mask, values = _problem(14, m=2600, n=1800, density=0.03)
+    _, plan = _pg_plan(P, target, mask, values)
+    rng = np.random.default_rng(15)
+    x = np.clip(rng.random((P.shape[1], 3)), 0.05, 0.95).astype(np.float32)
+    x[mask] = values[mask]
+    x_prev = np.clip(x + 0.05 * rng.standard_normal(x.shape), 0, 1).astype(np.float32)
+    x_prev[mask] = values[mask]
+    beta = np.float32(0.6)
+    plan.start(x, x_prev)
+    plan.step(float(beta))
+    A = P.toarray()
+    delta = beta * (x - x_prev)  # float32, as the kernel
+    y = x + delta
+    residual_y = A @ y.astype(np.float64) - target
+    step = plan._step.astype(np.float64)[:, None]
+    expected = np.clip(y - step * (A.T @ residual_y), 0, 1)
+    expected[mask] = values[mask]
+    np.testing.assert_allclose(plan.get_x(), expected, atol=2e-5)
+    np.testing.assert_array_equal(plan.view_x_prev(), x)  # x_prev <- x_k in the same pass
+    moved = plan.get_x().astype(np.float64) - x
+    assert plan.sums[0] == pytest.approx(np.sum(moved**2), rel=1e-9)
+    assert plan.sums[1] == pytest.approx(np.sum(x.astype(np.float64) ** 2), rel=1e-9)
+    dot = np.sum(delta.astype(np.float64) * moved)
+    assert plan.restart_dot == pytest.approx(dot - np.sum(moved**2), rel=1e-6, abs=1e-9)
 
 
 @pytest.mark.parametrize("method", ["sart", "pg", "lbfgsb"])

@@ -29,7 +29,10 @@ typedef double (*native_rowpass_fn)(const native_csr *A, int64_t r0, int64_t r1,
 /* Column pass of SART on A = P^T: g = A y; x_new = clip(x - step o g, lower, upper), then the
  * fixed lanes (bit c of fixed_lanes[n]) reset to fixed_values; x is updated in place.
  * sums[0] += ||x_new - x||^2, sums[1] += ||x||^2 (float64). lower / upper are arrays with their
- * leading dimension when non-NULL, else the scalars lo / hi. */
+ * leading dimension when non-NULL, else the scalars lo / hi.
+ * With x_prev (the projected gradient's momentum, same leading dimension as x): the step starts
+ * from y = x + beta (x - x_prev) instead of x, x_prev <- x, and sums[0..2] are ||x_new - x||^2,
+ * ||x||^2 and <beta (x - x_prev), x_new - x> (x the iterate before the step). */
 typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, int nc,
                                   const float *y, int64_t ldy,
                                   float *x, int64_t ldx,
@@ -37,7 +40,7 @@ typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, i
                                   float lo, const float *lower, int64_t ldlo,
                                   float hi, const float *upper, int64_t ldhi,
                                   const uint8_t *fixed_lanes, const float *fixed_values,
-                                  int64_t ldfv, double *sums);
+                                  int64_t ldfv, float *x_prev, float beta, double *sums);
 
 typedef struct {
     const char *name;

@@ -150,9 +150,9 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, double *sums, const int kind) {
+                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind) {
     (void)ldy; /* implied by kind: 4 (padded) or nc */
-    double diff_sq = 0.0, old_sq = 0.0;
+    double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
         if (kind == 4) {
@@ -164,45 +164,52 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
         float *xn = x + n * ldx;
         const float s = step[n];
         const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
+        float *xp = x_prev ? x_prev + n * ldx : NULL;
         for (int c = 0; c < nc; c++) {
             const float old = xn[c];
-            float v = old - s * g[c];
+            /* the extrapolated point, as NumPy's delta = beta (x - x_prev); x + delta */
+            const float delta = xp ? beta * (old - xp[c]) : 0.0f;
+            const float start = xp ? old + delta : old;
+            float v = start - s * g[c];
             /* np.clip order: maximum with lower, then minimum with upper; NaN propagates */
             const float l = lower ? lower[n * ldlo + c] : lo;
             const float u = upper ? upper[n * ldhi + c] : hi;
             v = v < l ? l : v;
             v = v > u ? u : v;
             if (fixed & (1u << c)) v = fixed_values[n * ldfv + c];
+            if (xp) xp[c] = old;
             xn[c] = v;
             const double dv = (double)v - (double)old;
             diff_sq += dv * dv;
             old_sq += (double)old * (double)old;
+            dot += (double)delta * dv;
         }
     }
     sums[0] += diff_sq;
     sums[1] += old_sq;
+    sums[2] += dot;
 }
 
 static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                     float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                     float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
-                    const float *fixed_values, int64_t ldfv, double *sums) {
+                    const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums) {
     switch (ldy == 4 ? 4 : nc) {
     case 1:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, sums, 1);
+                     fixed_values, ldfv, x_prev, beta, sums, 1);
         break;
     case 2:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, sums, 2);
+                     fixed_values, ldfv, x_prev, beta, sums, 2);
         break;
     case 3:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, sums, 3);
+                     fixed_values, ldfv, x_prev, beta, sums, 3);
         break;
     default:
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, sums, 4);
+                     fixed_values, ldfv, x_prev, beta, sums, 4);
     }
 }
 

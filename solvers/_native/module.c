@@ -171,6 +171,8 @@ typedef struct {
     const uint8_t *fixed_lanes;
     const float *fixed_values;
     int64_t ldfv;
+    float *x_prev; /* the projected gradient's momentum (NULL: none), see kernels.h */
+    float beta;
 } colpass_args;
 
 static int64_t n_blocks(int64_t rows) { return (rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK; }
@@ -184,7 +186,7 @@ static double rowpass_block(const rowpass_args *a, int64_t b) {
 static void colpass_block(const colpass_args *a, int64_t b, double *part) {
     const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
     a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower, a->ldlo, a->hi,
-                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, part);
+                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, a->x_prev, a->beta, part);
 }
 
 /* Run a column pass (cp, may be NULL) and then a row pass (rp, may be NULL) -- one SART step when
@@ -213,11 +215,11 @@ static double rowpass_block_then(const rowpass_args *rp, const row_momentum *mom
 }
 
 static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momentum *mom, int threads,
-                 double out[3]) {
+                 double out[4]) {
     const int64_t nc_blocks = cp ? n_blocks(cp->rows) : 0, nr_blocks = rp ? n_blocks(rp->rows) : 0;
-    double *cpart = (double *)calloc((size_t)(2 * nc_blocks + nr_blocks + 1), sizeof(double));
+    double *cpart = (double *)calloc((size_t)(3 * nc_blocks + nr_blocks + 1), sizeof(double));
     if (!cpart) return -1;
-    double *rpart = cpart + 2 * nc_blocks;
+    double *rpart = cpart + 3 * nc_blocks;
     const int64_t work = (cp ? cp->A.indptr[cp->rows] : 0) + (rp ? rp->A.indptr[rp->rows] : 0);
     if (work < NATIVE_MIN_PARALLEL_NNZ) threads = 1;
 #ifdef _OPENMP
@@ -226,7 +228,7 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momen
 #pragma omp parallel num_threads(threads)
         {
 #pragma omp for schedule(dynamic, 4)
-            for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
+            for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
 #pragma omp for schedule(dynamic, 4)
             for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
         }
@@ -234,13 +236,14 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momen
 #endif
     {
         (void)threads; /* one thread: no OpenMP region at all (fork safety, see native.py) */
-        for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 2 * b);
+        for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
         for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
     }
-    out[0] = out[1] = out[2] = 0.0;
+    out[0] = out[1] = out[2] = out[3] = 0.0;
     for (int64_t b = 0; b < nc_blocks; b++) {
-        out[0] += cpart[2 * b];
-        out[1] += cpart[2 * b + 1];
+        out[0] += cpart[3 * b];
+        out[1] += cpart[3 * b + 1];
+        out[3] += cpart[3 * b + 2];
     }
     for (int64_t b = 0; b < nr_blocks; b++) out[2] += rpart[b];
     free(cpart);
@@ -270,7 +273,7 @@ static int check_same_ld(int64_t ld, int64_t other, int present, const char *wha
 }
 
 #define ROWPASS_BUFFERS 8
-#define COLPASS_BUFFERS 10
+#define COLPASS_BUFFERS 11
 
 /* Parse rowpass's argument tuple into `a`, holding its buffers in v (released by the caller,
  * also on error). */
@@ -318,13 +321,15 @@ static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BU
 }
 
 static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BUFFERS]) {
-    PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv;
+    PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv,
+        *o_xp = Py_None;
     long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
     int nc;
-    double lo, hi;
+    double lo, hi, beta = 0.0;
     memset(v, 0, COLPASS_BUFFERS * sizeof(Py_buffer));
-    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y, &ldy,
-                          &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv))
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|Od", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
+                          &ldy, &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv,
+                          &o_xp, &beta))
         return -1;
     if (rows < 0 || n_y < 0) {
         PyErr_SetString(PyExc_ValueError, "negative size");
@@ -344,13 +349,15 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
         (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
+        get_buffer(o_xp, &v[10], 1, 1, "x_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
         check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
     colpass_args parsed = {g_table,
                            {(const int64_t *)v[0].buf, (const int32_t *)v[1].buf, (const float *)v[2].buf},
                            rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
                            (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
-                           (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv};
+                           (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv, (float *)v[10].buf,
+                           (float)beta};
     *a = parsed;
     return 0;
 }
@@ -369,7 +376,7 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
         return NULL;
     }
     const int threads = g_threads;
-    double out[3];
+    double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = drive(NULL, &a, NULL, threads, out);
@@ -381,8 +388,8 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
 
 PyDoc_STRVAR(colpass_doc,
              "colpass(indptr, indices, data, rows, nc, y, n_y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, "
-             "fixed_lanes, fixed_values, ldfv) -> (diff_sq, old_sq)\n\n"
-             "SART's second pass on A = P^T, in place on x.");
+             "fixed_lanes, fixed_values, ldfv[, x_prev, beta]) -> (diff_sq, old_sq[, dot])\n\n"
+             "SART's second pass on A = P^T, in place on x; with x_prev, from x + beta (x - x_prev) (kernels.h).");
 
 static PyObject *py_colpass(PyObject *self, PyObject *args) {
     (void)self;
@@ -393,18 +400,19 @@ static PyObject *py_colpass(PyObject *self, PyObject *args) {
         return NULL;
     }
     const int threads = g_threads;
-    double out[3];
+    double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = drive(&a, NULL, NULL, threads, out);
     Py_END_ALLOW_THREADS
     release(v, COLPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
+    if (a.x_prev) return Py_BuildValue("(ddd)", out[0], out[1], out[3]);
     return Py_BuildValue("(dd)", out[0], out[1]);
 }
 
 PyDoc_STRVAR(sart_step_doc,
-             "sart_step(colpass_args, rowpass_args) -> (diff_sq, old_sq, sq)\n\n"
+             "sart_step(colpass_args, rowpass_args) -> (diff_sq, old_sq, sq[, dot])\n\n"
              "colpass(*colpass_args) then rowpass(*rowpass_args) in one parallel region (one SART step).");
 
 static PyObject *py_sart_step(PyObject *self, PyObject *args) {
@@ -421,7 +429,7 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
         return NULL;
     }
     const int threads = g_threads;
-    double out[3];
+    double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = drive(&ca, &ra, NULL, threads, out);
@@ -429,25 +437,11 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
     release(cv, COLPASS_BUFFERS);
     release(rv, ROWPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
+    if (ca.x_prev) return Py_BuildValue("(dddd)", out[0], out[1], out[2], out[3]);
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
 
 /* ------------------------------------------------------------------------------ vector kernels */
-
-/* moved = x - x_prev; out: ||moved||^2, ||x_prev||^2, <delta, moved> in float64 */
-static void moved_block(const float *x, const float *x_prev, const float *delta, int64_t i0, int64_t i1,
-                        double out[3]) {
-    double s0 = 0.0, s1 = 0.0, s2 = 0.0;
-    for (int64_t i = i0; i < i1; i++) {
-        const double p = (double)x_prev[i], m = (double)x[i] - p;
-        s0 += m * m;
-        s1 += p * p;
-        s2 += (double)delta[i] * m;
-    }
-    out[0] = s0;
-    out[1] = s1;
-    out[2] = s2;
-}
 
 static int64_t vblock_end(int64_t k, int64_t n) {
     const int64_t end = (k + 1) * NATIVE_VBLOCK;
@@ -518,53 +512,6 @@ static PyObject *py_momentum(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
-PyDoc_STRVAR(moved_sums_doc,
-             "moved_sums(x, x_prev, delta) -> (||x - x_prev||^2, ||x_prev||^2, <delta, x - x_prev>)\n\n"
-             "Flat float32 buffers of one length; float64 sums, bit-identical for any thread count.");
-
-static PyObject *py_moved_sums(PyObject *self, PyObject *args) {
-    (void)self;
-    PyObject *objs[3];
-    if (!PyArg_ParseTuple(args, "OOO", &objs[0], &objs[1], &objs[2])) return NULL;
-    Py_buffer v[3];
-    static const int writable[3] = {0, 0, 0}, optional[3] = {0, 0, 0};
-    static const char *const names[3] = {"x", "x_prev", "delta"};
-    int64_t n;
-    if (vector_buffers(objs, v, 3, writable, optional, names, &n) < 0) {
-        release(v, 3);
-        return NULL;
-    }
-    const float *x = (const float *)v[0].buf, *xp = (const float *)v[1].buf, *d = (const float *)v[2].buf;
-    const int64_t blocks = (n + NATIVE_VBLOCK - 1) / NATIVE_VBLOCK;
-    double *part = (double *)calloc((size_t)(3 * blocks + 3), sizeof(double));
-    if (!part) {
-        release(v, 3);
-        return PyErr_NoMemory();
-    }
-    const int threads = vector_threads(n);
-    Py_BEGIN_ALLOW_THREADS
-#ifdef _OPENMP
-    if (threads > 1) {
-        g_omp_used = 1;
-#pragma omp parallel for num_threads(threads) schedule(static)
-        for (int64_t k = 0; k < blocks; k++)
-            moved_block(x, xp, d, k * NATIVE_VBLOCK, vblock_end(k, n), part + 3 * k);
-    } else
-#endif
-    {
-        (void)threads;
-        for (int64_t k = 0; k < blocks; k++)
-            moved_block(x, xp, d, k * NATIVE_VBLOCK, vblock_end(k, n), part + 3 * k);
-    }
-    Py_END_ALLOW_THREADS
-    double s[3] = {0.0, 0.0, 0.0};
-    for (int64_t k = 0; k < blocks; k++)
-        for (int j = 0; j < 3; j++) s[j] += part[3 * k + j];
-    free(part);
-    release(v, 3);
-    return Py_BuildValue("(ddd)", s[0], s[1], s[2]);
-}
-
 PyDoc_STRVAR(rowpass_momentum_doc,
              "rowpass_momentum(rowpass_args, a, a_prev, beta) -> sq\n\n"
              "rowpass(*rowpass_args), each block of rows then followed by momentum(a, a_prev, None, beta) on its "
@@ -595,7 +542,7 @@ static PyObject *py_rowpass_momentum(PyObject *self, PyObject *args) {
     }
     const row_momentum mom = {(float *)mv[0].buf, (float *)mv[1].buf, ra.ldy, (float)beta};
     const int threads = g_threads;
-    double out[3];
+    double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = drive(NULL, &ra, &mom, threads, out);
@@ -658,7 +605,6 @@ static PyMethodDef methods[] = {
     {"colpass", py_colpass, METH_VARARGS, colpass_doc},
     {"sart_step", py_sart_step, METH_VARARGS, sart_step_doc},
     {"momentum", py_momentum, METH_VARARGS, momentum_doc},
-    {"moved_sums", py_moved_sums, METH_VARARGS, moved_sums_doc},
     {"rowpass_momentum", py_rowpass_momentum, METH_VARARGS, rowpass_momentum_doc},
     {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
     {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
