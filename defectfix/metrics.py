@@ -129,9 +129,12 @@ class ReferenceImage:
         When more than this fraction of the test image's values differ, :meth:`compare` takes
         the dense way (the scatter would cost more than the filters); 0: always the dense way
         (exactly :func:`compare`'s values).
+    window_means : (ndarray, ndarray), optional
+        The :attr:`window_means` of a reference made from an equal image (another process's,
+        say): taken instead of filtering the image again. Not checked against it.
     """
 
-    def __init__(self, image: np.ndarray, *, dense_fraction: float = 0.1):
+    def __init__(self, image: np.ndarray, *, dense_fraction: float = 0.1, window_means=None):
         from scipy.ndimage import uniform_filter
 
         self.image = np.asarray(image)
@@ -139,12 +142,24 @@ class ReferenceImage:
             raise ValueError(f"a reference image must have shape (H, W, C) with H, W >= {_WINDOW}, "
                              f"got {self.image.shape}")
         x = self._x = self.image.astype(np.float64)
-        size = (_WINDOW, _WINDOW, 1)  # per channel, as scikit-image's channel_axis does
-        # the same values as scikit-image's per-channel 2-D filters: a size-1 axis is skipped
-        # and each line is filtered alone
-        self._ux = uniform_filter(x, size=size)
-        self._uxx = uniform_filter(x * x, size=size)
+        if window_means is not None:
+            self._ux, self._uxx = (np.asarray(m, dtype=np.float64) for m in window_means)
+            if self._ux.shape != x.shape or self._uxx.shape != x.shape:
+                raise ValueError(f"window means of shapes {self._ux.shape} and {self._uxx.shape} "
+                                 f"for an image of shape {x.shape}")
+        else:
+            size = (_WINDOW, _WINDOW, 1)  # per channel, as scikit-image's channel_axis does
+            # the same values as scikit-image's per-channel 2-D filters: a size-1 axis is skipped
+            # and each line is filtered alone
+            self._ux = uniform_filter(x, size=size)
+            self._uxx = uniform_filter(x * x, size=size)
         self.dense_fraction = float(dense_fraction)
+
+    @property
+    def window_means(self) -> tuple:
+        """The reference's SSIM window means of ``x`` and ``x^2`` (float64, its shape): what
+        depends on the reference alone, for ``ReferenceImage(image, window_means=...)``."""
+        return self._ux, self._uxx
 
     def compare(self, image_test: np.ndarray) -> ImageQuality:
         """PSNR and SSIM of ``image_test`` against the reference (:func:`compare`'s values)."""

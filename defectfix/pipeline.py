@@ -33,6 +33,8 @@ __all__ = [
     "pupil_metrics",
     "centre_pupil",
     "defective_panel",
+    "magnifier_state",
+    "prime_magnifier",
     "solver_operator",
     "check_solver",
     "check_target",
@@ -176,7 +178,7 @@ def _magnifier_reference(view: np.ndarray, height: int, width: int) -> tuple[np.
     :class:`~defectfix.metrics.ReferenceImage`, made once per view content and size."""
     from skimage.transform import resize
 
-    key = (hashlib.sha1(np.ascontiguousarray(view).view(np.uint8)).hexdigest(), view.shape, height, width)
+    key = _magnifier_key(view, height, width)
     with _MAGNIFIER_LOCK:
         if key in _MAGNIFIER_REFERENCES:
             _MAGNIFIER_REFERENCES.move_to_end(key)
@@ -184,11 +186,46 @@ def _magnifier_reference(view: np.ndarray, height: int, width: int) -> tuple[np.
     clean = resize(view, (height, width, 3), anti_aliasing=True).astype(np.float32)
     clean.flags.writeable = False  # shared by every later call
     entry = (clean, ReferenceImage(clean))
+    _keep_magnifier(key, entry)
+    return entry
+
+
+def _magnifier_key(view: np.ndarray, height: int, width: int) -> tuple:
+    return (hashlib.sha1(np.ascontiguousarray(view).view(np.uint8)).hexdigest(), view.shape, height, width)
+
+
+def magnifier_state(view, height: int, width: int) -> dict:
+    """What the magnifier baseline keeps of a view (made here if it is not kept yet): its clean
+    view at ``height x width`` ('clean', float32) and that image's SSIM window means ('ux',
+    'uxx'), for :func:`prime_magnifier` in another process.
+
+    A batch's parent makes it once per view and its workers load it: the resize and the
+    filters cost a worker 0.25-0.35 s for the prototype, reading the arrays back ~20 ms.
+    """
+    clean, reference = _magnifier_reference(as_image(view, name="view"), height, width)
+    ux, uxx = reference.window_means
+    return {"clean": clean, "ux": ux, "uxx": uxx}
+
+
+def prime_magnifier(view, height: int, width: int, state) -> None:
+    """Keep ``state`` (:func:`magnifier_state` of an equal view and size) as this process's
+    magnifier baseline of ``view``, so that no correction of it resizes or filters again.
+    The metrics are the same as without it, bit for bit."""
+    view = as_image(view, name="view")
+    clean = np.array(state["clean"], dtype=np.float32)
+    if clean.shape != (height, width, 3):
+        raise DefectfixError(f"a magnifier state of shape {clean.shape} for a {width} x {height} panel")
+    clean.flags.writeable = False
+    entry = (clean, ReferenceImage(clean, window_means=(state["ux"], state["uxx"])))
+    _keep_magnifier(_magnifier_key(view, height, width), entry)
+
+
+def _keep_magnifier(key: tuple, entry: tuple) -> None:
     with _MAGNIFIER_LOCK:
         _MAGNIFIER_REFERENCES[key] = entry
+        _MAGNIFIER_REFERENCES.move_to_end(key)
         while len(_MAGNIFIER_REFERENCES) > _MAGNIFIER_CACHE_SIZE:
             _MAGNIFIER_REFERENCES.popitem(last=False)
-    return entry
 
 
 def lit_region(projection: Projection, *, threshold: float = 0.99) -> tuple[slice, slice]:

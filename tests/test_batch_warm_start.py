@@ -25,11 +25,21 @@ def test_shared_panels_are_loaded_not_resampled_and_equal_resampling(setup, tmp_
     parent = JobContext(settings, views, str(tmp_path), panels_dir=str(tmp_path))
     worker = dataclasses.replace(parent, _panels={})  # what a pool process unpickles
     parent.share_panels()
-    assert sorted(p.name for p in tmp_path.glob("*.npy")) == ["astronaut.npy", "rocket.npy"]
+    assert sorted(p.name for p in tmp_path.glob("*.np*")) == [
+        "astronaut.magnifier.npz", "astronaut.npy", "rocket.magnifier.npz", "rocket.npy"]
+    import defectfix.pipeline as pipeline
+
+    made = {name: pipeline.magnifier_state(view, 90, 160) for name, view in views.items()}
+    pipeline._MAGNIFIER_REFERENCES.clear()  # as in a fresh worker
     monkeypatch.setattr("defectfix.resample.resample_view", lambda *a, **k: pytest.fail("resampled"))
     for name, view in views.items():
         # the oracle: resample_view itself (the monkeypatch replaced the module attribute only)
         assert np.array_equal(worker.panel(name), resample_view(view, settings.geometry))
+    monkeypatch.setattr("skimage.transform.resize", lambda *a, **k: pytest.fail("resized"))
+    for name, view in views.items():  # primed by panel(): the parent's clean view and means
+        got = pipeline.magnifier_state(view, 90, 160)
+        for key in ("clean", "ux", "uxx"):
+            assert np.array_equal(got[key], made[name][key])
 
 
 def test_a_missing_shared_panel_is_resampled(setup, tmp_path):

@@ -135,3 +135,21 @@ def test_psnr_is_scikit_images_bit_for_bit(shape, noise, seed):
                                                             data_range=1.0)
     with pytest.raises(ValueError, match="shape"):
         psnr(image, test[:, :1] if shape[1] > 1 else np.concatenate([test, test], axis=1))
+
+
+def test_window_means_of_an_equal_reference_give_the_same_comparisons():
+    """A reference built from another's window_means (another process's) compares bit for bit
+    as one that filters the image itself; means of the wrong shape are refused."""
+    rng = np.random.default_rng(7)
+    image = rng.random((20, 30, 3))
+    made = ReferenceImage(image)
+    given = ReferenceImage(image.copy(), window_means=tuple(m.copy() for m in made.window_means))
+    test = image.copy()
+    test[3, 4, 1] = 0.0
+    test[10:12, 20, :] = 1.0
+    assert given.compare(test) == made.compare(test)
+    rows, cols, chans = np.nonzero(test != image)
+    assert given.compare_changes(rows, cols, chans, test[rows, cols, chans]) == made.compare_changes(
+        rows, cols, chans, test[rows, cols, chans])
+    with pytest.raises(ValueError):
+        ReferenceImage(image, window_means=(made.window_means[0][1:], made.window_means[1]))

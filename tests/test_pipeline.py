@@ -276,3 +276,29 @@ def test_cached_retinal_images_are_read_only_and_outlive_no_projection(small_cas
     del projection, result
     gc.collect()
     assert key not in pipeline._VIEW_REFERENCES
+
+
+def test_a_primed_magnifier_baseline_gives_the_same_metrics_bit_for_bit(small_case):
+    """What a batch's parent hands its workers (magnifier_state) primes another process's cache
+    (prime_magnifier): the same clean view and metrics as making them, and nothing is resized."""
+    import defectfix.pipeline as pipeline
+
+    geometry, projection, defects = small_case
+    view = smooth_view()[::-1].copy()  # content no other test has cached
+    state = {k: np.array(v) for k, v in pipeline.magnifier_state(view, 90, 160).items()}
+    made = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+    pipeline._MAGNIFIER_REFERENCES.clear()  # as in a fresh worker
+    pipeline._VIEW_REFERENCES.clear()
+    pipeline.prime_magnifier(view, 90, 160, state)
+    import skimage.transform
+
+    original = skimage.transform.resize
+    try:
+        skimage.transform.resize = lambda *a, **k: pytest.fail("resized although primed")
+        primed = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+    finally:
+        skimage.transform.resize = original
+    assert primed.metrics["magnifier"] == made.metrics["magnifier"]
+    np.testing.assert_array_equal(magnifier_view(view, defects)[0], state["clean"])
+    with pytest.raises(DefectfixError):
+        pipeline.prime_magnifier(view, 45, 80, state)

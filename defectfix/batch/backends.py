@@ -58,44 +58,72 @@ class JobContext:
     #: retinal images, 2.4 MB for the prototype) with its record, so that the parent draws the
     #: report's figures from them (:func:`save_figure`) instead of a worker recomputing them.
     send_retina: bool = False
-    #: A directory the parent fills with every view's m0 (:meth:`share_panels`) while its pool
-    #: processes start: their first job loads it instead of resampling (the lookup's set-up and
-    #: the resampling, 0.2-0.4 s a process).
+    #: A directory the parent fills with what every job of a view needs before its first
+    #: correction (:meth:`share_panels`: m0, and the magnifier baseline's clean view and window
+    #: means) while the workers start: their first job of a view loads it instead of making it
+    #: (the resampler's lookup, the resampling, a resize and two filters: 0.5-0.7 s a process).
     panels_dir: str | None = None
     _panels: dict = field(default_factory=dict, repr=False)
 
     def panel(self, view: str):
         """The view resampled into the panel image m0, once per view and process (loaded from
-        :attr:`panels_dir` where the parent left it there)."""
+        :attr:`panels_dir` where the parent left it, with the view's magnifier baseline)."""
         if view not in self._panels:
-            shared = Path(self.panels_dir) / f"{view}.npy" if self.panels_dir else None
+            shared = self._shared(view)
             if shared is not None and shared.exists():
                 import numpy as np
 
-                self._panels[view] = np.load(shared)
+                from ..pipeline import prime_magnifier
+
+                panel = np.load(shared)
+                magnifier = shared.with_suffix(".magnifier.npz")
+                if magnifier.exists():
+                    with np.load(magnifier) as state:
+                        prime_magnifier(self._corrected_view(view), *panel.shape[:2], state)
+                self._panels[view] = panel
             else:
                 from ..resample import resample_view
 
                 self._panels[view] = resample_view(self.views[view], self.settings.geometry)
         return self._panels[view]
 
+    def _shared(self, view: str) -> Path | None:
+        return Path(self.panels_dir) / f"{view}.npy" if self.panels_dir else None
+
+    def _corrected_view(self, view: str):
+        """The view as the correction sees it (dimmed by the headroom, if any)."""
+        from ..headroom import apply_headroom
+
+        return apply_headroom(self.views[view], self.settings.headroom)
+
     def share_panels(self) -> None:
-        """Resample every view here (kept in this context) and, with :attr:`panels_dir`, write
-        each m0 there for the workers, through a temporary name and a rename: a worker sees a
-        whole file or none (and then resamples itself, to the same values)."""
+        """Make every view's m0 here (kept in this context) and, with :attr:`panels_dir`, write
+        it there for the workers with the view's magnifier baseline
+        (:func:`~defectfix.pipeline.magnifier_state`), each through a temporary name and a
+        rename, m0 last: a worker that finds m0 finds the rest, and one that finds nothing
+        makes it all itself, to the same values."""
         import numpy as np
+
+        from ..pipeline import magnifier_state
 
         for view in self.views:
             try:
                 panel = self.panel(view)
+                if self.panels_dir:
+                    path = self._shared(view)
+                    state = magnifier_state(self._corrected_view(view), *panel.shape[:2])
+                    _write_atomic(path.with_suffix(".magnifier.npz"), lambda tmp: np.savez(tmp, **state))
+                    _write_atomic(path, lambda tmp: np.save(tmp, panel))
             except Exception:  # left to the jobs, which report it as theirs
-                log.debug("view %s not resampled ahead", view, exc_info=True)
-                continue
-            if self.panels_dir:
-                path = Path(self.panels_dir) / f"{view}.npy"
-                tmp = path.with_name(f".{view}{TMP_MARK}{os.getpid()}.npy")
-                np.save(tmp, panel)
-                os.replace(tmp, path)
+                log.debug("view %s not prepared ahead", view, exc_info=True)
+
+
+def _write_atomic(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary file beside ``path``, then rename it into place."""
+    tmp = path.with_name(f".{path.stem}{TMP_MARK}{os.getpid()}{path.suffix}")
+    with open(tmp, "wb") as handle:
+        write(handle)
+    os.replace(tmp, path)
 
 
 def figure_title(panel: str, view: str) -> str:
@@ -286,7 +314,9 @@ def _open(backend: str, context: JobContext, *, jobs: int, workers, scheduler, d
             threads_per_worker=max(1, (os.cpu_count() or 1) // count), prestart=True)
         return pool, None
     if backend == "dask":
-        return executors.DaskExecutor(scheduler, workers=dask_local or 1, wait_for_workers=60), context
+        # the workers take m0 and the rest from panels_dir, as a pool's do (not scattered twice)
+        executor = executors.DaskExecutor(scheduler, workers=dask_local or 1, wait_for_workers=60)
+        return executor, dataclasses.replace(context, _panels={})
     raise DefectfixError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
@@ -323,10 +353,10 @@ def run_jobs(jobs: list, context: JobContext, on_done, *, backend: str = "local"
     DefectfixError
         For an unknown backend, or a Dask scheduler that cannot be reached or has no worker.
     """
-    if backend == "local":
+    if backend in ("local", "dask"):  # (the workers write into out_dir: they see it)
         context.panels_dir = tempfile.mkdtemp(prefix=f".warm{TMP_MARK}", dir=context.out_dir)
-    # m0 of every view, once, while the pool or the cluster starts (this thread mostly waits
-    # for them): kept here, left in the pool's panels_dir, or in the context Dask scatters
+    # every view's m0 and magnifier baseline, once, while the pool or the cluster starts (this
+    # thread mostly waits for them): kept here, and left in panels_dir for the workers
     sharing = threading.Thread(target=context.share_panels, name="defectfix-share-panels", daemon=True)
     sharing.start()
     try:
