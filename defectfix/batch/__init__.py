@@ -9,16 +9,23 @@ A batch is a set of defect maps (one per panel; JSON, CSV or PNG) times a set of
 defects are corrected for that view with :func:`defectfix.pipeline.correct_panel` and written
 with :func:`defectfix.report.write_correction` under ``OUT/panels/<panel>/<view>/``
 (``corrected.png`` 16-bit, ``corrected.npy``, ``metrics.json``). The matplotlib figure of the
-retinal images (``retina.png``) costs more than a job's other files together, so a job draws it
-only with ``BatchSettings(figures=True)`` (``defectfix batch --figures``); otherwise the batch's
-workers draw it after the jobs, in parallel, for the worst panels its report shows: the same
-figure a job would draw.
+retinal images (``retina.png``, drawn at the retinal images' own resolution) costs more than a
+job's other files together, so a job draws it only with ``BatchSettings(figures=True)``
+(``defectfix batch --figures``); otherwise it is drawn after the jobs for the worst panels the
+report shows, the same figure a job would draw: by this process, from the retinal images each
+job sends back with its record (it keeps those of the panels that may still be among the worst,
+and imports matplotlib in a background thread while the jobs run), and by the workers for a
+worst panel resumed from an earlier run.
 
-Each worker process keeps what every job shares: P and its solver operator (transpose, SART
-weights), the view resampled into m0, the resampler's per-geometry lookup and what
-:func:`~defectfix.pipeline.correct_panel` keeps per view and P (the ideal and defect-free
-retinal images, the metrics' reference statistics, the magnifier baseline's clean view); a
-process-pool or local Dask worker runs the solvers' native kernels on its share of the cores.
+The fixed costs of a call are kept off the jobs where they can be: the pool's processes start
+(imports, P from the cache) while this process resamples every view into m0 and makes its
+magnifier baseline (:func:`~defectfix.pipeline.magnifier_state`) once, in a thread, and leaves
+them in a hidden directory under the output that the workers' first job of a view loads (the
+pool's and Dask's alike). Each worker process then keeps what every job shares: P and its
+solver operator (transpose, SART weights), m0 and what :func:`~defectfix.pipeline.correct_panel`
+keeps per view and P (the ideal and defect-free retinal images, the metrics' reference
+statistics, the magnifier baseline's clean view); a process-pool or local Dask worker runs the
+solvers' native kernels on its share of the cores.
 
 Resume
 ------
@@ -39,7 +46,8 @@ cores: P is built (or loaded) once here, which stores it in the projection cache
 worker loads it once from that cache in its initializer. ``'dask'`` runs on a Dask
 distributed cluster (``scheduler='tcp://HOST:PORT'``, or ``dask_local=N`` for a
 ``LocalCluster`` of N single-threaded worker processes): P, the views and the settings are
-scattered to every worker once (``broadcast=True``), never shipped per task. Every job's inputs
+scattered to every worker once (``broadcast=True``), never shipped per task (m0 and the
+magnifier baseline come from the output's hidden directory, as for the pool). Every job's inputs
 (map bytes, view pixels, P) are the same whichever backend runs it, and so are its outputs, bit
 for bit (``tests/test_batch.py`` checks it); only the entries of ``metrics.json`` listed in
 :data:`VOLATILE_METRICS` (wall-clock times, whether P came from the cache) vary from run to run.

@@ -4,11 +4,14 @@ Every backend is an executor of :mod:`defectfix.executors` (the seam the service
 uses too), driven by one loop (:func:`run_jobs`):
 
 - ``'serial'``: :class:`~defectfix.executors.SerialExecutor`, in this process;
-- ``'local'``: :func:`~defectfix.executors.process_pool` sized to the cores; P is built (or
-  loaded) once in the parent, which stores it in the projection cache, and every worker loads it
-  once from that cache in its initializer;
+- ``'local'``: :func:`~defectfix.executors.process_pool` sized to the cores, started at once;
+  P is built (or loaded) once in the parent, which stores it in the projection cache, and every
+  worker loads it once from that cache in its initializer;
 - ``'dask'``: :class:`~defectfix.executors.DaskExecutor` on a scheduler or a local cluster; P,
   the views and the settings are scattered to every worker once, never shipped per job.
+
+For both, the parent makes every view's m0 and magnifier baseline once while the workers start
+and leaves them in :attr:`JobContext.panels_dir` (under the output) for their first job.
 
 Whichever runs it, a job gets the same inputs (map bytes, view pixels, P) and writes the same
 outputs, bit for bit.
