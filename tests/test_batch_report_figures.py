@@ -111,3 +111,29 @@ def test_no_images_are_held_without_report_figures():
     held = _WorstRetinas(0)
     held.add(_Job("p", "v"), object(), [])
     assert not held.has(_Job("p", "v"))
+
+
+@pytest.mark.parametrize("worst", [1, 4, 6])
+def test_figures_drawn_during_the_lot_are_exactly_the_final_worst_panels(worst):
+    """Records arrive in a random order (two views per panel, ties); every figure drawn before
+    the end belongs to the final report (the oracle: worst_records of all records), and once
+    the last record is in, every one of those has been drawn."""
+    rng = random.Random(100 + worst)
+    jobs, outcome = [], {}
+    for panel in range(12):
+        for view in ("a", "b"):
+            job = _Job(f"p{panel:02d}", view)
+            jobs.append(job)
+            outcome[job] = rng.choice([None, 41.0, round(rng.uniform(38, 44), 1)])
+    rng.shuffle(jobs)
+    held, records, drawn = _WorstRetinas(worst, jobs), [], []
+    for job in jobs:
+        record = {"panel": job.panel, "view": job.view, "status": "ok", "psnr_corrected_db": outcome[job]}
+        held.add(job, ("images of", job.panel, job.view), records)
+        records.append(record)
+        held.draw_settled(records, lambda j, seen: drawn.append((j.panel, j.view, seen)))
+    final = {(r["panel"], r["view"]) for r in worst_records(records, worst)}
+    assert len({(p, v) for p, v, _ in drawn}) == len(drawn)  # each once
+    assert {(p, v) for p, v, _ in drawn} == final
+    assert all(seen == ("images of", p, v) for p, v, seen in drawn)
+    assert held.drawn_count == len(final)

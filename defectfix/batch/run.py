@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -133,26 +134,30 @@ def run_batch(
     # may still be among the report's worst: it draws their figures itself at the end, while
     # the workers draw those it lacks (resumed jobs)
     context = JobContext(settings, views, str(out_dir), send_retina=worst > 0 and not settings.figures)
-    retinas = _WorstRetinas(worst)
+    retinas = _WorstRetinas(worst, pending)
+
+    def draw(job, seen) -> None:
+        save_figure(out_dir / job.relative_dir, seen, job)
 
     def on_done(job, record):
         if "timings" in record:
             job_timings[f"{job.panel}/{job.view}"] = {**record.pop("timings"), "worker": record.pop("worker")}
         retinas.add(job, record.pop("retina", None), records)
         records.append(record)
+        retinas.draw_settled(records, draw)  # the lot's tail: figures certain to be in the report
         if record["status"] != "ok":
             log.warning("%s / %s: %s", record["panel"], record["view"], record["error"])
         if progress:
             progress(len(records), total, record)
 
     def after():
-        figure_jobs = _figure_jobs(records, worst, jobs)
+        figure_jobs = [job for job in _figure_jobs(records, worst, jobs) if not retinas.drawn(job)]
         here = [job for job in figure_jobs if retinas.has(job)]
 
         def draw_here() -> int:
             for job in here:
-                save_figure(out_dir / job.relative_dir, retinas.get(job), job)
-            return len(here)
+                draw(job, retinas.get(job))
+            return len(here) + retinas.drawn_count
 
         return [job for job in figure_jobs if not retinas.has(job)], draw_here
 
@@ -212,28 +217,62 @@ class _WorstRetinas:
     the held images are pruned to those whenever they exceed a few times ``worst``: memory stays
     bounded however long the lot. The first ``add`` also starts importing matplotlib in a
     background thread (the figures' cost beyond drawing, ~0.3 s), while the workers are busy.
+
+    Parameters
+    ----------
+    worst : int
+    pending : list of Job
+        The jobs this call runs (each ``add`` is one of them done).
     """
 
-    def __init__(self, worst: int):
+    def __init__(self, worst: int, pending=()):
         self.worst = worst
         self._held: dict = {}
         self._limit = max(4 * worst, 32)
+        self._left = Counter(job.panel for job in pending)  # jobs still to come, per panel
+        self._drawn: set = set()
 
     def add(self, job, seen, records: list) -> None:
+        """``job`` is done (its record not yet in ``records``), ``seen`` its images or None."""
+        self._left[job.panel] -= 1
         if seen is None or self.worst <= 0:
             return
         if not self._held:
             threading.Thread(target=_import_matplotlib, name="defectfix-matplotlib", daemon=True).start()
-        self._held[(job.panel, job.view)] = seen
+        self._held[(job.panel, job.view)] = (job, seen)
         if len(self._held) > self._limit:
             keep = {(r["panel"], r["view"]) for r in worst_records(records, self.worst)} | {(job.panel, job.view)}
             self._held = {key: value for key, value in self._held.items() if key in keep}
+
+    def draw_settled(self, records: list, draw) -> None:
+        """``draw(job, seen)`` now for every held job certain to be in the final report.
+
+        With R jobs still to come, each can take at most one place among the worst, so the
+        first ``worst - R`` of :func:`worst_records` stay among them, as long as no job of
+        their panel is still to come (which could make another view the panel's worst). The
+        lot's last jobs so draw most of the report's figures while the workers finish.
+        """
+        remaining = sum(self._left.values())
+        if self.worst <= 0 or remaining >= self.worst:
+            return
+        for record in worst_records(records, self.worst - remaining):
+            key = (record["panel"], record["view"])
+            if key in self._held and key not in self._drawn and not self._left[record["panel"]]:
+                draw(*self._held[key])
+                self._drawn.add(key)
+
+    @property
+    def drawn_count(self) -> int:
+        return len(self._drawn)
+
+    def drawn(self, job) -> bool:
+        return (job.panel, job.view) in self._drawn
 
     def has(self, job) -> bool:
         return (job.panel, job.view) in self._held
 
     def get(self, job):
-        return self._held[(job.panel, job.view)]
+        return self._held[(job.panel, job.view)][1]
 
 
 def _import_matplotlib() -> None:
