@@ -302,9 +302,10 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "lot); if CPU-bound: workers x 60 / CPU s per panel, what the workers would reach with a core each "
         "on an otherwise idle machine (an estimate: the load of other work moves wall times far more than "
         "CPU times). Outside the span: the whole call's wall time less the jobs' span (pool or cluster start "
-        "and each worker's imports, P, the report); of it the report figures: retina.png of the report's "
-        "6 worst panels after the jobs (drawn by this process from the retinal images the jobs sent back; "
-        "by the workers for resumed jobs; 'before': by the workers, recomputed).",
+        "and each worker's imports, P, the report); of it the report figures: what is left of drawing "
+        "retina.png of the report's 6 worst panels after the last job (drawn by this process from the "
+        "retinal images the jobs send back, each as soon as it is certain to be among the worst, so mostly "
+        "during the lot's tail; 'before': by the workers after the jobs, recomputed).",
         "",
         "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
         "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view in the "
