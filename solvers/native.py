@@ -1346,8 +1346,9 @@ def compact_transpose(matrix, *, workspace: dict | None = None, threads: int = 1
     threads : int
         Threads of the pass (at most :func:`threads`); the same result for any number. Each
         thread reads all of P's entries and handles its share of the columns, so a second
-        thread only pays on an idle machine: on this 2-core shared one the prototype's P took
-        9 to 11 ms on 1 thread and 14 to 19 ms on 2 (load average 3), hence the default 1.
+        thread only pays on an idle machine: on this 2-core shared one one pupil's P of the
+        prototype took 3.0 ms on 1 thread and 4.5 ms on 2 (interleaved, load average 1 to 2),
+        hence the default 1.
 
     Returns
     -------
@@ -1370,7 +1371,7 @@ def compact_transpose(matrix, *, workspace: dict | None = None, threads: int = 1
                               ("columns", n, np.int64), ("t_indptr", n + 1, np.int64),
                               ("indices", nnz, np.int32), ("t_indices", nnz, np.int32),
                               ("t_data", nnz, np.float32), ("row_sums", m, np.float32),
-                              ("col_sums", n, np.float32), ("cursor", n, np.int64)):
+                              ("col_sums", n, np.float32), ("cursor", n, np.int32)):
         ws[name] = _grown(ws.get(name), size, dtype)
     indptr = ws["indptr"][: m + 1]
     np.copyto(indptr, csr.indptr, casting="safe")

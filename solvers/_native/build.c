@@ -563,7 +563,7 @@ static PyObject *py_compact_transpose(PyObject *self, PyObject *args) {
         get_buffer(o[8], &v[8], 1, "t_data", (Py_ssize_t)(nnz * 4)) < 0 ||
         get_buffer(o[9], &v[9], 1, "row_sums", (Py_ssize_t)(M * 4)) < 0 ||
         get_buffer(o[10], &v[10], 1, "col_sums", (Py_ssize_t)(N * 4)) < 0 ||
-        get_buffer(o[11], &v[11], 1, "cursor", (Py_ssize_t)(N * 8)) < 0) {
+        get_buffer(o[11], &v[11], 1, "cursor", (Py_ssize_t)(N * 4)) < 0) {
         release(v, COMPACT_BUFFERS);
         return NULL;
     }
