@@ -17,6 +17,8 @@ import solvers
 from solvers import OperatorError, native
 from solvers.kernels import SARTKernel, SARTWorkspace
 
+from native_helpers import assert_compaction_is_scipys
+
 pytestmark = pytest.mark.skipif(not native.build_available(), reason="native construction kernels not built")
 
 
@@ -92,20 +94,8 @@ def test_compact_transpose_is_scipys(shape, density, long_rows, nthreads):
     P = _matrix(*shape, density, 3, long_rows=long_rows)
     P.has_canonical_format = True
     ct = native.compact_transpose(P, threads=nthreads)
-    columns = np.flatnonzero(np.bincount(P.indices, minlength=P.shape[1]) > 0)
-    np.testing.assert_array_equal(ct.columns, columns)
-    reduced = sp.csr_array(P[:, columns])
-    reduced.sort_indices()
-    np.testing.assert_array_equal(ct.indptr, P.indptr)
-    np.testing.assert_array_equal(ct.indices, reduced.indices)
-    np.testing.assert_array_equal(ct.data, reduced.data)
-    transposed = sp.csr_array(reduced.T)
-    np.testing.assert_array_equal(ct.t_indptr, transposed.indptr)
-    np.testing.assert_array_equal(ct.t_indices, transposed.indices)
-    np.testing.assert_array_equal(ct.t_data, transposed.data)
-    # bit for bit what SparseOperator.row_sums / col_sums (scipy) give, SART's weights' input
-    np.testing.assert_array_equal(ct.row_sums, P.sum(axis=1).astype(np.float32))
-    np.testing.assert_array_equal(ct.col_sums, transposed.sum(axis=1).astype(np.float32))
+    assert_compaction_is_scipys(ct, P)
+    reduced = sp.csr_array(P[:, ct.columns])
     op = ct.native_operator()
     x = np.random.default_rng(0).random((ct.n_used, 3), dtype=np.float32)
     np.testing.assert_allclose(op.matvec(x), reduced @ x, rtol=1e-5, atol=1e-6)

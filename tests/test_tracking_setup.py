@@ -12,6 +12,8 @@ from solvers import native
 from solvers.kernels import SARTWorkspace
 from solvers.sart import reciprocal_weights
 
+from native_helpers import assert_compaction_is_scipys
+
 pytestmark = pytest.mark.skipif(not native.build_available(), reason="native construction kernels not built")
 
 
@@ -40,17 +42,7 @@ def _clustered_matrix(m, n, seed, *, runs=40):
 def test_compaction_of_clustered_columns_is_scipys(shape, seed, nthreads):
     P = _clustered_matrix(*shape, seed, runs=min(40, shape[1] // 30 + 2))
     ct = native.compact_transpose(P, threads=nthreads)
-    columns = np.unique(P.indices)
-    np.testing.assert_array_equal(ct.columns, columns)
-    reduced = sp.csr_array(P[:, columns])
-    reduced.sort_indices()
-    np.testing.assert_array_equal(ct.indices, reduced.indices)
-    transposed = sp.csr_array(reduced.T)
-    np.testing.assert_array_equal(ct.t_indptr, transposed.indptr)
-    np.testing.assert_array_equal(ct.t_indices, transposed.indices)
-    np.testing.assert_array_equal(ct.t_data, transposed.data)
-    np.testing.assert_array_equal(ct.row_sums, P.sum(axis=1).astype(np.float32))
-    np.testing.assert_array_equal(ct.col_sums, transposed.sum(axis=1).astype(np.float32))
+    assert_compaction_is_scipys(ct, P)
 
 
 def test_compaction_reuses_buffers_holding_an_earlier_matrix():
