@@ -718,8 +718,10 @@ def _profile(results: dict) -> list[str]:
         pg = kernel.get((problem, PG_API))
         if pg:
             parts.append(f"; an iteration of pg costs {pg['ms']:.2f} ms ({pg['x_floor']:.2f}x the SART floor, "
-                         f"{pg['ms'] / fused['ms']:.2f}x the fused SART step): the same two passes plus the momentum "
-                         "of the iterate and of the residual, and the change and restart sums")
+                         f"{pg['ms'] / fused['ms']:.2f}x the fused SART step): the same two passes, the iterate's "
+                         "momentum and the change and restart sums inside the column pass, and the residual's "
+                         "momentum in the row pass (a read and a write of the previous residual per row); its solve "
+                         "takes the final objective and KKT residual from the plan's residual (one P^T pass)")
         if solve:
             its = solve["ms"] / fused["ms"]
             parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (= {its:.1f} fused steps: the projected "
