@@ -309,8 +309,9 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "",
         "P (shared): the parent's P (loaded from the cache the first trace filled), the Dask scatter and "
         "each worker's one-time load and operator set-up, divided by the panels. Resample: once per view in the "
-        "parent while the pool starts (the workers load that m0, Dask gets it in the context it scatters; "
-        "'before': once per view and worker process), as the workers measure it, spread over their jobs. Solve: the whole `solvers.solve` call; iterations: its "
+        "parent while the pool or the cluster starts (the workers load that m0, and the magnifier baseline, "
+        "from a file under the output; 'before': once per view and worker process), as the workers measure "
+        "it, spread over their jobs. Solve: the whole `solvers.solve` call; iterations: its "
         "iterations without the per-solve set-up (problem checks, compaction, the final objective and KKT "
         "residual). Retina + metrics: the rest of `correct_panel` (retinal images, PSNR / SSIM over the lit "
         "region, the magnifier baseline; what does not depend on the defects is kept per view and P). Outputs: "
