@@ -102,7 +102,7 @@ def test_held_retinas_stay_bounded_and_keep_every_final_worst_panel(worst):
         held.add(job, object() if record["status"] == "ok" else None, seen)
         seen.append(record)
         peak = max(peak, len(held._held))
-    assert peak <= max(4 * worst, 32) + 1
+    assert peak <= 2 * worst + 8 + 1
     for record in worst_records(records, worst):
         assert held.has(_Job(record["panel"], record["view"]))
 
@@ -137,3 +137,15 @@ def test_figures_drawn_during_the_lot_are_exactly_the_final_worst_panels(worst):
     assert {(p, v) for p, v, _ in drawn} == final
     assert all(seen == ("images of", p, v) for p, v, seen in drawn)
     assert held.drawn_count == len(final)
+
+
+def test_a_report_of_very_many_figures_is_drawn_by_the_workers(lot, tmp_path, monkeypatch):
+    """Beyond MAX_HELD_FIGURES the jobs send no images (the parent would hold them all): the
+    workers recompute and draw the figures, the same bytes."""
+    import defectfix.batch.run as run
+
+    fresh = run_batch(lot["maps"], lot["views"], tmp_path / "held", lot["settings"], backend="serial", worst=3)
+    monkeypatch.setattr(run, "MAX_HELD_FIGURES", 2)
+    drawn = run_batch(lot["maps"], lot["views"], tmp_path / "workers", lot["settings"], backend="serial", worst=3)
+    assert drawn.timings["report_figures"] == fresh.timings["report_figures"] == 3
+    assert _figures(tmp_path / "workers") == _figures(tmp_path / "held")

@@ -28,6 +28,11 @@ __all__ = ["run_batch"]
 
 log = logging.getLogger(__name__)
 
+#: Up to this many report figures (``worst``), the parent draws them from the retinal images the
+#: jobs send back and holds those of at most ``2 * worst + 8`` jobs at a time (2.4 MB each for
+#: the prototype); a larger report has its figures recomputed and drawn by the workers.
+MAX_HELD_FIGURES = 32
+
 
 def run_batch(
     maps,
@@ -131,10 +136,12 @@ def run_batch(
 
     info, job_timings, build_seconds = {"workers": None, "ship_seconds": 0.0}, {}, 0.0
     # the jobs send their retinal images back, and this process keeps those of the panels that
-    # may still be among the report's worst: it draws their figures itself at the end, while
-    # the workers draw those it lacks (resumed jobs)
-    context = JobContext(settings, views, str(out_dir), send_retina=worst > 0 and not settings.figures)
-    retinas = _WorstRetinas(worst, pending)
+    # may still be among the report's worst: it draws each figure once it is certain to be in
+    # the report (mostly during the lot's tail); the workers draw those it lacks (resumed jobs)
+    # (not for a report of very many figures: the parent would hold all their images)
+    send = 0 < worst <= MAX_HELD_FIGURES and not settings.figures
+    context = JobContext(settings, views, str(out_dir), send_retina=send)
+    retinas = _WorstRetinas(worst if send else 0, pending)
 
     def draw(job, seen) -> None:
         save_figure(out_dir / job.relative_dir, seen, job)
@@ -214,7 +221,7 @@ class _WorstRetinas:
 
     A job that has dropped out of :func:`worst_records` of the records so far never comes back
     (later records can only push it further down, or replace it as its panel's worst view), so
-    the held images are pruned to those whenever they exceed a few times ``worst``: memory stays
+    the held images are pruned to those whenever they exceed ``2 * worst + 8``: memory stays
     bounded however long the lot. The first ``add`` also starts importing matplotlib in a
     background thread (the figures' cost beyond drawing, ~0.3 s), while the workers are busy.
 
@@ -228,7 +235,7 @@ class _WorstRetinas:
     def __init__(self, worst: int, pending=()):
         self.worst = worst
         self._held: dict = {}
-        self._limit = max(4 * worst, 32)
+        self._limit = 2 * worst + 8
         self._left = Counter(job.panel for job in pending)  # jobs still to come, per panel
         self._drawn: set = set()
 
