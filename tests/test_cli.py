@@ -201,3 +201,22 @@ def test_package_modules_import_no_circle(package):
 
     for name in names:
         visit(name)
+
+
+def test_bench_batch_takes_several_lot_sizes(tmp_path):
+    import csv
+
+    run("bench", "batch", "--small", "--panels", "1,2", "--rounds", 1, "--out", tmp_path)
+    with open(tmp_path / "batch.csv") as f:
+        rows = list(csv.DictReader(f))
+    pooled = {(r["panels"], r["backend"]) for r in rows if r["backend"].startswith("process pool (2)")}
+    assert pooled == {("1", "process pool (2)"), ("2", "process pool (2)")}
+
+
+@pytest.mark.parametrize("panels", ["0", "16,x", ""])
+def test_bench_batch_refuses_bad_lot_sizes_in_one_line(tmp_path, panels):
+    proc = run("bench", "batch", "--panels", panels, "--out", tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--panels takes positive integers" in lines[0], proc.stderr
+    assert not (tmp_path / "batch.csv").exists()

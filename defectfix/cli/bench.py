@@ -64,9 +64,22 @@ def accuracy(
     typer.echo(f"wrote {', '.join(str(p) for p in result['paths'].values())} in {result['seconds']:.0f} s")
 
 
+def _lot_sizes(text: str) -> list[int]:
+    """``--panels`` of ``bench batch``: one or more comma-separated positive integers."""
+    from ..errors import DefectfixError
+
+    try:
+        sizes = [int(part) for part in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise DefectfixError(f"--panels takes positive integers separated by commas (e.g. 16,48), got {text!r}")
+    return sizes
+
+
 def batch(
-    panels: int = typer.Option(16, min=1, help="Panels in the lot (enough that worker start-up does not "
-                                               "dominate)."),
+    panels: str = typer.Option("16", help="Panels in the lot, or a comma-separated list of lot sizes run "
+                                          "one after the other (e.g. 16,48)."),
     iterations: int = typer.Option(30, min=1, help="SART iterations."),
     rounds: int = typer.Option(2, min=1, help="Interleaved rounds; each backend's fastest is kept."),
     small: bool = typer.Option(False, "--small", help="A 160 x 90 panel instead of the prototype (seconds)."),
@@ -81,11 +94,12 @@ def batch(
     from ..bench.batch import run_batch_benchmark
     from ..optics import DisplayGeometry
 
+    sizes = _lot_sizes(panels)
     geometry = DisplayGeometry.prototype()
     if small:
         geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
     out_dir = _results_dir(out)
-    run_batch_benchmark(out_dir, panels=panels, iterations=iterations, geometry=geometry, rounds=rounds,
+    run_batch_benchmark(out_dir, panels=sizes, iterations=iterations, geometry=geometry, rounds=rounds,
                         baseline=baseline, notes=tuple(note or ()),
                         progress=lambda name: typer.echo(f"running {name} ...", err=True))
     typer.echo((Path(out_dir) / "batch.md").read_text())
