@@ -135,6 +135,27 @@ def test_fused_step_equals_the_numpy_path(channels, preconditioner, isa, nthread
 
 
 @needs_native
+@pytest.mark.parametrize("restart", ["function", None])
+def test_fused_step_equals_the_numpy_path_for_every_restart_rule(restart, isa):
+    # 'function' decides after the row pass (the residual's momentum is a pass of its own);
+    # None never restarts (the next momentum is known before the row pass). 60 iterations: near
+    # convergence float32 rounding can move a function restart by one iteration.
+    P, target, mask, values = _problem(16, m=400, n=300)
+    runs = {}
+    for backend in ("native", "scipy"):
+        problem = Problem(SparseOperator(P, backend=backend), target, mask, values)
+        runs[backend] = solvers.solve(problem, "pg", max_iter=60, tol=0.0, restart=restart)
+    fused, plain = runs["native"], runs["scipy"]
+    assert fused.state.plan is not None and plain.state.plan is None
+    np.testing.assert_allclose(fused.x, plain.x, atol=2e-5)
+    np.testing.assert_allclose([h["objective"] for h in fused.history],
+                               [h["objective"] for h in plain.history], rtol=1e-4)
+    assert fused.info["restarts"] == plain.info["restarts"]
+    if restart is None:
+        assert fused.info["restarts"] == 0
+
+
+@needs_native
 def test_fused_results_are_bit_identical_across_thread_counts():
     P, target, mask, values = _problem(5, m=3000, n=2500, density=0.01)
     out = []
