@@ -150,8 +150,10 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind) {
-    (void)ldy; /* implied by kind: 4 (padded) or nc */
+                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind,
+                                const int momentum) {
+    (void)ldy; /* implied by kind: 4 (padded) or nc; momentum: x_prev given (compile-time, so that
+                * SART's pass has no momentum work in its loop) */
     double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
@@ -164,12 +166,12 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
         float *xn = x + n * ldx;
         const float s = step[n];
         const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
-        float *xp = x_prev ? x_prev + n * ldx : NULL;
+        float *xp = momentum ? x_prev + n * ldx : NULL;
         for (int c = 0; c < nc; c++) {
             const float old = xn[c];
             /* the extrapolated point, as NumPy's delta = beta (x - x_prev); x + delta */
-            const float delta = xp ? beta * (old - xp[c]) : 0.0f;
-            const float start = xp ? old + delta : old;
+            const float delta = momentum ? beta * (old - xp[c]) : 0.0f;
+            const float start = momentum ? old + delta : old;
             float v = start - s * g[c];
             /* np.clip order: maximum with lower, then minimum with upper; NaN propagates */
             const float l = lower ? lower[n * ldlo + c] : lo;
@@ -177,17 +179,30 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
             v = v < l ? l : v;
             v = v > u ? u : v;
             if (fixed & (1u << c)) v = fixed_values[n * ldfv + c];
-            if (xp) xp[c] = old;
+            if (momentum) xp[c] = old;
             xn[c] = v;
             const double dv = (double)v - (double)old;
             diff_sq += dv * dv;
             old_sq += (double)old * (double)old;
-            dot += (double)delta * dv;
+            if (momentum) dot += (double)delta * dv;
         }
     }
     sums[0] += diff_sq;
     sums[1] += old_sq;
     sums[2] += dot;
+}
+
+NATIVE_INLINE void colpass_kind(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y,
+                                int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
+                                const float *lower, int64_t ldlo, float hi, const float *upper,
+                                int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
+                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind) {
+    if (x_prev)
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, kind, 1);
+    else
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, kind, 0);
 }
 
 static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
@@ -196,19 +211,19 @@ static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const f
                     const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums) {
     switch (ldy == 4 ? 4 : nc) {
     case 1:
-        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, x_prev, beta, sums, 1);
         break;
     case 2:
-        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, x_prev, beta, sums, 2);
         break;
     case 3:
-        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, x_prev, beta, sums, 3);
         break;
     default:
-        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
                      fixed_values, ldfv, x_prev, beta, sums, 4);
     }
 }
