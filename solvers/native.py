@@ -1030,11 +1030,15 @@ class ProjectedGradientPlan(SARTPlan):
             self._pending_beta = following_beta
         return self._stepped(diff_sq, old_sq, sq)
 
+    def _residual_buffer(self) -> np.ndarray:
+        """The padded buffer holding ``P x - r`` of the current iterate: ``y``, or ``y_prev``
+        once a step has extrapolated ``y`` for the next one."""
+        return self._y if self._pending_beta is None else self._y_prev
+
     def view_residual(self) -> np.ndarray:
         """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
         float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
-        buffer = self._y if self._pending_beta is None else self._y_prev
-        view = buffer[:, : self.n_channels]
+        view = self._residual_buffer()[:, : self.n_channels]
         view.flags.writeable = False
         return view
 
@@ -1046,8 +1050,7 @@ class ProjectedGradientPlan(SARTPlan):
         pt = self.operator._transposed("ProjectedGradientPlan.gradient")
         n, c = self.shape
         out = np.zeros((n, self._ld), dtype=np.float32)
-        buffer = self._y if self._pending_beta is None else self._y_prev
-        pt.rowpass(c, buffer, self._ld, y=out, ldy=self._ld)
+        pt.rowpass(c, self._residual_buffer(), self._ld, y=out, ldy=self._ld)
         return out[:, :c].copy()
 
 
