@@ -1009,7 +1009,7 @@ class ProjectedGradientPlan(SARTPlan):
         beta = float(beta)
         pending, self._pending_beta = self._pending_beta, None
         if pending is None:  # y <- P y_k - r (y_prev <- P x_k - r)
-            _kernels.momentum(self._y, self._y_prev, None, beta)
+            _kernels.momentum(self._y, self._y_prev, beta)
         elif pending != beta:
             self.objective = None  # the residual buffers hold another extrapolation
             raise OperatorError(f"ProjectedGradientPlan.step: the previous step prepared momentum "

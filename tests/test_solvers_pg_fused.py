@@ -212,16 +212,13 @@ def test_momentum_kernel_is_numpys_float32_arithmetic(n, beta, nthreads):
 
     rng = np.random.default_rng(n)
     a, a_prev = rng.random(n, dtype=np.float32), rng.random(n, dtype=np.float32)
-    delta = np.empty_like(a)
-    expected_delta = (a - a_prev) * np.float32(beta)
-    expected_a = a + expected_delta
+    expected_a = a + (a - a_prev) * np.float32(beta)
     expected_prev = a.copy()
-    _kernels.momentum(a, a_prev, delta, beta)
-    np.testing.assert_array_equal(delta, expected_delta)
+    _kernels.momentum(a, a_prev, beta)
     np.testing.assert_array_equal(a, expected_a)
     np.testing.assert_array_equal(a_prev, expected_prev)
     b = expected_prev.copy()
-    _kernels.momentum(b, a_prev.copy(), None, beta)  # no delta wanted
+    _kernels.momentum(b, a_prev.copy(), beta)
     np.testing.assert_array_equal(b, expected_prev)  # a == a_prev: nothing moves
 
 

@@ -115,20 +115,19 @@ static int check_csr(Py_buffer *indptr, Py_buffer *indices, Py_buffer *data, int
 
 /* ------------------------------------------------------------------------------ drivers */
 
-/* The momentum of the accelerated projected gradient (native.ProjectedGradientPlan) on flat
- * float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (partial sums per block, added in
- * order: bit-identical for any thread count). Same operations, in the same order, as NumPy's
- * delta = a - a_prev; delta *= beta; a += delta. */
+/* The momentum of the accelerated projected gradient's residuals (native.ProjectedGradientPlan)
+ * on flat float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (bit-identical for any thread
+ * count). Same operations, in the same order, as NumPy's delta = a - a_prev; delta *= beta;
+ * a += delta. */
 #define NATIVE_VBLOCK 8192
 #define NATIVE_MIN_PARALLEL_FLOATS (1 << 17)
 
-static void momentum_block(float *a, float *a_prev, float *delta, float beta, int64_t i0, int64_t i1) {
+static void momentum_block(float *a, float *a_prev, float beta, int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; i++) {
         const float ai = a[i];
         const float di = beta * (ai - a_prev[i]);
         a_prev[i] = ai;
         a[i] = ai + di;
-        if (delta) delta[i] = di;
     }
 }
 
@@ -209,7 +208,7 @@ static double rowpass_block_then(const rowpass_args *rp, const row_momentum *mom
     const double sq = rowpass_block(rp, b);
     if (mom) {
         const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < rp->rows ? r0 + NATIVE_BLOCK : rp->rows;
-        momentum_block(mom->a, mom->a_prev, NULL, mom->beta, r0 * mom->ld, r1 * mom->ld);
+        momentum_block(mom->a, mom->a_prev, mom->beta, r0 * mom->ld, r1 * mom->ld);
     }
     return sq;
 }
@@ -473,24 +472,23 @@ static int vector_buffers(PyObject **objs, Py_buffer *v, int count, const int *w
 }
 
 PyDoc_STRVAR(momentum_doc,
-             "momentum(a, a_prev, delta, beta) -> None\n\n"
-             "Flat float32 buffers of one length, in place: delta = beta (a - a_prev); a_prev = a; a += delta "
-             "(delta may be None).");
+             "momentum(a, a_prev, beta) -> None\n\n"
+             "Flat float32 buffers of one length, in place: delta = beta (a - a_prev); a_prev = a; a += delta.");
 
 static PyObject *py_momentum(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *objs[3];
+    PyObject *objs[2];
     double beta;
-    if (!PyArg_ParseTuple(args, "OOOd", &objs[0], &objs[1], &objs[2], &beta)) return NULL;
-    Py_buffer v[3];
-    static const int writable[3] = {1, 1, 1}, optional[3] = {0, 0, 1};
-    static const char *const names[3] = {"a", "a_prev", "delta"};
+    if (!PyArg_ParseTuple(args, "OOd", &objs[0], &objs[1], &beta)) return NULL;
+    Py_buffer v[2];
+    static const int writable[2] = {1, 1}, optional[2] = {0, 0};
+    static const char *const names[2] = {"a", "a_prev"};
     int64_t n;
-    if (vector_buffers(objs, v, 3, writable, optional, names, &n) < 0) {
-        release(v, 3);
+    if (vector_buffers(objs, v, 2, writable, optional, names, &n) < 0) {
+        release(v, 2);
         return NULL;
     }
-    float *a = (float *)v[0].buf, *ap = (float *)v[1].buf, *d = (float *)v[2].buf;
+    float *a = (float *)v[0].buf, *ap = (float *)v[1].buf;
     const float b = (float)beta;
     const int64_t blocks = (n + NATIVE_VBLOCK - 1) / NATIVE_VBLOCK;
     const int threads = vector_threads(n);
@@ -500,15 +498,15 @@ static PyObject *py_momentum(PyObject *self, PyObject *args) {
         g_omp_used = 1;
 #pragma omp parallel for num_threads(threads) schedule(static)
         for (int64_t k = 0; k < blocks; k++)
-            momentum_block(a, ap, d, b, k * NATIVE_VBLOCK, vblock_end(k, n));
+            momentum_block(a, ap, b, k * NATIVE_VBLOCK, vblock_end(k, n));
     } else
 #endif
     {
         (void)threads;
-        momentum_block(a, ap, d, b, 0, n);
+        momentum_block(a, ap, b, 0, n);
     }
     Py_END_ALLOW_THREADS
-    release(v, 3);
+    release(v, 2);
     Py_RETURN_NONE;
 }
 
