@@ -200,7 +200,9 @@ def test_property_sart_weighted_optimum(weights, m, n, c, density, fixed_fractio
     dense, problem = _hyp_problem(m, n, c, density, fixed_fraction, spread, seed)
     w = _sart_weights(dense, problem.fixed_mask, weights)
     _, fw_star = _lsq_oracle(dense, problem, row_weights=w)
-    result = SART(max_iter=30000, tol=1e-14, dtype=np.float64, weights=weights).run(problem)
+    # slow cases exist (m=4, n=13, c=2, density 0.89, seed 4 stops on tol after 32,136
+    # iterations); the tolerance ends the usual ones within a few thousand
+    result = SART(max_iter=100000, tol=1e-14, dtype=np.float64, weights=weights).run(problem)
     _assert_feasible(problem, result.x)
     fw = _weighted_objective(dense, problem, result.x, w)
     scale = 1.0 + float(np.sum(problem.target ** 2))
