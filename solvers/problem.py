@@ -32,12 +32,22 @@ def _as_columns(a, rows: int, name: str, expect: str) -> np.ndarray:
     return a
 
 
+def _stored_dtype(a: np.ndarray) -> np.dtype:
+    """float32 for a float32 array, else float64: how a problem stores a target or fixed values.
+
+    A float32 array is kept in float32 (every value is exact in float64, so float64 work upcasts
+    it losslessly), which spares a float64 copy of panel and retina size and its float32 cast.
+    """
+    return np.dtype(np.float32) if a.dtype == np.float32 else np.dtype(np.float64)
+
+
 def _checked_target(target, m: int, n: int) -> np.ndarray:
-    """``target`` as a new float64 (m, C) array, or a ProblemError naming what is wrong."""
+    """``target`` as a new (m, C) array (float32 for float32, else float64), or a ProblemError
+    naming what is wrong."""
     target = _as_columns(target, m, "target", f"({m}, C) or ({m},) for P of shape {(m, n)}")
     if not np.issubdtype(target.dtype, np.number):
         raise ProblemError(f"target must be numeric, got dtype {target.dtype}")
-    target = np.array(target, dtype=np.float64)
+    target = np.array(target, dtype=_stored_dtype(target))
     if not np.all(np.isfinite(target)):
         raise ProblemError("target contains NaN or infinite values")
     return target
@@ -88,7 +98,10 @@ class Problem:
 
     Notes
     -----
-    Arrays are copied and stored read-only (float64 for target, values and array bounds).
+    Arrays are copied and stored read-only: the target and the fixed values in float32 when
+    given in float32 (a solver in float32 then uses them without a cast copy), else in float64;
+    array bounds in float64. Evaluations (:meth:`residual`, :meth:`objective`, ...) are float64
+    either way.
     ``D`` of the seed is the L x N selection matrix of the fixed entries; a mask is the same
     information per channel.
 
@@ -143,7 +156,7 @@ class Problem:
                 )
             # only the fixed entries are read: convert and check those, not a panel of them
             fixed = np.asarray(values[mask], dtype=np.float64)
-            values = np.zeros((n, c))
+            values = np.zeros((n, c), dtype=_stored_dtype(values))
             values[mask] = fixed
 
         lower = self._bound(self.lower, "lower", n, c)
