@@ -220,7 +220,10 @@ def cached_plan(problem, key, build: Callable[[], Any]) -> tuple[Any, threading.
 
     Inside :meth:`IterativeSolver.run` the plan's lock is held until the run ends; outside
     (``init_state``) the state keeps the plan for itself. ``key`` names the solver settings the
-    plan depends on.
+    plan depends on. A problem keeps one plan: caching a plan for other settings drops the
+    plans no run holds (a plan's padded buffers are several retina-sized vectors, so SART and
+    pg alternating on one eye box would otherwise keep both sets; rebuilding one is a few
+    copies, no product).
     """
     in_run = getattr(_RUNS, "depth", 0) > 0
     try:
@@ -231,6 +234,8 @@ def cached_plan(problem, key, build: Callable[[], Any]) -> tuple[Any, threading.
     if cached is not None and cached[1].acquire(blocking=False):
         plan, lock = cached
     else:
+        for other in [k for k, (_, held) in per_problem.items() if k != key and not held.locked()]:
+            del per_problem[other]  # before build(), so the peak holds one plan's buffers
         plan = build()
         lock = threading.Lock()
         lock.acquire()

@@ -176,6 +176,23 @@ def test_a_fused_solver_reuses_the_plan_of_a_problem_and_a_continued_result_is_e
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels not built")
+def test_a_problem_keeps_one_plan_and_alternating_solvers_stay_exact():
+    from solvers.base import _PLAN_CACHE
+
+    problem = _fused_problem(seed=6)
+    sart = solvers.solve(problem, "sart", max_iter=8, tol=0.0)
+    pg = solvers.solve(problem, "pg", max_iter=8, tol=0.0)
+    (restricted,) = [p for p in _PLAN_CACHE.keys() if p.target is problem.target]
+    plans = _PLAN_CACHE[restricted]
+    assert len(plans) == 1 and next(iter(plans.values()))[0] is pg.state.plan  # SART's dropped
+    # each solver rebuilds its plan and gives what it gave before; a continuation stays exact
+    np.testing.assert_array_equal(solvers.solve(problem, "sart", max_iter=8, tol=0.0).x, sart.x)
+    assert len(plans) == 1
+    resumed = solvers.solve(problem, "pg", x0=pg, max_iter=4, tol=0.0)
+    np.testing.assert_array_equal(resumed.x, solvers.solve(problem, "pg", max_iter=12, tol=0.0).x)
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
 @pytest.mark.parametrize("method", ["sart", "pg"])
 def test_a_solve_while_another_holds_the_plan_gets_its_own(method):
     problem = _fused_problem(seed=5)
