@@ -43,6 +43,11 @@ __all__ = [
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
+#: Bytes a solve keeps per column of P that compaction drops (four padded float32 vectors).
+SPARED_BYTES_PER_COLUMN = 64
+#: Below this a compaction's copy of the column indices is made whatever it spares.
+COPY_ALWAYS_BYTES = 32 * 2**20
+
 # operator -> (columns or None, reduced operator, dropped columns or None); entries vanish with
 # their operator.
 _COLUMN_CACHE: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
@@ -110,6 +115,26 @@ class ColumnCompaction:
         """The columns that some stored entry of ``csr`` reaches (an explicit zero counts)."""
         n = int(csr.shape[1])
         return cls(np.flatnonzero(np.bincount(csr.indices, minlength=n) > 0), n)
+
+    @classmethod
+    def for_solving(cls, csr: sp.csr_array) -> "ColumnCompaction":
+        """The compaction a solver should iterate on: :meth:`of` ``csr``, unless it costs more
+        memory than it spares (then every column is kept).
+
+        Compacting copies the column indices (:meth:`compact`, ``indices.itemsize`` bytes per
+        entry) to spare the vectors of the dropped columns (about :data:`SPARED_BYTES_PER_COLUMN`
+        per dropped column: a solve's padded iterate, previous iterate, fixed values and start).
+        Where the copy is both over :data:`COPY_ALWAYS_BYTES` and more than it spares (an eye box
+        of many pupils reaches most of the panel: 57 M entries, 230 MB of indices, to drop 40 %
+        of 0.9 M columns), the solvers iterate on all columns; the unreached ones have a zero
+        gradient and weight and keep their start, so the iterates are the same.
+        """
+        compaction = cls.of(csr)
+        copy = int(csr.nnz) * csr.indices.itemsize
+        spared = (compaction.n_columns - compaction.n_used) * SPARED_BYTES_PER_COLUMN
+        if copy > max(COPY_ALWAYS_BYTES, spared):
+            return cls.identity(compaction.n_columns)
+        return compaction
 
     @property
     def n_used(self) -> int:

@@ -149,7 +149,8 @@ class SparseOperator(LinearOperator):
         native kernels when built, else torch, else scipy; ``SOLVERS_BACKEND`` or
         :func:`solvers.set_backend` choose explicitly).
     compact : bool, optional
-        Whether :meth:`compacted` may drop the columns no row reaches (default True).
+        Whether :meth:`compacted` may drop the columns no row reaches (default True: where it spares
+        more memory than it costs, :meth:`~solvers.compaction.ColumnCompaction.for_solving`).
 
     Raises
     ------
@@ -240,9 +241,11 @@ class SparseOperator(LinearOperator):
 
     @property
     def compaction(self) -> ColumnCompaction:
-        """Which columns some row reaches (all of them with ``compact=False``)."""
+        """The columns the solvers iterate on: those some row reaches, or all of them with
+        ``compact=False`` or where compacting costs more memory than it spares
+        (:meth:`~solvers.compaction.ColumnCompaction.for_solving`)."""
         if self._compaction is None:
-            self._compaction = ColumnCompaction.of(self._csr)
+            self._compaction = ColumnCompaction.for_solving(self._csr)
         return self._compaction
 
     def _transpose(self) -> sp.csr_array:
@@ -344,7 +347,7 @@ class SparseOperator(LinearOperator):
         ndarray, shape (M,), dtype ``self.dtype``
             Accumulated in float64, then cast.
         """
-        return self._csr.sum(axis=1, dtype=np.float64).astype(self.dtype)
+        return _row_sums(self._csr, self.dtype)
 
     def col_sums(self) -> np.ndarray:
         """Sum of each column, ``sum_m P_mn`` (0 for a column no row reaches).
@@ -354,11 +357,32 @@ class SparseOperator(LinearOperator):
         ndarray, shape (N,), dtype ``self.dtype``
             Accumulated in float64, then cast.
         """
-        return self._transpose().sum(axis=1, dtype=np.float64).astype(self.dtype)
+        return _row_sums(self._transpose(), self.dtype)
 
     def __repr__(self) -> str:
         return (f"<{type(self).__name__} shape={self.shape} dtype={self.dtype} "
                 f"backend={self._backend.name!r}>")
+
+
+_ROW_SUM_ENTRIES = 1 << 20  # entries per block of _row_sums
+
+
+def _row_sums(csr: sp.csr_array, dtype) -> np.ndarray:
+    """``csr.sum(axis=1)`` accumulated in float64 and cast to ``dtype``, a block of rows at a time
+    (the same sums: each row's is its own; the float64 temporaries stay a block's, not a retina's
+    or the whole matrix's)."""
+    m = csr.shape[0]
+    out = np.empty(m, dtype=dtype)
+    indptr = csr.indptr
+    # row blocks of about _ROW_SUM_ENTRIES entries (a longer row is a block of its own)
+    cuts = np.searchsorted(indptr, np.arange(_ROW_SUM_ENTRIES, int(indptr[-1]), _ROW_SUM_ENTRIES))
+    bounds = np.unique(np.concatenate([[0], np.minimum(cuts, m), [m]]))
+    for start, stop in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        lo, hi = int(indptr[start]), int(indptr[stop])
+        block = sp.csr_array((csr.data[lo:hi], csr.indices[lo:hi], indptr[start:stop + 1] - lo),
+                             shape=(stop - start, csr.shape[1]))
+        out[start:stop] = block.sum(axis=1, dtype=np.float64)
+    return out
 
 
 class TorchCSROperator(SparseOperator):

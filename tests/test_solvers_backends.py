@@ -169,6 +169,39 @@ def test_compacted_operator_shares_the_arrays_and_equals_scipy(dtype):
     assert SparseOperator(matrix, compact=False).compacted()[1].is_identity
 
 
+def test_compaction_is_skipped_where_the_index_copy_costs_more_than_it_spares(monkeypatch):
+    from solvers import compaction as compaction_module
+    from solvers.compaction import SPARED_BYTES_PER_COLUMN, ColumnCompaction
+
+    rng = np.random.default_rng(8)
+    dense = rng.uniform(size=(60, 50)) * (rng.uniform(size=(60, 50)) < 0.5)
+    dense[:, [4, 17]] = 0.0
+    matrix = sp.csr_array(dense.astype(np.float32))
+    copy, spared = matrix.nnz * 4, 2 * SPARED_BYTES_PER_COLUMN
+    assert copy > spared  # about 1500 entries' indices against two dropped columns
+    # a small copy is made whatever it spares
+    assert_array_equal(ColumnCompaction.for_solving(matrix).columns, np.setdiff1d(np.arange(50), [4, 17]))
+    monkeypatch.setattr(compaction_module, "COPY_ALWAYS_BYTES", 0)
+    assert ColumnCompaction.for_solving(matrix).is_identity
+    wide = sp.hstack([matrix, sp.csr_array((60, copy // SPARED_BYTES_PER_COLUMN + 1), dtype=np.float32)])
+    assert ColumnCompaction.for_solving(sp.csr_array(wide)).n_used == 48  # sparing more: compacted
+    # the same iterates on all columns as on the reached ones (the others keep their start)
+    target = dense @ rng.uniform(size=(50, 3))
+    mask = np.zeros((50, 3), bool)
+    mask[[1, 9], 0] = True
+    values = np.full((50, 3), 0.25)
+    full = solvers.Problem(SparseOperator(matrix), target, mask, values)
+    assert full.operator.compacted()[1].is_identity
+    monkeypatch.setattr(compaction_module, "COPY_ALWAYS_BYTES", 2**40)
+    compact = solvers.Problem(SparseOperator(matrix), target, mask, values)
+    assert compact.operator.compacted()[1].n_used == 48
+    for method in ("sart", "pg"):
+        a = solvers.solve(full, method, max_iter=15, tol=0.0)
+        b = solvers.solve(compact, method, max_iter=15, tol=0.0)
+        assert_array_equal(a.x, b.x)
+        assert a.objective == pytest.approx(b.objective, rel=1e-12)
+
+
 def test_operator_pickles_with_its_backend(counting):
     import pickle
 
@@ -264,3 +297,30 @@ def _all_imported_names(source):
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.add(node.module)
     return names
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("block", [1, 5, 1 << 22])
+def test_row_and_column_sums_in_blocks_are_scipys_bit_for_bit(monkeypatch, dtype, block):
+    from solvers import operators
+
+    monkeypatch.setattr(operators, "_ROW_SUM_ENTRIES", block)
+    matrix = _random_matrix_with_empty_lines(dtype)
+    op = SparseOperator(matrix, dtype=dtype)
+    csr = sp.csr_array(matrix, dtype=dtype)
+    for got, expected in ((op.row_sums(), csr.sum(axis=1, dtype=np.float64)),
+                          (op.col_sums(), sp.csr_array(csr.T).sum(axis=1, dtype=np.float64))):
+        assert got.dtype == dtype
+        assert_array_equal(got, np.asarray(expected).reshape(-1).astype(dtype))
+    empty = SparseOperator(sp.csr_array((0, 4), dtype=dtype), dtype=dtype)
+    assert empty.row_sums().shape == (0,)
+    assert_array_equal(empty.col_sums(), np.zeros(4, dtype))
+
+
+def _random_matrix_with_empty_lines(dtype):
+    rng = np.random.default_rng(12)
+    dense = rng.uniform(size=(37, 23)) * (rng.uniform(size=(37, 23)) < 0.3)
+    dense[[0, 9, 10, 36]] = 0.0
+    dense[:, [2, 22]] = 0.0
+    dense[5] = rng.uniform(size=23)  # a full row: longer than a small block
+    return sp.csr_array(dense.astype(dtype))
