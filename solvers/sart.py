@@ -44,22 +44,35 @@ _TINY32 = float(np.finfo(np.float32).tiny)
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 
+_RECIPROCAL_CHUNK = 1 << 18  # entries per float64 temporary of reciprocal_weights
+
+
 def reciprocal_weights(sums: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """``1 / sums`` where the result is finite in ``dtype`` and ``sums > 0``, else 0: SART's
-    weights rule (eq. S.6), for ``w`` from row sums and ``v`` from column sums."""
-    sums = np.asarray(sums, dtype=np.float64)
-    out = np.zeros(sums.shape, dtype=np.float64)
-    ok = sums > 1.0 / float(np.finfo(dtype).max)
-    np.divide(1.0, sums, out=out, where=ok)
-    return out.astype(dtype)
+    weights rule (eq. S.6), for ``w`` from row sums and ``v`` from column sums.
+
+    The reciprocal is taken in float64 and rounded to ``dtype``, a chunk at a time (the
+    float64 temporaries of a 25-pupil eye box's 4.9 M rows would be 80 MB at once).
+    """
+    dtype = np.dtype(dtype)
+    sums = np.ascontiguousarray(sums)  # float32 sums are converted to float64 per chunk
+    out = np.empty(sums.shape, dtype=dtype)
+    flat_sums, flat_out = sums.reshape(-1), out.reshape(-1)
+    tiny = 1.0 / float(np.finfo(dtype).max)
+    for at in range(0, flat_sums.size, _RECIPROCAL_CHUNK):
+        chunk = flat_sums[at:at + _RECIPROCAL_CHUNK].astype(np.float64)
+        reciprocal = np.zeros(chunk.shape, dtype=np.float64)
+        np.divide(1.0, chunk, out=reciprocal, where=chunk > tiny)
+        flat_out[at:at + _RECIPROCAL_CHUNK] = reciprocal
+    return out
 
 
 def _row_col_sums(op, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column sums of ``op`` in float64."""
+    """Row and column sums of ``op`` (float64, or the float32 of an operator's own sums, which
+    :func:`reciprocal_weights` converts a chunk at a time)."""
     typed = typed_operator(op, dtype)
     if hasattr(typed, "row_sums") and hasattr(typed, "col_sums"):
-        return (np.asarray(typed.row_sums(), dtype=np.float64).reshape(-1),
-                np.asarray(typed.col_sums(), dtype=np.float64).reshape(-1))
+        return np.asarray(typed.row_sums()).reshape(-1), np.asarray(typed.col_sums()).reshape(-1)
     m, n = op.shape
     rows = np.asarray(op.matvec(np.ones((n, 1))), dtype=np.float64).reshape(-1)
     cols = np.asarray(op.rmatvec(np.ones((m, 1))), dtype=np.float64).reshape(-1)

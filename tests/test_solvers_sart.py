@@ -603,3 +603,22 @@ def test_property_iterates_feasible(m, n, c, density, fixed_fraction, seed, weig
         problem, x0=rng.uniform(-1, 2, (n, c)), callback=callback)
     assert np.isfinite(res.objective) and np.isfinite(res.kkt_residual)
     assert isinstance(res, SolverResult) and res.iterations == 8
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_reciprocal_weights_in_chunks_equal_the_one_pass_rule(monkeypatch, dtype):
+    from solvers import sart as sart_module
+
+    monkeypatch.setattr(sart_module, "_RECIPROCAL_CHUNK", 7)
+    rng = np.random.default_rng(3)
+    sums = rng.uniform(0.0, 3.0, (53, 1))
+    sums[[0, 8, 21]] = 0.0
+    sums[[5, 30]] = 1e-300  # reciprocal overflows float32 (and float64 at 1e-309)
+    sums[11] = -1.0
+    sums[40] = np.nan
+    ok = sums > 1.0 / float(np.finfo(dtype).max)
+    expected = np.zeros(sums.shape)
+    np.divide(1.0, sums, out=expected, where=ok)
+    got = sart_module.reciprocal_weights(sums, dtype)
+    assert got.dtype == dtype and got.shape == (53, 1)
+    np.testing.assert_array_equal(got, expected.astype(dtype))
