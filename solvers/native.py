@@ -626,7 +626,9 @@ class SARTPlan:
     operator : NativeCSR
         ``P``, shape (M, N).
     target : ndarray, shape (M, C) or (M,)
-        ``r``; 1 <= C <= 4.
+        ``r``; 1 <= C <= 4. A read-only float32 C-contiguous (M, 3) array (a
+        :class:`~solvers.Problem`'s target) is read where it is, with no padded copy; any
+        other is copied.
     row_weights : ndarray, shape (M,), (M, 1) or (M, C), or None
         ``w`` (eq. S.6: ``1 / sum_n P_mn``, 0 for an empty row; per channel for SART's 'free'
         weights); None: no weights (``y = P x - r``, a projected-gradient step).
@@ -699,7 +701,10 @@ class SARTPlan:
         self.shape = (n, c)
         self.n_channels = c
         self._ld = ld = 4 if c >= 3 else c
-        self._r = _padded(r, ld)
+        # the row pass reads an RGB target unpadded (3 of 4 lanes): a read-only one, which
+        # nobody changes under the plan, needs no copy (a retina-sized vector on an eye box)
+        shared = c == 3 and ld == 4 and not r.flags.writeable
+        self._r = r if shared else _padded(r, ld)
 
         w = None if row_weights is None else np.asarray(row_weights)
         if w is None:
@@ -746,8 +751,8 @@ class SARTPlan:
         self._res = np.zeros((m, ld), dtype=np.float32) if store_residual else None
         # The two passes' arguments, fixed for the plan's life (the buffers are updated in place).
         p, pt = operator._p, operator._transposed("SARTPlan")
-        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r, ld,
-                          self._res, ld, self._w, self._wmode, ld, self._y, ld, True)
+        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r,
+                          self._r.shape[1], self._res, ld, self._w, self._wmode, ld, self._y, ld, True)
         self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x,
                           ld, self._step, self._lo, self._lower, ld, self._hi, self._upper, ld,
                           self._fixed_lanes, self._fixed_values, ld)
@@ -818,7 +823,13 @@ class SARTPlan:
         if r.shape[1] != self.n_channels:
             raise OperatorError(f"SART target must have shape ({m}, {self.n_channels}), got "
                                 f"{np.shape(target)}")
-        self._r[:, : self.n_channels] = r
+        if not self._r.flags.writeable:  # the target it was made with is shared: own one now
+            self._r = _padded(r, self._ld)
+            row = list(self._row_args)
+            row[8], row[9] = self._r, self._ld
+            self._row_args = tuple(row)
+        else:
+            self._r[:, : self.n_channels] = r
         self.generation += 1  # a state that held this plan's iterate no longer matches it
         self.objective = None  # step() refuses until start()
 
@@ -1043,15 +1054,16 @@ class ProjectedGradientPlan(SARTPlan):
         return view
 
     def gradient(self) -> np.ndarray:
-        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array: one pass over
-        ``P^T`` on the residual the plan holds (no row pass)."""
+        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array (a view of its
+        padded (N, ld) buffer: no copy): one pass over ``P^T`` on the residual the plan holds
+        (no row pass)."""
         if self.objective is None:
             raise OperatorError("ProjectedGradientPlan.gradient needs start(x) first")
         pt = self.operator._transposed("ProjectedGradientPlan.gradient")
         n, c = self.shape
-        out = np.zeros((n, self._ld), dtype=np.float32)
+        out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
         pt.rowpass(c, self._residual_buffer(), self._ld, y=out, ldy=self._ld)
-        return out[:, :c].copy()
+        return out[:, :c]
 
 
 # ------------------------------------------------------------------ building a new operator fast

@@ -345,6 +345,52 @@ def test_sart_plan_matches_a_dense_transcription(random_P, channels, weights, is
     assert plan.iteration == 20 and plan.objective == objectives[-1]
 
 
+@pytest.mark.parametrize("method", ["sart", "pg"])
+def test_a_read_only_rgb_target_is_read_in_place_and_iterates_as_a_padded_copy(random_P, method, isa, nthreads):
+    P = random_P
+    m, n = P.shape
+    rng = np.random.default_rng(21)
+    r = (_ref_product(P, rng.random((n, 3))) + 0.05 * rng.standard_normal((m, 3))).astype(np.float32)
+    shared = r.copy()
+    shared.flags.writeable = False
+    mask = rng.random((n, 3)) < 0.1
+    values = np.where(rng.random((n, 3)) < 0.5, 0.0, 1.0)
+    x0 = np.where(mask, values, rng.random((n, 3))).astype(np.float32)
+    w, v = _weights(P)
+    op = native.NativeCSR(P)
+
+    def plan_for(target):
+        if method == "sart":
+            return op.sart(target, row_weights=w.astype(np.float32), step=v.astype(np.float32),
+                           fixed_mask=mask, fixed_values=values)
+        return native.ProjectedGradientPlan(op, target, step=(0.5 * v).astype(np.float32),
+                                            fixed_mask=mask, fixed_values=values)
+
+    def run(plan, steps=12):
+        plan.start(x0)
+        for _ in range(steps):
+            plan.step() if method == "sart" else plan.step(0.3)
+        return np.array(plan.view_x()), plan.objective
+
+    padded, in_place = plan_for(r), plan_for(shared)
+    assert np.shares_memory(in_place._r, shared) and in_place._r.shape == (m, 3)
+    assert padded._r.shape == (m, 4) and not np.shares_memory(padded._r, r)
+    x_padded, f_padded = run(padded)
+    x_shared, f_shared = run(in_place)
+    np.testing.assert_array_equal(x_shared, x_padded)
+    assert f_shared == f_padded
+    if method == "sart":  # and both are eq. S.5 (dense transcription)
+        x_ref, _, _ = _dense_sart(P, r.astype(np.float64), x0, w[:, None], v, 1.0, 0.0, 1.0, mask, values, 12)
+        np.testing.assert_allclose(x_shared, x_ref, rtol=0, atol=1e-5)
+    # a new target: the shared plan takes a buffer of its own and leaves the caller's array alone
+    new = (0.5 * r).astype(np.float32)
+    in_place.set_target(new)
+    padded.set_target(new)
+    assert not np.shares_memory(in_place._r, shared)
+    np.testing.assert_array_equal(shared, r)
+    np.testing.assert_array_equal(run(in_place)[0], run(padded)[0])
+
+
 def test_sart_plan_equals_the_sart_solver(defectfix_P, restore_settings):
     """The plan iterates exactly what solvers.SART does (float32 rounding apart)."""
     import solvers

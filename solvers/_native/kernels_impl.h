@@ -70,15 +70,24 @@ NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, 
     for (int c = 0; c < 4; c++) acc[c] = a[c] + b[c];
 }
 
-/* Row pass with x rows of 4 floats and every other block of leading dimension 4. All four lanes
- * are computed and stored: padding lanes of x, r and w are zero (native.py keeps them so), so
- * they stay zero and add nothing to the sum of squares. */
-NATIVE_INLINE double rowpass4(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
-                              float *res, const float *w, int wmode, float *y, int want_sq) {
+/* r's row i: 4 floats (ldr 4), or 3 (ldr 3: an RGB target used as its caller stores it, with no
+ * padded copy) and a zero fourth lane. */
+NATIVE_INLINE native_v4 load_target(const float *r, int64_t i, const int ldr) {
+    if (ldr == 4) return load4(r + 4 * i);
+    native_v4 v = {0.0f, 0.0f, 0.0f, 0.0f};
+    memcpy(&v, r + 3 * i, 3 * sizeof(float));
+    return v;
+}
+
+/* Row pass with x rows of 4 floats and every other block of leading dimension 4 (r: 4 or 3).
+ * All four lanes are computed and stored: padding lanes of x, r and w are zero (native.py keeps
+ * them so), so they stay zero and add nothing to the sum of squares. */
+NATIVE_INLINE double rowpass4_impl(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
+                                   float *res, const float *w, int wmode, float *y, int want_sq, const int ldr) {
     double sq = 0.0;
     for (int64_t i = r0; i < r1; i++) {
         native_v4 t = gather4(A, i, x);
-        if (r) t -= load4(r + 4 * i);
+        if (r) t -= load_target(r, i, ldr);
         if (res) memcpy(res + 4 * i, &t, sizeof t);
         if (want_sq)
             for (int c = 0; c < 4; c++) sq += (double)t[c] * (double)t[c];
@@ -90,6 +99,12 @@ NATIVE_INLINE double rowpass4(const native_csr *A, int64_t r0, int64_t r1, const
         }
     }
     return sq;
+}
+
+NATIVE_INLINE double rowpass4(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
+                              int64_t ldr, float *res, const float *w, int wmode, float *y, int want_sq) {
+    if (r && ldr == 3) return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 3);
+    return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 4);
 }
 
 NATIVE_INLINE double rowpass_lanes(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x,
@@ -130,9 +145,9 @@ NATIVE_INLINE double rowpass_lanes(const native_csr *A, int64_t r0, int64_t r1, 
 static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
                       const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
                       int64_t ldw, float *y, int64_t ldy, int want_sq) {
-    const int all4 = ldx == 4 && (!r || ldr == 4) && (!res || ldres == 4) && (!y || ldy == 4) &&
-                     (wmode != 2 || ldw == 4);
-    if (all4) return rowpass4(A, r0, r1, x, r, res, w, wmode, y, want_sq);
+    const int all4 = ldx == 4 && (!r || ldr == 4 || (ldr == 3 && nc == 3)) && (!res || ldres == 4) &&
+                     (!y || ldy == 4) && (wmode != 2 || ldw == 4);
+    if (all4) return rowpass4(A, r0, r1, x, r, ldr, res, w, wmode, y, want_sq);
     if (ldx != nc) return -1.0; /* module.c only passes ld == 4 or ld == nc */
     switch (nc) {
     case 1:

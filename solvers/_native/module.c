@@ -293,7 +293,10 @@ static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BU
         PyErr_Format(PyExc_ValueError, "wmode must be 0, 1 or 2, got %d", wmode);
         return -1;
     }
-    if (check_same_ld(ldx, ldr, o_r != Py_None, "r") < 0 || check_same_ld(ldx, ldres, o_res != Py_None, "res") < 0 ||
+    /* r alone may also be unpadded RGB beside padded rows (ldr 3, ldx 4): a target as stored */
+    const int r_unpadded = o_r != Py_None && ldx == 4 && nc == 3 && ldr == 3;
+    if ((!r_unpadded && check_same_ld(ldx, ldr, o_r != Py_None, "r") < 0) ||
+        check_same_ld(ldx, ldres, o_res != Py_None, "res") < 0 ||
         check_same_ld(ldx, ldy, o_y != Py_None, "y") < 0 ||
         check_same_ld(ldx, ldw, o_w != Py_None && wmode == 2, "w") < 0)
         return -1;
