@@ -321,12 +321,15 @@ def padded_bound(value, what: str, shape: tuple[int, int], ld: int):
     return None, _padded(full.astype(np.float32), ld)
 
 class _CSR:
-    """indptr (int64), indices (int32), data (float32) of one stored matrix, C-contiguous."""
+    """indptr (int64, or int32 as scipy stores it: the kernels read both), indices (int32), data
+    (float32) of one stored matrix, C-contiguous."""
 
     __slots__ = ("indptr", "indices", "data", "rows", "cols")
 
     def __init__(self, indptr, indices, data, rows: int, cols: int):
-        self.indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+        indptr = np.asarray(indptr)
+        # an int32 indptr is used as it is (a 25-pupil eye box's int64 copy would be 38 MiB)
+        self.indptr = np.ascontiguousarray(indptr, dtype=np.int32 if indptr.dtype == np.int32 else np.int64)
         self.indices = np.ascontiguousarray(indices, dtype=np.int32)
         self.data = np.ascontiguousarray(data, dtype=np.float32)
         self.rows, self.cols = int(rows), int(cols)
@@ -392,8 +395,8 @@ class NativeCSR:
     matrix : scipy sparse array or matrix, shape (M, N)
         Real floating-point values, converted to float32 (rounded once); any format, converted to
         canonical CSR (duplicates summed; the caller's arrays are never modified). A canonical
-        float32 CSR with int32 indices is used without copying its values and indices (only the
-        row pointers become int64).
+        float32 CSR with int32 indices is used without copying anything (its int32 or int64 row
+        pointers included).
     transpose : bool or scipy sparse array or matrix, shape (N, M), optional
         ``P^T`` for :meth:`rmatvec`, :meth:`gradient`, :meth:`col_sums` and :meth:`sart`.
         True (default): built here, once (a full CSR copy). False: not stored (products with
@@ -497,7 +500,7 @@ class NativeCSR:
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the stored ``P`` and ``P^T`` (values, int32 indices, int64 row pointers)."""
+        """Bytes of the stored ``P`` and ``P^T`` (values, int32 indices, int32 or int64 row pointers)."""
         return self._p.nbytes + (self._pt.nbytes if self._pt is not None else 0)
 
     # ------------------------------------------------------------------ products

@@ -214,7 +214,7 @@ def test_a_given_transpose_or_none(random_P):
     y = np.random.default_rng(4).random((random_P.shape[0], 3), dtype=np.float32)
     _assert_close(op.rmatvec(y), _ref_product(random_P.T, y), random_P.T, y)
     only_p = native.NativeCSR(random_P, transpose=False)
-    assert not only_p.has_transpose and only_p.nbytes == random_P.nnz * 8 + (random_P.shape[0] + 1) * 8
+    assert not only_p.has_transpose and only_p.nbytes == random_P.nnz * 8 + (random_P.shape[0] + 1) * 4
     x = np.ones((random_P.shape[1], 2), np.float32)
     _assert_close(only_p.matvec(x), _ref_product(random_P, x), random_P, x)
     for call in (lambda: only_p.rmatvec(y), lambda: only_p.gradient(x, y[:, :2]), only_p.col_sums,
@@ -236,7 +236,31 @@ def test_row_and_column_sums_in_float64(random_P):
 def test_nbytes_counts_P_and_its_transpose(random_P):
     op = native.NativeCSR(random_P)
     m, n = random_P.shape
-    assert op.nbytes == 2 * random_P.nnz * 8 + (m + 1) * 8 + (n + 1) * 8
+    assert random_P.indptr.dtype == np.int32  # scipy's row pointers are used as they are
+    assert op.nbytes == 2 * random_P.nnz * 8 + (m + 1) * 4 + (n + 1) * 4
+
+
+def test_int64_and_int32_row_pointers_give_the_same_products(random_P, isa, nthreads):
+    wide = sp.csr_array((random_P.data, random_P.indices.astype(np.int64), random_P.indptr.astype(np.int64)),
+                        shape=random_P.shape)
+    narrow, wide_op = native.NativeCSR(random_P), native.NativeCSR(wide)
+    assert narrow._p.indptr.dtype == np.int32 and wide_op._p.indptr.dtype == np.int64
+    rng = np.random.default_rng(9)
+    x = rng.random((random_P.shape[1], 3), dtype=np.float32)
+    y = rng.random((random_P.shape[0], 3), dtype=np.float32)
+    np.testing.assert_array_equal(narrow.matvec(x), wide_op.matvec(x))
+    np.testing.assert_array_equal(narrow.rmatvec(y), wide_op.rmatvec(y))
+    _assert_close(narrow.matvec(x), _ref_product(random_P, x), random_P, x)
+    plans = [op.sart(y, row_weights=np.ones(random_P.shape[0], np.float32),
+                     step=np.full(random_P.shape[1], 0.1, np.float32)) for op in (narrow, wide_op)]
+    for plan in plans:
+        plan.start(x)
+        plan.run(5)
+    np.testing.assert_array_equal(plans[0].x, plans[1].x)
+    with pytest.raises(ValueError, match="int64 or int32"):  # another width is refused by the kernel
+        native._kernels.rowpass(random_P.indptr.astype(np.int16), random_P.indices, random_P.data,
+                                random_P.shape[0], 3, x, random_P.shape[1], 3, None, 3, None, 3, None, 0, 3,
+                                np.empty_like(y), 3, False)
 
 
 def test_results_are_bit_identical_across_thread_counts(defectfix_P, isa, restore_settings):

@@ -1,6 +1,6 @@
 /* Shared declarations of the native sparse kernels (see kernels_impl.h for the code).
  *
- * A CSR matrix is (indptr int64, indices int32, data float32). Dense blocks are row-major with
+ * A CSR matrix is (indptr int64 or int32, indices int32, data float32). Dense blocks are row-major with
  * a leading dimension ``ld`` (floats between consecutive rows) and ``nc`` <= 4 used lanes per
  * row. Every kernel works on a range of rows [r0, r1) and is serial: the OpenMP drivers in
  * module.c split the rows into fixed blocks, so results do not depend on the thread count.
@@ -11,10 +11,16 @@
 #include <stdint.h>
 
 typedef struct {
-    const int64_t *indptr;
+    const int64_t *indptr;   /* the row pointers: int64, or (when NULL) indptr32 */
     const int32_t *indices;
     const float *data;
+    const int32_t *indptr32; /* int32 row pointers as scipy keeps them (no int64 copy) */
 } native_csr;
+
+/* Row pointer i of A, whichever width it is stored in. */
+static inline int64_t native_row_ptr(const native_csr *A, int64_t i) {
+    return A->indptr ? A->indptr[i] : (int64_t)A->indptr32[i];
+}
 
 /* Row pass: t = A x (lanes < nc); if r: t -= r; if res: res = t; if y: y = w o t (w per row
  * when wmode == 1, per lane with leading dimension ldw when wmode == 2, none when 0).

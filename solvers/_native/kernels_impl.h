@@ -37,8 +37,8 @@ NATIVE_INLINE native_v4 load4(const float *p) {
 NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = A->indptr[i];
-    const int64_t e = A->indptr[i + 1];
+    int64_t k = native_row_ptr(A, i);
+    const int64_t e = native_row_ptr(A, i + 1);
     native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 4 <= e; k += 4) {
         a0 += d[k] * load4(x + 4 * (int64_t)idx[k]);
@@ -53,8 +53,8 @@ NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x) 
 NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, const int kind, float acc[4]) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = A->indptr[i];
-    const int64_t e = A->indptr[i + 1];
+    int64_t k = native_row_ptr(A, i);
+    const int64_t e = native_row_ptr(A, i + 1);
     float a[4] = {0.0f, 0.0f, 0.0f, 0.0f}, b[4] = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 2 <= e; k += 2) {
         const float *x0 = x + kind * (int64_t)idx[k], *x1 = x + kind * (int64_t)idx[k + 1];
