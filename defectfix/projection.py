@@ -18,6 +18,7 @@ grid of pupil positions.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import logging
@@ -313,6 +314,32 @@ def _concatenate(pieces: list, dtype) -> np.ndarray:
         out[at:at + piece.size] = piece
         at += piece.size
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or None where the C library has none (macOS, musl, Windows)."""
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return trim
+
+
+def release_freed_memory() -> bool:
+    """Give the C heap's free pages back to the operating system; True where that was possible.
+
+    An eye box is assembled from per-pupil pieces (20 MB each on the prototype at 4x retina)
+    that glibc serves from its heap and keeps resident once they are freed: 25 pupils left about
+    400 MB resident that nothing used, on top of every later allocation. Elsewhere a no-op.
+    """
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
 
 
 def _assemble(blocks: list, shape) -> sp.csr_array:
@@ -706,6 +733,8 @@ def build_eyebox_projection(geometry: DisplayGeometry, *, pupils=9, weights=None
         del block, matrix, data
     rows, cols = samplings[0].shape
     N = geometry.display_width_px * geometry.display_height_px
-    return EyeboxProjection(_assemble(pieces, (K * rows * cols, N)), tuple(samplings), weights,
+    matrix = _assemble(pieces, (K * rows * cols, N))
+    release_freed_memory()  # the pieces, freed one by one into the heap
+    return EyeboxProjection(matrix, tuple(samplings), weights,
                             (geometry.display_height_px, geometry.display_width_px), seconds,
                             from_cache=cached)

@@ -1,5 +1,6 @@
 """Projection matrix P: invariants, an independent per-ray oracle, caching and validation."""
 
+import os
 import time
 
 import numpy as np
@@ -138,3 +139,22 @@ def test_pupil_samples_are_stratified_over_the_disk():
 def test_invalid_requests_are_rejected(small_geometry, kwargs, message):
     with pytest.raises(ProjectionError, match=message):
         build_projection(small_geometry, cache=False, **kwargs)
+
+
+def test_release_freed_memory_returns_heap_holes_to_the_os():
+    from defectfix.projection import release_freed_memory
+
+    def rss():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmRSS"))
+
+    if not os.path.exists("/proc/self/status") or not release_freed_memory():
+        pytest.skip("needs Linux with glibc's malloc_trim")
+    # 100 KB pieces come from the heap (under glibc's mmap threshold); freeing every other one
+    # leaves holes the heap cannot give back by itself
+    pieces = [np.ones(100_000 // 8) for _ in range(2000)]
+    del pieces[::2]
+    before = rss()
+    assert release_freed_memory()
+    assert before - rss() > 50 * 2**20
+    assert all(p[0] == 1.0 for p in pieces)  # what is still held is untouched
