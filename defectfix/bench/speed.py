@@ -483,9 +483,11 @@ def _correction_case(task: dict) -> dict:
     out = {"panel": task["panel"], "retina": task["retina"], "pupils": task["pupils"], "nnz": int(eyebox.matrix.nnz),
            "load_s": load, "setup_s": setup, "defective_db": quality(x0), "reference_db": reference_db,
            "reference": f"pg (native, float32), {task['reference_iterations']} iterations, or the best any run reached",
-           # P + P^T of the stored P, counted without building the full P^T (the solvers only
-           # transpose the compacted P; building it here would add it to the peak)
+           # P + P^T from P's arrays (values, indices, row pointers), without building P^T here
            "p_plus_pt_gib": _p_plus_pt_bytes(op.matrix) / _GIB, "backend": op.backend, "solvers": {}}
+    # the peak below is the correction's: drop what only measured quality (a float64 retinal
+    # truth and scales of 4.9 M rows on the eye box, the reference run's state)
+    del truth, scale, unscale, lit, reference, quality
     _reset_peak()
     for method, curve in curves.items():
         hit = next((k for k, db in curve if db >= reference_db - _PSNR_MARGIN_DB), None)
