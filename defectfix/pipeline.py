@@ -290,7 +290,10 @@ def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol,
     x0 = x0.reshape(H * W, 3)
     if free is None:
         operator, columns = solver_operator(projection), None
-        problem = solvers.Problem(operator, goal, mask.reshape(H * W, 3), values.reshape(H * W, 3))
+        # no copies of the target (shared by every panel of a view) or of the mask: this call
+        # changes neither while the problem lives (57 MiB of target on a 25-pupil eye box)
+        problem = solvers.Problem(operator, goal, mask.reshape(H * W, 3), values.reshape(H * W, 3),
+                                  copy=False)
     else:
         columns = np.flatnonzero(free)
         matrix = projection.matrix

@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 
 import numpy as np
 
@@ -41,13 +41,17 @@ def _stored_dtype(a: np.ndarray) -> np.dtype:
     return np.dtype(np.float32) if a.dtype == np.float32 else np.dtype(np.float64)
 
 
-def _checked_target(target, m: int, n: int) -> np.ndarray:
+def _checked_target(target, m: int, n: int, *, copy: bool = True) -> np.ndarray:
     """``target`` as a new (m, C) array (float32 for float32, else float64), or a ProblemError
-    naming what is wrong."""
+    naming what is wrong. ``copy=False``: a view where it already is C-contiguous float32 or
+    float64 (see :class:`Problem`)."""
     target = _as_columns(target, m, "target", f"({m}, C) or ({m},) for P of shape {(m, n)}")
     if not np.issubdtype(target.dtype, np.number):
         raise ProblemError(f"target must be numeric, got dtype {target.dtype}")
-    target = np.array(target, dtype=_stored_dtype(target))
+    if copy:
+        target = np.array(target, dtype=_stored_dtype(target))
+    else:  # a view, so that marking it read-only leaves the caller's array as it is
+        target = np.ascontiguousarray(target, dtype=_stored_dtype(target)).view()
     if not np.all(np.isfinite(target)):
         raise ProblemError("target contains NaN or infinite values")
     return target
@@ -79,6 +83,10 @@ class Problem:
         None: zeros.
     lower, upper : float or ndarray broadcastable to (N, C), optional
         Bounds (default 0 and 1). A 1-D array of length N means per-pixel bounds when C = 1.
+    copy : bool, optional
+        True (default): the target and the fixed mask are copied. False: they are kept as
+        read-only views where their dtype and layout allow (a retina-sized target is 57 MiB on
+        the 25-pupil eye box): the caller promises not to change them while the problem lives.
 
     Attributes
     ----------
@@ -98,7 +106,8 @@ class Problem:
 
     Notes
     -----
-    Arrays are copied and stored read-only: the target and the fixed values in float32 when
+    Arrays are copied (with ``copy=False`` the target and the mask may be views) and stored
+    read-only: the target and the fixed values in float32 when
     given in float32 (a solver in float32 then uses them without a cast copy), else in float64;
     array bounds in float64. Evaluations (:meth:`residual`, :meth:`objective`, ...) are float64
     either way.
@@ -121,14 +130,15 @@ class Problem:
     lower: float | np.ndarray = 0.0
     upper: float | np.ndarray = 1.0
     operator: object = field(init=False, repr=False)
+    copy: InitVar[bool] = True
 
-    def __post_init__(self):
+    def __post_init__(self, copy: bool = True):
         set_ = object.__setattr__
         op = aslinearoperator(self.matrix)
         set_(self, "operator", op)
         m, n = (int(s) for s in op.shape)
 
-        target = _checked_target(self.target, m, n)
+        target = _checked_target(self.target, m, n, copy=bool(copy))
         c = target.shape[1]
         expect = f"({n}, {c})" + (f" or ({n},)" if c == 1 else "")
         where = f" for P of shape {(m, n)} and target of shape {target.shape}"
@@ -142,7 +152,8 @@ class Problem:
             if mask.dtype != np.bool_:
                 if not np.all((mask == 0) | (mask == 1)):
                     raise ProblemError("fixed_mask must be boolean (or 0/1)")
-            mask = np.array(mask, dtype=bool)
+            mask = (np.array(mask, dtype=bool) if copy
+                    else np.ascontiguousarray(mask, dtype=bool).view())
 
         if self.fixed_values is None:
             if mask.any():

@@ -210,3 +210,21 @@ def test_a_solve_while_another_holds_the_plan_gets_its_own(method):
     # by hand (init_state) a state keeps a plan of its own
     state = {"sart": solvers.SART, "pg": solvers.ProjectedGradient}[method]().init_state(problem)
     assert state.plan is not solvers.solve(problem, method, max_iter=1, tol=0.0).state.plan
+
+
+def test_a_problem_made_with_copy_false_views_the_callers_target_and_mask_and_solves_the_same():
+    dense, target, mask, values, lower, upper = _problem_arrays(seed=3)
+    target32 = np.ascontiguousarray(target, dtype=np.float32)
+    viewed = Problem(sp.csr_array(dense), target32, mask, values, lower, upper, copy=False)
+    copied = Problem(sp.csr_array(dense), target32, mask, values, lower, upper)
+    assert np.shares_memory(viewed.target, target32) and np.shares_memory(viewed.fixed_mask, mask)
+    assert not np.shares_memory(copied.target, target32) and not np.shares_memory(copied.fixed_mask, mask)
+    assert not viewed.target.flags.writeable and target32.flags.writeable  # the caller's stays writeable
+    assert not viewed.fixed_mask.flags.writeable and mask.flags.writeable
+    for method in ("sart", "pg"):
+        np.testing.assert_array_equal(solvers.solve(viewed, method, max_iter=5, tol=0.0).x,
+                                      solvers.solve(copied, method, max_iter=5, tol=0.0).x)
+    # what is not already a stored dtype and layout is converted (a copy) all the same
+    strided = Problem(sp.csr_array(dense), np.asfortranarray(target), mask.astype(np.uint8), values, copy=False)
+    assert strided.target.dtype == np.float64 and not np.shares_memory(strided.target, target)
+    assert strided.fixed_mask.dtype == bool
