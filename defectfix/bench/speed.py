@@ -420,7 +420,8 @@ def _scaling_case(task: dict) -> dict:
     iteration = _median_seconds(lambda: kernel.step(x), task["repeats"])
     floor = floor_bytes(kernel.problem.operator.matrix)
     return {"panel": task["panel"], "retina": task["retina"], "pupils": task["pupils"],
-            "rows": int(P.shape[0]), "columns": int(N), "columns_reached": floor["n_used"],
+            "rows": int(P.shape[0]), "columns": int(N),
+            "columns_reached": solvers.ColumnCompaction.of(P).n_used,
             "nnz": int(P.nnz), "build_s": build, "rays": int(rays), "rays_per_s": rays / build,
             "operator_setup_s": setup, "iteration_ms": 1e3 * iteration,
             "floor_ms": 1e3 * floor["total"] / task["bandwidth"],
@@ -444,10 +445,12 @@ def _correction_case(task: dict) -> dict:
 
     from ..metrics import psnr
     from ..pipeline import solver_operator
+    from ..projection import release_freed_memory
 
     geometry = _geometry(task["panel"])
     panel, mask, values = _panel_problem(geometry)
     x0 = np.where(mask, values, panel)
+    release_freed_memory()  # so that the base is what is live, not heap the set-up freed
     base = _rss_bytes()
     _reset_peak()
     start = time.perf_counter()
@@ -456,7 +459,7 @@ def _correction_case(task: dict) -> dict:
     start = time.perf_counter()
     op = solver_operator(eyebox)
     target = op.matvec(panel)
-    problem = solvers.Problem(op, target, mask, values)
+    problem = solvers.Problem(op, target, mask, values, copy=False)  # as correct_panel makes it
     methods = [m for m in task["methods"] if m in solvers.available()]
     # Once per operator (what P cached means for a service or a batch): P^T, compaction, the
     # native layout, SART's weights, PG's Lipschitz constant.
