@@ -87,8 +87,13 @@ def _lsq_oracle(dense, problem, row_weights=None):
         free = ~mask[:, ch]
         rhs = target[:, ch] - dense[:, ~free] @ values[~free, ch]
         if free.any():
-            sol = lsq_linear(sw[:, None] * dense[:, free], sw * rhs,
-                             bounds=(lo[free, ch], hi[free, ch]), method="bvls", tol=1e-14)
+            # BVLS can stop at its iteration cap short of the optimum (hypothesis found a 5 x 5
+            # case, seed 160965, 8 % above it): keep the better of BVLS and an exact TRF
+            sol = min((lsq_linear(sw[:, None] * dense[:, free], sw * rhs,
+                                  bounds=(lo[free, ch], hi[free, ch]), **how)
+                       for how in ({"method": "bvls", "tol": 1e-14},
+                                   {"method": "trf", "tol": 1e-15, "lsq_solver": "exact", "max_iter": 10000})),
+                      key=lambda s: s.cost)
             x[free, ch] = sol.x
             total += 0.5 * float(np.sum(sol.fun ** 2))
         else:
