@@ -6,8 +6,14 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from defectfix.optics import DisplayGeometry
+
+# CI (.ci/run sets HYPOTHESIS_PROFILE=ci) draws the same examples on every run, so that a red run
+# can be reproduced and a green one is not luck; development runs draw new ones each time.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 @pytest.fixture(scope="session", autouse=True)
