@@ -34,11 +34,15 @@ NATIVE_INLINE native_v4 load4(const float *p) {
 /* acc = row i of A times x. kind 4: x rows are 4 floats (ld 4: RGB padded, RGBA), one 16-byte
  * load and one multiply-add per nonzero; kind 1-3: x rows are `kind` floats, lane by lane. The
  * row stride is a compile-time constant in both, so an index costs a shift, not a multiply. */
-NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x) {
+/* Row pointer i: `wide` is a compile-time constant in every caller (int64 or int32 row
+ * pointers), so the loops carry no test of which one A holds. */
+#define ROW_PTR(A, i, wide) ((wide) ? (A)->indptr[i] : (int64_t)(A)->indptr32[i])
+
+NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x, const int wide) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = native_row_ptr(A, i);
-    const int64_t e = native_row_ptr(A, i + 1);
+    int64_t k = ROW_PTR(A, i, wide);
+    const int64_t e = ROW_PTR(A, i + 1, wide);
     native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 4 <= e; k += 4) {
         a0 += d[k] * load4(x + 4 * (int64_t)idx[k]);
@@ -50,11 +54,12 @@ NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x) 
     return a0 + a1;
 }
 
-NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, const int kind, float acc[4]) {
+NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, const int kind, float acc[4],
+                                const int wide) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = native_row_ptr(A, i);
-    const int64_t e = native_row_ptr(A, i + 1);
+    int64_t k = ROW_PTR(A, i, wide);
+    const int64_t e = ROW_PTR(A, i + 1, wide);
     float a[4] = {0.0f, 0.0f, 0.0f, 0.0f}, b[4] = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 2 <= e; k += 2) {
         const float *x0 = x + kind * (int64_t)idx[k], *x1 = x + kind * (int64_t)idx[k + 1];
@@ -74,8 +79,8 @@ NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, 
  * padded copy) and a zero fourth lane. */
 NATIVE_INLINE native_v4 load_target(const float *r, int64_t i, const int ldr) {
     if (ldr == 4) return load4(r + 4 * i);
-    native_v4 v = {0.0f, 0.0f, 0.0f, 0.0f};
-    memcpy(&v, r + 3 * i, 3 * sizeof(float));
+    const float *ri = r + 3 * i; /* three scalar loads (a 12-byte memcpy costs a store-forward stall) */
+    const native_v4 v = {ri[0], ri[1], ri[2], 0.0f};
     return v;
 }
 
@@ -83,10 +88,11 @@ NATIVE_INLINE native_v4 load_target(const float *r, int64_t i, const int ldr) {
  * All four lanes are computed and stored: padding lanes of x, r and w are zero (native.py keeps
  * them so), so they stay zero and add nothing to the sum of squares. */
 NATIVE_INLINE double rowpass4_impl(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
-                                   float *res, const float *w, int wmode, float *y, int want_sq, const int ldr) {
+                                   float *res, const float *w, int wmode, float *y, int want_sq, const int ldr,
+                                   const int wide) {
     double sq = 0.0;
     for (int64_t i = r0; i < r1; i++) {
-        native_v4 t = gather4(A, i, x);
+        native_v4 t = gather4(A, i, x, wide);
         if (r) t -= load_target(r, i, ldr);
         if (res) memcpy(res + 4 * i, &t, sizeof t);
         if (want_sq)
@@ -102,20 +108,21 @@ NATIVE_INLINE double rowpass4_impl(const native_csr *A, int64_t r0, int64_t r1, 
 }
 
 NATIVE_INLINE double rowpass4(const native_csr *A, int64_t r0, int64_t r1, const float *x, const float *r,
-                              int64_t ldr, float *res, const float *w, int wmode, float *y, int want_sq) {
-    if (r && ldr == 3) return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 3);
-    return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 4);
+                              int64_t ldr, float *res, const float *w, int wmode, float *y, int want_sq,
+                              const int wide) {
+    if (r && ldr == 3) return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 3, wide);
+    return rowpass4_impl(A, r0, r1, x, r, res, w, wmode, y, want_sq, 4, wide);
 }
 
 NATIVE_INLINE double rowpass_lanes(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x,
                                    int64_t ldx, const float *r, int64_t ldr, float *res, int64_t ldres,
                                    const float *w, int wmode, int64_t ldw, float *y, int64_t ldy,
-                                   int want_sq, const int kind) {
+                                   int want_sq, const int kind, const int wide) {
     double sq = 0.0;
     (void)ldx;
     for (int64_t i = r0; i < r1; i++) {
         float t[4];
-        gather_lanes(A, i, x, kind, t);
+        gather_lanes(A, i, x, kind, t, wide);
         if (r) {
             const float *ri = r + i * ldr;
             for (int c = 0; c < nc; c++) t[c] -= ri[c];
@@ -142,23 +149,31 @@ NATIVE_INLINE double rowpass_lanes(const native_csr *A, int64_t r0, int64_t r1, 
     return sq;
 }
 
-static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
-                      const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
-                      int64_t ldw, float *y, int64_t ldy, int want_sq) {
+NATIVE_INLINE double rowpass_wide(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
+                                  const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
+                                  int64_t ldw, float *y, int64_t ldy, int want_sq, const int wide) {
     const int all4 = ldx == 4 && (!r || ldr == 4 || (ldr == 3 && nc == 3)) && (!res || ldres == 4) &&
                      (!y || ldy == 4) && (wmode != 2 || ldw == 4);
-    if (all4) return rowpass4(A, r0, r1, x, r, ldr, res, w, wmode, y, want_sq);
+    if (all4) return rowpass4(A, r0, r1, x, r, ldr, res, w, wmode, y, want_sq, wide);
     if (ldx != nc) return -1.0; /* module.c only passes ld == 4 or ld == nc */
     switch (nc) {
     case 1:
-        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1, wide);
     case 2:
-        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 2);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 2, wide);
     case 3:
-        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 3);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 3, wide);
     default:
-        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 4);
+        return rowpass_lanes(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 4, wide);
     }
+}
+
+static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *x, int64_t ldx,
+                      const float *r, int64_t ldr, float *res, int64_t ldres, const float *w, int wmode,
+                      int64_t ldw, float *y, int64_t ldy, int want_sq) {
+    if (A->indptr)
+        return rowpass_wide(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 1);
+    return rowpass_wide(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 0);
 }
 
 NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y,
@@ -166,17 +181,17 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
                                 int64_t ldfv, float *x_prev, float beta, double *sums, const int kind,
-                                const int momentum) {
+                                const int momentum, const int wide) {
     (void)ldy; /* implied by kind: 4 (padded) or nc; momentum: x_prev given (compile-time, so that
                 * SART's pass has no momentum work in its loop) */
     double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
         if (kind == 4) {
-            const native_v4 gv = gather4(A, n, y);
+            const native_v4 gv = gather4(A, n, y, wide);
             memcpy(g, &gv, sizeof g);
         } else {
-            gather_lanes(A, n, y, kind, g);
+            gather_lanes(A, n, y, kind, g, wide);
         }
         float *xn = x + n * ldx;
         const float s = step[n];
@@ -211,36 +226,50 @@ NATIVE_INLINE void colpass_kind(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind) {
+                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind,
+                                const int wide) {
     if (x_prev)
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, kind, 1);
+                     fixed_values, ldfv, x_prev, beta, sums, kind, 1, wide);
     else
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, kind, 0);
+                     fixed_values, ldfv, x_prev, beta, sums, kind, 0, wide);
+}
+
+NATIVE_INLINE void colpass_wide(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
+                                float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
+                                float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
+                                const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums,
+                                const int wide) {
+    switch (ldy == 4 ? 4 : nc) {
+    case 1:
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, 1, wide);
+        break;
+    case 2:
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, 2, wide);
+        break;
+    case 3:
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, 3, wide);
+        break;
+    default:
+        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, x_prev, beta, sums, 4, wide);
+    }
 }
 
 static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                     float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                     float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
                     const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums) {
-    switch (ldy == 4 ? 4 : nc) {
-    case 1:
-        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 1);
-        break;
-    case 2:
-        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 2);
-        break;
-    case 3:
-        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 3);
-        break;
-    default:
-        colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 4);
-    }
+    if (A->indptr)
+        colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
+                     ldfv, x_prev, beta, sums, 1);
+    else
+        colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
+                     ldfv, x_prev, beta, sums, 0);
 }
 
 const native_isa_table NATIVE_TABLE = {NATIVE_ISA_NAME, rowpass, colpass};
