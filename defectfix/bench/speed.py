@@ -501,7 +501,34 @@ def _correction_case(task: dict) -> dict:
         out["solvers"][method] = {"iterations_to_target": hit, "seconds_to_target": timed,
                                   "best_db": max(db for _, db in curve), "iterations_run": len(curve)}
     out["peak_gib"] = max(peak, _rss_bytes("VmHWM") - base) / _GIB
+    out["held_mib"] = _held_bytes(problem, solvers.solve(problem, method="pg", x0=x0, max_iter=1, tol=0.0))
     return out
+
+
+def _held_bytes(problem, result) -> dict:
+    """MiB of what a finished pg correction holds, by part (the profile of its peak memory)."""
+    import solvers
+
+    op = problem.operator
+    reduced, compaction = op.compacted()
+    plan = result.state.plan
+    plan_arrays = {id(a): a for a in vars(plan).values() if isinstance(a, np.ndarray)} if plan else {}
+    plan_arrays.pop(id(problem.target), None)  # a plan reads the problem's target where it is
+    subproblem = result.state.subproblem
+    parts = {
+        "P and P^T": op.nbytes,
+        "compacted P's column indices": 0 if compaction.is_identity else reduced.matrix.indices.nbytes,
+        "the plan's vectors": sum(a.nbytes for a in plan_arrays.values() if a.base is None),
+        "the problem's target, mask and fixed values": sum(
+            a.nbytes for a in (problem.target, problem.fixed_mask, problem.fixed_values, problem.free_mask)),
+        "the start and the result (panel-sized)": subproblem.template.nbytes + np.asarray(result.x).nbytes,
+    }
+    if not compaction.is_identity:
+        parts["the restricted problem's arrays"] = sum(
+            a.nbytes for a in (subproblem.problem.fixed_mask, subproblem.problem.fixed_values,
+                               subproblem.problem.free_mask))
+    del solvers
+    return {k: v / 2**20 for k, v in parts.items()}
 
 
 def _timed(fn) -> float:
@@ -844,7 +871,7 @@ def _write(out_dir: Path, stem: str, results: dict) -> None:
             lines.append(f"- {c['task']['pupils']} pupil(s): {c['error']}")
             continue
         lines += [f"{c['pupils']} pupil(s), {c['retina']:g}x retina, {c['nnz']:,} nonzeros, {c['backend']} backend: "
-                  f"P load {c['load_s']:.2f} s, set-up once per P (P^T, compaction, native layout, weights, "
+                  f"P load {c['load_s']:.2f} s, set-up once per P (P^T, compaction where it pays, native layout, weights, "
                   f"Lipschitz constant) {c['setup_s']:.2f} s; uncorrected {c['defective_db']:.2f} dB, "
                   f"reference optimum {c['reference_db']:.2f} dB ({c['reference']}); peak memory "
                   f"{c['peak_gib']:.3f} GiB for P + P^T of {c['p_plus_pt_gib']:.3f} GiB. Seconds: a plain "
@@ -852,6 +879,12 @@ def _write(out_dir: Path, stem: str, results: dict) -> None:
                   "| solver | iterations to within 0.1 dB | seconds | best dB in the run |", "|---|---|---|---|"]
         lines += [f"| {m} | {_fmt(s['iterations_to_target'])} | {_fmt(s['seconds_to_target'], 3)} | {s['best_db']:.2f} |"
                   for m, s in c["solvers"].items()]
+        held = c.get("held_mib")
+        if held:
+            lines += ["", f"What a finished pg correction holds ({sum(held.values()):.0f} MiB of the "
+                      f"{c['peak_gib'] * 1024:.0f} MiB peak; the rest is transient, the weights and steps "
+                      "kept per operator, and the allocator's): "
+                      + "; ".join(f"{k} {v:.1f} MiB" for k, v in held.items()) + "."]
         lines.append("")
     lines += ["## Scaling", "",
               "| panel | retina | pupils | rows | columns reached | nnz | P build s | M rays/s | set-up s "
