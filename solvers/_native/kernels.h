@@ -17,10 +17,9 @@ typedef struct {
     const int32_t *indptr32; /* int32 row pointers as scipy keeps them (no int64 copy) */
 } native_csr;
 
-/* Row pointer i of A, whichever width it is stored in. */
-static inline int64_t native_row_ptr(const native_csr *A, int64_t i) {
-    return A->indptr ? A->indptr[i] : (int64_t)A->indptr32[i];
-}
+/* Row pointer i of A: `wide` says which width A holds (A->indptr != NULL); the kernels pass it
+ * as a compile-time constant, so their loops carry no test of it. */
+#define NATIVE_ROW_PTR(A, i, wide) ((wide) ? (A)->indptr[i] : (int64_t)(A)->indptr32[i])
 
 /* Row pass: t = A x (lanes < nc); if r: t -= r; if res: res = t; if y: y = w o t (w per row
  * when wmode == 1, per lane with leading dimension ldw when wmode == 2, none when 0).

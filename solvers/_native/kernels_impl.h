@@ -34,15 +34,11 @@ NATIVE_INLINE native_v4 load4(const float *p) {
 /* acc = row i of A times x. kind 4: x rows are 4 floats (ld 4: RGB padded, RGBA), one 16-byte
  * load and one multiply-add per nonzero; kind 1-3: x rows are `kind` floats, lane by lane. The
  * row stride is a compile-time constant in both, so an index costs a shift, not a multiply. */
-/* Row pointer i: `wide` is a compile-time constant in every caller (int64 or int32 row
- * pointers), so the loops carry no test of which one A holds. */
-#define ROW_PTR(A, i, wide) ((wide) ? (A)->indptr[i] : (int64_t)(A)->indptr32[i])
-
 NATIVE_INLINE native_v4 gather4(const native_csr *A, int64_t i, const float *x, const int wide) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = ROW_PTR(A, i, wide);
-    const int64_t e = ROW_PTR(A, i + 1, wide);
+    int64_t k = NATIVE_ROW_PTR(A, i, wide);
+    const int64_t e = NATIVE_ROW_PTR(A, i + 1, wide);
     native_v4 a0 = {0.0f, 0.0f, 0.0f, 0.0f}, a1 = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 4 <= e; k += 4) {
         a0 += d[k] * load4(x + 4 * (int64_t)idx[k]);
@@ -58,8 +54,8 @@ NATIVE_INLINE void gather_lanes(const native_csr *A, int64_t i, const float *x, 
                                 const int wide) {
     const int32_t *idx = A->indices;
     const float *d = A->data;
-    int64_t k = ROW_PTR(A, i, wide);
-    const int64_t e = ROW_PTR(A, i + 1, wide);
+    int64_t k = NATIVE_ROW_PTR(A, i, wide);
+    const int64_t e = NATIVE_ROW_PTR(A, i + 1, wide);
     float a[4] = {0.0f, 0.0f, 0.0f, 0.0f}, b[4] = {0.0f, 0.0f, 0.0f, 0.0f};
     for (; k + 2 <= e; k += 2) {
         const float *x0 = x + kind * (int64_t)idx[k], *x1 = x + kind * (int64_t)idx[k + 1];

@@ -95,32 +95,36 @@ static Py_ssize_t block_bytes(int64_t rows, int64_t ld, int nc, int wide_reads) 
     return (Py_ssize_t)(((rows - 1) * ld + last) * (int64_t)sizeof(float));
 }
 
-/* Row pointers are int64 or int32 (itemsize 8 or 4). */
-static int check_indptr_width(const Py_buffer *indptr) {
-    if (indptr->itemsize != 8 && indptr->itemsize != 4) {
-        PyErr_Format(PyExc_ValueError, "indptr must be int64 or int32, got items of %zd bytes", indptr->itemsize);
+/* Check the CSR arrays: int64 or int32 row pointers (itemsize 8 or 4), rows + 1 of them from 0,
+ * and indices / data holding the last one. Monotonicity and column indices are checked by
+ * native.py, once, when the matrix is built. */
+static int check_csr(Py_buffer *indptr, Py_buffer *indices, Py_buffer *data, int64_t rows) {
+    const Py_ssize_t width = indptr->itemsize;
+    if (width != 8 && width != 4) {
+        PyErr_Format(PyExc_ValueError, "indptr must be int64 or int32, got items of %zd bytes", width);
         return -1;
     }
-    return 0;
-}
-
-/* Check the CSR arrays: indptr has rows + 1 entries, monotone from 0, and indices / data hold
- * its last value. Column indices are checked by native.py, once, when the matrix is built. */
-static int check_csr(Py_buffer *indptr, Py_buffer *indices, Py_buffer *data, int64_t rows, int wide) {
-    const Py_ssize_t width = wide ? (Py_ssize_t)sizeof(int64_t) : (Py_ssize_t)sizeof(int32_t);
     if (indptr->len < (Py_ssize_t)(rows + 1) * width) {
         PyErr_Format(PyExc_ValueError, "indptr holds %zd bytes, %lld rows need %lld", indptr->len,
                      (long long)rows, (long long)((rows + 1) * width));
         return -1;
     }
-    const int64_t first = wide ? ((const int64_t *)indptr->buf)[0] : ((const int32_t *)indptr->buf)[0];
-    const int64_t nnz = wide ? ((const int64_t *)indptr->buf)[rows] : ((const int32_t *)indptr->buf)[rows];
+    const int64_t first = width == 8 ? ((const int64_t *)indptr->buf)[0] : ((const int32_t *)indptr->buf)[0];
+    const int64_t nnz = width == 8 ? ((const int64_t *)indptr->buf)[rows] : ((const int32_t *)indptr->buf)[rows];
     if (first != 0 || nnz < 0 || indices->len < (Py_ssize_t)(nnz * sizeof(int32_t)) ||
         data->len < (Py_ssize_t)(nnz * sizeof(float))) {
         PyErr_SetString(PyExc_ValueError, "indptr does not match indices / data");
         return -1;
     }
     return 0;
+}
+
+/* The matrix of buffers v[0..2] (indptr, indices, data), checked by check_csr. */
+static native_csr csr_of(const Py_buffer v[3]) {
+    const int wide = v[0].itemsize == 8;
+    const native_csr A = {wide ? (const int64_t *)v[0].buf : NULL, (const int32_t *)v[1].buf,
+                          (const float *)v[2].buf, wide ? NULL : (const int32_t *)v[0].buf};
+    return A;
 }
 
 /* ------------------------------------------------------------------------------ drivers */
@@ -229,7 +233,8 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momen
     double *cpart = (double *)calloc((size_t)(3 * nc_blocks + nr_blocks + 1), sizeof(double));
     if (!cpart) return -1;
     double *rpart = cpart + 3 * nc_blocks;
-    const int64_t work = (cp ? native_row_ptr(&cp->A, cp->rows) : 0) + (rp ? native_row_ptr(&rp->A, rp->rows) : 0);
+    const int64_t work = (cp ? NATIVE_ROW_PTR(&cp->A, cp->rows, cp->A.indptr != NULL) : 0) +
+                         (rp ? NATIVE_ROW_PTR(&rp->A, rp->rows, rp->A.indptr != NULL) : 0);
     if (work < NATIVE_MIN_PARALLEL_NNZ) threads = 1;
 #ifdef _OPENMP
     if (threads > 1 && nc_blocks + nr_blocks > 1) {
@@ -317,15 +322,14 @@ static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BU
         get_buffer(o_res, &v[5], 1, 1, "res", block_bytes(rows, ldres, nc, 0)) < 0 ||
         get_buffer(o_w, &v[6], 0, 1, "w", wmode == 2 ? block_bytes(rows, ldw, nc, 0) : (Py_ssize_t)(rows * 4)) < 0 ||
         get_buffer(o_y, &v[7], 1, 1, "y", block_bytes(rows, ldy, nc, 0)) < 0 ||
-        check_indptr_width(&v[0]) < 0 || check_csr(&v[0], &v[1], &v[2], rows, v[0].itemsize == 8) < 0)
+        check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
     if (v[7].buf && wmode != 0 && !v[6].buf) {
         PyErr_Format(PyExc_ValueError, "wmode %d needs w", wmode);
         return -1;
     }
     rowpass_args parsed = {g_table,
-                           {v[0].itemsize == 8 ? (const int64_t *)v[0].buf : NULL, (const int32_t *)v[1].buf,
-                            (const float *)v[2].buf, v[0].itemsize == 8 ? NULL : (const int32_t *)v[0].buf},
+                           csr_of(v),
                            rows, nc, (const float *)v[3].buf, ldx, (const float *)v[4].buf, ldr, (float *)v[5].buf,
                            ldres, (const float *)v[6].buf, v[6].buf ? wmode : 0, ldw, (float *)v[7].buf, ldy,
                            want_sq};
@@ -363,11 +367,10 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
         (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
         get_buffer(o_xp, &v[10], 1, 1, "x_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
-        check_indptr_width(&v[0]) < 0 || check_csr(&v[0], &v[1], &v[2], rows, v[0].itemsize == 8) < 0)
+        check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
     colpass_args parsed = {g_table,
-                           {v[0].itemsize == 8 ? (const int64_t *)v[0].buf : NULL, (const int32_t *)v[1].buf,
-                            (const float *)v[2].buf, v[0].itemsize == 8 ? NULL : (const int32_t *)v[0].buf},
+                           csr_of(v),
                            rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
                            (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
                            (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv, (float *)v[10].buf,
