@@ -752,18 +752,23 @@ class SARTPlan:
         self._x = np.zeros((n, ld), dtype=np.float32)
         self._y = np.zeros((m, ld), dtype=np.float32)
         self._res = np.zeros((m, ld), dtype=np.float32) if store_residual else None
-        # The two passes' arguments, fixed for the plan's life (the buffers are updated in place).
-        p, pt = operator._p, operator._transposed("SARTPlan")
-        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r,
-                          self._r.shape[1], self._res, ld, self._w, self._wmode, ld, self._y, ld, True)
-        self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x,
-                          ld, self._step, self._lo, self._lower, ld, self._hi, self._upper, ld,
-                          self._fixed_lanes, self._fixed_values, ld)
+        self._bind()
         self.iteration = 0
         self.objective: float | None = None
         self.change = math.inf
         self.sums = (0.0, 0.0)
         self.generation = 0
+
+    def _bind(self) -> None:
+        """The two passes' arguments from the plan's arrays (the kernels update the buffers in
+        place, so these stay valid until an array itself is replaced)."""
+        p, pt = self.operator._p, self.operator._transposed("SARTPlan")
+        c, ld = self.n_channels, self._ld
+        self._row_args = (p.indptr, p.indices, p.data, p.rows, c, self._x, p.cols, ld, self._r,
+                          self._r.shape[1], self._res, ld, self._w, self._wmode, ld, self._y, ld, True)
+        self._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, c, self._y, pt.cols, ld, self._x,
+                          ld, self._step, self._lo, self._lower, ld, self._hi, self._upper, ld,
+                          self._fixed_lanes, self._fixed_values, ld)
 
     def _bound(self, value, what: str):
         """(scalar, None) for a scalar bound, (0, padded (N, ld) float32) for an array."""
@@ -828,9 +833,7 @@ class SARTPlan:
                                 f"{np.shape(target)}")
         if not self._r.flags.writeable:  # the target it was made with is shared: own one now
             self._r = _padded(r, self._ld)
-            row = list(self._row_args)
-            row[8], row[9] = self._r, self._ld
-            self._row_args = tuple(row)
+            self._bind()
         else:
             self._r[:, : self.n_channels] = r
         self.generation += 1  # a state that held this plan's iterate no longer matches it
@@ -1425,11 +1428,7 @@ def _plan_on_buffers(operator: NativeCSR, r, w, step, bounds, fixed_lanes, fixed
     (plan._lo, plan._lower), (plan._hi, plan._upper) = bounds
     plan._fixed_lanes, plan._fixed_values = fixed_lanes, fixed_values
     plan._x, plan._y, plan._res = x, y, None
-    p, pt = operator._p, operator._pt
-    plan._row_args = (p.indptr, p.indices, p.data, p.rows, channels, x, p.cols, ld, r, ld, None, ld,
-                      w, 1, ld, y, ld, True)
-    plan._col_args = (pt.indptr, pt.indices, pt.data, pt.rows, channels, y, pt.cols, ld, x, ld, step,
-                      plan._lo, plan._lower, ld, plan._hi, plan._upper, ld, fixed_lanes, fixed_values, ld)
+    plan._bind()
     plan.iteration = 0
     plan.objective = None
     plan.change = math.inf
