@@ -507,8 +507,6 @@ def _correction_case(task: dict) -> dict:
 
 def _held_bytes(problem, result) -> dict:
     """MiB of what a finished pg correction holds, by part (the profile of its peak memory)."""
-    import solvers
-
     op = problem.operator
     reduced, compaction = op.compacted()
     plan = result.state.plan
@@ -527,7 +525,6 @@ def _held_bytes(problem, result) -> dict:
         parts["the restricted problem's arrays"] = sum(
             a.nbytes for a in (subproblem.problem.fixed_mask, subproblem.problem.fixed_values,
                                subproblem.problem.free_mask))
-    del solvers
     return {k: v / 2**20 for k, v in parts.items()}
 
 
