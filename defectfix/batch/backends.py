@@ -34,7 +34,8 @@ from pathlib import Path
 
 from .. import executors
 from ..errors import DefectfixError
-from .jobs import DONE_FILE, FILE_DIGEST, FORMAT, TMP_MARK, BatchSettings, Job, error_record, file_digest
+from .jobs import (DONE_FILE, FILE_DIGEST, FORMAT, TMP_MARK, BatchSettings, Job, atomic_write, error_record,
+                   file_digest)
 
 __all__ = ["BACKENDS", "FIGURE_DPI", "JobContext", "draw_figure", "figure_title", "run_job", "run_jobs",
            "save_figure"]
@@ -115,18 +116,10 @@ class JobContext:
                 if self.panels_dir:
                     path = self._shared(view)
                     state = magnifier_state(self._corrected_view(view), *panel.shape[:2])
-                    _write_atomic(path.with_suffix(".magnifier.npz"), lambda tmp: np.savez(tmp, **state))
-                    _write_atomic(path, lambda tmp: np.save(tmp, panel))
+                    atomic_write(path.with_suffix(".magnifier.npz"), lambda handle: np.savez(handle, **state))
+                    atomic_write(path, lambda handle: np.save(handle, panel))
             except Exception:  # left to the jobs, which report it as theirs
                 log.debug("view %s not prepared ahead", view, exc_info=True)
-
-
-def _write_atomic(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary file beside ``path``, then rename it into place."""
-    tmp = path.with_name(f".{path.stem}{TMP_MARK}{os.getpid()}{path.suffix}")
-    with open(tmp, "wb") as handle:
-        write(handle)
-    os.replace(tmp, path)
 
 
 def figure_title(panel: str, view: str) -> str:

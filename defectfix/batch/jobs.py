@@ -354,9 +354,14 @@ def stable_metrics(metrics: dict) -> dict:
 
 
 def atomic_write(path: Path, data) -> None:
-    """Write ``data`` (bytes or text) to ``path`` through a temporary file and a rename."""
+    """Write ``data`` to ``path`` through a temporary file and a rename: bytes, text, or a
+    callable ``data(handle)`` that writes into the open binary file (e.g. ``np.save``)."""
     tmp = path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
-    tmp.write_bytes(data if isinstance(data, bytes) else data.encode("utf-8"))
+    if callable(data):
+        with open(tmp, "wb") as handle:
+            data(handle)
+    else:
+        tmp.write_bytes(data if isinstance(data, bytes) else data.encode("utf-8"))
     os.replace(tmp, path)
 
 
