@@ -1418,7 +1418,7 @@ def _plan_on_buffers(operator: NativeCSR, r, w, step, bounds, fixed_lanes, fixed
     ``step`` (N,) float32, ``bounds`` ((lo, lower array or None), (hi, upper array or None)),
     fixed lanes (N,) uint8 and padded values or None. Nothing is checked or copied."""
     plan = SARTPlan.__new__(SARTPlan)
-    m, n = operator.shape
+    n = operator.shape[1]
     ld = r.shape[1]
     plan.operator = operator
     plan.shape = (n, channels)
