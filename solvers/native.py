@@ -923,9 +923,9 @@ class ProjectedGradientPlan(SARTPlan):
 
     :class:`SARTPlan`'s two passes without row weights are one projected-gradient step: the
     column pass ``x <- fix(clip(x - step o P^T y))`` from ``y = P x - r``, then the row pass
-    ``y <- P x - r`` of the new iterate. This plan adds the momentum between steps, on its own
-    padded buffers: the iterate and the residual are extrapolated together (``P`` is linear, so
-    ``P y_k - r`` needs no product).
+    ``y <- P x - r`` of the new iterate. This plan adds the momentum between steps, inside the
+    column pass: the iterate and its gradient are extrapolated together (``P`` is linear, so the
+    gradient at ``y_k`` is a combination of those at ``x_k`` and ``x_{k-1}``).
 
     Parameters
     ----------
@@ -941,18 +941,20 @@ class ProjectedGradientPlan(SARTPlan):
     Notes
     -----
     One :meth:`step` with momentum ``beta`` from ``x_k`` (the plan keeps ``x_{k-1}`` and its
-    residual; after :meth:`start` they equal ``x_k``'s)::
+    gradient ``g_{k-1} = P^T (P x_{k-1} - r)``; after :meth:`start` ``x_{k-1} = x_k``)::
 
+        g_k        = P^T (P x_k - r)                          (gather over P^T)
         y_k        = x_k + beta (x_k - x_{k-1})
-        P y_k - r  = (P x_k - r) + beta ((P x_k - r) - (P x_{k-1} - r))
+        P^T (P y_k - r) = g_k + beta (g_k - g_{k-1})
         x_{k+1}    = fix(clip(y_k - step o P^T (P y_k - r)))
         P x_{k+1} - r, and its objective (row pass)
 
-    which is :class:`~solvers.ProjectedGradient`'s update in float32
-    (``tests/test_solvers_pg_fused.py`` compares both, and a dense transcription). The
-    iterate's momentum, the change and the restart test's inner product (float64 sums in fixed
-    blocks) are computed inside the column pass; the residual's momentum is one C pass, or part
-    of the previous row pass (see :meth:`step`).
+    which is :class:`~solvers.ProjectedGradient`'s update in float32 (whose NumPy path
+    extrapolates the residual instead, ``tests/test_solvers_pg_fused.py`` compares both, and a
+    dense transcription). The momentum, the change and the restart test's inner product (float64
+    sums in fixed blocks) are computed inside the column pass, and both passes run in one
+    parallel region: the momentum costs a read and a write of ``g_{k-1}`` per column, not a pass
+    over the residuals.
     """
 
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
@@ -961,14 +963,15 @@ class ProjectedGradientPlan(SARTPlan):
                          step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
                          fixed_values=fixed_values)
         self._x_prev = np.zeros_like(self._x)
-        self._y_prev = np.zeros_like(self._y)
+        self._g_prev = np.zeros_like(self._x)
         self.restart_dot = 0.0
-        # the beta whose momentum the last step already applied to the residuals (see step)
-        self._pending_beta: float | None = None
+        # False after start(x): g_prev is not g(x_prev) yet, and needs not be, since x_prev = x
+        # makes the first step's momentum a no-op (it runs with beta 0 and sets g_prev)
+        self._g_prev_known = False
 
     def start(self, x, x_prev=None) -> float:
         """Take ``x`` as the iterate (and ``x_prev`` as the one before it, default ``x``: no
-        momentum yet) and compute their residuals.
+        momentum yet) and compute its residual (with ``x_prev``: also ``x_prev``'s gradient).
 
         Returns
         -------
@@ -978,13 +981,13 @@ class ProjectedGradientPlan(SARTPlan):
         if x_prev is not None:
             super().start(x_prev)
             np.copyto(self._x_prev, self._x)
-            np.copyto(self._y_prev, self._y)
+            pt = self.operator._transposed("ProjectedGradientPlan.start")
+            pt.rowpass(self.n_channels, self._y, self._ld, y=self._g_prev, ldy=self._ld)
         objective = super().start(x)
         if x_prev is None:
             np.copyto(self._x_prev, self._x)
-            np.copyto(self._y_prev, self._y)
+        self._g_prev_known = x_prev is not None
         self.restart_dot = 0.0
-        self._pending_beta = None
         return objective
 
     def view_x_prev(self) -> np.ndarray:
@@ -993,19 +996,13 @@ class ProjectedGradientPlan(SARTPlan):
         view.flags.writeable = False
         return view
 
-    def step(self, beta: float = 0.0, following=None) -> tuple[float, float]:
+    def step(self, beta: float = 0.0) -> tuple[float, float]:
         """One accelerated projected-gradient iteration in place.
 
         Parameters
         ----------
         beta : float, optional
             The momentum ``(t_k - 1) / t_{k+1}`` (0: a plain projected-gradient step).
-        following : callable, optional
-            ``following(restart_dot) -> float``: the momentum of the *next* step, decided from
-            this step's restart test. Given, the residuals' momentum for the next step is
-            applied block by block right after the row pass writes them (one pass over the
-            residual buffers fewer per iteration, same values), and the next call must pass
-            that momentum as ``beta``.
 
         Returns
         -------
@@ -1018,44 +1015,22 @@ class ProjectedGradientPlan(SARTPlan):
         Raises
         ------
         OperatorError
-            Without :meth:`start`, or when ``beta`` is not the momentum the previous step's
-            ``following`` returned.
+            Without :meth:`start`.
         """
         if self.objective is None:
             raise OperatorError("ProjectedGradientPlan.step needs start(x) first")
-        beta = float(beta)
-        pending, self._pending_beta = self._pending_beta, None
-        if pending is None:  # y <- P y_k - r (y_prev <- P x_k - r)
-            _kernels.momentum(self._y, self._y_prev, beta)
-        elif pending != beta:
-            self.objective = None  # the residual buffers hold another extrapolation
-            raise OperatorError(f"ProjectedGradientPlan.step: the previous step prepared momentum "
-                                f"{pending!r}, got {beta!r}; call start() to change it")
-        # the column pass from y_k = x_k + beta (x_k - x_{k-1}) (x_prev <- x_k in the same pass),
-        # with ||x_{k+1} - x_k||^2, ||x_k||^2 and <y_k - x_k, x_{k+1} - x_k>
-        col_args = self._col_args + (self._x_prev, beta)
-        if following is None:
-            diff_sq, old_sq, sq, dot = _kernels.sart_step(col_args, self._row_args)
-            self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
-        else:
-            # the column pass, the restart test, then the row pass with the next momentum
-            diff_sq, old_sq, dot = _kernels.colpass(*col_args)
-            self.restart_dot = dot - diff_sq
-            following_beta = float(following(self.restart_dot))
-            sq = _kernels.rowpass_momentum(self._row_args, self._y.reshape(-1), self._y_prev.reshape(-1),
-                                           following_beta)
-            self._pending_beta = following_beta
+        # right after start(x), x_prev = x: y_k = x_k whatever beta is, and g_prev is not known
+        beta = float(beta) if self._g_prev_known else 0.0
+        col_args = self._col_args + (self._x_prev, self._g_prev, beta)
+        diff_sq, old_sq, sq, dot = _kernels.sart_step(col_args, self._row_args)
+        self._g_prev_known = True
+        self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
         return self._stepped(diff_sq, old_sq, sq)
-
-    def _residual_buffer(self) -> np.ndarray:
-        """The padded buffer holding ``P x - r`` of the current iterate: ``y``, or ``y_prev``
-        once a step has extrapolated ``y`` for the next one."""
-        return self._y if self._pending_beta is None else self._y_prev
 
     def view_residual(self) -> np.ndarray:
         """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
         float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
-        view = self._residual_buffer()[:, : self.n_channels]
+        view = self._y[:, : self.n_channels]
         view.flags.writeable = False
         return view
 
@@ -1068,7 +1043,7 @@ class ProjectedGradientPlan(SARTPlan):
         pt = self.operator._transposed("ProjectedGradientPlan.gradient")
         n, c = self.shape
         out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
-        pt.rowpass(c, self._residual_buffer(), self._ld, y=out, ldy=self._ld)
+        pt.rowpass(c, self._y, self._ld, y=out, ldy=self._ld)
         return out[:, :c]
 
 

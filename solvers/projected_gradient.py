@@ -292,11 +292,7 @@ class ProjectedGradient(IterativeSolver):
             t_next, beta = self._momentum(1.0)
         elif plan.generation != state.generation:  # the plan moved on since this state
             plan.start(state.x, state.x_prev)
-        following = None
-        if self.restart != "function":  # the next momentum is known before the row pass
-            def following(restart_dot):
-                return self._momentum(self._restarted(t_next, restart_dot > 0.0, 0)[0])[1]
-        objective, _ = plan.step(beta, following)
+        objective, _ = plan.step(beta)
         diff_sq, old_sq = plan.sums
         change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
                                           _TINY32)

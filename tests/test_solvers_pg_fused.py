@@ -205,24 +205,6 @@ def test_states_handed_to_a_callback_keep_their_iterates(method):
 
 
 @needs_native
-@pytest.mark.parametrize("n", [0, 1, 1000, 300_001])
-@pytest.mark.parametrize("beta", [0.0, 0.37])
-def test_momentum_kernel_is_numpys_float32_arithmetic(n, beta, nthreads):
-    from solvers._native import _kernels
-
-    rng = np.random.default_rng(n)
-    a, a_prev = rng.random(n, dtype=np.float32), rng.random(n, dtype=np.float32)
-    expected_a = a + (a - a_prev) * np.float32(beta)
-    expected_prev = a.copy()
-    _kernels.momentum(a, a_prev, beta)
-    np.testing.assert_array_equal(a, expected_a)
-    np.testing.assert_array_equal(a_prev, expected_prev)
-    b = expected_prev.copy()
-    _kernels.momentum(b, a_prev.copy(), beta)
-    np.testing.assert_array_equal(b, expected_prev)  # a == a_prev: nothing moves
-
-
-@needs_native
 def test_one_step_takes_the_momentum_and_sums_inside_the_column_pass(isa, nthreads):
     # large enough for several blocks and the 2-thread path; dense NumPy transcription
     P, target, mask, values = _problem(14, m=2600, n=1800, density=0.03)
@@ -244,6 +226,8 @@ def test_one_step_takes_the_momentum_and_sums_inside_the_column_pass(isa, nthrea
     expected[mask] = values[mask]
     np.testing.assert_allclose(plan.get_x(), expected, atol=2e-5)
     np.testing.assert_array_equal(plan.view_x_prev(), x)  # x_prev <- x_k in the same pass
+    # g_prev <- the gradient at x_k, in the same pass
+    np.testing.assert_allclose(plan._g_prev[:, :3], A.T @ (A @ x.astype(np.float64) - target), atol=2e-4)
     moved = plan.get_x().astype(np.float64) - x
     assert plan.sums[0] == pytest.approx(np.sum(moved**2), rel=1e-9)
     assert plan.sums[1] == pytest.approx(np.sum(x.astype(np.float64) ** 2), rel=1e-9)
@@ -296,7 +280,7 @@ def test_a_sart_plan_without_row_weights_steps_as_with_unit_weights(isa, nthread
     assert plans[0].objective == plans[1].objective
 
 
-# ------------------------------------------------------------------------------ the next momentum in the row pass
+# ------------------------------------------------------------------------------ the momentum in the column pass
 
 
 def _pg_plan(P, target, mask, values):
@@ -306,55 +290,70 @@ def _pg_plan(P, target, mask, values):
 
 
 ProjectedGradientPlan = native.ProjectedGradientPlan
+_BETAS = [0.0, 0.3, 0.5, 0.0, 0.7, 0.1, 0.9, 0.0, 0.45]  # zeros: restarts
 
 
 @needs_native
 @pytest.mark.parametrize("channels", [1, 3, 4])
-def test_following_momentum_steps_bit_identically_to_a_separate_momentum_pass(isa, nthreads, channels):
-    # large enough for several row blocks and for the 2-thread path (>= 65536 entries)
+def test_steps_with_momentum_follow_a_dense_float64_transcription(isa, nthreads, channels):
+    # large enough for several row blocks and for the 2-thread path (>= 65536 entries); the
+    # reference extrapolates the point and takes the gradient there (no gradient momentum)
     P, target, mask, values = _problem(10, m=2600, n=1800, channels=channels, density=0.03)
     assert P.nnz >= 65536
-    betas = [0.0, 0.3, 0.5, 0.0, 0.7, 0.1, 0.9, 0.0]  # zeros: restarts
-
-    def run(fused):
-        _, plan = _pg_plan(P, target, mask, values)
-        plan.start(np.full((P.shape[1], channels), 0.5, np.float32))
-        seen = []
-        for k, beta in enumerate(betas):
-            following = (lambda dot, k=k: betas[k + 1] if k + 1 < len(betas) else 0.0) if fused else None
-            seen.append(plan.step(beta, following) + (plan.restart_dot,) + plan.sums)
-        return plan, seen
-
-    plain, plain_seen = run(False)
-    fused, fused_seen = run(True)
-    assert fused_seen == plain_seen
-    np.testing.assert_array_equal(fused.get_x(), plain.get_x())
-    np.testing.assert_array_equal(fused.view_residual(), plain.view_residual())
-    np.testing.assert_array_equal(fused.view_x_prev(), plain.view_x_prev())
-
-
-@needs_native
-def test_the_plan_refuses_a_momentum_other_than_the_one_it_prepared():
-    P, target, mask, values = _problem(11)
     _, plan = _pg_plan(P, target, mask, values)
-    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
-    plan.step(0.0, lambda dot: 0.4)
-    with pytest.raises(solvers.OperatorError, match="prepared momentum 0.4"):
-        plan.step(0.2)
-    with pytest.raises(solvers.OperatorError, match="start"):  # its buffers are not trusted now
-        plan.step(0.4)
-    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
-    plan.step(0.2)  # after a start any momentum goes
+    A = P.toarray()
+    step = plan._step.astype(np.float64)[:, None]
+    x = x_prev = np.full((P.shape[1], channels), 0.5)
+    plan.start(x.astype(np.float32))
+    for beta in _BETAS:
+        y = x + beta * (x - x_prev)
+        x_new = np.clip(y - step * (A.T @ (A @ y - target)), 0, 1)
+        x_new[mask] = values[mask]
+        objective, _ = plan.step(beta)
+        x_prev, x = x, x_new
+        np.testing.assert_allclose(plan.get_x(), x, atol=1e-4)
+        assert objective == pytest.approx(0.5 * np.sum((A @ x - target) ** 2), rel=1e-4, abs=1e-6)
+    np.testing.assert_allclose(plan.view_residual(), A @ plan.get_x().astype(np.float64) - target, atol=1e-4)
 
 
 @needs_native
-@pytest.mark.parametrize("fused", [False, True])
-def test_the_plan_residual_and_gradient_match_dense_products(fused):
+def test_a_plan_started_from_an_iterate_and_its_predecessor_continues_bit_identically(isa, nthreads):
+    P, target, mask, values = _problem(12, m=2600, n=1800, density=0.03)
+    start = np.full((P.shape[1], 3), 0.5, np.float32)
+    _, whole = _pg_plan(P, target, mask, values)
+    whole.start(start)
+    seen = [whole.step(beta) + (whole.restart_dot,) + whole.sums for beta in _BETAS]
+    _, first = _pg_plan(P, target, mask, values)
+    first.start(start)
+    head = [first.step(beta) + (first.restart_dot,) + first.sums for beta in _BETAS[:4]]
+    _, then = _pg_plan(P, target, mask, values)
+    then.start(first.get_x(), np.array(first.view_x_prev()))  # x_prev's gradient from P^T
+    tail = [then.step(beta) + (then.restart_dot,) + then.sums for beta in _BETAS[4:]]
+    assert head + tail == seen
+    np.testing.assert_array_equal(then.get_x(), whole.get_x())
+    np.testing.assert_array_equal(then.view_residual(), whole.view_residual())
+
+
+@needs_native
+def test_right_after_a_start_the_momentum_is_a_no_op():
+    # x_prev = x after start(x): y = x whatever beta is (and the gradient before is not needed)
+    P, target, mask, values = _problem(11)
+    plans = [_pg_plan(P, target, mask, values)[1] for _ in range(2)]
+    for plan, beta in zip(plans, (0.0, 0.8)):
+        plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+        plan.step(beta)
+        plan.step(0.3)
+    np.testing.assert_array_equal(plans[0].get_x(), plans[1].get_x())
+    assert plans[0].objective == plans[1].objective
+
+
+@needs_native
+def test_the_plan_residual_and_gradient_match_dense_products():
     P, target, mask, values = _problem(12)
     matrix, plan = _pg_plan(P, target, mask, values)
     plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
     for beta in (0.0, 0.6, 0.6):
-        plan.step(beta, (lambda dot: 0.6) if fused else None)
+        plan.step(beta)
     A = P.toarray()
     x = plan.get_x().astype(np.float64)
     residual = A @ x - target

@@ -35,8 +35,10 @@ typedef double (*native_rowpass_fn)(const native_csr *A, int64_t r0, int64_t r1,
  * fixed lanes (bit c of fixed_lanes[n]) reset to fixed_values; x is updated in place.
  * sums[0] += ||x_new - x||^2, sums[1] += ||x||^2 (float64). lower / upper are arrays with their
  * leading dimension when non-NULL, else the scalars lo / hi.
- * With x_prev (the projected gradient's momentum, same leading dimension as x): the step starts
- * from y = x + beta (x - x_prev) instead of x, x_prev <- x, and sums[0..2] are ||x_new - x||^2,
+ * With x_prev and g_prev (the projected gradient's momentum, same leading dimension as x): the
+ * step starts from y = x + beta (x - x_prev) instead of x, with the gradient at y taken as
+ * g + beta (g - g_prev) (P^T is linear: P^T (P y - r) from the gradients at x and x_prev, y
+ * being the residual of x), then x_prev <- x, g_prev <- g, and sums[0..2] are ||x_new - x||^2,
  * ||x||^2 and <beta (x - x_prev), x_new - x> (x the iterate before the step). */
 typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, int nc,
                                   const float *y, int64_t ldy,
@@ -45,7 +47,8 @@ typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, i
                                   float lo, const float *lower, int64_t ldlo,
                                   float hi, const float *upper, int64_t ldhi,
                                   const uint8_t *fixed_lanes, const float *fixed_values,
-                                  int64_t ldfv, float *x_prev, float beta, double *sums);
+                                  int64_t ldfv, float *x_prev, float *g_prev, float beta,
+                                  double *sums);
 
 typedef struct {
     const char *name;

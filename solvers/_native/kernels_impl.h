@@ -176,10 +176,10 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind,
+                                int64_t ldfv, float *x_prev, float *g_prev, float beta, double *sums, const int kind,
                                 const int momentum, const int wide) {
-    (void)ldy; /* implied by kind: 4 (padded) or nc; momentum: x_prev given (compile-time, so that
-                * SART's pass has no momentum work in its loop) */
+    (void)ldy; /* implied by kind: 4 (padded) or nc; momentum: x_prev and g_prev given (compile-time,
+                * so that SART's pass has no momentum work in its loop) */
     double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
@@ -193,12 +193,16 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
         const float s = step[n];
         const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
         float *xp = momentum ? x_prev + n * ldx : NULL;
+        float *gp = momentum ? g_prev + n * ldx : NULL;
         for (int c = 0; c < nc; c++) {
             const float old = xn[c];
             /* the extrapolated point, as NumPy's delta = beta (x - x_prev); x + delta */
             const float delta = momentum ? beta * (old - xp[c]) : 0.0f;
             const float start = momentum ? old + delta : old;
-            float v = start - s * g[c];
+            /* its gradient from this one and the previous one (no residual momentum pass) */
+            const float gc = momentum ? g[c] + beta * (g[c] - gp[c]) : g[c];
+            if (momentum) gp[c] = g[c];
+            float v = start - s * gc;
             /* np.clip order: maximum with lower, then minimum with upper; NaN propagates */
             const float l = lower ? lower[n * ldlo + c] : lo;
             const float u = upper ? upper[n * ldhi + c] : hi;
@@ -222,50 +226,51 @@ NATIVE_INLINE void colpass_kind(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float beta, double *sums, const int kind,
-                                const int wide) {
-    if (x_prev)
+                                int64_t ldfv, float *x_prev, float *g_prev, float beta, double *sums,
+                                const int kind, const int wide) {
+    if (x_prev && g_prev)
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, kind, 1, wide);
+                     fixed_values, ldfv, x_prev, g_prev, beta, sums, kind, 1, wide);
     else
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, kind, 0, wide);
+                     fixed_values, ldfv, NULL, NULL, beta, sums, kind, 0, wide);
 }
 
 NATIVE_INLINE void colpass_wide(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                                 float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                                 float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
-                                const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums,
-                                const int wide) {
+                                const float *fixed_values, int64_t ldfv, float *x_prev, float *g_prev, float beta,
+                                double *sums, const int wide) {
     switch (ldy == 4 ? 4 : nc) {
     case 1:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 1, wide);
+                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 1, wide);
         break;
     case 2:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 2, wide);
+                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 2, wide);
         break;
     case 3:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 3, wide);
+                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 3, wide);
         break;
     default:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, beta, sums, 4, wide);
+                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 4, wide);
     }
 }
 
 static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                     float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                     float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
-                    const float *fixed_values, int64_t ldfv, float *x_prev, float beta, double *sums) {
+                    const float *fixed_values, int64_t ldfv, float *x_prev, float *g_prev, float beta,
+                    double *sums) {
     if (A->indptr)
         colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
-                     ldfv, x_prev, beta, sums, 1);
+                     ldfv, x_prev, g_prev, beta, sums, 1);
     else
         colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
-                     ldfv, x_prev, beta, sums, 0);
+                     ldfv, x_prev, g_prev, beta, sums, 0);
 }
 
 const native_isa_table NATIVE_TABLE = {NATIVE_ISA_NAME, rowpass, colpass};

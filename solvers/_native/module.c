@@ -129,23 +129,6 @@ static native_csr csr_of(const Py_buffer v[3]) {
 
 /* ------------------------------------------------------------------------------ drivers */
 
-/* The momentum of the accelerated projected gradient's residuals (native.ProjectedGradientPlan)
- * on flat float32 buffers, in fixed blocks of NATIVE_VBLOCK floats (bit-identical for any thread
- * count). Same operations, in the same order, as NumPy's delta = a - a_prev; delta *= beta;
- * a += delta. */
-#define NATIVE_VBLOCK 8192
-#define NATIVE_MIN_PARALLEL_FLOATS (1 << 17)
-
-static void momentum_block(float *a, float *a_prev, float beta, int64_t i0, int64_t i1) {
-    for (int64_t i = i0; i < i1; i++) {
-        const float ai = a[i];
-        const float di = beta * (ai - a_prev[i]);
-        a_prev[i] = ai;
-        a[i] = ai + di;
-    }
-}
-
-
 typedef struct {
     const native_isa_table *table;
     native_csr A;
@@ -185,6 +168,7 @@ typedef struct {
     const float *fixed_values;
     int64_t ldfv;
     float *x_prev; /* the projected gradient's momentum (NULL: none), see kernels.h */
+    float *g_prev; /* with x_prev: the gradient before this step's, updated in place */
     float beta;
 } colpass_args;
 
@@ -199,7 +183,7 @@ static double rowpass_block(const rowpass_args *a, int64_t b) {
 static void colpass_block(const colpass_args *a, int64_t b, double *part) {
     const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
     a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower, a->ldlo, a->hi,
-                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, a->x_prev, a->beta, part);
+                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, a->x_prev, a->g_prev, a->beta, part);
 }
 
 /* Run a column pass (cp, may be NULL) and then a row pass (rp, may be NULL) -- one SART step when
@@ -207,27 +191,7 @@ static void colpass_block(const colpass_args *a, int64_t b, double *part) {
  * implicit barrier of the first loop orders the passes. Each block's partial sums go to their own
  * slot and are added in block order: the result does not depend on the thread count.
  * out[0], out[1]: the column pass's sums; out[2]: the row pass's. Returns -1 when out of memory. */
-/* The momentum that follows a row pass (ProjectedGradientPlan with the next step's beta known):
- * each block's rows of y get momentum_block right after the row pass wrote them, while they are
- * still in cache, instead of in a separate pass over the whole of y and y_prev. The same
- * function on the same values as momentum(): bit-identical. */
-typedef struct {
-    float *a;      /* y, rows * ld floats (the row pass's output) */
-    float *a_prev; /* y_prev, as many */
-    int64_t ld;
-    float beta;
-} row_momentum;
-
-static double rowpass_block_then(const rowpass_args *rp, const row_momentum *mom, int64_t b) {
-    const double sq = rowpass_block(rp, b);
-    if (mom) {
-        const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < rp->rows ? r0 + NATIVE_BLOCK : rp->rows;
-        momentum_block(mom->a, mom->a_prev, mom->beta, r0 * mom->ld, r1 * mom->ld);
-    }
-    return sq;
-}
-
-static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momentum *mom, int threads,
+static int drive(const colpass_args *cp, const rowpass_args *rp, int threads,
                  double out[4]) {
     const int64_t nc_blocks = cp ? n_blocks(cp->rows) : 0, nr_blocks = rp ? n_blocks(rp->rows) : 0;
     double *cpart = (double *)calloc((size_t)(3 * nc_blocks + nr_blocks + 1), sizeof(double));
@@ -244,14 +208,14 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, const row_momen
 #pragma omp for schedule(dynamic, 4)
             for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
 #pragma omp for schedule(dynamic, 4)
-            for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
+            for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
         }
     } else
 #endif
     {
         (void)threads; /* one thread: no OpenMP region at all (fork safety, see native.py) */
         for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
-        for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block_then(rp, mom, b);
+        for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
     }
     out[0] = out[1] = out[2] = out[3] = 0.0;
     for (int64_t b = 0; b < nc_blocks; b++) {
@@ -287,7 +251,7 @@ static int check_same_ld(int64_t ld, int64_t other, int present, const char *wha
 }
 
 #define ROWPASS_BUFFERS 8
-#define COLPASS_BUFFERS 11
+#define COLPASS_BUFFERS 12
 
 /* Parse rowpass's argument tuple into `a`, holding its buffers in v (released by the caller,
  * also on error). */
@@ -339,14 +303,14 @@ static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BU
 
 static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BUFFERS]) {
     PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv,
-        *o_xp = Py_None;
+        *o_xp = Py_None, *o_gp = Py_None;
     long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
     int nc;
     double lo, hi, beta = 0.0;
     memset(v, 0, COLPASS_BUFFERS * sizeof(Py_buffer));
-    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|Od", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|OOd", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
                           &ldy, &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv,
-                          &o_xp, &beta))
+                          &o_xp, &o_gp, &beta))
         return -1;
     if (rows < 0 || n_y < 0) {
         PyErr_SetString(PyExc_ValueError, "negative size");
@@ -367,14 +331,19 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
         (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
         get_buffer(o_xp, &v[10], 1, 1, "x_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        get_buffer(o_gp, &v[11], 1, 1, "g_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
         check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
+    if ((v[10].buf == NULL) != (v[11].buf == NULL)) {
+        PyErr_SetString(PyExc_ValueError, "colpass: the momentum needs both x_prev and g_prev");
+        return -1;
+    }
     colpass_args parsed = {g_table,
                            csr_of(v),
                            rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
                            (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
                            (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv, (float *)v[10].buf,
-                           (float)beta};
+                           (float *)v[11].buf, (float)beta};
     *a = parsed;
     return 0;
 }
@@ -396,7 +365,7 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
     double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(NULL, &a, NULL, threads, out);
+    rc = drive(NULL, &a, threads, out);
     Py_END_ALLOW_THREADS
     release(v, ROWPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
@@ -405,8 +374,9 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
 
 PyDoc_STRVAR(colpass_doc,
              "colpass(indptr, indices, data, rows, nc, y, n_y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, "
-             "fixed_lanes, fixed_values, ldfv[, x_prev, beta]) -> (diff_sq, old_sq[, dot])\n\n"
-             "SART's second pass on A = P^T, in place on x; with x_prev, from x + beta (x - x_prev) (kernels.h).");
+             "fixed_lanes, fixed_values, ldfv[, x_prev, g_prev, beta]) -> (diff_sq, old_sq[, dot])\n\n"
+             "SART's second pass on A = P^T, in place on x; with x_prev and g_prev, from x + beta (x - x_prev) "
+             "with the gradient g + beta (g - g_prev) (kernels.h).");
 
 static PyObject *py_colpass(PyObject *self, PyObject *args) {
     (void)self;
@@ -420,7 +390,7 @@ static PyObject *py_colpass(PyObject *self, PyObject *args) {
     double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(&a, NULL, NULL, threads, out);
+    rc = drive(&a, NULL, threads, out);
     Py_END_ALLOW_THREADS
     release(v, COLPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
@@ -449,124 +419,13 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
     double out[4];
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = drive(&ca, &ra, NULL, threads, out);
+    rc = drive(&ca, &ra, threads, out);
     Py_END_ALLOW_THREADS
     release(cv, COLPASS_BUFFERS);
     release(rv, ROWPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
     if (ca.x_prev) return Py_BuildValue("(dddd)", out[0], out[1], out[2], out[3]);
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
-}
-
-/* ------------------------------------------------------------------------------ vector kernels */
-
-static int64_t vblock_end(int64_t k, int64_t n) {
-    const int64_t end = (k + 1) * NATIVE_VBLOCK;
-    return end < n ? end : n;
-}
-
-static int vector_threads(int64_t n) {
-    return n < NATIVE_MIN_PARALLEL_FLOATS ? 1 : g_threads;
-}
-
-/* Flat float32 buffers of n floats each (NULL allowed where optional). */
-static int vector_buffers(PyObject **objs, Py_buffer *v, int count, const int *writable, const int *optional,
-                          const char *const *names, int64_t *n) {
-    memset(v, 0, (size_t)count * sizeof(Py_buffer));
-    *n = -1;
-    for (int k = 0; k < count; k++) {
-        if (get_buffer(objs[k], &v[k], writable[k], optional[k], names[k], 0) < 0) return -1;
-        if (!v[k].buf) continue;
-        const int64_t len = (int64_t)(v[k].len / (Py_ssize_t)sizeof(float));
-        if (*n < 0) *n = len;
-        if (len != *n) {
-            PyErr_Format(PyExc_ValueError, "%s holds %lld floats, the first buffer %lld", names[k], (long long)len,
-                         (long long)*n);
-            return -1;
-        }
-    }
-    if (*n < 0) *n = 0;
-    return 0;
-}
-
-PyDoc_STRVAR(momentum_doc,
-             "momentum(a, a_prev, beta) -> None\n\n"
-             "Flat float32 buffers of one length, in place: delta = beta (a - a_prev); a_prev = a; a += delta.");
-
-static PyObject *py_momentum(PyObject *self, PyObject *args) {
-    (void)self;
-    PyObject *objs[2];
-    double beta;
-    if (!PyArg_ParseTuple(args, "OOd", &objs[0], &objs[1], &beta)) return NULL;
-    Py_buffer v[2];
-    static const int writable[2] = {1, 1}, optional[2] = {0, 0};
-    static const char *const names[2] = {"a", "a_prev"};
-    int64_t n;
-    if (vector_buffers(objs, v, 2, writable, optional, names, &n) < 0) {
-        release(v, 2);
-        return NULL;
-    }
-    float *a = (float *)v[0].buf, *ap = (float *)v[1].buf;
-    const float b = (float)beta;
-    const int64_t blocks = (n + NATIVE_VBLOCK - 1) / NATIVE_VBLOCK;
-    const int threads = vector_threads(n);
-    Py_BEGIN_ALLOW_THREADS
-#ifdef _OPENMP
-    if (threads > 1) {
-        g_omp_used = 1;
-#pragma omp parallel for num_threads(threads) schedule(static)
-        for (int64_t k = 0; k < blocks; k++)
-            momentum_block(a, ap, b, k * NATIVE_VBLOCK, vblock_end(k, n));
-    } else
-#endif
-    {
-        (void)threads;
-        momentum_block(a, ap, b, 0, n);
-    }
-    Py_END_ALLOW_THREADS
-    release(v, 2);
-    Py_RETURN_NONE;
-}
-
-PyDoc_STRVAR(rowpass_momentum_doc,
-             "rowpass_momentum(rowpass_args, a, a_prev, beta) -> sq\n\n"
-             "rowpass(*rowpass_args), each block of rows then followed by momentum(a, a_prev, None, beta) on its "
-             "rows (a is the row pass's y: flat float32 of rows * ldy floats, a_prev the same length).");
-
-static PyObject *py_rowpass_momentum(PyObject *self, PyObject *args) {
-    (void)self;
-    PyObject *r_args, *objs[2];
-    double beta;
-    if (!PyArg_ParseTuple(args, "O!OOd", &PyTuple_Type, &r_args, &objs[0], &objs[1], &beta)) return NULL;
-    Py_buffer rv[ROWPASS_BUFFERS], mv[2];
-    rowpass_args ra;
-    memset(mv, 0, sizeof mv);
-    static const int writable[2] = {1, 1}, optional[2] = {0, 0};
-    static const char *const names[2] = {"a", "a_prev"};
-    int64_t n;
-    if (parse_rowpass(r_args, &ra, rv) < 0 || vector_buffers(objs, mv, 2, writable, optional, names, &n) < 0) {
-        release(rv, ROWPASS_BUFFERS);
-        release(mv, 2);
-        return NULL;
-    }
-    /* the momentum runs on the rows the pass writes: a must be exactly y's rows */
-    if (!ra.y || mv[0].buf != (void *)ra.y || n != ra.rows * ra.ldy) {
-        PyErr_SetString(PyExc_ValueError, "rowpass_momentum: a must be the row pass's y buffer (rows * ldy floats)");
-        release(rv, ROWPASS_BUFFERS);
-        release(mv, 2);
-        return NULL;
-    }
-    const row_momentum mom = {(float *)mv[0].buf, (float *)mv[1].buf, ra.ldy, (float)beta};
-    const int threads = g_threads;
-    double out[4];
-    int rc;
-    Py_BEGIN_ALLOW_THREADS
-    rc = drive(NULL, &ra, &mom, threads, out);
-    Py_END_ALLOW_THREADS
-    release(rv, ROWPASS_BUFFERS);
-    release(mv, 2);
-    if (rc < 0) return PyErr_NoMemory();
-    return PyFloat_FromDouble(out[2]);
 }
 
 static PyObject *py_set_threads(PyObject *self, PyObject *arg) {
@@ -620,8 +479,6 @@ static PyMethodDef methods[] = {
     {"rowpass", py_rowpass, METH_VARARGS, rowpass_doc},
     {"colpass", py_colpass, METH_VARARGS, colpass_doc},
     {"sart_step", py_sart_step, METH_VARARGS, sart_step_doc},
-    {"momentum", py_momentum, METH_VARARGS, momentum_doc},
-    {"rowpass_momentum", py_rowpass_momentum, METH_VARARGS, rowpass_momentum_doc},
     {"set_threads", py_set_threads, METH_O, "set_threads(n) -> n in effect (1 without OpenMP)"},
     {"get_threads", py_get_threads, METH_NOARGS, "get_threads() -> threads of every pass"},
     {"set_isa", py_set_isa, METH_O, "set_isa(name) -> name; ValueError if this CPU lacks it"},
