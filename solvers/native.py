@@ -71,6 +71,7 @@ __all__ = [
     "NativeCSR",
     "SARTPlan",
     "ProjectedGradientPlan",
+    "OptimizedGradientPlan",
     "BLOCK_ROWS",
 ]
 
@@ -918,7 +919,62 @@ class SARTPlan:
         return np.array(self._res[:, : self.n_channels])
 
 
-class ProjectedGradientPlan(SARTPlan):
+class _GradientPlan(SARTPlan):
+    """:class:`SARTPlan`'s two passes without row weights: a projected-gradient step from
+    ``y = P x - r``, then ``y`` of the new iterate. The accelerated plans below add their momentum
+    to the column pass (kernels.h, ``native_momentum``); this class holds what they share."""
+
+    _MODE = 0  # kernels.h's NATIVE_FISTA / NATIVE_POGM
+
+    def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
+                 fixed_mask=None, fixed_values=None):
+        super().__init__(operator, target, row_weights=None,
+                         step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
+                         fixed_values=fixed_values)
+        self.restart_dot = 0.0
+
+    def _momentum_step(self, a, b, beta: float, *coefficients) -> tuple[float, float, float, float]:
+        """Both passes in one parallel region with the momentum on buffers ``a``, ``b``:
+        (diff_sq, old_sq, sq, dot)."""
+        col_args = self._col_args + (a, b, beta, self._MODE) + coefficients
+        return _kernels.sart_step(col_args, self._row_args)
+
+    def view_residual(self) -> np.ndarray:
+        """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
+        float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
+        view = self._y[:, : self.n_channels]
+        view.flags.writeable = False
+        return view
+
+    def gradient(self) -> np.ndarray:
+        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array (a view of its
+        padded (N, ld) buffer: no copy): one pass over ``P^T`` on the residual the plan holds
+        (no row pass)."""
+        if self.objective is None:
+            raise OperatorError(f"{type(self).__name__}.gradient needs start(x) first")
+        pt = self.operator._transposed(f"{type(self).__name__}.gradient")
+        n, c = self.shape
+        out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
+        pt.rowpass(c, self._y, self._ld, y=out, ldy=self._ld)
+        return out[:, :c]
+
+    def _view(self, buffer: np.ndarray) -> np.ndarray:
+        view = buffer[:, : self.n_channels]
+        view.flags.writeable = False
+        return view
+
+    def _load(self, buffer: np.ndarray, value, what: str) -> None:
+        """Copy ``value`` (shape (N, C)) into a padded state buffer, or the iterate when None."""
+        if value is None:
+            np.copyto(buffer, self._x)
+            return
+        v, _ = _float_block(value, self.shape[0], what)
+        if v.shape[1] != self.n_channels:
+            raise OperatorError(f"{what} must have shape {self.shape}, got {np.shape(value)}")
+        buffer[:, : self.n_channels] = v
+
+
+class ProjectedGradientPlan(_GradientPlan):
     """Fused accelerated projected-gradient (FISTA) iterations on a :class:`NativeCSR`.
 
     :class:`SARTPlan`'s two passes without row weights are one projected-gradient step: the
@@ -957,14 +1013,14 @@ class ProjectedGradientPlan(SARTPlan):
     over the residuals.
     """
 
+    _MODE = 1
+
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
                  fixed_mask=None, fixed_values=None):
-        super().__init__(operator, target, row_weights=None,
-                         step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
-                         fixed_values=fixed_values)
+        super().__init__(operator, target, step=step, lower=lower, upper=upper,
+                         fixed_mask=fixed_mask, fixed_values=fixed_values)
         self._x_prev = np.zeros_like(self._x)
         self._g_prev = np.zeros_like(self._x)
-        self.restart_dot = 0.0
         # False after start(x): g_prev is not g(x_prev) yet, and needs not be, since x_prev = x
         # makes the first step's momentum a no-op (it runs with beta 0 and sets g_prev)
         self._g_prev_known = False
@@ -992,9 +1048,7 @@ class ProjectedGradientPlan(SARTPlan):
 
     def view_x_prev(self) -> np.ndarray:
         """The iterate before the current one, as :meth:`view_x` views the current one."""
-        view = self._x_prev[:, : self.n_channels]
-        view.flags.writeable = False
-        return view
+        return self._view(self._x_prev)
 
     def step(self, beta: float = 0.0) -> tuple[float, float]:
         """One accelerated projected-gradient iteration in place.
@@ -1021,30 +1075,115 @@ class ProjectedGradientPlan(SARTPlan):
             raise OperatorError("ProjectedGradientPlan.step needs start(x) first")
         # right after start(x), x_prev = x: y_k = x_k whatever beta is, and g_prev is not known
         beta = float(beta) if self._g_prev_known else 0.0
-        col_args = self._col_args + (self._x_prev, self._g_prev, beta)
-        diff_sq, old_sq, sq, dot = _kernels.sart_step(col_args, self._row_args)
+        diff_sq, old_sq, sq, dot = self._momentum_step(self._x_prev, self._g_prev, beta)
         self._g_prev_known = True
         self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
         return self._stepped(diff_sq, old_sq, sq)
 
-    def view_residual(self) -> np.ndarray:
-        """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
-        float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
-        view = self._y[:, : self.n_channels]
-        view.flags.writeable = False
-        return view
+class OptimizedGradientPlan(_GradientPlan):
+    """Fused proximal optimized gradient (POGM) iterations on a :class:`NativeCSR`.
 
-    def gradient(self) -> np.ndarray:
-        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array (a view of its
-        padded (N, ld) buffer: no copy): one pass over ``P^T`` on the residual the plan holds
-        (no row pass)."""
+    Kim and Fessler's POGM with per-column steps ``s`` (``1 / D_j`` of a diagonal majorizer, or
+    ``1 / L``): the same two passes as :class:`ProjectedGradientPlan`, the gradient taken at the
+    (feasible) iterate itself, so no extrapolated point needs a product.
+
+    Parameters
+    ----------
+    operator, target, step, lower, upper, fixed_mask, fixed_values
+        As for :class:`ProjectedGradientPlan`.
+
+    Notes
+    -----
+    One :meth:`step` with coefficients ``beta``, ``gamma`` and ``c_prev``, ``c`` (the plan keeps
+    the previous primary iterate ``u_{k}`` and the point ``z_{k}`` that was projected to
+    ``x_k``)::
+
+        u_{k+1} = x_k - s o P^T (P x_k - r)
+        z_{k+1} = u_{k+1} + beta (u_{k+1} - u_k) + gamma (u_{k+1} - x_k)
+                  - (beta / c_prev) (x_k - z_k)
+        x_{k+1} = fix(clip(z_{k+1}))
+        P x_{k+1} - r, and its objective (row pass)
+
+    and the gradient-restart test ``sum over columns with s > 0 of <y_{k+1} - x_k,
+    y_{k+1} - y_k> / s`` (:attr:`restart_dot`; restart when it is <= 0), with the primary
+    iterates ``y_{k+1} = u_{k+1} + (x_{k+1} - z_{k+1}) / c``, all inside the column pass (float64
+    sums in fixed blocks). After :meth:`start` ``u_k = z_k = x_k``.
+    :class:`~solvers.ProjectedGradient` (``momentum='pogm'``) does the same on NumPy
+    (``tests/test_solvers_pg_fused.py`` compares both, and a dense transcription).
+
+    References
+    ----------
+    D. Kim and J. A. Fessler, "Adaptive restart of the optimized gradient method for convex
+    optimization", J. Optim. Theory Appl. 178, 2018. A. B. Taylor, J. M. Hendrickx and F.
+    Glineur, "Exact worst-case performance of first-order methods for composite convex
+    optimization", SIAM J. Optim. 27, 2017.
+    """
+
+    _MODE = 2
+
+    def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
+                 fixed_mask=None, fixed_values=None):
+        super().__init__(operator, target, step=step, lower=lower, upper=upper,
+                         fixed_mask=fixed_mask, fixed_values=fixed_values)
+        self._u_prev = np.zeros_like(self._x)
+        self._z_prev = np.zeros_like(self._x)
+
+    def start(self, x, u_prev=None, z_prev=None) -> float:
+        """Take ``x`` as the iterate, ``u_prev`` and ``z_prev`` (default ``x``: no momentum yet)
+        as the primary iterate and the projected point of the step that led to it, and compute
+        the residual of ``x``.
+
+        Returns
+        -------
+        float
+            The objective of ``x``.
+        """
+        objective = super().start(x)
+        self._load(self._u_prev, u_prev, "POGM u_prev")
+        self._load(self._z_prev, z_prev, "POGM z_prev")
+        self.restart_dot = 0.0
+        return objective
+
+    def view_u_prev(self) -> np.ndarray:
+        """The primary iterate of the last step, as :meth:`view_x` views the iterate."""
+        return self._view(self._u_prev)
+
+    def view_z_prev(self) -> np.ndarray:
+        """The point the last step projected, as :meth:`view_x` views the iterate."""
+        return self._view(self._z_prev)
+
+    def step(self, beta: float, gamma: float, c_prev: float, c: float) -> tuple[float, float]:
+        """One POGM iteration in place.
+
+        Parameters
+        ----------
+        beta, gamma : float
+            ``(t_k - 1) / t_{k+1}`` and ``t_k / t_{k+1}`` (0 and ``1 / t_{k+1}`` after a
+            restart, when ``t_k = 1``).
+        c_prev, c : float
+            ``1 + beta + gamma`` of the previous step (1 after :meth:`start`) and of this one.
+
+        Returns
+        -------
+        objective : float
+            ``0.5 ||P x_{k+1} - r||_F^2``.
+        change : float
+            ``||x_{k+1} - x_k||_F / max(||x_k||_F, tiny)``; :attr:`sums` holds both squares and
+            :attr:`restart_dot` the restart test.
+
+        Raises
+        ------
+        OperatorError
+            Without :meth:`start`, or for ``c_prev`` or ``c`` not positive.
+        """
         if self.objective is None:
-            raise OperatorError("ProjectedGradientPlan.gradient needs start(x) first")
-        pt = self.operator._transposed("ProjectedGradientPlan.gradient")
-        n, c = self.shape
-        out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
-        pt.rowpass(c, self._y, self._ld, y=out, ldy=self._ld)
-        return out[:, :c]
+            raise OperatorError("OptimizedGradientPlan.step needs start(x) first")
+        if not (c_prev > 0 and c > 0):
+            raise OperatorError(f"OptimizedGradientPlan.step needs c_prev, c > 0, got {c_prev!r}, {c!r}")
+        diff_sq, old_sq, sq, dot = self._momentum_step(
+            self._u_prev, self._z_prev, float(beta), float(gamma), 1.0 / float(c_prev), 1.0 / float(c))
+        self.restart_dot = dot
+        return self._stepped(diff_sq, old_sq, sq)
 
 
 # ------------------------------------------------------------------ building a new operator fast

@@ -1,10 +1,11 @@
-"""Accelerated projected gradient (FISTA with adaptive restart) for eq. S.4, on the own kernel.
+"""Accelerated projected gradient (POGM or FISTA, with adaptive restart) for eq. S.4, on the own kernel.
 
 Minimises ``0.5 ||P m - r||^2`` over ``D m = d, lower <= m <= upper`` with per-column steps
 ``1 / D_j`` of the diagonal majorizer ``diag(P^T P 1)`` of ``P^T P`` (a nonnegative ``P``), or
 ``1 / L``, ``L`` a power-iteration estimate of ``||P||_2^2``. Fixed entries are kept fixed by the
 projection (clamp, then fix), so every iterate is feasible. On the native backend in float32 an
-iteration is one fused two-pass step (:class:`~solvers.native.ProjectedGradientPlan`).
+iteration is one fused two-pass step (:class:`~solvers.native.OptimizedGradientPlan`,
+:class:`~solvers.native.ProjectedGradientPlan`).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from .base import (
 )
 from .compaction import Subproblem
 from .constraints import Constraints, project
-from .native import ProjectedGradientPlan
+from .native import OptimizedGradientPlan, ProjectedGradientPlan
 from .problem import Problem
 
 __all__ = ["ProjectedGradient", "PGState"]
@@ -57,11 +58,16 @@ class PGState(IterateState):
         without another product. None (with ``residual``) on the fused native step, whose
         plan keeps both.
     t : float
-        FISTA's momentum parameter (1 after a restart).
+        The momentum parameter ``t_k`` (1 after a restart).
     step : float or ndarray of shape (n, 1)
         ``1 / L``, or the per-column ``1 / D_j``.
     restarts : int
         Momentum restarts so far.
+    u_prev, z_prev : ndarray, shape (n, C), or None
+        POGM's primary iterate and the point projected to ``x`` by the last step (``x`` in an
+        initial state); None for FISTA, and on the fused step (the plan keeps both).
+    c_prev : float
+        POGM's ``1 + beta + gamma`` of the last step (1 in an initial state).
 
     With a ``plan`` (:class:`~solvers.native.ProjectedGradientPlan`), ``residual`` and
     ``residual_prev`` are None (the plan keeps both).
@@ -75,6 +81,9 @@ class PGState(IterateState):
     operator: Any
     target: np.ndarray
     constraints: Constraints
+    u_prev: np.ndarray | None = None
+    z_prev: np.ndarray | None = None
+    c_prev: float = 1.0
 
     def extras(self) -> dict:
         return {"restarts": self.restarts}
@@ -96,20 +105,25 @@ class PGState(IterateState):
         return self.objective, self.subproblem.problem.kkt_from_gradient(self.x, plan.gradient())
 
     def settled(self) -> "PGState":
-        if self.plan is not None and np.may_share_memory(self.x, self.plan._x):
-            return replace(self, x=np.array(self.x), x_prev=np.array(self.plan.view_x_prev()))
-        return self
+        plan = self.plan
+        if plan is None or not np.may_share_memory(self.x, plan._x):
+            return self
+        if isinstance(plan, OptimizedGradientPlan):
+            return replace(self, x=np.array(self.x), x_prev=np.array(self.x),
+                           u_prev=np.array(plan.view_u_prev()), z_prev=np.array(plan.view_z_prev()))
+        return replace(self, x=np.array(self.x), x_prev=np.array(plan.view_x_prev()))
 
     def __getstate__(self) -> dict:
         # The plan's buffers stay in this process; an unpickled state continues on NumPy.
-        self.current_residual()
-        self.previous_residual()
-        return dict(self.__dict__, plan=None, generation=-1, plan_lock=None)
+        state = self.settled()
+        state.current_residual()
+        state.previous_residual()
+        return dict(state.__dict__, plan=None, generation=-1, plan_lock=None)
 
 
 @dataclass
 class ProjectedGradient(IterativeSolver):
-    """Accelerated projected gradient for eq. S.4 (FISTA with adaptive restart).
+    """Accelerated projected gradient for eq. S.4 (POGM or FISTA, with adaptive restart).
 
     Parameters
     ----------
@@ -126,11 +140,17 @@ class ProjectedGradient(IterativeSolver):
         Dtype of the iterate and of every product with ``P`` (default float32). Norms and
         objectives are accumulated in float64.
     acceleration : bool, optional
-        Nesterov / FISTA momentum (default True); False is plain projected gradient.
+        Momentum (default True); False is plain projected gradient.
+    momentum : {'pogm', 'fista'}, optional
+        'pogm' (default): Kim and Fessler's proximal optimized gradient method, whose worst-case
+        bound is about half FISTA's; on the prototype panel it needs about 30% fewer iterations
+        for the same PSNR. 'fista': FISTA (Beck and Teboulle).
     restart : {'gradient', 'function', None}, optional
-        Adaptive restart of the momentum (O'Donoghue & Candes 2015): 'gradient' (default)
-        when ``<y_k - x_{k+1}, x_{k+1} - x_k> > 0``, 'function' when the objective rises,
-        None never.
+        Adaptive restart of the momentum (O'Donoghue & Candes 2015; Kim & Fessler 2018 for
+        POGM): 'gradient' (default) when ``<y_k - x_{k+1}, x_{k+1} - x_k> > 0`` (FISTA) or
+        when the composite gradient and the change of the primary iterate point the same way
+        (POGM, see :class:`~solvers.native.OptimizedGradientPlan`), 'function' when the
+        objective rises, None never.
     preconditioner : {'diagonal', None}, optional
         'diagonal' (default): per-column steps ``1 / D_j``, ``D = diag(P^T P 1)``
         (:func:`~solvers.base.diagonal_majorizer`, a majorizer of ``P^T P`` for a nonnegative
@@ -151,17 +171,27 @@ class ProjectedGradient(IterativeSolver):
 
     Notes
     -----
-    One iteration, with ``t_0 = 1`` and ``x_{-1} = x_0``::
+    With ``t_0 = 1``, ``t_{k+1} = (1 + sqrt(1 + 4 t_k^2)) / 2``, ``beta = (t_k - 1) / t_{k+1}``,
+    ``s = 1 / D`` per column (``preconditioner='diagonal'``) or ``1 / L``, one POGM iteration
+    (``u_0 = z_0 = x_0``, ``c_0 = 1``; Kim & Fessler 2018 with the metric ``D``)::
 
-        t_{k+1} = (1 + sqrt(1 + 4 t_k^2)) / 2
-        y_k     = x_k + ((t_k - 1) / t_{k+1}) (x_k - x_{k-1})
+        gamma   = t_k / t_{k+1};  c_{k+1} = 1 + beta + gamma
+        u_{k+1} = x_k - s o P^T (P x_k - r)
+        z_{k+1} = u_{k+1} + beta (u_{k+1} - u_k) + gamma (u_{k+1} - x_k) - (beta / c_k) (x_k - z_k)
+        x_{k+1} = fix(clip(z_{k+1}))
+
+    and one FISTA iteration (``x_{-1} = x_0``)::
+
+        y_k     = x_k + beta (x_k - x_{k-1})
         x_{k+1} = fix(clip(y_k - s o P^T (P y_k - r)))
 
-    with ``s = 1 / D`` per column (``preconditioner='diagonal'``) or ``1 / L``. ``P y_k`` is a
-    combination of ``P x_k`` and ``P x_{k-1}``, so an iteration costs one product with ``P^T``
-    and one with ``P``: on the native backend in float32 (1 to 4 channels), the two passes of
-    :class:`~solvers.native.ProjectedGradientPlan` with the momentum on padded buffers. Only the columns of ``P`` that carry weight are
-    iterated (:class:`~solvers.compaction.Subproblem`); the others keep their start values.
+    Both cost one product with ``P^T`` and one with ``P`` (POGM takes the gradient at ``x_k``;
+    for FISTA ``P y_k`` is a combination of ``P x_k`` and ``P x_{k-1}``): on the native backend
+    in float32 (1 to 4 channels), the two passes of
+    :class:`~solvers.native.OptimizedGradientPlan` or
+    :class:`~solvers.native.ProjectedGradientPlan` with the momentum inside the column pass.
+    Only the columns of ``P`` that carry weight are iterated
+    (:class:`~solvers.compaction.Subproblem`); the others keep their start values.
 
     Warm start: ``run(problem, x0=result.x)`` restarts the momentum at ``result.x``;
     ``run(problem, x0=result)`` with a previous result of this solver on the same problem
@@ -172,7 +202,9 @@ class ProjectedGradient(IterativeSolver):
     ----------
     A. Beck and M. Teboulle, "A fast iterative shrinkage-thresholding algorithm for linear
     inverse problems", SIAM J. Imaging Sci. 2, 2009. B. O'Donoghue and E. Candes, "Adaptive
-    restart for accelerated gradient schemes", Found. Comput. Math. 15, 2015.
+    restart for accelerated gradient schemes", Found. Comput. Math. 15, 2015. D. Kim and J. A.
+    Fessler, "Adaptive restart of the optimized gradient method for convex optimization", J.
+    Optim. Theory Appl. 178, 2018.
 
     Examples
     --------
@@ -189,6 +221,7 @@ class ProjectedGradient(IterativeSolver):
 
     dtype: Any = np.float32
     acceleration: bool = True
+    momentum: str = "pogm"
     restart: str | None = "gradient"
     preconditioner: str | None = "diagonal"
     lipschitz: float | None = None
@@ -198,6 +231,7 @@ class ProjectedGradient(IterativeSolver):
     def __post_init__(self):
         super().__post_init__()
         check_choice(self.restart, "restart", ("gradient", "function", None))
+        check_choice(self.momentum, "momentum", ("pogm", "fista"))
         check_choice(self.preconditioner, "preconditioner", ("diagonal", None))
         self.power_iterations = check_positive_int(self.power_iterations, "power_iterations")
         if self.lipschitz is not None:
@@ -245,24 +279,31 @@ class ProjectedGradient(IterativeSolver):
                 generation=plan.generation, plan_lock=lock,
             )
         residual, objective = residual_and_objective(op, x, target, dt)
+        history = {"u_prev": x, "z_prev": x} if self._pogm else {}
         return PGState(
             iteration=0, x=x, residual=residual, objective=objective,
             change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
-            step=step, restarts=0, operator=op, target=target, constraints=constraints,
+            step=step, restarts=0, operator=op, target=target, constraints=constraints, **history,
         )
+
+    @property
+    def _pogm(self) -> bool:
+        return bool(self.acceleration) and self.momentum == "pogm"
 
     def _plan(self, problem: Problem, fused, target, step, constraints):
         """A plan of the fused step for ``problem`` (:func:`~solvers.base.cached_plan`)."""
         n = problem.x_shape[0]
 
+        plan_class = OptimizedGradientPlan if self._pogm else ProjectedGradientPlan
+
         def build():
             steps = np.broadcast_to(np.asarray(step, dtype=np.float64), (n, 1)).astype(np.float32)
-            return ProjectedGradientPlan(
+            return plan_class(
                 fused, target, step=steps, lower=constraints.lower, upper=constraints.upper,
                 fixed_mask=constraints.fixed_mask, fixed_values=constraints.fixed_values)
 
-        key = ("pg", self.dtype, self.preconditioner, self.lipschitz, self.power_iterations,
-               self.safety)
+        key = ("pg", plan_class.__name__, self.dtype, self.preconditioner, self.lipschitz,
+               self.power_iterations, self.safety)
         return cached_plan(problem, key, build)
 
     def _replan(self, state: PGState):
@@ -277,6 +318,17 @@ class ProjectedGradient(IterativeSolver):
         t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
         return t_next, (t - 1.0) / t_next
 
+    def _pogm_coefficients(self, t: float) -> tuple[float, float, float, float]:
+        """POGM's ``(t_{k+1}, beta, gamma, c_{k+1})`` after ``t_k = t``."""
+        t_next, beta = self._momentum(t)
+        gamma = t / t_next
+        return t_next, beta, gamma, 1.0 + beta + gamma
+
+    def _changed(self, plan, state: PGState) -> float:
+        """The relative change of the plan's last step, against the whole start's norm."""
+        diff_sq, old_sq = plan.sums
+        return math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm), _TINY32)
+
     def _restarted(self, t_next: float, rising: bool, restarts: int) -> tuple[float, int]:
         """``(t_{k+1}, restarts)`` after the adaptive restart test (``rising``: the test fired)."""
         if self.acceleration and self.restart is not None and rising:
@@ -285,6 +337,8 @@ class ProjectedGradient(IterativeSolver):
 
     def _fused_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
         """:meth:`update` as the fused native step (:class:`~solvers.native.ProjectedGradientPlan`)."""
+        if self._pogm:
+            return self._fused_pogm_update(x, state)
         plan = state.plan
         t_next, beta = self._momentum(state.t)
         if x is not state.x:  # another iterate: restart the momentum there
@@ -293,17 +347,77 @@ class ProjectedGradient(IterativeSolver):
         elif plan.generation != state.generation:  # the plan moved on since this state
             plan.start(state.x, state.x_prev)
         objective, _ = plan.step(beta)
-        diff_sq, old_sq = plan.sums
-        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
-                                          _TINY32)
         rising = (plan.restart_dot > 0.0 if self.restart == "gradient"
                   else objective > state.objective)
         t_next, restarts = self._restarted(t_next, rising, state.restarts)
         x_new = plan.view_x()  # settled (copied) only when the run hands the state out
         new_state = replace(
             state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
-            change=change, x_prev=x, residual_prev=None, t=t_next,
+            change=self._changed(plan, state), x_prev=x, residual_prev=None, t=t_next,
             restarts=restarts, generation=plan.generation,
+        )
+        return x_new, new_state
+
+    def _fused_pogm_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
+        """:meth:`update` with POGM on :class:`~solvers.native.OptimizedGradientPlan`."""
+        plan = state.plan
+        t, c_prev = state.t, state.c_prev
+        if x is not state.x or (plan.generation != state.generation and state.u_prev is None):
+            plan.start(np.asarray(x, dtype=self.dtype))  # restart the momentum there
+            t, c_prev = 1.0, 1.0
+        elif plan.generation != state.generation:  # the plan moved on since this state
+            plan.start(state.x, state.u_prev, state.z_prev)
+        t_next, beta, gamma, c = self._pogm_coefficients(t)
+        objective, _ = plan.step(beta, gamma, c_prev, c)
+        rising = (plan.restart_dot <= 0.0 if self.restart == "gradient"
+                  else objective > state.objective)
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
+        x_new = plan.view_x()  # settled (copied) only when the run hands the state out
+        new_state = replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
+            change=self._changed(plan, state), x_prev=x, residual_prev=None, t=t_next,
+            restarts=restarts, generation=plan.generation, u_prev=None, z_prev=None, c_prev=c,
+        )
+        return x_new, new_state
+
+    def _pogm_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
+        """:meth:`update` with POGM on NumPy (the gradient from the operator's products)."""
+        dt = self.dtype
+        op = state.operator
+        if x is not state.x:  # not the iterate the state was made for: restart there
+            x = np.asarray(x, dtype=dt)
+            residual, objective = residual_and_objective(op, x, state.target, dt)
+            state = replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual,
+                            t=1.0, objective=objective, u_prev=x, z_prev=x, c_prev=1.0)
+        t_next, beta, gamma, c = self._pogm_coefficients(state.t)
+        native = native_of(op, dt)
+        residual = state.current_residual()
+        gradient = (native.rmatvec(residual) if native is not None
+                    else np.asarray(op.rmatvec(residual), dtype=dt))
+        step = state.step
+        step = dt.type(step) if np.ndim(step) == 0 else np.asarray(step, dtype=dt)
+        u_prev, z_prev = state.u_prev, state.z_prev
+        u = x - step * gradient
+        z = (u + dt.type(beta) * (u - u_prev) + dt.type(gamma) * (u - x)
+             - dt.type(beta / state.c_prev) * (x - z_prev))
+        x_new = project(z, state.constraints)  # a new array: z is kept for the next step
+        residual_new, objective = residual_and_objective(op, x_new, state.target, dt)
+        rising = False
+        if self.acceleration and self.restart == "gradient":
+            # the composite gradient (x - y) / s against the change of the primary iterate y
+            y = u + dt.type(1.0 / c) * (x_new - z)
+            y_prev = u_prev + dt.type(1.0 / state.c_prev) * (x - z_prev)
+            moved = (y.astype(np.float64) - x) * (y.astype(np.float64) - y_prev)
+            s = np.broadcast_to(np.asarray(state.step, dtype=np.float64), (x.shape[0], 1)).ravel()
+            rising = float(np.sum(moved.sum(axis=1)[s > 0] / s[s > 0])) <= 0.0
+        elif self.acceleration and self.restart == "function":
+            rising = objective > state.objective
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
+        new_state = replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
+            objective=objective, change=state.subproblem.relative_change(x_new, x),
+            x_prev=x, residual_prev=residual, t=t_next, restarts=restarts,
+            u_prev=u, z_prev=z, c_prev=c,
         )
         return x_new, new_state
 
@@ -327,6 +441,8 @@ class ProjectedGradient(IterativeSolver):
         """
         if state.plan is not None:
             return self._fused_update(x, state)
+        if self._pogm:
+            return self._pogm_update(x, state)
         dt = self.dtype
         op = state.operator
         if x is not state.x:  # not the iterate the state was made for: restart there
@@ -368,6 +484,7 @@ class ProjectedGradient(IterativeSolver):
 
     def _info(self, state: PGState) -> dict:
         diagonal = np.ndim(state.step) > 0
-        return {"preconditioner": "diagonal" if diagonal else None,
+        return {"momentum": self.momentum if self.acceleration else None,
+                "preconditioner": "diagonal" if diagonal else None,
                 "step": None if diagonal else state.step, "restarts": state.restarts}
 

@@ -51,6 +51,37 @@ def _dense_fista(P, r, mask, values, step, iterations, x0=None):
     return x
 
 
+def _dense_pogm(P, r, mask, values, step, iterations, x0=None):
+    """POGM (Kim & Fessler 2018, eqs. of their Algorithm with restart) with per-column steps
+    as the metric, gradient restart, clamp to [0, 1] then fix (float64, dense)."""
+    A = P.toarray()
+    x = np.zeros((A.shape[1], r.shape[1])) if x0 is None else np.array(x0, dtype=np.float64)
+    x = np.clip(x, 0, 1)
+    x[mask] = values[mask]
+    u_prev, z_prev, y_prev, zeta_prev, t = x.copy(), x.copy(), x.copy(), step.copy(), 1.0
+    for _ in range(iterations):
+        gradient = A.T @ (A @ x - r)
+        u = x - step * gradient
+        t_next = 0.5 * (1 + math.sqrt(1 + 4 * t * t))
+        beta, gamma = (t - 1) / t_next, t / t_next
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = (u + beta * (u - u_prev) + gamma * (u - x)
+                 - beta * np.where(zeta_prev > 0, step / zeta_prev, 0) * (x - z_prev))
+        zeta = step * (1 + beta + gamma)
+        x_new = np.clip(z, 0, 1)
+        x_new[mask] = values[mask]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            composite = gradient - np.where(zeta > 0, (x_new - z) / zeta, 0)  # F'(x)
+        y = x - step * composite
+        if np.vdot(-composite, y - y_prev) <= 0:
+            t_next = 1.0
+        u_prev, z_prev, y_prev, zeta_prev, x, t = u, z, y, zeta, x_new, t_next
+    return x
+
+
+_DENSE = {"pogm": _dense_pogm, "fista": _dense_fista}
+
+
 # ------------------------------------------------------------------------------ the majorizer
 
 
@@ -82,20 +113,41 @@ def test_no_majorizer_for_a_P_with_negative_entries_and_the_scalar_step_is_used(
 # ------------------------------------------------------------------------------ the solver
 
 
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
 @pytest.mark.parametrize("backend", ["scipy", "native"])
-def test_pg_with_the_diagonal_step_matches_a_dense_transcription(backend):
+def test_pg_with_the_diagonal_step_matches_a_dense_transcription(backend, momentum):
     if backend == "native" and not native.available():
         pytest.skip("native kernels not built")
     P, target, mask, values = _problem(2)
     op = SparseOperator(P, backend=backend)
-    result = solvers.solve(Problem(op, target, mask, values), "pg", max_iter=40, tol=0.0)
+    result = solvers.solve(Problem(op, target, mask, values), "pg", max_iter=40, tol=0.0,
+                           momentum=momentum)
+    assert result.info["momentum"] == momentum
     assert result.info["preconditioner"] == "diagonal"
     assert (result.state.plan is not None) == (backend == "native")
     A = P.toarray()
     d = A.T @ A.sum(axis=1)
     step = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)[:, None]
-    reference = _dense_fista(P, target, mask, values, step, 40)
+    reference = _DENSE[momentum](P, target, mask, values, step, 40)
     np.testing.assert_allclose(result.x, reference, atol=2e-5)
+
+
+def test_pogm_needs_fewer_iterations_than_fista():
+    # the worst-case bound of POGM is about half FISTA's; on a light-field-like P (columns of
+    # unequal weight) it comes within 1e-4 of the optimum's objective sooner
+    P, target, mask, values = _problem(3, m=200, n=120, density=0.05, fixed=0.0)
+    P = sp.csr_array(P @ sp.diags_array(np.linspace(0.2, 4.0, P.shape[1])))
+    problem = Problem(SparseOperator(P, backend="scipy", dtype=np.float64), target, mask, values)
+    best = solvers.solve(problem, "pg", max_iter=3000, tol=0.0, dtype=np.float64).objective
+
+    def iterations(momentum):
+        for k in range(5, 3000, 5):
+            r = solvers.solve(problem, "pg", max_iter=k, tol=0.0, dtype=np.float64, momentum=momentum)
+            if r.objective <= best * (1 + 1e-4) + 1e-12:
+                return k
+        return 3000
+
+    assert iterations("pogm") < iterations("fista")
 
 
 def test_the_diagonal_step_needs_fewer_iterations_than_1_over_L():
@@ -117,15 +169,16 @@ def test_the_diagonal_step_needs_fewer_iterations_than_1_over_L():
 
 
 @needs_native
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
 @pytest.mark.parametrize("channels", [1, 2, 3, 4])
 @pytest.mark.parametrize("preconditioner", ["diagonal", None])
-def test_fused_step_equals_the_numpy_path(channels, preconditioner, isa, nthreads):
+def test_fused_step_equals_the_numpy_path(channels, preconditioner, momentum, isa, nthreads):
     P, target, mask, values = _problem(4, channels=channels)
     runs = {}
     for backend in ("native", "scipy"):
         problem = Problem(SparseOperator(P, backend=backend), target, mask, values)
         runs[backend] = solvers.solve(problem, "pg", max_iter=30, tol=0.0,
-                                      preconditioner=preconditioner)
+                                      preconditioner=preconditioner, momentum=momentum)
     fused, plain = runs["native"], runs["scipy"]
     assert fused.state.plan is not None and plain.state.plan is None
     np.testing.assert_allclose(fused.x, plain.x, atol=2e-5)
@@ -135,16 +188,17 @@ def test_fused_step_equals_the_numpy_path(channels, preconditioner, isa, nthread
 
 
 @needs_native
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
 @pytest.mark.parametrize("restart", ["function", None])
-def test_fused_step_equals_the_numpy_path_for_every_restart_rule(restart, isa):
-    # 'function' decides after the row pass (the residual's momentum is a pass of its own);
-    # None never restarts (the next momentum is known before the row pass). 60 iterations: near
-    # convergence float32 rounding can move a function restart by one iteration.
+def test_fused_step_equals_the_numpy_path_for_every_restart_rule(restart, momentum, isa):
+    # 60 iterations: near convergence float32 rounding can move a function restart by one
+    # iteration
     P, target, mask, values = _problem(16, m=400, n=300)
     runs = {}
     for backend in ("native", "scipy"):
         problem = Problem(SparseOperator(P, backend=backend), target, mask, values)
-        runs[backend] = solvers.solve(problem, "pg", max_iter=60, tol=0.0, restart=restart)
+        runs[backend] = solvers.solve(problem, "pg", max_iter=60, tol=0.0, restart=restart,
+                                      momentum=momentum)
     fused, plain = runs["native"], runs["scipy"]
     assert fused.state.plan is not None and plain.state.plan is None
     np.testing.assert_allclose(fused.x, plain.x, atol=2e-5)
@@ -345,6 +399,66 @@ def test_right_after_a_start_the_momentum_is_a_no_op():
         plan.step(0.3)
     np.testing.assert_array_equal(plans[0].get_x(), plans[1].get_x())
     assert plans[0].objective == plans[1].objective
+
+
+def _pogm_plan(P, target, mask, values):
+    op = native.NativeCSR(P)
+    step = (1.0 / np.maximum(diagonal_majorizer(solvers.aslinearoperator(P)).ravel(), 1e-12)).astype(np.float32)
+    return native.OptimizedGradientPlan(op, target, step=step, fixed_mask=mask, fixed_values=values)
+
+
+@needs_native
+def test_a_pogm_step_follows_the_equations_inside_the_column_pass(isa, nthreads):
+    # several blocks and the 2-thread path; dense float64 transcription of one step from a
+    # given history (u_prev, z_prev, c_prev) with given coefficients
+    P, target, mask, values = _problem(17, m=2600, n=1800, density=0.03)
+    plan = _pogm_plan(P, target, mask, values)
+    rng = np.random.default_rng(18)
+    x = np.clip(rng.random((P.shape[1], 3)), 0.05, 0.95).astype(np.float32)
+    x[mask] = values[mask]
+    u_prev = (x + 0.05 * rng.standard_normal(x.shape)).astype(np.float32)
+    z_prev = (x + 0.05 * rng.standard_normal(x.shape)).astype(np.float32)
+    beta, gamma, c_prev, c = 0.4, 0.7, 1.9, 2.1
+    plan.start(x, u_prev, z_prev)
+    plan.step(beta, gamma, c_prev, c)
+    A = P.toarray()
+    s = plan._step.astype(np.float64)[:, None]
+    x64 = x.astype(np.float64)
+    u = x64 - s * (A.T @ (A @ x64 - target))
+    z = u + beta * (u - u_prev) + gamma * (u - x64) - (beta / c_prev) * (x64 - z_prev)
+    expected = np.clip(z, 0, 1)
+    expected[mask] = values[mask]
+    np.testing.assert_allclose(plan.get_x(), expected, atol=2e-5)
+    np.testing.assert_allclose(plan.view_u_prev(), u, atol=2e-5)
+    np.testing.assert_allclose(plan.view_z_prev(), z, atol=2e-5)
+    y, y_prev = u + (expected - z) / c, u_prev + (x64 - z_prev) / c_prev
+    dot = np.sum(((y - x64) * (y - y_prev)).sum(axis=1) / s.ravel())
+    assert plan.restart_dot == pytest.approx(dot, rel=1e-4, abs=1e-7)
+    moved = plan.get_x().astype(np.float64) - x64
+    assert plan.sums[0] == pytest.approx(np.sum(moved**2), rel=1e-9)
+    assert plan.sums[1] == pytest.approx(np.sum(x64**2), rel=1e-9)
+    np.testing.assert_allclose(plan.view_residual(), A @ plan.get_x().astype(np.float64) - target, atol=2e-5)
+
+
+@needs_native
+def test_a_pogm_plan_started_from_its_history_continues_bit_identically(isa, nthreads):
+    P, target, mask, values = _problem(19, m=2600, n=1800, density=0.03)
+    start = np.full((P.shape[1], 3), 0.5, np.float32)
+    coefficients = [(0.0, 0.62, 1.0, 1.62), (0.28, 0.78, 1.62, 2.06), (0.43, 0.84, 2.06, 2.27),
+                    (0.0, 0.62, 2.27, 1.62), (0.28, 0.78, 1.62, 2.06), (0.43, 0.84, 2.06, 2.27)]
+    whole = _pogm_plan(P, target, mask, values)
+    whole.start(start)
+    seen = [whole.step(*k) + (whole.restart_dot,) + whole.sums for k in coefficients]
+    first = _pogm_plan(P, target, mask, values)
+    first.start(start)
+    head = [first.step(*k) + (first.restart_dot,) + first.sums for k in coefficients[:3]]
+    then = _pogm_plan(P, target, mask, values)
+    then.start(first.get_x(), np.array(first.view_u_prev()), np.array(first.view_z_prev()))
+    tail = [then.step(*k) + (then.restart_dot,) + then.sums for k in coefficients[3:]]
+    assert head + tail == seen
+    np.testing.assert_array_equal(then.get_x(), whole.get_x())
+    with pytest.raises(solvers.OperatorError, match="c_prev, c > 0"):
+        then.step(0.1, 0.5, 0.0, 1.6)
 
 
 @needs_native

@@ -31,15 +31,30 @@ typedef double (*native_rowpass_fn)(const native_csr *A, int64_t r0, int64_t r1,
                                     const float *w, int wmode, int64_t ldw,
                                     float *y, int64_t ldy, int want_sq);
 
+/* The momentum of an accelerated projected-gradient step, taken inside the column pass. Buffers
+ * a and b have x's leading dimension and are updated in place.
+ * NATIVE_FISTA (a = x_prev, b = g_prev): the step starts from y = x + beta (x - x_prev) with the
+ *   gradient there taken as g + beta (g - g_prev) (P^T is linear and the row pass's output is
+ *   the residual of x), then x_prev <- x, g_prev <- g; sums[2] += <beta (x - x_prev), x_new - x>.
+ * NATIVE_POGM (a = u_prev, b = z_prev; Kim & Fessler's proximal optimized gradient method with
+ *   per-column steps s): u = x - s g, z = u + beta (u - u_prev) + gamma (u - x)
+ *   - beta inv_c_prev (x - z_prev), x_new = fix(clip(z)), then u_prev <- u, z_prev <- z;
+ *   sums[2] += <y - x, y - y_prev> / s over columns with s > 0 (the gradient-restart test, y =
+ *   u + inv_c (x_new - z) and y_prev = u_prev + inv_c_prev (x - z_prev) its primary iterates). */
+#define NATIVE_FISTA 1
+#define NATIVE_POGM 2
+typedef struct {
+    int mode;
+    float *a;
+    float *b;
+    float beta, gamma, inv_c_prev, inv_c;
+} native_momentum;
+
 /* Column pass of SART on A = P^T: g = A y; x_new = clip(x - step o g, lower, upper), then the
  * fixed lanes (bit c of fixed_lanes[n]) reset to fixed_values; x is updated in place.
  * sums[0] += ||x_new - x||^2, sums[1] += ||x||^2 (float64). lower / upper are arrays with their
- * leading dimension when non-NULL, else the scalars lo / hi.
- * With x_prev and g_prev (the projected gradient's momentum, same leading dimension as x): the
- * step starts from y = x + beta (x - x_prev) instead of x, with the gradient at y taken as
- * g + beta (g - g_prev) (P^T is linear: P^T (P y - r) from the gradients at x and x_prev, y
- * being the residual of x), then x_prev <- x, g_prev <- g, and sums[0..2] are ||x_new - x||^2,
- * ||x||^2 and <beta (x - x_prev), x_new - x> (x the iterate before the step). */
+ * leading dimension when non-NULL, else the scalars lo / hi. With mom (NULL: none) the step is
+ * an accelerated projected-gradient step instead, see native_momentum. */
 typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, int nc,
                                   const float *y, int64_t ldy,
                                   float *x, int64_t ldx,
@@ -47,8 +62,7 @@ typedef void (*native_colpass_fn)(const native_csr *A, int64_t r0, int64_t r1, i
                                   float lo, const float *lower, int64_t ldlo,
                                   float hi, const float *upper, int64_t ldhi,
                                   const uint8_t *fixed_lanes, const float *fixed_values,
-                                  int64_t ldfv, float *x_prev, float *g_prev, float beta,
-                                  double *sums);
+                                  int64_t ldfv, const native_momentum *mom, double *sums);
 
 typedef struct {
     const char *name;

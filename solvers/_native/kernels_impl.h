@@ -176,10 +176,13 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float *g_prev, float beta, double *sums, const int kind,
-                                const int momentum, const int wide) {
-    (void)ldy; /* implied by kind: 4 (padded) or nc; momentum: x_prev and g_prev given (compile-time,
-                * so that SART's pass has no momentum work in its loop) */
+                                int64_t ldfv, const native_momentum *mom, double *sums, const int kind,
+                                const int mode, const int wide) {
+    (void)ldy; /* implied by kind: 4 (padded) or nc; mode: 0 (SART), NATIVE_FISTA or NATIVE_POGM,
+                * compile-time so that SART's pass has no momentum work in its loop */
+    const float beta = mode ? mom->beta : 0.0f, gamma = mode == NATIVE_POGM ? mom->gamma : 0.0f;
+    const float inv_c_prev = mode == NATIVE_POGM ? mom->inv_c_prev : 0.0f;
+    const float inv_c = mode == NATIVE_POGM ? mom->inv_c : 0.0f;
     double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
@@ -192,30 +195,47 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
         float *xn = x + n * ldx;
         const float s = step[n];
         const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
-        float *xp = momentum ? x_prev + n * ldx : NULL;
-        float *gp = momentum ? g_prev + n * ldx : NULL;
+        float *pa = mode ? mom->a + n * ldx : NULL, *pb = mode ? mom->b + n * ldx : NULL;
+        double column_dot = 0.0; /* POGM's restart test of this column, divided by s once */
         for (int c = 0; c < nc; c++) {
             const float old = xn[c];
-            /* the extrapolated point, as NumPy's delta = beta (x - x_prev); x + delta */
-            const float delta = momentum ? beta * (old - xp[c]) : 0.0f;
-            const float start = momentum ? old + delta : old;
-            /* its gradient from this one and the previous one (no residual momentum pass) */
-            const float gc = momentum ? g[c] + beta * (g[c] - gp[c]) : g[c];
-            if (momentum) gp[c] = g[c];
-            float v = start - s * gc;
+            float v, delta = 0.0f, u = 0.0f, z = 0.0f;
+            if (mode == NATIVE_FISTA) {
+                /* the extrapolated point, as NumPy's delta = beta (x - x_prev); x + delta, and
+                 * its gradient from this one and the previous one (no residual momentum pass) */
+                delta = beta * (old - pa[c]);
+                const float gc = g[c] + beta * (g[c] - pb[c]);
+                pb[c] = g[c];
+                v = (old + delta) - s * gc;
+            } else if (mode == NATIVE_POGM) {
+                u = old - s * g[c];
+                z = u + beta * (u - pa[c]) + gamma * (u - old) - beta * inv_c_prev * (old - pb[c]);
+                v = z;
+            } else {
+                v = old - s * g[c];
+            }
             /* np.clip order: maximum with lower, then minimum with upper; NaN propagates */
             const float l = lower ? lower[n * ldlo + c] : lo;
-            const float u = upper ? upper[n * ldhi + c] : hi;
+            const float h = upper ? upper[n * ldhi + c] : hi;
             v = v < l ? l : v;
-            v = v > u ? u : v;
+            v = v > h ? h : v;
             if (fixed & (1u << c)) v = fixed_values[n * ldfv + c];
-            if (momentum) xp[c] = old;
+            if (mode == NATIVE_FISTA) {
+                pa[c] = old;
+            } else if (mode == NATIVE_POGM) {
+                const float y_new = u + inv_c * (v - z);
+                const float y_prev = pa[c] + inv_c_prev * (old - pb[c]);
+                column_dot += ((double)y_new - (double)old) * ((double)y_new - (double)y_prev);
+                pa[c] = u;
+                pb[c] = z;
+            }
             xn[c] = v;
             const double dv = (double)v - (double)old;
             diff_sq += dv * dv;
             old_sq += (double)old * (double)old;
-            if (momentum) dot += (double)delta * dv;
+            if (mode == NATIVE_FISTA) dot += (double)delta * dv;
         }
+        if (mode == NATIVE_POGM && s > 0.0f) dot += column_dot / (double)s;
     }
     sums[0] += diff_sq;
     sums[1] += old_sq;
@@ -226,51 +246,54 @@ NATIVE_INLINE void colpass_kind(const native_csr *A, int64_t r0, int64_t r1, int
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
                                 int64_t ldhi, const uint8_t *fixed_lanes, const float *fixed_values,
-                                int64_t ldfv, float *x_prev, float *g_prev, float beta, double *sums,
-                                const int kind, const int wide) {
-    if (x_prev && g_prev)
+                                int64_t ldfv, const native_momentum *mom, double *sums, const int kind,
+                                const int wide) {
+    const int mode = mom ? mom->mode : 0;
+    if (mode == NATIVE_FISTA)
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, g_prev, beta, sums, kind, 1, wide);
+                     fixed_values, ldfv, mom, sums, kind, NATIVE_FISTA, wide);
+    else if (mode == NATIVE_POGM)
+        colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
+                     fixed_values, ldfv, mom, sums, kind, NATIVE_POGM, wide);
     else
         colpass_impl(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, NULL, NULL, beta, sums, kind, 0, wide);
+                     fixed_values, ldfv, NULL, sums, kind, 0, wide);
 }
 
 NATIVE_INLINE void colpass_wide(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                                 float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                                 float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
-                                const float *fixed_values, int64_t ldfv, float *x_prev, float *g_prev, float beta,
-                                double *sums, const int wide) {
+                                const float *fixed_values, int64_t ldfv, const native_momentum *mom, double *sums,
+                                const int wide) {
     switch (ldy == 4 ? 4 : nc) {
     case 1:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 1, wide);
+                     fixed_values, ldfv, mom, sums, 1, wide);
         break;
     case 2:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 2, wide);
+                     fixed_values, ldfv, mom, sums, 2, wide);
         break;
     case 3:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 3, wide);
+                     fixed_values, ldfv, mom, sums, 3, wide);
         break;
     default:
         colpass_kind(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes,
-                     fixed_values, ldfv, x_prev, g_prev, beta, sums, 4, wide);
+                     fixed_values, ldfv, mom, sums, 4, wide);
     }
 }
 
 static void colpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y, int64_t ldy,
                     float *x, int64_t ldx, const float *step, float lo, const float *lower, int64_t ldlo,
                     float hi, const float *upper, int64_t ldhi, const uint8_t *fixed_lanes,
-                    const float *fixed_values, int64_t ldfv, float *x_prev, float *g_prev, float beta,
-                    double *sums) {
+                    const float *fixed_values, int64_t ldfv, const native_momentum *mom, double *sums) {
     if (A->indptr)
         colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
-                     ldfv, x_prev, g_prev, beta, sums, 1);
+                     ldfv, mom, sums, 1);
     else
         colpass_wide(A, r0, r1, nc, y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, fixed_lanes, fixed_values,
-                     ldfv, x_prev, g_prev, beta, sums, 0);
+                     ldfv, mom, sums, 0);
 }
 
 const native_isa_table NATIVE_TABLE = {NATIVE_ISA_NAME, rowpass, colpass};

@@ -167,9 +167,7 @@ typedef struct {
     const uint8_t *fixed_lanes;
     const float *fixed_values;
     int64_t ldfv;
-    float *x_prev; /* the projected gradient's momentum (NULL: none), see kernels.h */
-    float *g_prev; /* with x_prev: the gradient before this step's, updated in place */
-    float beta;
+    native_momentum mom; /* the projected gradient's momentum (mode 0: none), see kernels.h */
 } colpass_args;
 
 static int64_t n_blocks(int64_t rows) { return (rows + NATIVE_BLOCK - 1) / NATIVE_BLOCK; }
@@ -183,7 +181,8 @@ static double rowpass_block(const rowpass_args *a, int64_t b) {
 static void colpass_block(const colpass_args *a, int64_t b, double *part) {
     const int64_t r0 = b * NATIVE_BLOCK, r1 = r0 + NATIVE_BLOCK < a->rows ? r0 + NATIVE_BLOCK : a->rows;
     a->table->colpass(&a->A, r0, r1, a->nc, a->y, a->ldy, a->x, a->ldx, a->step, a->lo, a->lower, a->ldlo, a->hi,
-                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, a->x_prev, a->g_prev, a->beta, part);
+                      a->upper, a->ldhi, a->fixed_lanes, a->fixed_values, a->ldfv, a->mom.mode ? &a->mom : NULL,
+                      part);
 }
 
 /* Run a column pass (cp, may be NULL) and then a row pass (rp, may be NULL) -- one SART step when
@@ -306,11 +305,12 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         *o_xp = Py_None, *o_gp = Py_None;
     long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
     int nc;
-    double lo, hi, beta = 0.0;
+    double lo, hi, beta = 0.0, gamma = 0.0, inv_c_prev = 0.0, inv_c = 0.0;
+    int mode = NATIVE_FISTA;
     memset(v, 0, COLPASS_BUFFERS * sizeof(Py_buffer));
-    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|OOd", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
+    if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|OOdiddd", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
                           &ldy, &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv,
-                          &o_xp, &o_gp, &beta))
+                          &o_xp, &o_gp, &beta, &mode, &gamma, &inv_c_prev, &inv_c))
         return -1;
     if (rows < 0 || n_y < 0) {
         PyErr_SetString(PyExc_ValueError, "negative size");
@@ -330,20 +330,21 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
         (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
-        get_buffer(o_xp, &v[10], 1, 1, "x_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
-        get_buffer(o_gp, &v[11], 1, 1, "g_prev", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        get_buffer(o_xp, &v[10], 1, 1, "momentum buffer a", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        get_buffer(o_gp, &v[11], 1, 1, "momentum buffer b", block_bytes(rows, ldx, nc, 0)) < 0 ||
         check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
-    if ((v[10].buf == NULL) != (v[11].buf == NULL)) {
-        PyErr_SetString(PyExc_ValueError, "colpass: the momentum needs both x_prev and g_prev");
+    if ((v[10].buf == NULL) != (v[11].buf == NULL) || (mode != NATIVE_FISTA && mode != NATIVE_POGM)) {
+        PyErr_SetString(PyExc_ValueError, "colpass: the momentum needs both of its buffers and mode 1 or 2");
         return -1;
     }
     colpass_args parsed = {g_table,
                            csr_of(v),
                            rows, nc, (const float *)v[3].buf, ldy, (float *)v[4].buf, ldx, (const float *)v[5].buf,
                            (float)lo, (const float *)v[6].buf, ldlo, (float)hi, (const float *)v[7].buf, ldhi,
-                           (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv, (float *)v[10].buf,
-                           (float *)v[11].buf, (float)beta};
+                           (const uint8_t *)v[8].buf, (const float *)v[9].buf, ldfv,
+                           {v[10].buf ? mode : 0, (float *)v[10].buf, (float *)v[11].buf, (float)beta, (float)gamma,
+                            (float)inv_c_prev, (float)inv_c}};
     *a = parsed;
     return 0;
 }
@@ -374,9 +375,9 @@ static PyObject *py_rowpass(PyObject *self, PyObject *args) {
 
 PyDoc_STRVAR(colpass_doc,
              "colpass(indptr, indices, data, rows, nc, y, n_y, ldy, x, ldx, step, lo, lower, ldlo, hi, upper, ldhi, "
-             "fixed_lanes, fixed_values, ldfv[, x_prev, g_prev, beta]) -> (diff_sq, old_sq[, dot])\n\n"
-             "SART's second pass on A = P^T, in place on x; with x_prev and g_prev, from x + beta (x - x_prev) "
-             "with the gradient g + beta (g - g_prev) (kernels.h).");
+             "fixed_lanes, fixed_values, ldfv[, a, b, beta, mode, gamma, inv_c_prev, inv_c]) -> (diff_sq, old_sq[, dot])"
+             "\n\nSART's second pass on A = P^T, in place on x; with buffers a and b, an accelerated projected-gradient "
+             "step: mode 1 FISTA (a = x_prev, b = g_prev), 2 POGM (a = u_prev, b = z_prev), see kernels.h.");
 
 static PyObject *py_colpass(PyObject *self, PyObject *args) {
     (void)self;
@@ -394,7 +395,7 @@ static PyObject *py_colpass(PyObject *self, PyObject *args) {
     Py_END_ALLOW_THREADS
     release(v, COLPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
-    if (a.x_prev) return Py_BuildValue("(ddd)", out[0], out[1], out[3]);
+    if (a.mom.mode) return Py_BuildValue("(ddd)", out[0], out[1], out[3]);
     return Py_BuildValue("(dd)", out[0], out[1]);
 }
 
@@ -424,7 +425,7 @@ static PyObject *py_sart_step(PyObject *self, PyObject *args) {
     release(cv, COLPASS_BUFFERS);
     release(rv, ROWPASS_BUFFERS);
     if (rc < 0) return PyErr_NoMemory();
-    if (ca.x_prev) return Py_BuildValue("(dddd)", out[0], out[1], out[2], out[3]);
+    if (ca.mom.mode) return Py_BuildValue("(dddd)", out[0], out[1], out[2], out[3]);
     return Py_BuildValue("(ddd)", out[0], out[1], out[2]);
 }
 
