@@ -19,9 +19,10 @@ Sections (all written to ``speed.md``; tables also to CSV, the plot to PNG):
   read by a one-thread NumPy sum of an array that large, timed in the same rounds as the
   variants (so under the same load of a shared machine).
 - **correction**: a prototype panel (bundled image, simulated 10x ISO class IV map, target 'panel'),
-  P cached, 1 and 25 pupils: the iterations each solver needs to come within 0.1 dB of the
-  reference optimum's retinal PSNR, then the time of a plain ``solvers.solve`` for that many
-  (median of 3); peak memory against the bytes of P plus P^T.
+  P cached, 1 and 25 pupils: the iterations each solver (pg with its default POGM momentum,
+  pg with FISTA, SART) needs to come within 0.1 dB of the reference optimum's retinal PSNR,
+  then the time of a plain ``solvers.solve`` for that many (median of 3); peak memory against
+  the bytes of P plus P^T.
 - **scaling**: pupil positions (prototype, 4x retina, 1 / 9 / 25 pupils; ``--quick``: 2x, 1 / 9)
   -> nnz, P build time, rays/s, iteration time, peak memory (each case in a fresh process, so
   its peak is its own).
@@ -192,7 +193,7 @@ def _panel_problem(geometry, seed: int = 0):
 FUSED_NATIVE = "fused native step (SARTKernel, native, {threads} threads, {isa})"
 PUBLIC_API = "solvers.solve(Problem(P, ...), 'sart') on a scipy P (public API), per iteration"
 PUBLIC_SOLVE = "the same, one whole solve of 1 iteration (per-solve cost: start, compaction, final evaluation)"
-PG_API = "solvers.solve(Problem(P, ...), 'pg') on a scipy P (accelerated projected gradient), per iteration"
+PG_API = "solvers.solve(Problem(P, ...), 'pg') on a scipy P (accelerated projected gradient, POGM), per iteration"
 PG_SOLVE = "the same, one whole solve of 1 iteration (pg)"
 ASTRA = "ASTRA toolbox 2.5 CPU SIRT, 3 channels (the peer)"
 FLOOR = "memory floor, 1 thread (NumPy sum over the same bytes, in this run)"
@@ -437,6 +438,11 @@ def _lit_rows(eyebox) -> np.ndarray:
         return np.where(scale > 0, sums / scale, 0.0) >= 0.99
 
 
+# the correction table's rows: label -> (method, options of solvers.solve)
+CORRECTION_SOLVERS = {"pg": ("pg", {}), "pg (momentum='fista')": ("pg", {"momentum": "fista"}),
+                      "sart": ("sart", {})}
+
+
 def _correction_case(task: dict) -> dict:
     """Correct one panel with each solver, P cached: iterations to within 0.1 dB of the
     reference optimum (from a run with a measuring callback), then the time of a plain
@@ -460,11 +466,17 @@ def _correction_case(task: dict) -> dict:
     op = solver_operator(eyebox)
     target = op.matvec(panel)
     problem = solvers.Problem(op, target, mask, values, copy=False)  # as correct_panel makes it
-    methods = [m for m in task["methods"] if m in solvers.available()]
+    methods = {label: CORRECTION_SOLVERS[label] for label in task["methods"]
+               if CORRECTION_SOLVERS[label][0] in solvers.available()}
+
+    def solve(label, **kwargs):
+        method, options = methods[label]
+        return solvers.solve(problem, method=method, x0=x0, tol=0.0, **options, **kwargs)
+
     # Once per operator (what P cached means for a service or a batch): P^T, compaction, the
     # native layout, SART's weights, PG's Lipschitz constant.
-    for method in methods:
-        solvers.solve(problem, method=method, x0=x0, max_iter=1, tol=0.0)
+    for label in methods:
+        solve(label, max_iter=1)
     setup = time.perf_counter() - start
     peak = _rss_bytes("VmHWM") - base
     lit = _lit_rows(eyebox)
@@ -476,29 +488,29 @@ def _correction_case(task: dict) -> dict:
         return psnr(truth, (op.matvec(np.ascontiguousarray(x, dtype=np.float32)) / unscale)[lit])
 
     curves = {}
-    for method in methods:
+    for label in methods:
         curve = []
-        solvers.solve(problem, method=method, x0=x0, max_iter=task["iterations"], tol=0.0,
-                      callback=lambda info, curve=curve: curve.append((info["iteration"], quality(info["x"]))))
-        curves[method] = curve
+        solve(label, max_iter=task["iterations"],
+              callback=lambda info, curve=curve: curve.append((info["iteration"], quality(info["x"]))))
+        curves[label] = curve
     reference = solvers.solve(problem, method="pg", x0=x0, max_iter=task["reference_iterations"], tol=0.0)
     reference_db = max(quality(reference.x), max(db for curve in curves.values() for _, db in curve))
     out = {"panel": task["panel"], "retina": task["retina"], "pupils": task["pupils"], "nnz": int(eyebox.matrix.nnz),
            "load_s": load, "setup_s": setup, "defective_db": quality(x0), "reference_db": reference_db,
-           "reference": f"pg (native, float32), {task['reference_iterations']} iterations, or the best any run reached",
+           "reference": f"pg (POGM, native, float32), {task['reference_iterations']} iterations, or the best any run reached",
            # P + P^T from P's arrays (values, indices, row pointers), without building P^T here
            "p_plus_pt_gib": _p_plus_pt_bytes(op.matrix) / _GIB, "backend": op.backend, "solvers": {}}
     # the peak below is the correction's: drop what only measured quality (a float64 retinal
     # truth and scales of 4.9 M rows on the eye box, the reference run's state)
     del truth, scale, unscale, lit, reference, quality
     _reset_peak()
-    for method, curve in curves.items():
+    for label, curve in curves.items():
         hit = next((k for k, db in curve if db >= reference_db - _PSNR_MARGIN_DB), None)
         timed = None
-        if hit is not None:
-            timed = statistics.median(
-                _timed(lambda: solvers.solve(problem, method=method, x0=x0, max_iter=hit, tol=0.0)) for _ in range(3))
-        out["solvers"][method] = {"iterations_to_target": hit, "seconds_to_target": timed,
+        if hit is not None:  # one untimed solve first: the solvers share one plan per problem
+            solve(label, max_iter=1)
+            timed = statistics.median(_timed(lambda: solve(label, max_iter=hit)) for _ in range(3))
+        out["solvers"][label] = {"iterations_to_target": hit, "seconds_to_target": timed,
                                   "best_db": max(db for _, db in curve), "iterations_run": len(curve)}
     out["peak_gib"] = max(peak, _rss_bytes("VmHWM") - base) / _GIB
     out["held_mib"] = _held_bytes(problem, solvers.solve(problem, method="pg", x0=x0, max_iter=1, tol=0.0))
@@ -622,7 +634,7 @@ def run_speed_benchmark(out_dir: Path, *, quick: bool = False, repeats: int | No
             say(f"correction: prototype, {retina:g}x retina, {pupils} pupil(s)")
             _eyebox("prototype", retina, pupils, cache=True, cache_dir=cache_dir)  # P cached
             task = {"kind": "correction", "panel": "prototype", "retina": retina, "pupils": pupils,
-                    "cache_dir": cache_dir, "iterations": iterations, "methods": ["pg", "sart"],
+                    "cache_dir": cache_dir, "iterations": iterations, "methods": list(CORRECTION_SOLVERS),
                     "reference_iterations": reference_iterations}
             corrections.append({"task": task, **_run_worker(task, timeout=3000)})
 
@@ -746,11 +758,11 @@ def _profile(results: dict) -> list[str]:
                      "stays in the plan's buffer; differences within a few tenths of a ms are this run's noise)")
         pg = kernel.get((problem, PG_API))
         if pg:
-            parts.append(f"; an iteration of pg costs {pg['ms']:.2f} ms ({pg['x_floor']:.2f}x the SART floor, "
-                         f"{pg['ms'] / fused['ms']:.2f}x the fused SART step): the same two passes, the iterate's "
-                         "momentum and the change and restart sums inside the column pass, and the residual's "
-                         "momentum in the row pass (a read and a write of the previous residual per row); its solve "
-                         "takes the final objective and KKT residual from the plan's residual (one P^T pass)")
+            parts.append(f"; an iteration of pg (POGM) costs {pg['ms']:.2f} ms ({pg['x_floor']:.2f}x the SART floor, "
+                         f"{pg['ms'] / fused['ms']:.2f}x the fused SART step): the same two passes, with the momentum "
+                         "(a read and a write of the previous primary iterate and projected point per column), the "
+                         "change and the restart test inside the column pass; its solve takes the final objective "
+                         "and KKT residual from the plan's residual (one P^T pass)")
         if solve:
             its = solve["ms"] / fused["ms"]
             parts.append(f"; each solve also pays {solve['ms']:.1f} ms once (= {its:.1f} fused steps: the projected "
