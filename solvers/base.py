@@ -296,7 +296,10 @@ def start_point(problem: Problem, x0, dtype) -> np.ndarray:
             raise ProblemError(f"x0 must have shape {(n, c)}, got {np.shape(x0)}")
         if not np.issubdtype(x0.dtype, np.number) or not np.all(np.isfinite(x0)):
             raise ProblemError("x0 contains NaN or infinite values")
-        x = np.array(x0, dtype=dtype)
+        # cast, clamp and fix in one pass over the panel into the new array (not a copy, then
+        # a second pass over it)
+        x = np.empty((n, c), dtype=dtype)
+        return project(x0, problem, out=x)
     return project(x, problem, out=x)
 
 

@@ -176,7 +176,7 @@ class ColumnCompaction:
             raise OperatorError(f"expected an array with {self.n_used} rows, got shape {a.shape}")
         out = np.empty((self.n_columns,) + a.shape[1:], dtype=a.dtype)
         out[...] = fill
-        out[self.columns] = a
+        _put_rows(out, self.columns, a)
         return out
 
     def compact(self, csr: sp.csr_array) -> sp.csr_array:
@@ -291,9 +291,59 @@ def _restricted_problem(problem, columns, reduced):
     return problem.restrict_columns(columns, reduced)
 
 
+# ------------------------------------------------------------------------------ row moves
+
+
+def _row_records(a: np.ndarray) -> np.ndarray | None:
+    """A 1-D view of ``a`` with one opaque element per row (shape (N,)), or None where ``a`` is
+    not C-contiguous, has empty rows or holds objects.
+
+    NumPy moves a row of such a view with one copy, where it moves the rows of ``a`` itself
+    element by element (fancy assignment of (N, 3) float32 rows is several times slower).
+    """
+    if a.ndim < 1 or a.size == 0 or not a.flags.c_contiguous or a.dtype.hasobject:
+        return None
+    rows = a.reshape(a.shape[0], -1)
+    return rows.view(np.dtype((np.void, rows.shape[1] * a.itemsize))).reshape(a.shape[0])
+
+
+def _put_rows(out: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
+    """``out[rows] = values``: rows of ``values`` (shape (len(rows), ...)) into the rows ``rows``
+    (ndarray of int) of ``out``, in place.
+
+    Where both arrays are C-contiguous with rows of one dtype and layout, whole rows are moved
+    (:func:`_row_records`); otherwise NumPy's fancy assignment (with its casting and
+    broadcasting) does it. The result is the same.
+    """
+    values = np.asarray(values)
+    if values.dtype == out.dtype and values.shape == (len(rows),) + out.shape[1:]:
+        out_records, value_records = _row_records(out), _row_records(values)
+        if out_records is not None and value_records is not None:
+            np.put(out_records, rows, value_records)
+            return
+    out[rows] = values
+
+
 # Elements per block of sqnorm: a float64 temporary that stays in cache (a full-size one would
 # cost a fresh allocation, and its page faults, on every call).
 _SQNORM_BLOCK = 1 << 15
+
+
+def _sqnorm_blocks(parts) -> float:
+    """The sum over the 1-D arrays ``parts`` of their sums over blocks of :data:`_SQNORM_BLOCK`
+    elements of ``sum(square(block, dtype=float64))``, in one reused float64 buffer."""
+    buffer = np.empty(_SQNORM_BLOCK, dtype=np.float64)
+    total = 0.0
+    for part in parts:
+        subtotal = 0.0
+        for begin in range(0, part.size, _SQNORM_BLOCK):
+            source = part[begin:begin + _SQNORM_BLOCK]
+            block = buffer[: source.size]
+            block[...] = source  # cast, then square in place: the values of a float64 square
+            np.square(block, out=block)
+            subtotal += float(block.sum())
+        total += subtotal
+    return total
 
 
 def sqnorm(a: np.ndarray, rows: np.ndarray | None = None) -> float:
@@ -302,24 +352,40 @@ def sqnorm(a: np.ndarray, rows: np.ndarray | None = None) -> float:
     Blockwise, so that no full-size float64 temporary is made; pairwise summation within a
     block, so the value is that of ``np.sum(np.square(a, dtype=float64))`` to about 1e-16
     relative.
+
+    Parameters
+    ----------
+    a : ndarray
+    rows : ndarray of int, optional
+        Row indices of ``a`` (negative ones count from the end, as in ``a[rows]``).
     """
     a = np.asarray(a)
     if rows is None:
         flat = a.reshape(-1)
         if flat.size <= _SQNORM_BLOCK:
             return float(np.sum(np.square(flat, dtype=np.float64)))
-        buffer = np.empty(_SQNORM_BLOCK, dtype=np.float64)
-        total = 0.0
-        for begin in range(0, flat.size, _SQNORM_BLOCK):
-            part = flat[begin:begin + _SQNORM_BLOCK]
-            block = buffer[: part.size]
-            np.square(part, out=block, dtype=np.float64)
-            total += float(block.sum())
-        return total
+        return _sqnorm_blocks([flat])
+    return _sqnorm_of_rows(a, np.asarray(rows).reshape(-1), checked=False)
+
+
+def _sqnorm_of_rows(a: np.ndarray, rows: np.ndarray, *, checked: bool) -> float:
+    """:func:`sqnorm` of the rows ``rows`` (1-D) of ``a``; ``checked``: the caller knows each is
+    in ``range(len(a))`` (a compaction's dropped columns), so NumPy need not check them."""
     width = max(1, int(np.prod(a.shape[1:], dtype=np.int64)))
     step = max(1, _SQNORM_BLOCK // width)
-    return sum(sqnorm(np.take(a, rows[begin:begin + step], axis=0))
-               for begin in range(0, len(rows), step))
+    gathered = np.empty((min(step, rows.size),) + a.shape[1:], dtype=a.dtype)
+    # mode 'clip', a no-op on rows in range, spares the check of the default mode and the copy
+    # of the output it makes (about a tenth of the time on a panel)
+    mode = "clip" if checked else "raise"
+
+    def blocks():
+        # chunks of whole rows gathered into one reused buffer
+        for begin in range(0, rows.size, step):
+            part = gathered[: min(step, rows.size - begin)]
+            np.take(a, rows[begin:begin + step], axis=0, out=part, mode=mode)
+            yield part.reshape(-1)
+
+    return _sqnorm_blocks(blocks())
 
 
 @dataclass(frozen=True, eq=False)
@@ -358,11 +424,15 @@ class Subproblem:
         columns, reduced, dropped = _coupled(problem.operator)
         if columns is None:
             return cls(problem, None, x_full, 0.0, problem)
+        n_columns = columns.size + dropped.size
+        if np.shape(x_full)[:1] != (n_columns,):  # then the dropped columns are its rows
+            raise OperatorError(f"expected a start with {n_columns} rows, got shape "
+                                f"{np.shape(x_full)}")
         cached = _RESTRICTED_CACHE.get(problem)
         if cached is None or cached[0] is not reduced:
             cached = (reduced, _restricted_problem(problem, columns, reduced))
             _RESTRICTED_CACHE[problem] = cached
-        return cls(cached[1], columns, x_full, sqnorm(x_full, dropped),
+        return cls(cached[1], columns, x_full, _sqnorm_of_rows(x_full, dropped, checked=True),
                    problem)
 
     def belongs_to(self, problem) -> bool:
@@ -371,7 +441,8 @@ class Subproblem:
 
     def restrict(self, x_full: np.ndarray) -> np.ndarray:
         """Rows of a full array (N, ...) that the subproblem keeps (a copy when reduced)."""
-        return x_full if self.columns is None else x_full[self.columns]
+        # np.take: several times faster than x_full[columns] on (N, 3) rows, the same values
+        return x_full if self.columns is None else np.take(x_full, self.columns, axis=0)
 
     def expand(self, x: np.ndarray) -> np.ndarray:
         """A full iterate (N, C), a new array, from a subproblem iterate."""
@@ -379,7 +450,7 @@ class Subproblem:
         if self.columns is None:
             out[...] = x
         else:
-            out[self.columns] = x
+            _put_rows(out, self.columns, x)
         return out
 
     def relative_change(self, x_new: np.ndarray, x_old: np.ndarray) -> float:

@@ -195,6 +195,7 @@ class Problem:
         set_(self, "upper", upper)
         set_(self, "_free_mask", _readonly(~mask))
         set_(self, "_cast_cache", {})
+        set_(self, "_fixed_index", None)
 
     def restrict_columns(self, columns: np.ndarray, operator) -> "Problem":
         """This problem on the columns ``columns`` of ``P``, with ``operator`` (``P[:, columns]``).
@@ -226,7 +227,7 @@ class Problem:
             ("fixed_mask", mask), ("fixed_values", _readonly(self.fixed_values[columns])),
             ("lower", _restrict_bound(self.lower, columns, n)),
             ("upper", _restrict_bound(self.upper, columns, n)),
-            ("_free_mask", _readonly(~mask)), ("_cast_cache", {}),
+            ("_free_mask", _readonly(~mask)), ("_cast_cache", {}), ("_fixed_index", None),
         ):
             set_(out, name, value)
         # the target is the same array: share its cast copies
@@ -275,7 +276,7 @@ class Problem:
             ("matrix", matrix), ("operator", op), ("target", _readonly(target)),
             ("fixed_mask", self.fixed_mask), ("fixed_values", self.fixed_values),
             ("lower", self.lower), ("upper", self.upper), ("_free_mask", self._free_mask),
-            ("_cast_cache", {}),
+            ("_cast_cache", {}), ("_fixed_index", getattr(self, "_fixed_index", None)),
         ):
             set_(out, name, value)
         # the fixed values are the same array: share their cast copies
@@ -359,6 +360,20 @@ class Problem:
         """``(lower, upper)`` as accepted by :func:`~solvers.projection_box`."""
         return (self.lower, self.upper)
 
+    @property
+    def fixed_index(self) -> np.ndarray:
+        """ndarray of int64: ``np.flatnonzero(fixed_mask)``, the flat (C-order) positions of the
+        fixed entries, read-only, found once per problem.
+
+        With it a projection sets the few fixed entries by index instead of passing the mask
+        over the whole panel (:func:`~solvers.fix_values`).
+        """
+        index = getattr(self, "_fixed_index", None)  # None also in a problem pickled before it
+        if index is None:
+            index = _readonly(np.flatnonzero(self.fixed_mask).astype(np.int64, copy=False))
+            object.__setattr__(self, "_fixed_index", index)
+        return index
+
     # ------------------------------------------------------------------ evaluation
 
     def _check_x(self, x) -> np.ndarray:
@@ -441,14 +456,17 @@ class Problem:
 
     def _kkt_of_gradient(self, x: np.ndarray, g: np.ndarray) -> float:
         """``max |projection_box(x - g) - x|`` over the free entries, in ``x``'s dtype."""
-        free = self._free_mask
-        if not free.any():
+        fixed = self.fixed_index
+        if fixed.size == self.fixed_mask.size:  # nothing is free
             return 0.0
         step = np.subtract(x, g, dtype=x.dtype)
         projection_box(step, self.bounds, out=step)
         step -= x
         np.abs(step, out=step)
-        return float(np.max(step, where=free, initial=0.0))
+        # the fixed entries' gradient need not vanish: zero them (|.| >= 0 elsewhere) rather
+        # than a masked max, which is several times slower than a plain one
+        np.put(step, fixed, 0)
+        return float(np.max(step, initial=0.0))
 
     def kkt_residual(self, x) -> float:
         """Projected-gradient residual, the stopping measure common to all solvers.
