@@ -947,16 +947,16 @@ class _GradientPlan(SARTPlan):
         return view
 
     def gradient(self) -> np.ndarray:
-        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new array (a view of its
-        padded (N, ld) buffer: no copy): one pass over ``P^T`` on the residual the plan holds
-        (no row pass)."""
+        """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new C-contiguous array (the
+        callers' elementwise work on it is several times faster than on a padded view): one
+        pass over ``P^T`` on the residual the plan holds (no row pass)."""
         if self.objective is None:
             raise OperatorError(f"{type(self).__name__}.gradient needs start(x) first")
         pt = self.operator._transposed(f"{type(self).__name__}.gradient")
         n, c = self.shape
         out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
         pt.rowpass(c, self._y, self._ld, y=out, ldy=self._ld)
-        return out[:, :c]
+        return out if c == self._ld else np.ascontiguousarray(out[:, :c])
 
     def _view(self, buffer: np.ndarray) -> np.ndarray:
         view = buffer[:, : self.n_channels]

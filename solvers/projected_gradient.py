@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -28,7 +29,9 @@ from .base import (
     fused_plan_operator,
     lipschitz_constant,
     log_once,
+    _weakable,
     native_of,
+    read_only,
     residual_and_objective,
     typed_operator,
 )
@@ -42,6 +45,7 @@ __all__ = ["ProjectedGradient", "PGState"]
 logger = logging.getLogger(__name__)
 
 _TINY32 = float(np.finfo(np.float32).tiny)
+_STEPS_CACHE: "weakref.WeakKeyDictionary[Any, np.ndarray]" = weakref.WeakKeyDictionary()
 
 
 @dataclass(kw_only=True)
@@ -108,9 +112,10 @@ class PGState(IterateState):
         plan = self.plan
         if plan is None or not np.may_share_memory(self.x, plan._x):
             return self
-        if isinstance(plan, OptimizedGradientPlan):
-            return replace(self, x=np.array(self.x), x_prev=np.array(self.x),
-                           u_prev=np.array(plan.view_u_prev()), z_prev=np.array(plan.view_z_prev()))
+        if isinstance(plan, OptimizedGradientPlan):  # its history is u_prev, z_prev, not x_prev
+            x = np.array(self.x)
+            return replace(self, x=x, x_prev=x, u_prev=np.array(plan.view_u_prev()),
+                           z_prev=np.array(plan.view_z_prev()))
         return replace(self, x=np.array(self.x), x_prev=np.array(plan.view_x_prev()))
 
     def __getstate__(self) -> dict:
@@ -253,8 +258,13 @@ class ProjectedGradient(IterativeSolver):
         if self.preconditioner == "diagonal" and self.lipschitz is None:
             d = diagonal_majorizer(operator)
             if d is not None:
-                with np.errstate(divide="ignore"):
-                    return np.where(d > 0, 1.0 / d, 0.0)
+                steps = _STEPS_CACHE.get(operator) if _weakable(operator) else None
+                if steps is None:
+                    with np.errstate(divide="ignore"):
+                        steps = read_only(np.where(d > 0, 1.0 / d, 0.0))
+                    if _weakable(operator):
+                        _STEPS_CACHE[operator] = steps  # as the majorizer, once per operator
+                return steps
             log_once(logger, ("pg", "majorizer"), "pg: P is not known to be nonnegative, so the "
                      "diagonal preconditioner is off: steps 1 / L (more iterations)")
         return self.step_size(operator)
@@ -265,7 +275,8 @@ class ProjectedGradient(IterativeSolver):
         dt = self.dtype
         op = typed_operator(p.operator, dt)
         target = p.cast("target", dt)
-        x = subproblem.restrict(subproblem.template).astype(dt, copy=True)
+        restricted = subproblem.restrict(subproblem.template)  # a new array when compacted
+        x = restricted.astype(dt, copy=restricted is subproblem.template)
         step = self.steps(p.operator)
         constraints = Constraints.of(p, dt)
         fused = fused_plan_operator(op, dt, p.n_channels, "pg")
