@@ -24,6 +24,7 @@
 #endif
 
 typedef float native_v4 __attribute__((vector_size(16)));
+typedef double native_d4 __attribute__((vector_size(32)));
 
 NATIVE_INLINE native_v4 load4(const float *p) {
     native_v4 v;
@@ -172,6 +173,54 @@ static double rowpass(const native_csr *A, int64_t r0, int64_t r1, int nc, const
     return rowpass_wide(A, r0, r1, nc, x, ldx, r, ldr, res, ldres, w, wmode, ldw, y, ldy, want_sq, 0);
 }
 
+typedef int32_t native_i4 __attribute__((vector_size(16)));
+
+/* m ? a : b lane by lane (m's lanes all ones or all zeros, as a vector comparison gives) */
+NATIVE_INLINE native_v4 select4(native_i4 m, native_v4 a, native_v4 b) {
+    native_i4 ai, bi;
+    memcpy(&ai, &a, sizeof ai);
+    memcpy(&bi, &b, sizeof bi);
+    const native_i4 r = (ai & m) | (bi & ~m);
+    native_v4 out;
+    memcpy(&out, &r, sizeof out);
+    return out;
+}
+
+/* macros, not functions: a 32-byte vector passed by value is an ABI question on the baseline build */
+#define NATIVE_WIDEN4(v) __builtin_convertvector((v), native_d4)
+#define NATIVE_SUM4(v) (((v)[0] + (v)[1]) + ((v)[2] + (v)[3]))
+
+/* One column of POGM's column pass with pixels of 4 floats (kind 4): native_momentum's update on
+ * all four lanes at once (lanes >= nc are kept zero). Adds ||x_new - x||^2 and ||x||^2 lane by
+ * lane to diff4 and old4 and returns the column's restart-test term <y - x, y - y_prev> / s. */
+NATIVE_INLINE double pogm_column4(native_v4 g, float *xn, float *pa, float *pb, float s, native_v4 lo4,
+                                  native_v4 hi4, unsigned fixed, const float *fv, native_i4 used,
+                                  const native_momentum *mom, native_d4 *diff4, native_d4 *old4) {
+    static const native_i4 lane_bits[16] = {
+        {0, 0, 0, 0},   {-1, 0, 0, 0},   {0, -1, 0, 0},   {-1, -1, 0, 0},   {0, 0, -1, 0},   {-1, 0, -1, 0},
+        {0, -1, -1, 0}, {-1, -1, -1, 0}, {0, 0, 0, -1},   {-1, 0, 0, -1},   {0, -1, 0, -1},  {-1, -1, 0, -1},
+        {0, 0, -1, -1}, {-1, 0, -1, -1}, {0, -1, -1, -1}, {-1, -1, -1, -1}};
+    const float beta = mom->beta, gamma = mom->gamma, inv_c_prev = mom->inv_c_prev, inv_c = mom->inv_c;
+    const native_v4 x = load4(xn), u_prev = load4(pa), z_prev = load4(pb);
+    const native_v4 u = x - s * g;
+    const native_v4 z = u + beta * (u - u_prev) + gamma * (u - x) - (beta * inv_c_prev) * (x - z_prev);
+    /* np.clip order (maximum with lower, then minimum with upper; NaN propagates), then fix */
+    native_v4 v = select4(z < lo4, lo4, z);
+    v = select4(v > hi4, hi4, v);
+    if (fixed) v = select4(lane_bits[fixed & 15u], load4(fv), v);
+    const native_v4 zero = {0.0f, 0.0f, 0.0f, 0.0f};
+    v = select4(used, v, zero);
+    const native_v4 y = u + inv_c * (v - z), y_prev = u_prev + inv_c_prev * (x - z_prev);
+    memcpy(xn, &v, sizeof v);
+    memcpy(pa, &u, sizeof u);
+    memcpy(pb, &z, sizeof z);
+    const native_d4 xd = NATIVE_WIDEN4(x), yd = NATIVE_WIDEN4(y), dv = NATIVE_WIDEN4(v) - xd;
+    const native_d4 restart = (yd - xd) * (yd - NATIVE_WIDEN4(y_prev));
+    *diff4 += dv * dv;
+    *old4 += xd * xd;
+    return s > 0.0f ? NATIVE_SUM4(restart) / (double)s : 0.0;
+}
+
 NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int nc, const float *y,
                                 int64_t ldy, float *x, int64_t ldx, const float *step, float lo,
                                 const float *lower, int64_t ldlo, float hi, const float *upper,
@@ -184,6 +233,22 @@ NATIVE_INLINE void colpass_impl(const native_csr *A, int64_t r0, int64_t r1, int
     const float inv_c_prev = mode == NATIVE_POGM ? mom->inv_c_prev : 0.0f;
     const float inv_c = mode == NATIVE_POGM ? mom->inv_c : 0.0f;
     double diff_sq = 0.0, old_sq = 0.0, dot = 0.0;
+    if (mode == NATIVE_POGM && kind == 4) { /* the RGB(A) path: all lanes as one vector */
+        native_d4 diff4 = {0.0, 0.0, 0.0, 0.0}, old4 = {0.0, 0.0, 0.0, 0.0};
+        const native_i4 used = {-1, nc > 1 ? -1 : 0, nc > 2 ? -1 : 0, nc > 3 ? -1 : 0};
+        const native_v4 lo4 = {lo, lo, lo, lo}, hi4 = {hi, hi, hi, hi};
+        for (int64_t n = r0; n < r1; n++) {
+            const native_v4 g = gather4(A, n, y, wide);
+            const unsigned fixed = fixed_lanes ? fixed_lanes[n] : 0u;
+            dot += pogm_column4(g, x + n * ldx, mom->a + n * ldx, mom->b + n * ldx, step[n],
+                                lower ? load4(lower + n * ldlo) : lo4, upper ? load4(upper + n * ldhi) : hi4,
+                                fixed, fixed ? fixed_values + n * ldfv : NULL, used, mom, &diff4, &old4);
+        }
+        sums[0] += NATIVE_SUM4(diff4);
+        sums[1] += NATIVE_SUM4(old4);
+        sums[2] += dot;
+        return;
+    }
     for (int64_t n = r0; n < r1; n++) {
         float g[4];
         if (kind == 4) {

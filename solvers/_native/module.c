@@ -23,6 +23,24 @@
 #include <omp.h>
 #endif
 
+/* Subnormal floats: a converging iterate next to a bound, and its residual, pick up values below
+ * FLT_MIN, and on x86 every arithmetic operation on one costs a microcode assist (a POGM step on
+ * the 1-pupil prototype took 5.2 ms instead of 3.9 with a few thousand of them in x and the
+ * residual). Each thread of a pass flushes them to zero (MXCSR's FTZ and DAZ bits) and restores
+ * its own mode afterwards, so the caller's floating-point environment is unchanged. */
+#if defined(__x86_64__) || defined(_M_X64) || (defined(__i386__) && defined(__SSE__))
+#include <xmmintrin.h>
+static unsigned flush_subnormals(void) {
+    const unsigned mode = _mm_getcsr();
+    _mm_setcsr(mode | 0x8040u); /* FTZ (bit 15) | DAZ (bit 6) */
+    return mode;
+}
+static void restore_subnormals(unsigned mode) { _mm_setcsr(mode); }
+#else
+static unsigned flush_subnormals(void) { return 0u; }
+static void restore_subnormals(unsigned mode) { (void)mode; }
+#endif
+
 #include "kernels.h"
 
 #define NATIVE_BLOCK 256
@@ -204,17 +222,21 @@ static int drive(const colpass_args *cp, const rowpass_args *rp, int threads,
         g_omp_used = 1;
 #pragma omp parallel num_threads(threads)
         {
+            const unsigned mode = flush_subnormals();
 #pragma omp for schedule(dynamic, 4)
             for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
 #pragma omp for schedule(dynamic, 4)
             for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
+            restore_subnormals(mode);
         }
     } else
 #endif
     {
         (void)threads; /* one thread: no OpenMP region at all (fork safety, see native.py) */
+        const unsigned mode = flush_subnormals();
         for (int64_t b = 0; b < nc_blocks; b++) colpass_block(cp, b, cpart + 3 * b);
         for (int64_t b = 0; b < nr_blocks; b++) rpart[b] = rowpass_block(rp, b);
+        restore_subnormals(mode);
     }
     out[0] = out[1] = out[2] = out[3] = 0.0;
     for (int64_t b = 0; b < nc_blocks; b++) {
