@@ -597,3 +597,28 @@ def test_products_on_any_shape(m, n, channels, density, seed, one_dim):
     tol_y = 1e-5 * max(np.max(np.abs(A32.T) @ np.abs(y.astype(np.float64)), initial=0.0), 1e-30)
     assert np.max(np.abs(got_x - A32 @ x), initial=0.0) <= tol_x
     assert np.max(np.abs(got_y - A32.T @ y), initial=0.0) <= tol_y
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built")
+@pytest.mark.parametrize("nthreads_", [1, 2])
+def test_passes_flush_subnormals_and_leave_the_callers_floating_point_mode_alone(nthreads_):
+    # subnormal floats cost a microcode assist per operation on x86: the passes flush them to
+    # zero (FTZ / DAZ) on their own threads only
+    import platform
+
+    tiny = np.float32(1e-39)  # below float32's smallest normal (1.18e-38)
+    assert 0 < tiny < np.finfo(np.float32).tiny
+    n = 70_000  # over the parallel threshold, so that 2 threads run
+    matrix = sp.csr_array((np.ones(n, np.float32), np.arange(n), np.arange(n + 1)), shape=(n, n))
+    x = np.full((n, 1), tiny, dtype=np.float32)
+    previous = native.threads()
+    native.set_threads(nthreads_)
+    try:
+        product = native.NativeCSR(matrix).matvec(x)
+    finally:
+        native.set_threads(previous)
+    if platform.machine().lower() in ("x86_64", "amd64"):
+        assert not product.any()  # 1 * subnormal read as 0
+    else:
+        np.testing.assert_array_equal(product, x)
+    assert (x * np.float32(1.0))[0, 0] == tiny  # NumPy here still sees subnormals
