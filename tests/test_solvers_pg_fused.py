@@ -189,6 +189,28 @@ def test_fused_step_equals_the_numpy_path(channels, preconditioner, momentum, is
 
 @needs_native
 @pytest.mark.parametrize("momentum", ["pogm", "fista"])
+@pytest.mark.parametrize("channels", [3, 4])
+def test_fused_step_equals_the_numpy_path_with_bounds_per_entry(channels, momentum, isa):
+    # per-entry bounds reach the kernels as padded arrays (the vector path of POGM loads them)
+    P, target, mask, values = _problem(20, channels=channels)
+    rng = np.random.default_rng(21)
+    lower = rng.uniform(0.0, 0.3, (P.shape[1], channels))
+    upper = lower + rng.uniform(0.2, 0.6, (P.shape[1], channels))
+    values = np.clip(values, lower, upper)
+    runs = {}
+    for backend in ("native", "scipy"):
+        problem = Problem(SparseOperator(P, backend=backend), target, mask, values, lower=lower, upper=upper)
+        runs[backend] = solvers.solve(problem, "pg", max_iter=30, tol=0.0, momentum=momentum)
+    fused, plain = runs["native"], runs["scipy"]
+    assert fused.state.plan is not None and plain.state.plan is None
+    np.testing.assert_allclose(fused.x, plain.x, atol=2e-5)
+    free = ~mask
+    assert np.all(fused.x[free] >= lower[free].astype(np.float32)) and np.all(fused.x[free] <= upper[free].astype(np.float32))
+    np.testing.assert_array_equal(fused.x[mask], values[mask].astype(np.float32))
+
+
+@needs_native
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
 @pytest.mark.parametrize("restart", ["function", None])
 def test_fused_step_equals_the_numpy_path_for_every_restart_rule(restart, momentum, isa):
     # 60 iterations: near convergence float32 rounding can move a function restart by one
