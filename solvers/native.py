@@ -925,12 +925,15 @@ class _GradientPlan(SARTPlan):
     to the column pass (kernels.h, ``native_momentum``); this class holds what they share."""
 
     _MODE = 0  # kernels.h's NATIVE_FISTA / NATIVE_POGM
+    _HISTORY: tuple[str, ...] = ()  # the momentum's two padded (N, ld) buffers, by attribute name
 
     def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
                  fixed_mask=None, fixed_values=None):
         super().__init__(operator, target, row_weights=None,
                          step=step, lower=lower, upper=upper, fixed_mask=fixed_mask,
                          fixed_values=fixed_values)
+        for name in self._HISTORY:
+            setattr(self, name, np.zeros_like(self._x))
         self.restart_dot = 0.0
 
     def _momentum_step(self, a, b, beta: float, *coefficients) -> tuple[float, float, float, float]:
@@ -1014,16 +1017,10 @@ class ProjectedGradientPlan(_GradientPlan):
     """
 
     _MODE = 1
-
-    def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
-                 fixed_mask=None, fixed_values=None):
-        super().__init__(operator, target, step=step, lower=lower, upper=upper,
-                         fixed_mask=fixed_mask, fixed_values=fixed_values)
-        self._x_prev = np.zeros_like(self._x)
-        self._g_prev = np.zeros_like(self._x)
-        # False after start(x): g_prev is not g(x_prev) yet, and needs not be, since x_prev = x
-        # makes the first step's momentum a no-op (it runs with beta 0 and sets g_prev)
-        self._g_prev_known = False
+    _HISTORY = ("_x_prev", "_g_prev")
+    # False after start(x): g_prev is not g(x_prev) yet, and needs not be, since x_prev = x
+    # makes the first step's momentum a no-op (it runs with beta 0 and sets g_prev)
+    _g_prev_known = False
 
     def start(self, x, x_prev=None) -> float:
         """Take ``x`` as the iterate (and ``x_prev`` as the one before it, default ``x``: no
@@ -1120,13 +1117,7 @@ class OptimizedGradientPlan(_GradientPlan):
     """
 
     _MODE = 2
-
-    def __init__(self, operator: NativeCSR, target, *, step, lower=0.0, upper=1.0,
-                 fixed_mask=None, fixed_values=None):
-        super().__init__(operator, target, step=step, lower=lower, upper=upper,
-                         fixed_mask=fixed_mask, fixed_values=fixed_values)
-        self._u_prev = np.zeros_like(self._x)
-        self._z_prev = np.zeros_like(self._x)
+    _HISTORY = ("_u_prev", "_z_prev")
 
     def start(self, x, u_prev=None, z_prev=None) -> float:
         """Take ``x`` as the iterate, ``u_prev`` and ``z_prev`` (default ``x``: no momentum yet)

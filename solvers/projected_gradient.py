@@ -126,6 +126,20 @@ class PGState(IterateState):
         return dict(state.__dict__, plan=None, generation=-1, plan_lock=None)
 
 
+def _gradient(op, residual, dtype) -> np.ndarray:
+    """``P^T residual`` in ``dtype``: the native kernels' ``P^T`` pass where the operator has
+    them, else the operator's own product."""
+    native = native_of(op, dtype)
+    if native is not None:
+        return native.rmatvec(residual)
+    return np.asarray(op.rmatvec(residual), dtype=dtype)
+
+
+def _typed_step(step, dtype):
+    """The scalar or per-column step in ``dtype``."""
+    return dtype.type(step) if np.ndim(step) == 0 else np.asarray(step, dtype=dtype)
+
+
 @dataclass
 class ProjectedGradient(IterativeSolver):
     """Accelerated projected gradient for eq. S.4 (POGM or FISTA, with adaptive restart).
@@ -335,10 +349,20 @@ class ProjectedGradient(IterativeSolver):
         gamma = t / t_next
         return t_next, beta, gamma, 1.0 + beta + gamma
 
-    def _changed(self, plan, state: PGState) -> float:
-        """The relative change of the plan's last step, against the whole start's norm."""
-        diff_sq, old_sq = plan.sums
-        return math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm), _TINY32)
+    def _fused_stepped(self, state: PGState, x, objective: float, t_next: float, rising: bool,
+                       **history) -> tuple[np.ndarray, PGState]:
+        """The new iterate (a view of the plan's buffer, settled only when the run hands the
+        state out) and state after the plan's step from ``x``."""
+        plan = state.plan
+        diff_sq, old_sq = plan.sums  # the change against the whole start's norm
+        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm), _TINY32)
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
+        x_new = plan.view_x()
+        return x_new, replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
+            change=change, x_prev=x, residual_prev=None, t=t_next, restarts=restarts,
+            generation=plan.generation, **history,
+        )
 
     def _restarted(self, t_next: float, rising: bool, restarts: int) -> tuple[float, int]:
         """``(t_{k+1}, restarts)`` after the adaptive restart test (``rising``: the test fired)."""
@@ -360,14 +384,7 @@ class ProjectedGradient(IterativeSolver):
         objective, _ = plan.step(beta)
         rising = (plan.restart_dot > 0.0 if self.restart == "gradient"
                   else objective > state.objective)
-        t_next, restarts = self._restarted(t_next, rising, state.restarts)
-        x_new = plan.view_x()  # settled (copied) only when the run hands the state out
-        new_state = replace(
-            state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
-            change=self._changed(plan, state), x_prev=x, residual_prev=None, t=t_next,
-            restarts=restarts, generation=plan.generation,
-        )
-        return x_new, new_state
+        return self._fused_stepped(state, x, objective, t_next, rising)
 
     def _fused_pogm_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
         """:meth:`update` with POGM on :class:`~solvers.native.OptimizedGradientPlan`."""
@@ -382,31 +399,18 @@ class ProjectedGradient(IterativeSolver):
         objective, _ = plan.step(beta, gamma, c_prev, c)
         rising = (plan.restart_dot <= 0.0 if self.restart == "gradient"
                   else objective > state.objective)
-        t_next, restarts = self._restarted(t_next, rising, state.restarts)
-        x_new = plan.view_x()  # settled (copied) only when the run hands the state out
-        new_state = replace(
-            state, iteration=state.iteration + 1, x=x_new, residual=None, objective=objective,
-            change=self._changed(plan, state), x_prev=x, residual_prev=None, t=t_next,
-            restarts=restarts, generation=plan.generation, u_prev=None, z_prev=None, c_prev=c,
-        )
-        return x_new, new_state
+        return self._fused_stepped(state, x, objective, t_next, rising, u_prev=None, z_prev=None,
+                                   c_prev=c)
 
     def _pogm_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
         """:meth:`update` with POGM on NumPy (the gradient from the operator's products)."""
         dt = self.dtype
         op = state.operator
-        if x is not state.x:  # not the iterate the state was made for: restart there
-            x = np.asarray(x, dtype=dt)
-            residual, objective = residual_and_objective(op, x, state.target, dt)
-            state = replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual,
-                            t=1.0, objective=objective, u_prev=x, z_prev=x, c_prev=1.0)
+        x, state = self._restarted_at(x, state)
         t_next, beta, gamma, c = self._pogm_coefficients(state.t)
-        native = native_of(op, dt)
         residual = state.current_residual()
-        gradient = (native.rmatvec(residual) if native is not None
-                    else np.asarray(op.rmatvec(residual), dtype=dt))
-        step = state.step
-        step = dt.type(step) if np.ndim(step) == 0 else np.asarray(step, dtype=dt)
+        gradient = _gradient(op, residual, dt)
+        step = _typed_step(state.step, dt)
         u_prev, z_prev = state.u_prev, state.z_prev
         u = x - step * gradient
         z = (u + dt.type(beta) * (u - u_prev) + dt.type(gamma) * (u - x)
@@ -423,14 +427,8 @@ class ProjectedGradient(IterativeSolver):
             rising = float(np.sum(moved.sum(axis=1)[s > 0] / s[s > 0])) <= 0.0
         elif self.acceleration and self.restart == "function":
             rising = objective > state.objective
-        t_next, restarts = self._restarted(t_next, rising, state.restarts)
-        new_state = replace(
-            state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
-            objective=objective, change=state.subproblem.relative_change(x_new, x),
-            x_prev=x, residual_prev=residual, t=t_next, restarts=restarts,
-            u_prev=u, z_prev=z, c_prev=c,
-        )
-        return x_new, new_state
+        return x_new, self._stepped(state, x, x_new, residual, residual_new, objective, t_next, rising,
+                                    u_prev=u, z_prev=z, c_prev=c)
 
     def update(self, x, state: PGState, problem: Problem) -> tuple[np.ndarray, PGState]:
         """One accelerated projected-gradient iteration.
@@ -456,11 +454,7 @@ class ProjectedGradient(IterativeSolver):
             return self._pogm_update(x, state)
         dt = self.dtype
         op = state.operator
-        if x is not state.x:  # not the iterate the state was made for: restart there
-            x = np.asarray(x, dtype=dt)
-            residual, objective = residual_and_objective(op, x, state.target, dt)
-            state = replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual,
-                            t=1.0, objective=objective)
+        x, state = self._restarted_at(x, state)
         residual = state.current_residual()
         t_next, beta = self._momentum(state.t)
         if beta > 0.0:
@@ -470,12 +464,7 @@ class ProjectedGradient(IterativeSolver):
             residual_y = residual + b * (residual - residual_prev)
         else:
             y, residual_y = x, residual
-        native = native_of(op, dt)  # the native kernels' P^T pass and fused residual pass
-        gradient = (native.rmatvec(residual_y) if native is not None
-                    else np.asarray(op.rmatvec(residual_y), dtype=dt))
-        step = state.step
-        step = dt.type(step) if np.ndim(step) == 0 else np.asarray(step, dtype=dt)
-        x_new = y - step * gradient
+        x_new = y - _typed_step(state.step, dt) * _gradient(op, residual_y, dt)
         project(x_new, state.constraints, out=x_new)
         residual_new, objective = residual_and_objective(op, x_new, state.target, dt)
         rising = False
@@ -483,15 +472,33 @@ class ProjectedGradient(IterativeSolver):
             rising = float(np.vdot((y - x_new).ravel(), (x_new - x).ravel())) > 0.0
         elif self.acceleration and self.restart == "function":
             rising = objective > state.objective
-        t_next, restarts = self._restarted(t_next, rising, state.restarts)
-        new_state = replace(
-            state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
-            objective=objective, change=state.subproblem.relative_change(x_new, x),
-            x_prev=x, residual_prev=residual, t=t_next, restarts=restarts,
-        )
-        return x_new, new_state
+        return x_new, self._stepped(state, x, x_new, residual, residual_new, objective, t_next,
+                                    rising)
 
     # ------------------------------------------------------------------ helpers
+
+    def _restarted_at(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
+        """``(x, state)`` for a NumPy step: unchanged when ``x`` is the state's iterate, else
+        ``x`` in the solver's dtype and a state that restarts the momentum there."""
+        if x is state.x:
+            return x, state
+        dt = self.dtype
+        x = np.asarray(x, dtype=dt)
+        history = {"u_prev": x, "z_prev": x, "c_prev": 1.0} if self._pogm else {}
+        residual, objective = residual_and_objective(state.operator, x, state.target, dt)
+        return x, replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual, t=1.0,
+                          objective=objective, **history)
+
+    def _stepped(self, state: PGState, x, x_new, residual, residual_new, objective: float,
+                 t_next: float, rising: bool, **history) -> PGState:
+        """The state after a NumPy step from ``x`` to ``x_new`` (the restart test's outcome
+        ``rising`` applied to ``t_next``)."""
+        t_next, restarts = self._restarted(t_next, rising, state.restarts)
+        return replace(
+            state, iteration=state.iteration + 1, x=x_new, residual=residual_new,
+            objective=objective, change=state.subproblem.relative_change(x_new, x),
+            x_prev=x, residual_prev=residual, t=t_next, restarts=restarts, **history,
+        )
 
     def _info(self, state: PGState) -> dict:
         diagonal = np.ndim(state.step) > 0

@@ -132,40 +132,35 @@ def test_pg_with_the_diagonal_step_matches_a_dense_transcription(backend, moment
     np.testing.assert_allclose(result.x, reference, atol=2e-5)
 
 
-def test_pogm_needs_fewer_iterations_than_fista():
-    # the worst-case bound of POGM is about half FISTA's; on a light-field-like P (columns of
-    # unequal weight) it comes within 1e-4 of the optimum's objective sooner
+def _light_field_like_problem():
+    """An operator whose columns differ in weight by a factor 20, as a light field's do, and
+    the objective at its optimum."""
     P, target, mask, values = _problem(3, m=200, n=120, density=0.05, fixed=0.0)
     P = sp.csr_array(P @ sp.diags_array(np.linspace(0.2, 4.0, P.shape[1])))
     problem = Problem(SparseOperator(P, backend="scipy", dtype=np.float64), target, mask, values)
-    best = solvers.solve(problem, "pg", max_iter=3000, tol=0.0, dtype=np.float64).objective
+    return problem, solvers.solve(problem, "pg", max_iter=3000, tol=0.0, dtype=np.float64).objective
 
-    def iterations(momentum):
-        for k in range(5, 3000, 5):
-            r = solvers.solve(problem, "pg", max_iter=k, tol=0.0, dtype=np.float64, momentum=momentum)
-            if r.objective <= best * (1 + 1e-4) + 1e-12:
-                return k
-        return 3000
 
-    assert iterations("pogm") < iterations("fista")
+def _iterations_to_the_optimum(problem, best, every, **options):
+    """The first multiple of ``every`` iterations of float64 pg within 1e-4 of ``best``."""
+    for k in range(every, 3000, every):
+        r = solvers.solve(problem, "pg", max_iter=k, tol=0.0, dtype=np.float64, **options)
+        if r.objective <= best * (1 + 1e-4) + 1e-12:
+            return k
+    return 3000
+
+
+def test_pogm_needs_fewer_iterations_than_fista():
+    # the worst-case bound of POGM is about half FISTA's
+    problem, best = _light_field_like_problem()
+    assert (_iterations_to_the_optimum(problem, best, 5, momentum="pogm")
+            < _iterations_to_the_optimum(problem, best, 5, momentum="fista"))
 
 
 def test_the_diagonal_step_needs_fewer_iterations_than_1_over_L():
-    # an operator whose columns differ in weight by a factor 20, as a light field's do
-    P, target, mask, values = _problem(3, m=200, n=120, density=0.05, fixed=0.0)
-    P = sp.csr_array(P @ sp.diags_array(np.linspace(0.2, 4.0, P.shape[1])))
-    problem = Problem(SparseOperator(P, backend="scipy", dtype=np.float64), target, mask, values)
-    best = solvers.solve(problem, "pg", max_iter=3000, tol=0.0, dtype=np.float64).objective
-
-    def iterations(preconditioner):
-        for k in range(10, 3000, 10):
-            r = solvers.solve(problem, "pg", max_iter=k, tol=0.0, dtype=np.float64,
-                              preconditioner=preconditioner)
-            if r.objective <= best * (1 + 1e-4) + 1e-12:
-                return k
-        return 3000
-
-    assert iterations("diagonal") < iterations(None)
+    problem, best = _light_field_like_problem()
+    assert (_iterations_to_the_optimum(problem, best, 10, preconditioner="diagonal")
+            < _iterations_to_the_optimum(problem, best, 10, preconditioner=None))
 
 
 @needs_native
@@ -359,10 +354,14 @@ def test_a_sart_plan_without_row_weights_steps_as_with_unit_weights(isa, nthread
 # ------------------------------------------------------------------------------ the momentum in the column pass
 
 
+def _majorizer_steps(P) -> np.ndarray:
+    return (1.0 / np.maximum(diagonal_majorizer(solvers.aslinearoperator(P)).ravel(), 1e-12)).astype(np.float32)
+
+
 def _pg_plan(P, target, mask, values):
     op = native.NativeCSR(P)
-    step = (1.0 / np.maximum(diagonal_majorizer(solvers.aslinearoperator(P)).ravel(), 1e-12)).astype(np.float32)
-    return op.matrix, ProjectedGradientPlan(op, target, step=step, fixed_mask=mask, fixed_values=values)
+    return op.matrix, ProjectedGradientPlan(op, target, step=_majorizer_steps(P), fixed_mask=mask,
+                                            fixed_values=values)
 
 
 ProjectedGradientPlan = native.ProjectedGradientPlan
@@ -424,9 +423,8 @@ def test_right_after_a_start_the_momentum_is_a_no_op():
 
 
 def _pogm_plan(P, target, mask, values):
-    op = native.NativeCSR(P)
-    step = (1.0 / np.maximum(diagonal_majorizer(solvers.aslinearoperator(P)).ravel(), 1e-12)).astype(np.float32)
-    return native.OptimizedGradientPlan(op, target, step=step, fixed_mask=mask, fixed_values=values)
+    return native.OptimizedGradientPlan(native.NativeCSR(P), target, step=_majorizer_steps(P),
+                                        fixed_mask=mask, fixed_values=values)
 
 
 @needs_native
