@@ -45,6 +45,7 @@ __all__ = ["ProjectedGradient", "PGState"]
 logger = logging.getLogger(__name__)
 
 _TINY32 = float(np.finfo(np.float32).tiny)
+_MIN_MAJORIZER = 1.0 / float(np.finfo(np.float32).max)
 _STEPS_CACHE: "weakref.WeakKeyDictionary[Any, np.ndarray]" = weakref.WeakKeyDictionary()
 
 
@@ -268,14 +269,17 @@ class ProjectedGradient(IterativeSolver):
 
     def steps(self, operator):
         """The step of an iteration on ``operator``: per column ``1 / D_j`` (float64, shape
-        (n, 1); 0 for an empty column) with the diagonal preconditioner, else :meth:`step_size`."""
+        (n, 1); 0 for an empty column, or one with ``D_j`` below ``1 / float32 max``) with the
+        diagonal preconditioner, else :meth:`step_size`."""
         if self.preconditioner == "diagonal" and self.lipschitz is None:
             d = diagonal_majorizer(operator)
             if d is not None:
                 steps = _STEPS_CACHE.get(operator) if _weakable(operator) else None
                 if steps is None:
+                    # a column with D below 1 / float32 max (about 2.9e-39) is numerically
+                    # empty: its step, inf in float32, would make POGM's momentum NaN
                     with np.errstate(divide="ignore"):
-                        steps = read_only(np.where(d > 0, 1.0 / d, 0.0))
+                        steps = read_only(np.where(d > _MIN_MAJORIZER, 1.0 / d, 0.0))
                     if _weakable(operator):
                         _STEPS_CACHE[operator] = steps  # as the majorizer, once per operator
                 return steps
@@ -301,15 +305,19 @@ class ProjectedGradient(IterativeSolver):
                 iteration=0, x=x, residual=None, objective=objective, change=math.inf,
                 subproblem=subproblem, x_prev=x, residual_prev=None, t=1.0, step=step,
                 restarts=0, operator=op, target=target, constraints=constraints, plan=plan,
-                generation=plan.generation, plan_lock=lock,
+                generation=plan.generation, plan_lock=lock, **self._initial_history(x),
             )
         residual, objective = residual_and_objective(op, x, target, dt)
-        history = {"u_prev": x, "z_prev": x} if self._pogm else {}
         return PGState(
             iteration=0, x=x, residual=residual, objective=objective,
             change=math.inf, subproblem=subproblem, x_prev=x, residual_prev=residual, t=1.0,
-            step=step, restarts=0, operator=op, target=target, constraints=constraints, **history,
+            step=step, restarts=0, operator=op, target=target, constraints=constraints,
+            **self._initial_history(x),
         )
+
+    def _initial_history(self, x) -> dict:
+        """POGM's history at a (re)start from ``x``: ``u = z = x``, ``c = 1`` (FISTA: none)."""
+        return {"u_prev": x, "z_prev": x, "c_prev": 1.0} if self._pogm else {}
 
     @property
     def _pogm(self) -> bool:
@@ -376,29 +384,31 @@ class ProjectedGradient(IterativeSolver):
             return self._fused_pogm_update(x, state)
         plan = state.plan
         t_next, beta = self._momentum(state.t)
+        previous = state.objective  # the objective the function restart compares with
         if x is not state.x:  # another iterate: restart the momentum there
-            plan.start(np.asarray(x, dtype=self.dtype))
+            previous = plan.start(np.asarray(x, dtype=self.dtype))
             t_next, beta = self._momentum(1.0)
         elif plan.generation != state.generation:  # the plan moved on since this state
             plan.start(state.x, state.x_prev)
         objective, _ = plan.step(beta)
         rising = (plan.restart_dot > 0.0 if self.restart == "gradient"
-                  else objective > state.objective)
+                  else objective > previous)
         return self._fused_stepped(state, x, objective, t_next, rising)
 
     def _fused_pogm_update(self, x, state: PGState) -> tuple[np.ndarray, PGState]:
         """:meth:`update` with POGM on :class:`~solvers.native.OptimizedGradientPlan`."""
         plan = state.plan
         t, c_prev = state.t, state.c_prev
+        previous = state.objective  # the objective the function restart compares with
         if x is not state.x or (plan.generation != state.generation and state.u_prev is None):
-            plan.start(np.asarray(x, dtype=self.dtype))  # restart the momentum there
+            previous = plan.start(np.asarray(x, dtype=self.dtype))  # restart the momentum there
             t, c_prev = 1.0, 1.0
         elif plan.generation != state.generation:  # the plan moved on since this state
             plan.start(state.x, state.u_prev, state.z_prev)
         t_next, beta, gamma, c = self._pogm_coefficients(t)
         objective, _ = plan.step(beta, gamma, c_prev, c)
         rising = (plan.restart_dot <= 0.0 if self.restart == "gradient"
-                  else objective > state.objective)
+                  else objective > previous)
         return self._fused_stepped(state, x, objective, t_next, rising, u_prev=None, z_prev=None,
                                    c_prev=c)
 
@@ -484,10 +494,9 @@ class ProjectedGradient(IterativeSolver):
             return x, state
         dt = self.dtype
         x = np.asarray(x, dtype=dt)
-        history = {"u_prev": x, "z_prev": x, "c_prev": 1.0} if self._pogm else {}
         residual, objective = residual_and_objective(state.operator, x, state.target, dt)
         return x, replace(state, x=x, residual=residual, x_prev=x, residual_prev=residual, t=1.0,
-                          objective=objective, **history)
+                          objective=objective, **self._initial_history(x))
 
     def _stepped(self, state: PGState, x, x_new, residual, residual_new, objective: float,
                  t_next: float, rising: bool, **history) -> PGState:

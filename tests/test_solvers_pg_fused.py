@@ -507,3 +507,72 @@ def test_a_pg_run_evaluates_its_result_from_the_plan_as_the_problem_does():
     exact_objective, exact_kkt = problem.objective(result.x), problem.kkt_residual(result.x)
     assert result.objective == pytest.approx(exact_objective, rel=1e-5)
     assert result.kkt_residual == pytest.approx(exact_kkt, rel=1e-2, abs=1e-5)
+
+
+# ------------------------------------------------------------------------------ edge cases of the review
+
+
+@needs_native
+def test_an_initial_pogm_state_continues_on_numpy_after_pickling():
+    import pickle
+
+    P, target, mask, values = _problem(6)
+    problem = Problem(SparseOperator(P, backend="native"), target, mask, values)
+    solver = solvers.ProjectedGradient(tol=0.0)
+    fused = solver.init_state(problem)
+    assert fused.plan is not None
+    state = pickle.loads(pickle.dumps(fused))
+    x = state.x
+    for _ in range(5):  # on NumPy now: the plan stays in the pickling process
+        x, state = solver.update(x, state, problem)
+    x_fused, fused_state = fused.x, fused
+    for _ in range(5):
+        x_fused, fused_state = solver.update(x_fused, fused_state, problem)
+    np.testing.assert_allclose(x, x_fused, atol=2e-5)
+
+
+@needs_native
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
+def test_a_function_restart_after_a_jump_compares_with_the_new_points_objective(momentum):
+    # update(other_x, state) restarts the momentum at other_x; the function restart's test then
+    # compares the step's objective with other_x's, on both paths
+    P, target, mask, values = _problem(7)
+    restarts = {}
+    for backend in ("native", "scipy"):
+        problem = Problem(SparseOperator(P, backend=backend), target, mask, values)
+        solver = solvers.ProjectedGradient(tol=0.0, restart="function", momentum=momentum)
+        x, state = solver.init_state(problem).x, solver.init_state(problem)
+        for _ in range(3):
+            x, state = solver.update(x, state, problem)
+        x, state = solver.update(np.ones_like(x), state, problem)
+        restarts[backend] = state.restarts
+    assert restarts["native"] == restarts["scipy"] == 0
+
+
+@pytest.mark.parametrize("momentum", ["pogm", "fista"])
+def test_a_column_too_weak_for_a_float32_step_stays_where_it_starts(momentum):
+    # D = 1e-40: 1 / D overflows float32; the column is numerically empty and keeps its start
+    P = sp.csr_array(sp.block_diag([sp.csr_array([[1e-20]]), sp.random_array((20, 15), density=0.3, rng=8)]))
+    target = np.ones((P.shape[0], 3))
+    problem = Problem(SparseOperator(P, backend="scipy"), target, None, None)
+    result = solvers.solve(problem, "pg", max_iter=20, tol=0.0, momentum=momentum)
+    assert np.all(np.isfinite(result.x))
+    np.testing.assert_array_equal(result.x[0], 0.0)  # the projected default start
+
+
+@needs_native
+def test_the_column_pass_refuses_padded_buffers_too_short_for_whole_rows():
+    # POGM's vector path reads and writes 4 floats of every padded row, the last one included
+    from solvers._native import _kernels
+
+    P, target, mask, values = _problem(9)
+    plan = _pogm_plan(P, target, None, None)
+    plan.start(np.full((P.shape[1], 3), 0.5, np.float32))
+    n = P.shape[1]
+    short = np.zeros((n - 1) * 4 + 3, np.float32)  # enough for 3 lanes of the last row only
+    args = list(plan._col_args)
+    args[8] = short  # x
+    with pytest.raises(ValueError, match="x holds"):
+        _kernels.colpass(*args, plan._u_prev, plan._z_prev, 0.3, 2, 0.5, 0.5, 0.5)
+    with pytest.raises(ValueError, match="momentum buffer a holds"):
+        _kernels.colpass(*plan._col_args, short, plan._z_prev, 0.3, 2, 0.5, 0.5, 0.5)

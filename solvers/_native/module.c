@@ -346,14 +346,15 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
     if (get_buffer(o_indptr, &v[0], 0, 0, "indptr", 0) < 0 || get_buffer(o_indices, &v[1], 0, 0, "indices", 0) < 0 ||
         get_buffer(o_data, &v[2], 0, 0, "data", 0) < 0 ||
         get_buffer(o_y, &v[3], 0, 0, "y", block_bytes(n_y, ldy, nc, 1)) < 0 ||
-        get_buffer(o_x, &v[4], 1, 0, "x", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        /* padded rows (ld 4) are read and written whole by POGM's vector path: 4 floats each */
+        get_buffer(o_x, &v[4], 1, 0, "x", block_bytes(rows, ldx, nc, 1)) < 0 ||
         get_buffer(o_step, &v[5], 0, 0, "step", (Py_ssize_t)(rows * 4)) < 0 ||
-        get_buffer(o_lower, &v[6], 0, 1, "lower", block_bytes(rows, ldlo, nc, 0)) < 0 ||
-        get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 0)) < 0 ||
+        get_buffer(o_lower, &v[6], 0, 1, "lower", block_bytes(rows, ldlo, nc, 1)) < 0 ||
+        get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 1)) < 0 ||
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
-        (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 0)) < 0) ||
-        get_buffer(o_xp, &v[10], 1, 1, "momentum buffer a", block_bytes(rows, ldx, nc, 0)) < 0 ||
-        get_buffer(o_gp, &v[11], 1, 1, "momentum buffer b", block_bytes(rows, ldx, nc, 0)) < 0 ||
+        (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 1)) < 0) ||
+        get_buffer(o_xp, &v[10], 1, 1, "momentum buffer a", block_bytes(rows, ldx, nc, 1)) < 0 ||
+        get_buffer(o_gp, &v[11], 1, 1, "momentum buffer b", block_bytes(rows, ldx, nc, 1)) < 0 ||
         check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
     if ((v[10].buf == NULL) != (v[11].buf == NULL) || (mode != NATIVE_FISTA && mode != NATIVE_POGM)) {
