@@ -49,6 +49,7 @@ __all__ = [
     "check_positive_int",
     "cached_plan",
     "diagonal_majorizer",
+    "majorizer_steps",
     "fused_plan_operator",
     "lipschitz_constant",
     "log_once",
@@ -76,7 +77,8 @@ _SAID_ONCE: set = set()
 _PLAN_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 # per thread: the depth of the runs in progress and the plan locks they hold
 _RUNS = threading.local()
-# operator -> D of diagonal_majorizer (or None where P is not known to be nonnegative)
+# operator -> (D, 1 / D) of diagonal_majorizer and majorizer_steps (None, None where P is not
+# known to be nonnegative)
 _MAJORIZER_CACHE: "weakref.WeakKeyDictionary[Any, Any]" = weakref.WeakKeyDictionary()
 
 
@@ -370,6 +372,29 @@ def diagonal_majorizer(operator) -> np.ndarray | None:
         None where ``P``'s entries are not known to be nonnegative (no stored matrix, or a
         negative entry): then only the scalar ``L`` is a safe step. Cached per operator.
     """
+    return _majorizer_and_steps(operator)[0]
+
+
+def majorizer_steps(operator) -> np.ndarray | None:
+    """Per-column steps ``1 / D_j`` of :func:`diagonal_majorizer`, or None where it is None.
+
+    Returns
+    -------
+    ndarray of float64, shape (N, 1), read-only, or None
+        0 for an empty column, and for a column with ``D_j`` below ``1 / float32 max`` (about
+        2.9e-39): numerically empty, its step would be inf in float32. Cached per operator,
+        with ``D``.
+    """
+    return _majorizer_and_steps(operator)[1]
+
+
+# steps at or below this D would overflow float32
+_MIN_MAJORIZER = 1.0 / float(np.finfo(np.float32).max)
+
+
+def _majorizer_and_steps(operator) -> tuple:
+    """``(D, 1 / D)`` of :func:`diagonal_majorizer` and :func:`majorizer_steps`, computed once
+    per operator."""
     if _weakable(operator) and operator in _MAJORIZER_CACHE:
         return _MAJORIZER_CACHE[operator]
     matrix = sparse_matrix(operator)
@@ -380,9 +405,13 @@ def diagonal_majorizer(operator) -> np.ndarray | None:
         dtype = dtype if dtype in _FLOATS else np.dtype(np.float64)
         row_sums = np.asarray(operator.matvec(np.ones((n, 1), dtype=dtype)), dtype=dtype)
         d = read_only(np.asarray(operator.rmatvec(row_sums), dtype=np.float64).reshape(n, 1))
+    steps = None
+    if d is not None:
+        with np.errstate(divide="ignore"):
+            steps = read_only(np.where(d > _MIN_MAJORIZER, 1.0 / d, 0.0))
     if _weakable(operator):
-        _MAJORIZER_CACHE[operator] = d
-    return d
+        _MAJORIZER_CACHE[operator] = (d, steps)
+    return d, steps
 
 
 def _same(a: tuple, b: tuple) -> bool:

@@ -906,7 +906,11 @@ class SARTPlan:
     def view_x(self) -> np.ndarray:
         """The current iterate as a read-only view of the plan's buffer, (N, C) float32: no
         copy, and overwritten by the next :meth:`start` or :meth:`step`."""
-        view = self._x[:, : self.n_channels]
+        return self._view(self._x)
+
+    def _view(self, buffer: np.ndarray) -> np.ndarray:
+        """The used lanes of a padded buffer, read-only."""
+        view = buffer[:, : self.n_channels]
         view.flags.writeable = False
         return view
 
@@ -945,9 +949,12 @@ class _GradientPlan(SARTPlan):
     def view_residual(self) -> np.ndarray:
         """``P x - r`` of the current iterate as a read-only view of the plan's buffer, (M, C)
         float32 (overwritten by the next :meth:`start` or :meth:`step`)."""
-        view = self._y[:, : self.n_channels]
-        view.flags.writeable = False
-        return view
+        return self._view(self._y)
+
+    def _gradient_into(self, out: np.ndarray) -> None:
+        """``P^T`` of the residual the plan holds into the padded (N, ld) ``out`` (every lane)."""
+        pt = self.operator._transposed(f"{type(self).__name__}.gradient")
+        pt.rowpass(self.n_channels, self._y, self._ld, y=out, ldy=self._ld)
 
     def gradient(self) -> np.ndarray:
         """``P^T (P x - r)`` of the current iterate, (N, C) float32, a new C-contiguous array (the
@@ -955,16 +962,10 @@ class _GradientPlan(SARTPlan):
         pass over ``P^T`` on the residual the plan holds (no row pass)."""
         if self.objective is None:
             raise OperatorError(f"{type(self).__name__}.gradient needs start(x) first")
-        pt = self.operator._transposed(f"{type(self).__name__}.gradient")
         n, c = self.shape
         out = np.empty((n, self._ld), dtype=np.float32)  # every lane is written
-        pt.rowpass(c, self._y, self._ld, y=out, ldy=self._ld)
+        self._gradient_into(out)
         return out if c == self._ld else np.ascontiguousarray(out[:, :c])
-
-    def _view(self, buffer: np.ndarray) -> np.ndarray:
-        view = buffer[:, : self.n_channels]
-        view.flags.writeable = False
-        return view
 
     def _load(self, buffer: np.ndarray, value, what: str) -> None:
         """Copy ``value`` (shape (N, C)) into a padded state buffer, or the iterate when None."""
@@ -1034,8 +1035,7 @@ class ProjectedGradientPlan(_GradientPlan):
         if x_prev is not None:
             super().start(x_prev)
             np.copyto(self._x_prev, self._x)
-            pt = self.operator._transposed("ProjectedGradientPlan.start")
-            pt.rowpass(self.n_channels, self._y, self._ld, y=self._g_prev, ldy=self._ld)
+            self._gradient_into(self._g_prev)  # x_prev's, from its residual
         objective = super().start(x)
         if x_prev is None:
             np.copyto(self._x_prev, self._x)
@@ -1076,6 +1076,7 @@ class ProjectedGradientPlan(_GradientPlan):
         self._g_prev_known = True
         self.restart_dot = dot - diff_sq  # y_k - x_{k+1} = (y_k - x_k) - (x_{k+1} - x_k)
         return self._stepped(diff_sq, old_sq, sq)
+
 
 class OptimizedGradientPlan(_GradientPlan):
     """Fused proximal optimized gradient (POGM) iterations on a :class:`NativeCSR`.

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import weakref
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -25,13 +24,11 @@ from .base import (
     check_choice,
     check_number,
     check_positive_int,
-    diagonal_majorizer,
     fused_plan_operator,
     lipschitz_constant,
     log_once,
-    _weakable,
+    majorizer_steps,
     native_of,
-    read_only,
     residual_and_objective,
     typed_operator,
 )
@@ -45,8 +42,6 @@ __all__ = ["ProjectedGradient", "PGState"]
 logger = logging.getLogger(__name__)
 
 _TINY32 = float(np.finfo(np.float32).tiny)
-_MIN_MAJORIZER = 1.0 / float(np.finfo(np.float32).max)
-_STEPS_CACHE: "weakref.WeakKeyDictionary[Any, np.ndarray]" = weakref.WeakKeyDictionary()
 
 
 @dataclass(kw_only=True)
@@ -123,7 +118,8 @@ class PGState(IterateState):
         # The plan's buffers stay in this process; an unpickled state continues on NumPy.
         state = self.settled()
         state.current_residual()
-        state.previous_residual()
+        if state.u_prev is None:  # FISTA's NumPy path extrapolates the residual; POGM's needs none
+            state.previous_residual()
         return dict(state.__dict__, plan=None, generation=-1, plan_lock=None)
 
 
@@ -272,16 +268,8 @@ class ProjectedGradient(IterativeSolver):
         (n, 1); 0 for an empty column, or one with ``D_j`` below ``1 / float32 max``) with the
         diagonal preconditioner, else :meth:`step_size`."""
         if self.preconditioner == "diagonal" and self.lipschitz is None:
-            d = diagonal_majorizer(operator)
-            if d is not None:
-                steps = _STEPS_CACHE.get(operator) if _weakable(operator) else None
-                if steps is None:
-                    # a column with D below 1 / float32 max (about 2.9e-39) is numerically
-                    # empty: its step, inf in float32, would make POGM's momentum NaN
-                    with np.errstate(divide="ignore"):
-                        steps = read_only(np.where(d > _MIN_MAJORIZER, 1.0 / d, 0.0))
-                    if _weakable(operator):
-                        _STEPS_CACHE[operator] = steps  # as the majorizer, once per operator
+            steps = majorizer_steps(operator)  # cached per operator
+            if steps is not None:
                 return steps
             log_once(logger, ("pg", "majorizer"), "pg: P is not known to be nonnegative, so the "
                      "diagonal preconditioner is off: steps 1 / L (more iterations)")

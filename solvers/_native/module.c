@@ -324,7 +324,7 @@ static int parse_rowpass(PyObject *args, rowpass_args *a, Py_buffer v[ROWPASS_BU
 
 static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BUFFERS]) {
     PyObject *o_indptr, *o_indices, *o_data, *o_y, *o_x, *o_step, *o_lower, *o_upper, *o_fl, *o_fv,
-        *o_xp = Py_None, *o_gp = Py_None;
+        *o_mom_a = Py_None, *o_mom_b = Py_None;
     long long rows, n_y, ldy, ldx, ldlo, ldhi, ldfv;
     int nc;
     double lo, hi, beta = 0.0, gamma = 0.0, inv_c_prev = 0.0, inv_c = 0.0;
@@ -332,7 +332,7 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
     memset(v, 0, COLPASS_BUFFERS * sizeof(Py_buffer));
     if (!PyArg_ParseTuple(args, "OOOLiOLLOLOdOLdOLOOL|OOdiddd", &o_indptr, &o_indices, &o_data, &rows, &nc, &o_y, &n_y,
                           &ldy, &o_x, &ldx, &o_step, &lo, &o_lower, &ldlo, &hi, &o_upper, &ldhi, &o_fl, &o_fv, &ldfv,
-                          &o_xp, &o_gp, &beta, &mode, &gamma, &inv_c_prev, &inv_c))
+                          &o_mom_a, &o_mom_b, &beta, &mode, &gamma, &inv_c_prev, &inv_c))
         return -1;
     if (rows < 0 || n_y < 0) {
         PyErr_SetString(PyExc_ValueError, "negative size");
@@ -353,8 +353,8 @@ static int parse_colpass(PyObject *args, colpass_args *a, Py_buffer v[COLPASS_BU
         get_buffer(o_upper, &v[7], 0, 1, "upper", block_bytes(rows, ldhi, nc, 1)) < 0 ||
         get_buffer(o_fl, &v[8], 0, 1, "fixed_lanes", (Py_ssize_t)rows) < 0 ||
         (v[8].buf && get_buffer(o_fv, &v[9], 0, 0, "fixed_values", block_bytes(rows, ldfv, nc, 1)) < 0) ||
-        get_buffer(o_xp, &v[10], 1, 1, "momentum buffer a", block_bytes(rows, ldx, nc, 1)) < 0 ||
-        get_buffer(o_gp, &v[11], 1, 1, "momentum buffer b", block_bytes(rows, ldx, nc, 1)) < 0 ||
+        get_buffer(o_mom_a, &v[10], 1, 1, "momentum buffer a", block_bytes(rows, ldx, nc, 1)) < 0 ||
+        get_buffer(o_mom_b, &v[11], 1, 1, "momentum buffer b", block_bytes(rows, ldx, nc, 1)) < 0 ||
         check_csr(&v[0], &v[1], &v[2], rows) < 0)
         return -1;
     if ((v[10].buf == NULL) != (v[11].buf == NULL) || (mode != NATIVE_FISTA && mode != NATIVE_POGM)) {
