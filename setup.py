@@ -1,5 +1,6 @@
 """Build of the compiled parts of the package: the native kernels ``solvers._native._kernels`` and
-``solvers._native._build`` (building a new operator's sparse arrays).
+``solvers._native._build`` (building a new operator's sparse arrays), and the C reference decoder
+of the firmware table ``defectfix.compiled._decoder._dfc`` (linked with libzstd).
 
 Everything else (metadata, dependencies, packages) lives in ``pyproject.toml``; setuptools reads
 both. ``pip install -e .`` (or a wheel build) compiles the extension with the C compiler Python
@@ -7,8 +8,9 @@ was built with; OpenMP is used when that compiler accepts ``-fopenmp`` (GCC, Cla
 else the kernels run on one thread. No ``-march=native``: the baseline objects run on any CPU of
 the architecture and ``kernels_avx2.c`` carries its own target pragma, chosen at run time.
 
-The extension is optional: without a working compiler the install still succeeds and
-``solvers.native.available()`` is False (the solvers then fall back to torch or scipy).
+The extensions are optional: without a working compiler the install still succeeds and
+``solvers.native.available()`` is False (the solvers then fall back to torch or scipy); without
+libzstd's headers (Debian ``libzstd-dev``) only the reference decoder is missing, and its tests skip.
 """
 
 import os
@@ -18,6 +20,7 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 _SOURCES = ["module.c", "kernels_baseline.c", "kernels_avx2.c"]
+_DECODER = os.path.join("defectfix", "compiled", "_decoder")
 
 
 def _compiler_accepts(compiler, flag: str) -> bool:
@@ -66,6 +69,14 @@ setup(
         Extension(
             "solvers._native._build",
             sources=[os.path.join("solvers", "_native", "build.c")],
+            optional=True,
+        ),
+        # the firmware table's C reference decoder (docs/firmware-format.md); needs libzstd's headers
+        Extension(
+            "defectfix.compiled._decoder._dfc",
+            sources=[os.path.join(_DECODER, name) for name in ("dfc.c", "module.c")],
+            depends=[os.path.join(_DECODER, "dfc.h")],
+            libraries=["zstd"],
             optional=True,
         ),
     ],

@@ -44,25 +44,27 @@ def test_every_panel_gets_its_operator_and_a_row(lot, small_geometry, tmp_path):
     frame = np.random.default_rng(0).random((90, 160, 3)).astype(np.float32)
     for name, defects in maps.items():
         row = by_panel[name]
-        loaded = CompiledCorrection.load(out / "panels" / name / "compiled.npz", panel_shape=(90, 160))
-        expected = compile_correction(projection, defects, hops=8)
-        assert row["status"] == "ok" and row["nnz"] == loaded.nnz == expected.nnz
+        loaded = CompiledCorrection.load(out / "panels" / name / "compiled.dfc", panel_shape=(90, 160))
+        compiled = compile_correction(projection, defects, hops=8)
+        expected = CompiledCorrection.load(compiled.save(tmp_path / f"{name}.dfc"))  # the default table
+        assert row["status"] == "ok" and row["nnz"] == compiled.nnz and loaded.nnz == expected.nnz
         np.testing.assert_array_equal(loaded.apply(frame), expected.apply(frame))
-        summary = json.loads((out / "panels" / name / "compiled.npz.json").read_text())
+        summary = json.loads((out / "panels" / name / "compiled.dfc.json").read_text())
         assert summary["panel"] == name and summary["nnz"] == row["nnz"]
+        assert row["file_megabytes"] == (out / "panels" / name / "compiled.dfc").stat().st_size / 1e6
         assert row["psnr_astronaut_compiled_0"] > row["psnr_astronaut_defective"] + 3
     with open(out / "compiled.csv") as handle:
         table = list(csv.DictReader(handle))
     assert [r["panel"] for r in table] == [r["panel"] for r in rows]
 
     # Resume: the same inputs keep the files; other options compile again.
-    before = os.stat(out / "panels" / "p1" / "compiled.npz").st_mtime_ns
+    before = os.stat(out / "panels" / "p1" / "compiled.dfc").st_mtime_ns
     again = compile_lot(discover_maps(folder), settings, views, out, projection, options={"hops": 8})
     assert all(r["resumed"] for r in again if r["status"] == "ok")
-    assert os.stat(out / "panels" / "p1" / "compiled.npz").st_mtime_ns == before
+    assert os.stat(out / "panels" / "p1" / "compiled.dfc").st_mtime_ns == before
     other = compile_lot(discover_maps(folder), settings, views, out, projection, options={"hops": 5})
     assert not any(r["resumed"] for r in other)
-    assert CompiledCorrection.load(out / "panels" / "p1" / "compiled.npz").hops == 5
+    assert CompiledCorrection.load(out / "panels" / "p1" / "compiled.dfc").hops == 5
 
 
 def test_batch_command_with_compiled(lot, small_geometry, tmp_path):
@@ -79,7 +81,7 @@ def test_batch_command_with_compiled(lot, small_geometry, tmp_path):
         table = {r["panel"]: r for r in csv.DictReader(handle)}
     assert set(table) == set(maps)
     for name, defects in maps.items():
-        summary = json.loads((tmp_path / "out" / "panels" / name / "compiled.npz.json").read_text())
+        summary = json.loads((tmp_path / "out" / "panels" / name / "compiled.dfc.json").read_text())
         assert summary["defective_subpixels"] == int(defects.fixed_mask.sum()) == int(table[name]["defective_subpixels"])
         assert summary["hops"] == 30 and set(summary["psnr_db"]) == {"coffee"}
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())

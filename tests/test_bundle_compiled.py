@@ -1,7 +1,7 @@
 """A bundle with the compiled correction, run per frame: ``defectfix runtime --mode compiled``.
 
 Oracle: the corrected panel the runtime shows (GLSL-resampled frame -> ``compiled.onnx`` in
-onnxruntime) must equal :meth:`CompiledCorrection.apply` of the bundle's own ``compiled.npz`` on
+onnxruntime) must equal :meth:`CompiledCorrection.apply` of the bundle's own ``compiled.dfc`` on
 the same resampled frame, with the SART iterations after it, to float32 tolerance; and that
 operator equals a fresh compile for the bundle's P.
 """
@@ -38,11 +38,13 @@ def compiled_bundle(request, tmp_path_factory, small_geometry, defects):
 
 def test_bundle_carries_the_operator_and_its_model(compiled_bundle, small_geometry, defects):
     out, iterations, paths = compiled_bundle
-    assert {"compiled.npz", "compiled.onnx"} <= set(paths)
+    assert {"compiled.dfc", "compiled.onnx"} <= set(paths)
     entry = json.loads((out / "uniforms.json").read_text())["models"]["compiled"]
     assert entry["file"] == "compiled.onnx" and entry["iterations"] == iterations and entry["hops"] == 12
-    operator = CompiledCorrection.load(out / "compiled.npz", panel_shape=(90, 160))
-    fresh = compile_correction(projection_for(small_geometry, "center"), defects, hops=12)
+    operator = CompiledCorrection.load(out / "compiled.dfc", panel_shape=(90, 160))
+    # the bundle's table is the library's compile, quantized by the default table options
+    fresh = CompiledCorrection.load(compile_correction(projection_for(small_geometry, "center"), defects,
+                                                       hops=12).save(out.parent / f"fresh{iterations}.dfc"))
     assert operator.nnz == fresh.nnz == entry["nnz"]
     frame = np.random.default_rng(1).random((90, 160, 3)).astype(np.float32)
     np.testing.assert_array_equal(operator.apply(frame), fresh.apply(frame))
@@ -51,7 +53,7 @@ def test_bundle_carries_the_operator_and_its_model(compiled_bundle, small_geomet
 
 def test_runtime_compiled_output_equals_apply(compiled_bundle, small_geometry, gl_context):
     out, iterations, _ = compiled_bundle
-    operator = CompiledCorrection.load(out / "compiled.npz")
+    operator = CompiledCorrection.load(out / "compiled.dfc")
     projection = projection_for(small_geometry, "center")
     with FrameLoop(out, mode="compiled", antialias="none", context=gl_context) as loop:
         assert loop.warm_start == "none"

@@ -31,22 +31,24 @@ def panel(tmp_path_factory):
 def test_compile_writes_the_operator_and_its_summary(panel):
     root, geometry, defects = panel
     proc = run("compile", "--defects", root / "map.json", "--geometry", root / "small.toml", "--hops", 6,
-               "--tolerance", 1e-5, "--test-images", "astronaut,coffee", "--out", root / "panel.npz", "--json")
+               "--tolerance", 1e-5, "--test-images", "astronaut,coffee", "--out", root / "panel.dfc", "--json")
     printed = json.loads(proc.stdout)
-    summary = json.loads((root / "panel.npz.json").read_text())
+    summary = json.loads((root / "panel.dfc.json").read_text())
     assert printed["nnz"] == summary["nnz"]
-    loaded = CompiledCorrection.load(root / "panel.npz", panel_shape=(90, 160))
-    # The file holds what the library compiles for the same P and options.
+    loaded = CompiledCorrection.load(root / "panel.dfc", panel_shape=(90, 160))
+    # The file holds what the library compiles for the same P and options, as its default table.
     projection = projection_for(geometry, "center")
     expected = compile_correction(projection, defects, hops=6, tolerance=1e-5)
-    assert loaded.nnz == expected.nnz == summary["nnz"] and loaded.hops == 6 and loaded.tolerance == 1e-5
+    table = CompiledCorrection.load(expected.save(root / "library.dfc"))
+    assert expected.nnz == summary["nnz"] and loaded.hops == 6 and loaded.tolerance == 1e-5
+    assert loaded.nnz == table.nnz == summary["file_nnz"]
     frame = np.random.default_rng(0).random((90, 160, 3)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.apply(frame), expected.apply(frame))
+    np.testing.assert_array_equal(loaded.apply(frame), table.apply(frame))
     # Size against the bytes of P (its CSR arrays), as the summary says.
     P = sp.csr_array(projection.matrix)
     assert summary["p_bytes"] == P.data.nbytes + P.indices.nbytes + P.indptr.nbytes
-    assert summary["size_vs_p"] == pytest.approx(loaded.nbytes / summary["p_bytes"])
-    assert summary["file_bytes"] == (root / "panel.npz").stat().st_size
+    assert summary["size_vs_p"] == pytest.approx(expected.nbytes / summary["p_bytes"])
+    assert summary["file_bytes"] == (root / "panel.dfc").stat().st_size
     assert summary["defective_subpixels"] == int(defects.fixed_mask.sum())
     # PSNR per test image for the compiled step alone and with 2 SART iterations after it.
     assert set(summary["psnr_db"]) == {"astronaut", "coffee"}
@@ -58,10 +60,11 @@ def test_compile_writes_the_operator_and_its_summary(panel):
 def test_compile_for_an_eye_box_without_scores(panel):
     root, _, _ = panel
     proc = run("compile", "--defects", root / "map.json", "--geometry", root / "small.toml", "--hops", 3,
-               "--pupils", "grid:2x2", "--test-images", "none", "--out", root / "eyebox.npz")
+               "--pupils", "grid:2x2", "--test-images", "none", "--out", root / "eyebox.npz",
+               "--format", "npz")  # the float32 archive, on request
     assert "entries" in proc.stdout
     summary = json.loads((root / "eyebox.npz.json").read_text())
-    assert "psnr_db" not in summary
+    assert "psnr_db" not in summary and summary["file_nnz"] == summary["nnz"]
     loaded = CompiledCorrection.load(root / "eyebox.npz")
     assert loaded.operator_shape[0] == 4 * projection_for(
         DisplayGeometry.from_file(root / "small.toml"), "center").matrix.shape[0]
@@ -75,6 +78,10 @@ def test_compile_for_an_eye_box_without_scores(panel):
     (["--defects", "map.json", "--radius", "-2"], "radius"),
     (["--defects", "map.json", "--pupils", "grid:2"], "grid"),
     (["--defects", "map.json", "--test-images", "nosuchimage"], "nosuchimage"),
+    (["--defects", "map.json", "--bits", "1"], "bits"),
+    (["--defects", "map.json", "--block", "-1"], "block"),
+    (["--defects", "map.json", "--format", "npz", "--bits", "8"], "npz"),
+    (["--defects", "map.json", "--format", "png"], "format"),
 ])
 def test_bad_input_gives_one_line_and_exit_code_2(panel, args, message):
     root, _, _ = panel

@@ -279,7 +279,7 @@ def test_compiled_step_beats_no_correction_and_approaches_sart(small_projection,
 
 def test_save_load_round_trip(tmp_path, small_projection, small_defects, small_frame):
     compiled = compile_correction(small_projection, small_defects, hops=6, tolerance=1e-4)
-    path = compiled.save(tmp_path / "panel.dfc.npz")
+    path = compiled.save(tmp_path / "panel.npz", format="npz")  # the exact float32 archive
     loaded = CompiledCorrection.load(path, panel_shape=(90, 160))
     for name in ("defect_index", "defect_values", "rows", "column_bounds"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(compiled, name))
@@ -306,7 +306,7 @@ def small_projection_geometry(projection):
 
 
 def test_load_refuses_a_map_for_another_panel_size(tmp_path, small_projection, small_defects):
-    path = compile_correction(small_projection, small_defects, hops=2).save(tmp_path / "c.npz")
+    path = compile_correction(small_projection, small_defects, hops=2).save(tmp_path / "c.npz", format="npz")
     with pytest.raises(CompiledCorrectionError, match="compiled for a 160 x 90 panel, not 1280 x 720"):
         CompiledCorrection.load(path, panel_shape=(720, 1280))
 
@@ -324,7 +324,7 @@ def _rewrite(path, target, **changes):
 
 
 def test_corrupt_or_foreign_files_give_clear_errors(tmp_path, small_projection, small_defects):
-    good = compile_correction(small_projection, small_defects, hops=2).save(tmp_path / "good.npz")
+    good = compile_correction(small_projection, small_defects, hops=2).save(tmp_path / "good.npz", format="npz")
     data = good.read_bytes()
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(data[: len(data) // 2])
@@ -418,7 +418,7 @@ def test_onnx_model_matches_apply(small_projection, small_defects, small_frame, 
     # SART by the dense transcription.
     expected = dense_sart(small_projection.matrix, small_frame, small_defects.fixed_mask,
                           small_defects.fixed_values, iterations, clip=True, start=compiled.apply(small_frame))
-    loaded = CompiledCorrection.load(compiled.save(tmp_path / "c.npz"))
+    loaded = CompiledCorrection.load(compiled.save(tmp_path / "c.npz", format="npz"))
     model = compiled_model(loaded, iterations=iterations, projection=small_projection)
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["frame"]
@@ -463,18 +463,20 @@ def test_artifact_writes_the_operator_and_its_summary(tmp_path, small_geometry, 
     compiled, projection = compile_panel(small_geometry, small_defects, pupils="grid:2x2", hops=8,
                                          retina_shape=(30, 50))
     assert projection.matrix.shape[0] == 4 * 30 * 50
-    summary = write_compiled_artifact(compiled, tmp_path / "panel.npz", projection=projection,
+    summary = write_compiled_artifact(compiled, tmp_path / "panel.dfc", projection=projection,
                                       geometry=small_geometry, views={"smooth": smooth_view()})
-    on_disk = json.loads((tmp_path / "panel.npz.json").read_text())
+    on_disk = json.loads((tmp_path / "panel.dfc.json").read_text())
     assert on_disk["nnz"] == compiled.nnz == summary["nnz"]
-    assert on_disk["file_bytes"] == (tmp_path / "panel.npz").stat().st_size
+    assert on_disk["file_bytes"] == (tmp_path / "panel.dfc").stat().st_size
     scores = on_disk["psnr_db"]["smooth"]
     # The compiled step improves on the defective panel at every pupil, and SART after it more.
     assert scores["compiled + 0"] > scores["defective"] + 3
     assert scores["compiled + 2"] >= scores["compiled + 0"] - 0.05
     assert on_disk["worst_pupil_psnr_db"]["smooth"]["compiled + 0"] > on_disk["worst_pupil_psnr_db"]["smooth"]["defective"]
-    loaded = CompiledCorrection.load(tmp_path / "panel.npz", panel_shape=(90, 160))
-    assert loaded.nnz == compiled.nnz
+    loaded = CompiledCorrection.load(tmp_path / "panel.dfc", panel_shape=(90, 160))
+    # the table drops the entries that quantize to 0 (default 8 bits)
+    assert loaded.nnz == on_disk["file_nnz"] <= compiled.nnz
+    assert on_disk["quantization"] == loaded.info["quantization"] == {"bits": 8, "block": 32}
 
 
 # ---------------------------------------------------------------------------- kernel

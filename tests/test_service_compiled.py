@@ -33,25 +33,26 @@ def test_a_correction_job_publishes_the_compiled_operator_with_size_and_psnr(ser
         job = client.post(f"/v1/panels/{panel['id']}/corrections", headers=WRITE).json()
         done = wait_job(client, job["id"])
         assert done["status"] == "succeeded", done
-        assert {"compiled.npz", "compiled.npz.json"} <= set(done["artifacts"])
-        blob = client.get(done["artifacts"]["compiled.npz"])
-        answer = client.get(done["artifacts"]["compiled.npz.json"])
+        assert {"compiled.dfc", "compiled.dfc.json"} <= set(done["artifacts"])
+        blob = client.get(done["artifacts"]["compiled.dfc"])
+        answer = client.get(done["artifacts"]["compiled.dfc.json"])
     assert blob.status_code == 200 and blob.headers["content-type"] == "application/octet-stream"
     assert answer.headers["content-type"] == "application/json"
     summary = answer.json()
-    (tmp_path / "compiled.npz").write_bytes(blob.content)
-    operator = CompiledCorrection.load(tmp_path / "compiled.npz", panel_shape=(90, 160))
+    (tmp_path / "compiled.dfc").write_bytes(blob.content)
+    operator = CompiledCorrection.load(tmp_path / "compiled.dfc", panel_shape=(90, 160))
 
     # The server's test settings solve for the pupils (0, 0) and (1, 0) mm at once.
     geometry = DisplayGeometry.prototype().replace(display_width_px=160, display_height_px=90, name="small")
     projection = projection_for(geometry, [(0.0, 0.0), (1.0, 0.0)])
-    expected = compile_correction(projection, defects)
+    compiled = compile_correction(projection, defects)
+    expected = CompiledCorrection.load(compiled.save(tmp_path / "expected.dfc"))  # the default table
     assert operator.operator_shape == tuple(projection.matrix.shape)
-    assert operator.nnz == expected.nnz == summary["nnz"]
+    assert compiled.nnz == summary["nnz"] and operator.nnz == expected.nnz == summary["file_nnz"]
     frame = np.random.default_rng(2).random((90, 160, 3)).astype(np.float32)
     np.testing.assert_allclose(operator.apply(frame), expected.apply(frame), atol=1e-6, rtol=0)
     assert summary["file_bytes"] == len(blob.content)
-    assert summary["size_vs_p"] == pytest.approx(operator.nbytes / summary["p_bytes"])
+    assert summary["size_vs_p"] == pytest.approx(compiled.nbytes / summary["p_bytes"])
 
     scores = summary["psnr_db"]["astronaut"]
     uncorrected = [case["uncorrected_psnr_db"]["panel"] for case in done["result"]["cases"]]
@@ -66,6 +67,6 @@ def test_a_job_without_defects_has_an_empty_operator(server):
         job = client.post(f"/v1/panels/{panel['id']}/corrections", headers=WRITE).json()
         done = wait_job(client, job["id"])
         assert done["status"] == "succeeded", done
-        summary = client.get(done["artifacts"]["compiled.npz.json"]).json()
+        summary = client.get(done["artifacts"]["compiled.dfc.json"]).json()
     assert summary["nnz"] == 0 and summary["defective_subpixels"] == 0
     assert summary["psnr_db"]["astronaut"]["defective"] is None  # identical images: infinite PSNR, as null

@@ -2,7 +2,7 @@
 
 For every panel of the lot, after its correction jobs: the panel's compiled correction for the
 batch's shared P (:func:`defectfix.compiled.compile_panel`), written as
-``panels/<panel>/compiled.npz`` with its summary ``compiled.npz.json`` (size against P, PSNR of
+``panels/<panel>/compiled.dfc`` (the firmware table) with its summary ``compiled.dfc.json`` (size against P, PSNR of
 compiled + 0 / + 2 on the batch's views; :func:`defectfix.compiled.write_compiled_artifact`),
 and one row per panel in ``compiled.csv``. What a headset's firmware would be flashed with.
 
@@ -20,14 +20,14 @@ import logging
 import time
 from pathlib import Path
 
+from ..compiled.artifact import COMPILED_FILE  # a panel's operator file, beside its per-view folders
+
 __all__ = ["COMPILED_FILE", "compile_lot"]
 
 log = logging.getLogger(__name__)
 
-#: A panel's operator file, beside its per-view folders.
-COMPILED_FILE = "compiled.npz"
-_FIELDS = ("panel", "status", "error", "defective_subpixels", "nnz", "megabytes", "size_vs_p", "compile_s",
-           "resumed")
+_FIELDS = ("panel", "status", "error", "defective_subpixels", "nnz", "megabytes", "size_vs_p", "file_megabytes",
+           "compile_s", "resumed")
 
 
 def _key(source_bytes: bytes, settings, views: dict, options: dict) -> str:
@@ -120,6 +120,7 @@ def compile_lot(sources, settings, views: dict, out_dir, projection, *, resume: 
             continue
         row.update(defective_subpixels=summary["defective_subpixels"], nnz=summary["nnz"],
                    megabytes=summary["nbytes"] / 1e6, size_vs_p=summary.get("size_vs_p"),
+                   file_megabytes=summary["file_bytes"] / 1e6,
                    compile_s=summary["compile"]["compile_seconds"])
         for view, scores in summary.get("psnr_db", {}).items():
             for label, value in scores.items():

@@ -45,7 +45,7 @@ def batch(
                                  help="Draw every job's retina.png (default: only the report's worst panels)."),
     headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
     compiled: bool = typer.Option(False, "--compiled", help="Also write each panel's compiled correction "
-                                  "(panels/<panel>/compiled.npz + .json: size, PSNR +0/+2 on the views) and "
+                                  "(panels/<panel>/compiled.dfc + .json: size, PSNR +0/+2 on the views) and "
                                   "compiled.csv: docs/compiled.md."),
 ):
     """Correct every panel of a lot: per panel corrected.png/.npy + metrics, then summary.csv,

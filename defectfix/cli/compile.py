@@ -1,7 +1,8 @@
 """``defectfix compile``: a panel's compiled correction (the operator C_K) as a file.
 
 What a headset's firmware would be flashed with: ``--out FILE`` gets the operator
-(:meth:`defectfix.compiled.CompiledCorrection.save`) and ``FILE.json`` its summary: entries and
+(:meth:`defectfix.compiled.CompiledCorrection.save`: the firmware table of
+docs/firmware-format.md, or ``--format npz``) and ``FILE.json`` its summary: entries and
 bytes against the bytes of P, compile statistics, and the retinal PSNR the operator reaches on
 the test images with 0 and 2 clipped SART iterations after it (see docs/compiled.md).
 """
@@ -35,7 +36,13 @@ def compile_command(
     test_images: str = typer.Option(DEFAULT_TEST_IMAGES, "--test-images",
                                     help="Bundled test images to score the operator on, comma separated, "
                                          "'all', or 'none' (size only)."),
-    model_out: Path = typer.Option(..., "--out", help="Operator file (.npz); the summary goes to FILE.json."),
+    bits: Optional[int] = typer.Option(None, "--bits", help="Bits per quantized value of the .dfc table "
+                                       "(2-16, default 8)."),
+    block: Optional[int] = typer.Option(None, "--block", help="Entries per scale block of a column "
+                                        "(default 32; 0: one scale per column)."),
+    file_format: str = typer.Option("dfc", "--format", help="'dfc': the firmware table (docs/firmware-format.md); "
+                                    "'npz': the float32 archive."),
+    model_out: Path = typer.Option(..., "--out", help="Operator file (e.g. panel.dfc); the summary goes to FILE.json."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
     """Compile the panel's correction once: per frame it then costs a gather, one sparse product
@@ -44,11 +51,13 @@ def compile_command(
 
     from ..compiled import DEFAULT_RADIUS, DEFAULT_TOLERANCE, compile_panel, write_compiled_artifact
     from ..compiled.compile import check_options
+    from ..compiled.firmware import check_save_options
     from ..pupils import parse_pupils
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     radius = DEFAULT_RADIUS if radius is None else radius
     check_options(hops=hops, tolerance=tolerance, radius=radius)  # bad options fail before any work
+    save_options = check_save_options(format=file_format, bits=bits, block=block)
     spec = parse_pupils(pupils)
     geometry = load_geometry(geometry_file)
     defects = load_defects(defects_file, geometry)
@@ -62,12 +71,12 @@ def compile_command(
         compiled, projection = compile_panel(geometry, defects, pupils=spec, hops=hops, tolerance=tolerance,
                                              radius=radius)
         summary = write_compiled_artifact(compiled, model_out, projection=projection, geometry=geometry,
-                                          views=views)
+                                          views=views, **save_options)
     if as_json:
         out.print_json(json.dumps(summary, default=float))
         return
-    out.print(f"wrote {model_out} ({summary['file_bytes'] / 1e6:.2f} MB on disk) and {model_out}.json: "
-              f"C_{hops}, {summary['nnz']:,} entries, {summary['nbytes'] / 1e6:.2f} MB = "
+    out.print(f"wrote {model_out} ({summary['file_bytes'] / 1e6:.3f} MB on disk, {summary['file_nnz']:,} entries) "
+              f"and {model_out}.json: C_{hops}, {summary['nnz']:,} float32 entries, {summary['nbytes'] / 1e6:.2f} MB = "
               f"{100 * summary['size_vs_p']:.1f} % of P's {summary['p_bytes'] / 1e6:.1f} MB, compiled in "
               f"{summary['compile']['compile_seconds']:.1f} s")
     if views:

@@ -107,7 +107,7 @@ def register(app: typer.Typer) -> None:
         relaxation: float = _RELAXATION,
         weights: Weights = _WEIGHTS,
         headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP + " The runtime applies it."),
-        compiled: bool = typer.Option(False, "--compiled", help="Also carry the compiled correction: compiled.npz "
+        compiled: bool = typer.Option(False, "--compiled", help="Also carry the compiled correction: compiled.dfc "
                                       "(C_K) and compiled.onnx (C_K, then --compiled-iterations clipped SART "
                                       "iterations), run by defectfix runtime --mode compiled."),
         compiled_iterations: int = typer.Option(2, "--compiled-iterations",

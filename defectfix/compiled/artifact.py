@@ -17,8 +17,13 @@ import numpy as np
 
 from .compile import DEFAULT_RADIUS, DEFAULT_TOLERANCE, compile_correction
 from .correction import CompiledCorrection
+from .firmware import geometry_digest
 
-__all__ = ["compile_panel", "evaluate_compiled", "write_compiled_artifact"]
+__all__ = ["COMPILED_FILE", "compile_panel", "evaluate_compiled", "write_compiled_artifact", "saved_correction"]
+
+#: File name of a panel's compiled correction where batch, the service and bundles publish one
+#: (the firmware table, docs/firmware-format.md); its summary is this name + ``.json``.
+COMPILED_FILE = "compiled.dfc"
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +67,7 @@ def compile_panel(geometry, defects, *, pupils="center", hops: int = 30,
                                     **projection_options)
     compiled = compile_correction(projection, defects, hops=hops, tolerance=tolerance, radius=radius,
                                   relaxation=relaxation, weights=weights)
+    compiled.info["geometry_sha256"] = geometry_digest(geometry)  # the table header's geometry digest
     return compiled, projection
 
 
@@ -109,15 +115,29 @@ def evaluate_compiled(compiled: CompiledCorrection, projection, geometry, views:
     return {"psnr_db": out, "worst_pupil_psnr_db": worst}
 
 
+def saved_correction(compiled: CompiledCorrection, path, **save_options) -> CompiledCorrection:
+    """Save ``compiled`` to ``path`` and return the operator as the file holds it (quantized in a
+    ``.dfc`` table), still knowing the P it was compiled for: what is scored and run is what is
+    flashed. ``save_options`` go to :meth:`CompiledCorrection.save` (``format``, ``bits``, ``block``)."""
+    from dataclasses import replace
+
+    compiled.save(path, **save_options)
+    return replace(CompiledCorrection.load(path), source=compiled.source)
+
+
 def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=None, geometry=None,
-                            views: dict | None = None, iterations=(0, 2), extra: dict | None = None) -> dict:
+                            views: dict | None = None, iterations=(0, 2), extra: dict | None = None,
+                            **save_options) -> dict:
     """Save the operator to ``path`` and its summary to ``path`` + ``.json``.
+
+    The PSNR is that of the operator as saved (a ``.dfc`` table's quantized values), beside the
+    sizes of the float32 operator before it (``nbytes``).
 
     Parameters
     ----------
     compiled : CompiledCorrection
     path : path
-        The operator file (``.npz``).
+        The operator file (a ``.dfc`` table by default, :data:`COMPILED_FILE`).
     projection, geometry : optional
         Needed with ``views``, to evaluate the PSNR.
     views : dict of str to ndarray, optional
@@ -125,19 +145,24 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
     iterations : sequence of int
     extra : dict, optional
         More entries of the summary (e.g. a batch's resume key).
+    **save_options
+        ``format``, ``bits``, ``block`` of :meth:`CompiledCorrection.save`.
 
     Returns
     -------
     dict
-        The summary as written (plain JSON data; an infinite PSNR is None): file, bytes (``nbytes``, and ``p_bytes`` / ``size_vs_p`` against P's CSR
-        bytes), entries, defects, options, compile statistics, PSNR.
+        The summary as written (plain JSON data; an infinite PSNR is None): file, bytes
+        (``file_bytes`` on disk; ``nbytes`` of the float32 operator, and ``p_bytes`` /
+        ``size_vs_p`` against P's CSR bytes), entries (``nnz`` before, ``file_nnz`` as saved),
+        quantization, defects, options, compile statistics, PSNR of the saved operator.
     """
     path = Path(path)
     start = time.perf_counter()
-    compiled.save(path)
+    saved = saved_correction(compiled, path, **save_options)
     summary = {
         "file": path.name, "file_bytes": path.stat().st_size, "nbytes": compiled.nbytes,
-        "nnz": compiled.nnz, "defective_subpixels": compiled.n_defects,
+        "nnz": compiled.nnz, "file_nnz": saved.nnz, "quantization": saved.info.get("quantization"),
+        "defective_subpixels": compiled.n_defects,
         "panel_shape": list(compiled.panel_shape), "hops": compiled.hops,
         "tolerance": compiled.tolerance, "radius": compiled.radius,
         "relaxation": compiled.relaxation, "weights": compiled.weights,
@@ -151,7 +176,7 @@ def write_compiled_artifact(compiled: CompiledCorrection, path, *, projection=No
             from .correction import CompiledCorrectionError
 
             raise CompiledCorrectionError("evaluating an artifact on views needs projection= and geometry=")
-        summary.update(evaluate_compiled(compiled, projection, geometry, views, iterations=iterations))
+        summary.update(evaluate_compiled(saved, projection, geometry, views, iterations=iterations))
     summary.update(extra or {})
     summary["write_seconds"] = time.perf_counter() - start
     meta = path.with_name(path.name + ".json")

@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from ..errors import DefectMapError
 from .colouring import dilated_cells, greedy_colouring, pixel_footprints, pixel_owners, row_cells
 from .correction import CompiledCorrection, CompiledCorrectionError, operator_fingerprint
+from .firmware import pupil_digest
 from .kernel import ProbeProducts
 
 __all__ = ["compile_correction", "check_options", "DEFAULT_RADIUS", "DEFAULT_TOLERANCE"]
@@ -344,6 +345,7 @@ def compile_correction(projection_or_matrix, defects, *, hops: int = 30,
         "sum_column_bound": float(column_bounds.sum()),
         "p_nnz": int(sp.csr_array(matrix).nnz),
         "p_bytes": int(_csr_bytes(matrix)),
+        "pupils_sha256": pupil_digest(projection_or_matrix),  # None for a bare matrix
     }
     log.info("compiled C_%d for %d defective sub-pixels: %d colours, %d passes, %d entries "
              "(%.1f MB), %.2f s", hops, L, slots, passes, compiled.nnz, _csr_bytes(compiled) / 1e6, seconds)

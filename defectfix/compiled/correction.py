@@ -15,6 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import CompiledCorrectionError
+from . import firmware
 from .kernel import CorrectionKernel
 
 __all__ = ["CompiledCorrection", "CompiledCorrectionError", "FORMAT", "FORMAT_VERSION",
@@ -333,15 +334,9 @@ class CompiledCorrection:
 
     # ------------------------------------------------------------------ files
 
-    def save(self, path) -> Path:
-        """Write the operator to ``path`` (an uncompressed ``.npz``, written atomically).
-
-        Returns
-        -------
-        Path
-        """
-        path = Path(path)
-        meta = {
+    def _metadata(self) -> dict:
+        """What a file stores beside the arrays (the options, P's shape and fingerprint, info)."""
+        return {
             "panel_shape": [int(v) for v in self.panel_shape],
             "hops": int(self.hops), "relaxation": float(self.relaxation), "weights": self.weights,
             "tolerance": float(self.tolerance), "radius": self.radius,
@@ -349,6 +344,46 @@ class CompiledCorrection:
             "operator_fingerprint": self.operator_fingerprint,
             "info": self.info,
         }
+
+    def save(self, path, *, format: str = "dfc", bits: int | None = None, block: int | None = None) -> Path:
+        """Write the operator to ``path`` atomically.
+
+        Parameters
+        ----------
+        path : path
+        format : {'dfc', 'npz'}
+            'dfc' (default): the firmware table of docs/firmware-format.md, values quantized to
+            ``bits`` per ``block`` (:mod:`defectfix.compiled.firmware`); its column bounds grow by
+            the quantization error when the operator knows its P (else they are inf). 'npz': the
+            float32 archive of version 1 (exact, several times larger).
+        bits, block : int, optional
+            Quantization of 'dfc' (default :data:`~defectfix.compiled.firmware.DEFAULT_BITS` and
+            ``DEFAULT_BLOCK``).
+
+        Returns
+        -------
+        Path
+
+        Raises
+        ------
+        CompiledCorrectionError
+            For an unknown format or bad quantization options.
+        """
+        path = Path(path)
+        options = firmware.check_save_options(format=format, bits=bits, block=block)
+        if options["format"] == "dfc":
+            blob = firmware.encode(self, bits=options["bits"], block=options["block"], metadata=self._metadata())
+            write = lambda fh: fh.write(blob)  # noqa: E731
+        else:
+            write = self._write_npz
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+        return path
+
+    def _write_npz(self, fh) -> None:
         m = self.matrix
         arrays = {
             "defect_index": self.defect_index.astype(np.int64),
@@ -358,17 +393,15 @@ class CompiledCorrection:
             "data": m.data.astype(np.float32),
             "column_bounds": self.column_bounds.astype(np.float64),
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, format=np.array(FORMAT), version=np.array(FORMAT_VERSION),
-                     meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
-        return path
+        np.savez(fh, format=np.array(FORMAT), version=np.array(FORMAT_VERSION),
+                 meta=np.array(json.dumps(self._metadata())), **arrays)
 
     @classmethod
     def load(cls, path, *, panel_shape=None) -> "CompiledCorrection":
-        """Read an operator written by :meth:`save`.
+        """Read an operator written by :meth:`save`: a ``.dfc`` table or a version-1 ``.npz``.
+
+        The format is told by the file's first bytes, not its name. A table's values are the
+        dequantized ones (float32), its stuck values ``code / 65535``.
 
         Parameters
         ----------
@@ -379,12 +412,40 @@ class CompiledCorrection:
         Raises
         ------
         CompiledCorrectionError
-            For a missing, corrupt or foreign file, a newer format version, inconsistent
-            contents, or a panel size other than ``panel_shape``.
+            For a missing, corrupt, truncated or foreign file (a table's checksum, header and
+            stream sizes are checked), a newer format version, inconsistent contents, or a panel
+            size other than ``panel_shape``.
         """
         path = Path(path)
         if not path.is_file():
             raise CompiledCorrectionError(f"no compiled correction file at {path}")
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(len(firmware.MAGIC))
+        except OSError as exc:
+            raise CompiledCorrectionError(f"{path} is not readable: {exc}") from None
+        if firmware.is_firmware(head):
+            try:
+                meta, arrays = firmware.decode(path.read_bytes()).correction_parts()
+            except CompiledCorrectionError as exc:
+                raise CompiledCorrectionError(f"{path}: {exc}") from None
+        else:
+            meta, arrays = cls._read_npz(path)
+        try:
+            correction = cls._from_parts(meta, arrays)
+        except CompiledCorrectionError as exc:
+            raise CompiledCorrectionError(f"{path}: {exc}") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CompiledCorrectionError(f"{path} has malformed metadata: {exc!r}") from None
+        if panel_shape is not None and tuple(int(v) for v in panel_shape) != correction.panel_shape:
+            H, W = correction.panel_shape
+            raise CompiledCorrectionError(
+                f"{path} was compiled for a {W} x {H} panel, not {int(panel_shape[1])} x {int(panel_shape[0])}")
+        return correction
+
+    @staticmethod
+    def _read_npz(path: Path) -> tuple[dict, dict]:
+        """(meta, arrays) of a version-1 ``.npz`` archive."""
         try:
             with np.load(path, allow_pickle=False) as npz:
                 names = set(npz.files)
@@ -406,17 +467,7 @@ class CompiledCorrection:
             raise
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
             raise CompiledCorrectionError(f"{path} is not a readable compiled correction file: {exc}") from None
-        try:
-            correction = cls._from_parts(meta, arrays)
-        except CompiledCorrectionError as exc:
-            raise CompiledCorrectionError(f"{path}: {exc}") from None
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CompiledCorrectionError(f"{path} has malformed metadata: {exc!r}") from None
-        if panel_shape is not None and tuple(int(v) for v in panel_shape) != correction.panel_shape:
-            H, W = correction.panel_shape
-            raise CompiledCorrectionError(
-                f"{path} was compiled for a {W} x {H} panel, not {int(panel_shape[1])} x {int(panel_shape[0])}")
-        return correction
+        return meta, arrays
 
     @classmethod
     def _from_parts(cls, meta: dict, arrays: dict) -> "CompiledCorrection":
@@ -451,9 +502,10 @@ class CompiledCorrection:
             raise CompiledCorrectionError("the operator's CSR arrays are inconsistent")
         if indices.size and (indices.min() < 0 or indices.max() >= L):
             raise CompiledCorrectionError(f"operator column indices leave [0, {L})")
+        bounds = arrays["column_bounds"]  # inf: unknown (a table saved from an operator without P)
         if not (np.all(np.isfinite(data)) and np.all((values >= 0) & (values <= 1))
-                and np.all(np.isfinite(arrays["column_bounds"]))):
-            raise CompiledCorrectionError("non-finite entries or stuck values outside [0, 1]")
+                and np.all(bounds >= 0)):
+            raise CompiledCorrectionError("non-finite entries, stuck values outside [0, 1] or negative or NaN bounds")
         matrix = sp.csr_array((data.astype(np.float32), indices.astype(np.int32), indptr.astype(np.int64)),
                               shape=(R, L))
         radius = meta["radius"]

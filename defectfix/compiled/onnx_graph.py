@@ -218,7 +218,8 @@ def write_compiled_models(projection, defects, out_dir, *, hops: int = 30, itera
                           relaxation: float = 1.0, weights: str = "full", opset: int | None = None,
                           metadata: dict | None = None, external_data_threshold_bytes: int | None = None,
                           **options) -> tuple[dict, dict]:
-    """A runtime bundle's compiled correction: ``compiled.npz`` and ``compiled.onnx`` in ``out_dir``.
+    """A runtime bundle's compiled correction: ``compiled.dfc`` (the firmware table) and
+    ``compiled.onnx`` (which applies the table's quantized operator) in ``out_dir``.
 
     Parameters
     ----------
@@ -252,6 +253,7 @@ def write_compiled_models(projection, defects, out_dir, *, hops: int = 30, itera
     from pathlib import Path
 
     from ..deploy.onnx_graph import EXTERNAL_DATA_THRESHOLD_BYTES, save_model
+    from .artifact import COMPILED_FILE, saved_correction
     from .compile import check_options, compile_correction
 
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) \
@@ -261,13 +263,17 @@ def write_compiled_models(projection, defects, out_dir, *, hops: int = 30, itera
     out = Path(out_dir)
     compiled = compile_correction(projection, defects, hops=hops, relaxation=relaxation, weights=weights,
                                   **options)
-    paths = {"compiled.npz": compiled.save(out / "compiled.npz")}
+    if metadata and metadata.get("geometry_sha256"):  # the table header's geometry digest
+        compiled.info["geometry_sha256"] = metadata["geometry_sha256"]
+    # the model applies the operator as the bundle's table holds it (quantized)
+    compiled = saved_correction(compiled, out / COMPILED_FILE)
+    paths = {COMPILED_FILE: out / COMPILED_FILE}
     model = compiled_model(compiled, iterations=int(iterations), opset=opset, metadata=metadata)
     threshold = EXTERNAL_DATA_THRESHOLD_BYTES if external_data_threshold_bytes is None else external_data_threshold_bytes
     paths.update({p.name: p for p in save_model(model, out / "compiled.onnx",
                                                  external_data_threshold_bytes=threshold)})
     H, W = compiled.panel_shape
-    entry = {"file": "compiled.onnx", "operator": "compiled.npz", "hops": compiled.hops,
+    entry = {"file": "compiled.onnx", "operator": COMPILED_FILE, "hops": compiled.hops,
              "iterations": int(iterations), "relaxation": compiled.relaxation, "weights": compiled.weights,
              "tolerance": compiled.tolerance, "radius": compiled.radius, "nnz": compiled.nnz,
              "nbytes": compiled.nbytes, "inputs": {"frame": [H, W, 3]}, "outputs": {"next_panel": [H, W, 3]},

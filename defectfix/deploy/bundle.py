@@ -270,9 +270,10 @@ and the runtime refuses a bundle whose files disagree.
 
 
 _COMPILED_README = """
-## Compiled correction (`compiled.onnx`, `compiled.npz`)
+## Compiled correction (`compiled.onnx`, `compiled.dfc`)
 
-`compiled.npz` holds the panel's compiled correction C_{hops} ({nnz:,} entries, {megabytes:.1f} MB): {hops}
+`compiled.dfc` holds the panel's compiled correction C_{hops} as a firmware table (quantized, entropy
+coded; defectfix docs/firmware-format.md; {nnz:,} entries, {megabytes:.1f} MB as float32): {hops}
 unclamped SART iterations as one sparse operator of the defect errors. `compiled.onnx` applies it
 to a frame: input `frame` = m0 of step 3, output `next_panel`, the gather of m0 at the defects,
 the sparse product, the clamp, then {iterations} clipped SART iteration(s). No warm start: run it in
@@ -295,7 +296,7 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
     by ``1 - H`` (see the module notes); the models do not depend on it.
 
     With ``compiled=True`` the bundle also carries the panel's compiled correction
-    (:func:`defectfix.compiled.onnx_graph.write_compiled_models`): ``compiled.npz``, the operator
+    (:func:`defectfix.compiled.onnx_graph.write_compiled_models`): ``compiled.dfc``, the operator
     C_K, and ``compiled.onnx``, which applies it to a frame m0 and runs ``compiled_iterations``
     (0-2) clipped SART iterations after it (``defectfix runtime --mode compiled``);
     ``compiled_options`` go to :func:`defectfix.compiled.compile_correction` (``hops``,

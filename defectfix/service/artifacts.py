@@ -14,6 +14,8 @@ import uuid
 from contextlib import contextmanager
 from pathlib import Path
 
+from ..compiled.artifact import COMPILED_FILE
+
 __all__ = ["ArtifactStore", "ARTIFACT_MEDIA_TYPES"]
 
 ARTIFACT_MEDIA_TYPES = {
@@ -22,8 +24,8 @@ ARTIFACT_MEDIA_TYPES = {
     "retina_defect_free.png": "image/png",
     "retina_defective.png": "image/png",
     "retina_corrected.png": "image/png",
-    "compiled.npz": "application/octet-stream",
-    "compiled.npz.json": "application/json",
+    COMPILED_FILE: "application/octet-stream",
+    COMPILED_FILE + ".json": "application/json",
 }
 """Every file a job publishes, with the media type it is served as."""
 

@@ -6,8 +6,8 @@ eye-box-robust correction) on content dimmed by the configured brightness headro
 (:func:`defectfix.headroom.correct_with_headroom`; none by default), evaluates that one panel at
 every configured pupil position, writes the first image's corrected panel and retinal images as
 the job's artifacts and returns the metrics. With the ``compiled`` setting the artifacts also
-hold the panel's compiled correction for the P it was solved for (``compiled.npz``, what a
-headset's firmware would be flashed with, and ``compiled.npz.json``: its size and the PSNR it
+hold the panel's compiled correction for the P it was solved for (``compiled.dfc``, what a
+headset's firmware would be flashed with, and ``compiled.dfc.json``: its size and the PSNR it
 reaches on the job's test images; :mod:`defectfix.compiled`). It is a top-level function of
 picklable arguments so that any executor (a local process pool, a Dask cluster) can run it. Each
 worker process keeps the projections it built (P per geometry and pupil) in memory, on top of
@@ -89,9 +89,10 @@ def _write_artifacts(folder, result) -> None:
 def _write_compiled(folder, geometry, defects, projection, views: dict) -> None:
     """The compiled correction of the panel for the job's P, scored on the job's views."""
     from ..compiled import compile_panel, write_compiled_artifact
+    from ..compiled.artifact import COMPILED_FILE
 
     compiled, _ = compile_panel(geometry, defects, projection=projection)
-    write_compiled_artifact(compiled, folder / "compiled.npz", projection=projection, geometry=geometry,
+    write_compiled_artifact(compiled, folder / COMPILED_FILE, projection=projection, geometry=geometry,
                             views=views)
 
 

@@ -48,7 +48,7 @@ class CorrectionSettings(BaseModel):
         ``[0, 1 - H]`` before correction and every metric is against the dimmed references;
         0 (default) is the correction at full brightness.
     compiled : bool
-        Also publish the panel's compiled correction (``compiled.npz`` and its summary, see
+        Also publish the panel's compiled correction (``compiled.dfc`` and its summary, see
         :mod:`defectfix.compiled`) as job artifacts: what a headset's firmware is flashed with.
         Off by default: it adds several seconds per prototype job.
     """

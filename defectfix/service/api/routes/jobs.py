@@ -38,8 +38,9 @@ def read_job(job_id: JobId, session: SessionDep):
 
 @router.get("/{job_id}/artifacts/{name}", response_class=FileResponse,
             summary="An artifact of a finished job: the corrected panel (PNG 16-bit, NPY float32), a "
-                    "retinal image (PNG), or the panel's compiled correction (compiled.npz) and its "
-                    "summary (compiled.npz.json: size, PSNR on the test images)",
+                    "retinal image (PNG), or the panel's compiled correction (compiled.dfc, the firmware "
+                    "table of docs/firmware-format.md) and its summary (compiled.dfc.json: size, PSNR "
+                    "on the test images)",
             responses={**errors(404), 200: {"content": {"image/png": {},
                                                                       "application/octet-stream": {},
                                                                       "application/json": {}}}})
