@@ -6,6 +6,7 @@ import circle. Keep this module light: every CLI call imports it.
 
 from __future__ import annotations
 
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
@@ -13,7 +14,7 @@ from typing import Optional
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-__all__ = ["console", "out", "progress", "load_geometry", "load_defects", "GEOMETRY_HELP", "PUPILS_HELP", "HEADROOM_HELP"]
+__all__ = ["console", "out", "progress", "load_geometry", "load_defects", "fail", "GEOMETRY_HELP", "PUPILS_HELP", "HEADROOM_HELP"]
 
 console = Console(stderr=True)
 """Messages and progress (stderr)."""
@@ -27,11 +28,19 @@ HEADROOM_HELP = ("Brightness headroom H: map the content into [0, 1 - H] before 
                  "fraction (0.05 = 5 %, at most 0.5); 0 = full brightness.")
 
 
+def fail(message: str):
+    """Print ``defectfix: error: MESSAGE`` as one line on stderr and exit with code 2 (bad input)."""
+    print(f"defectfix: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 @contextmanager
 def progress():
     """A rich progress display on stderr (quiet when stderr is not a terminal)."""
+    # disabled off a terminal: a transient display still ends with an empty line there
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True) as display:
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=True,
+                  disable=not console.is_terminal) as display:
         yield display
 
 
