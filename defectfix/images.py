@@ -45,14 +45,34 @@ def test_image(name: str = "astronaut", *, aspect: float | None = None) -> np.nd
 
 
 def load_image(path) -> np.ndarray:
-    """Read an image file (PNG, JPEG, TIFF, ...) as float32 (H, W, 3) in [0, 1]."""
+    """Read an image file (PNG, JPEG, TIFF, ...) as float32 (H, W, 3) in [0, 1].
+
+    Raises
+    ------
+    ImageError
+        If the file cannot be opened or decoded (one line saying why), or is no RGB image.
+    """
     from skimage import io
 
     try:
         image = io.imread(path)
     except (OSError, ValueError, SyntaxError) as exc:
-        raise ImageError(f"cannot read image {path}: {exc}") from None
+        raise ImageError(f"cannot read image {path}: {_read_failure(exc)}") from None
     return as_image(image, name=str(path))
+
+
+def _read_failure(exc: Exception) -> str:
+    """Why an image file could not be read, in one line.
+
+    imageio answers a file that is no image at all with a list of plugins to install, which
+    would send the user looking for software instead of at the file.
+    """
+    if isinstance(exc, OSError) and exc.strerror:  # no such file, a folder, no permission
+        return exc.strerror
+    first = (str(exc).strip().splitlines() or [""])[0]
+    if not first or "backend" in first or "plugin" in first:
+        return "not an image file of a format it decodes (PNG, JPEG, TIFF, BMP, ...)"
+    return first
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:

@@ -689,7 +689,7 @@ def test_png_grayscale_is_not_a_mask(tmp_path):
 
 
 def test_png_garbage_bytes():
-    with pytest.raises(DefectMapError, match="cannot decode PNG data"):
+    with pytest.raises(DefectMapError, match="is not a PNG file"):
         DefectMap.from_bytes(b"not a png", "png")
 
 

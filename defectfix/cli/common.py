@@ -52,7 +52,21 @@ def load_geometry(path: Optional[Path]):
 
 
 def load_defects(path: Path, geometry):
-    """The defect map file at ``path``, checked against the geometry's panel size."""
-    from ..defects import DefectMap
+    """The defect map file at ``path``, checked against the geometry's panel size.
 
-    return DefectMap.read(path, width=geometry.display_width_px, height=geometry.display_height_px)
+    A map that carries its size (JSON, PNG, CSV with size lines) is compared with the geometry's
+    panel here, so that a mismatch names the geometry and not a width the user never gave; a
+    CSV map without a size takes the geometry's.
+    """
+    from ..defects import DefectMap
+    from ..errors import DefectMapError
+
+    width, height = geometry.display_width_px, geometry.display_height_px
+    try:
+        defects = DefectMap.read(path)
+    except DefectMapError:  # no size in the file, or a bad file: its own error, with the panel's size
+        return DefectMap.read(path, width=width, height=height)
+    if (defects.width, defects.height) != (width, height):
+        raise DefectMapError(f"{path}: the map is for a {defects.width} x {defects.height} panel but the "
+                             f"geometry's panel is {width} x {height} (see --geometry)")
+    return defects

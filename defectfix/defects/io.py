@@ -260,8 +260,9 @@ def _parse_json(map_type, text, *, width, height):
     try:
         data = json.loads(text)
     except json.JSONDecodeError as error:
+        what = error.msg.removesuffix(" at")  # e.g. the stdlib's "Invalid control character at"
         raise DefectMapError(
-            f"malformed JSON: {error.msg} at line {error.lineno} column {error.colno}"
+            f"malformed JSON: {what} at line {error.lineno} column {error.colno}"
         ) from None
     except RecursionError:  # the stdlib decoder recurses once per nested array or object
         raise DefectMapError("malformed JSON: nested too deeply for a defect map") from None
@@ -436,13 +437,22 @@ def _png_bytes(defect_map):
     return iio.imwrite("<bytes>", image, plugin="pillow", extension=".png")
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
 def _parse_png(map_type, data, *, width, height):
     import imageio.v3 as iio
 
+    data = bytes(data)
+    if not data.startswith(_PNG_SIGNATURE):
+        raise DefectMapError("is not a PNG file (it does not start with the PNG signature)")
     try:
-        image = iio.imread(bytes(data), plugin="pillow", extension=".png")
+        image = iio.imread(data, plugin="pillow", extension=".png")
     except Exception as error:  # imageio raises OSError, ValueError or a plugin's error
-        raise DefectMapError(f"cannot decode PNG data (is it a PNG file?): {error}") from None
+        # imageio hides some of Pillow's reasons ("Truncated File Read") behind a message about
+        # its plugin, which says nothing about the file
+        reason = error.__cause__ if error.__cause__ is not None and "plugin" in str(error) else error
+        raise DefectMapError(f"cannot decode the PNG file: {reason}") from None
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in (3, 4):
         channels = 1 if image.ndim == 2 else (image.shape[2] if image.ndim == 3 else None)
