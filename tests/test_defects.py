@@ -441,7 +441,8 @@ def test_simulate_iso_class_on_prototype_counts():
 def test_simulate_extra_clusters():
     base = DefectMap.simulate(*MILLION, iso_class="III", seed=2)
     dm = DefectMap.simulate(*MILLION, iso_class="III", seed=2, clusters=4)
-    assert len(dm.defects) == len(base.defects) + 8
+    # the pairs are part of the class's most, not added to it: the map stays class III
+    assert dm.counts() == base.counts() and dm.classify().iso_class == "III"
     c = dm.classify().counts
     assert c["clusters_type12"] + c["clusters_type3"] == 4
     whole = [(d.x, d.y) for d in dm.defects if d.type != 3]

@@ -23,12 +23,16 @@ class IsoClass(str, Enum):
 
 def simulate(
     out_file: Path = typer.Option(..., "--out", help="Output map (.json, .csv or .png)."),
-    iso_class: Optional[IsoClass] = typer.Option(None, "--class", help="Simulate the most a class allows."),
-    density_multiplier: Optional[float] = typer.Option(None, help="Multiple of the class IV densities."),
-    width: int = typer.Option(1280, min=1),
-    height: int = typer.Option(720, min=1),
-    seed: int = typer.Option(0),
-    clusters: int = typer.Option(0, min=0, help="Extra clusters (pairs in a 5 x 5 window)."),
+    iso_class: Optional[IsoClass] = typer.Option(
+        None, "--class", help="Simulate the most defects a class allows, none in clusters but --clusters."),
+    density_multiplier: Optional[float] = typer.Option(
+        None, help="Multiple of the class IV densities, uniformly placed (1 = class IV's counts)."),
+    width: int = typer.Option(1280, min=1, help="Panel width in pixels (the prototype's by default)."),
+    height: int = typer.Option(720, min=1, help="Panel height in pixels."),
+    seed: int = typer.Option(0, help="Random seed: the same options give the same map."),
+    clusters: int = typer.Option(
+        0, min=0, help="Clusters (pairs within a 5 x 5 window): with --class part of its defects and within "
+                       "its cluster limits (class I allows none), with --density-multiplier added to them."),
 ):
     """Simulate a seeded ISO 13406-2 defect map."""
     from ..defects import DefectMap
@@ -39,7 +43,8 @@ def simulate(
     defects = DefectMap.simulate(width, height, iso_class=iso_class.value if iso_class else None,
                                  density_multiplier=density_multiplier, seed=seed, clusters=clusters)
     defects.write(out_file)
-    out.print(f"wrote {out_file}: {defects.counts()}, class {defects.classify().iso_class}")
+    result = defects.classify()
+    out.print(f"wrote {out_file}: {result.counts}, class {result.iso_class}")
 
 
 def classify(

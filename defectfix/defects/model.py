@@ -671,22 +671,29 @@ class DefectMap:
         iso_class : {'I', 'II', 'III', 'IV'}, optional
             Simulate the most defects this class allows: ``floor(allowed)`` of each type
             (:func:`allowed_counts`), every defect more than 4 pixels (Chebyshev) from every
-            other, so the map has no clusters and classifies as exactly this class whenever
-            some type's ``floor(allowed)`` is > 0 (as class I otherwise).
+            other, so the map has no clusters but the asked-for `clusters` and classifies as
+            exactly this class whenever some type's ``floor(allowed)`` is > 0 (as class I
+            otherwise).
         density_multiplier : float, optional
             Simulate ``round(limit_IV * density_multiplier * W * H / 1e6)`` defects of each
             type, where ``limit_IV`` is the class IV density: 10 gives 500 / 1,500 / 5,000 per
-            million pixels (the seed's Figure S.13), 100 gives Figure S.14's densities.
+            million pixels (the seed's Figure S.13), 100 gives Figure S.14's densities. Up to
+            1 no count exceeds class IV's ``floor(allowed)``, so 1 gives class IV's counts.
             Positions are drawn uniformly without replacement, one defect per pixel, so
-            clusters form as chance has it.
+            clusters form as chance has it (at 1 on the prototype panel, 2 seeds of 0-199 give
+            more type 1/2 clusters than class IV allows).
         seed : int or numpy.random.Generator, optional
             Seed of ``numpy.random.default_rng``; the same arguments give the same map.
         clusters : int, optional
-            Add this many extra clusters, each a pair of defects of one type within one 5 x 5
-            window, the type drawn with the class IV proportions (50 : 150 : 500). With
-            `iso_class` each pair lies more than 4 pixels from every other defect, so the map
-            has exactly `clusters` clusters; with `density_multiplier` a pair may touch
-            other defects.
+            This many clusters, each a pair of defects of one type within one 5 x 5 window.
+            With `iso_class` the pairs are part of the class's defects and count against its
+            cluster limits (type 1/2 pairs against "clusters of type 1 or 2", type 3 pairs
+            against "clusters of type 3"; class I allows none), the type drawn with the class
+            IV proportions (50 : 150 : 500) among the types with room left; each pair lies
+            more than 4 pixels from every other defect, so the map has exactly `clusters`
+            clusters and still classifies as `iso_class`. With `density_multiplier` the pairs
+            are added to the density's defects, the type drawn with the class IV proportions,
+            and a pair may touch other defects.
 
         Returns
         -------
@@ -696,7 +703,8 @@ class DefectMap:
         ------
         DefectMapError
             If not exactly one of `iso_class` and `density_multiplier` is given, either is
-            invalid, `clusters` is negative, or the defects do not fit on the panel.
+            invalid, `clusters` is negative or more than `iso_class` allows, or the defects do
+            not fit on the panel.
 
         Notes
         -----

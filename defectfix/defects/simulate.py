@@ -57,24 +57,13 @@ def simulate_columns(width, height, *, iso_class=None, density_multiplier=None, 
     rng = np.random.default_rng(seed)
     if iso_class is not None:
         allowed = allowed_counts(iso_class, pixels)
-        wanted = [math.floor(allowed[key]) for key in ("type1", "type2", "type3")]
+        most = [math.floor(allowed[key]) for key in _TYPE_KEYS]
+        pair_kind = _pair_kinds_within_class(rng, iso_class, allowed, most, clusters, width, height)
+        # the pairs' defects are part of the class's most, not added to it
+        wanted = [n - 2 * int(np.count_nonzero(pair_kind == kind)) for n, kind in zip(most, _TYPES)]
     else:
-        try:
-            multiplier = float(density_multiplier)
-        except (TypeError, ValueError):
-            multiplier = math.nan
-        if isinstance(density_multiplier, bool) or not (
-            math.isfinite(multiplier) and multiplier >= 0
-        ):
-            raise DefectMapError(
-                "density_multiplier must be a finite number >= 0, "
-                f"got {density_multiplier!r}"
-            )
-        limits = ISO_LIMITS_PER_MILLION["IV"]
-        wanted = [
-            round(limits[key] * multiplier * pixels / 1e6)
-            for key in ("type1", "type2", "type3")
-        ]
+        wanted = _density_counts(density_multiplier, pixels)
+        pair_kind = None
     total = sum(wanted)
     if total + 2 * clusters > pixels:
         raise DefectMapError(
@@ -89,7 +78,7 @@ def simulate_columns(width, height, *, iso_class=None, density_multiplier=None, 
         flat = rng.choice(pixels, size=total, replace=False)
         blocked = np.zeros((height, width), dtype=bool)
         blocked.flat[flat] = True
-    kind = np.repeat(np.array([TYPE_HOT, TYPE_DEAD, TYPE_STUCK]), wanted)
+    kind = np.repeat(_TYPES, wanted)
     channel = np.full(total, NO_CHANNEL, dtype=np.int64)
     state = np.full(total, NO_CHANNEL, dtype=np.int64)
     n3 = wanted[2]
@@ -97,10 +86,8 @@ def simulate_columns(width, height, *, iso_class=None, density_multiplier=None, 
     state[total - n3:] = rng.integers(0, 2, size=n3)
     if clusters:
         pair_flat = _place_pairs(rng, width, height, clusters, blocked, isolate=isolate)
-        class_iv = ISO_LIMITS_PER_MILLION["IV"]
-        weights = np.array([class_iv["type1"], class_iv["type2"], class_iv["type3"]], float)
-        pair_kind = rng.choice([TYPE_HOT, TYPE_DEAD, TYPE_STUCK], size=clusters,
-                               p=weights / weights.sum())
+        if pair_kind is None:
+            pair_kind = rng.choice(_TYPES, size=clusters, p=_CLASS_IV_WEIGHTS)
         pair_kind = np.repeat(pair_kind, 2)
         pair_channel = rng.integers(0, 3, size=2 * clusters)
         pair_state = rng.integers(0, 2, size=2 * clusters)
@@ -110,6 +97,54 @@ def simulate_columns(width, height, *, iso_class=None, density_multiplier=None, 
         state = np.concatenate([state, pair_state])
     y, x = np.divmod(np.asarray(flat, dtype=np.int64), width)
     return x, y, kind, channel, state
+
+
+_TYPE_KEYS = ("type1", "type2", "type3")
+_TYPES = np.array([TYPE_HOT, TYPE_DEAD, TYPE_STUCK])
+_CLASS_IV_WEIGHTS = np.array([ISO_LIMITS_PER_MILLION["IV"][key] for key in _TYPE_KEYS], float)
+_CLASS_IV_WEIGHTS /= _CLASS_IV_WEIGHTS.sum()  # 50 : 150 : 500
+
+
+def _density_counts(density_multiplier, pixels):
+    """Defects of each type at a multiple of the class IV densities (see :meth:`DefectMap.simulate`)."""
+    try:
+        multiplier = float(density_multiplier)
+    except (TypeError, ValueError):
+        multiplier = math.nan
+    if isinstance(density_multiplier, bool) or not (math.isfinite(multiplier) and multiplier >= 0):
+        raise DefectMapError(f"density_multiplier must be a finite number >= 0, got {density_multiplier!r}")
+    limits = ISO_LIMITS_PER_MILLION["IV"]
+    counts = [round(limits[key] * multiplier * pixels / 1e6) for key in _TYPE_KEYS]
+    if multiplier <= 1:  # rounding up must not leave class IV: 1x class IV is class IV
+        counts = [min(n, math.floor(limits[key] * pixels / 1e6)) for n, key in zip(counts, _TYPE_KEYS)]
+    return counts
+
+
+def _pair_kinds_within_class(rng, iso_class, allowed, most, clusters, width, height):
+    """The types of `clusters` pairs that keep the map within `iso_class`.
+
+    Each pair is one cluster of two defects of one type. The type 1 / 2 pairs stay within the
+    class's type 1/2 cluster limit, the type 3 pairs within its type 3 cluster limit, and every
+    type keeps at most `most` defects (singles and pairs together). Types are drawn with the
+    class IV proportions among those with room left. Draws nothing for no clusters.
+    """
+    most12 = min(math.floor(allowed["clusters_type12"]), most[0] // 2 + most[1] // 2)
+    most3 = min(math.floor(allowed["clusters_type3"]), most[2] // 2)
+    if clusters > most12 + most3:
+        raise DefectMapError(
+            f"class {iso_class} allows at most {most12 + most3} cluster(s) on a {width} x {height} panel "
+            f"({most12} of type 1/2, {most3} of type 3), got clusters={clusters}")
+    pairs = np.zeros(3, dtype=np.int64)  # hot, dead, stuck pairs so far
+    kinds = []
+    for _ in range(clusters):
+        room12 = most12 - pairs[0] - pairs[1]
+        room = np.array([min(room12, most[0] // 2 - pairs[0]), min(room12, most[1] // 2 - pairs[1]),
+                         most3 - pairs[2]]) > 0
+        weights = _CLASS_IV_WEIGHTS * room
+        pick = int(rng.choice(3, p=weights / weights.sum()))
+        pairs[pick] += 1
+        kinds.append(_TYPES[pick])
+    return np.array(kinds, dtype=np.int64)
 
 
 # Placement
