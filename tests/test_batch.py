@@ -337,7 +337,7 @@ def test_cli_figures_flag_draws_or_omits_every_jobs_figure(lot, tmp_path, flag):
     result = subprocess.run(_cli("batch", lot["maps"], "--image", lot["view_file"], "--geometry", lot["geometry_file"],
                                  "--serial", "--iterations", 2, "--worst", 0, flag, "--out", tmp_path),
                             capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 1, result.stderr  # the lot's broken map fails its job
     folders = [f for f in (tmp_path / "panels").glob("panel*/view") if (f / "done.json").exists()]
     assert len(folders) == GOOD_MAPS
     assert all((f / "retina.png").exists() == (flag == "--figures") for f in folders)

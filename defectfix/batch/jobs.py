@@ -375,7 +375,7 @@ def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: di
                      "projection_options": settings.projection_options, "figures": settings.figures,
                      "headroom": settings.headroom},
         "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},
-        "backend": backend, "workers": workers, "counts": counts, "timings": timings,
+        "backend": backend, "workers": workers or 0, "counts": counts, "timings": timings,
         "jobs": [{"panel": j.panel, "view": j.view, "map": j.map_path, "key": j.key,
                   "resumed": (j.panel, j.view) in resumed,
                   "timings": job_timings.get(f"{j.panel}/{j.view}")} for j in jobs],

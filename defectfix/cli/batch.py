@@ -93,18 +93,21 @@ def batch(
     def percent(share):
         return "-" if share is None else f"{100 * share:.1f} %"
 
+    failed_panels = c["panels"] - c["measured_panels"]
+    measured = f"{c['measured_panels']} of {c['panels']} panels measured, {failed_panels} failed"
     table = Table(title=f"batch: {c['panels']} panels, {c['jobs']} jobs, views {', '.join(views)}")
     table.add_column("")
     table.add_column("value", justify="right")
-    table.add_row("ran / resumed / failed", f"{c['ran']} / {c['resumed']} / {c['errors']}")
-    table.add_row(f"yield uncorrected (>= {pass_psnr:g} dB)", percent(summary.yield_before))
-    table.add_row(f"yield corrected (>= {pass_psnr:g} dB)", percent(summary.yield_after))
+    table.add_row("ran / resumed / failed jobs", f"{c['ran']} / {c['resumed']} / {c['errors']}")
+    table.add_row(f"yield uncorrected (>= {pass_psnr:g} dB; {measured})", percent(summary.yield_before))
+    table.add_row(f"yield corrected (>= {pass_psnr:g} dB; {measured})", percent(summary.yield_after))
     table.add_row("wall time", f"{summary.timings['wall_s']:.1f} s")
     out.print(table)
-    if c["errors"]:
-        console.print(f"{c['errors']} job(s) failed; see {summary.paths['summary_md']}")
     out.print(f"wrote {summary.paths['summary_csv']}, {summary.paths['summary_md']}, {summary.paths['report_html']}"
               + (f", {summary.paths['compiled_csv']}" if compiled else ""))
+    if c["errors"]:  # a lot with failed jobs is no success: scripts see it in the exit code
+        console.print(f"{c['errors']} job(s) failed on {failed_panels} panel(s); see {summary.paths['summary_md']}")
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
