@@ -29,6 +29,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
+from .certificate import CERTIFIED, DualBound
 from .compaction import Subproblem, sqnorm
 from .compaction import coupled_columns  # noqa: F401  (old import path)
 from .constraints import project
@@ -125,8 +126,8 @@ def check_dtype(value) -> np.dtype:
 def check_common_options(solver) -> None:
     """Validate and normalise the hyperparameters every solver shares, in place.
 
-    Checks ``max_iter`` (integer >= 0), ``tol`` and ``kkt_tol`` (finite, >= 0) and ``dtype``
-    (float32 or float64) where the solver has them.
+    Checks ``max_iter`` (integer >= 0), ``tol``, ``kkt_tol`` and ``gap_atol`` (finite, >= 0),
+    ``gap_rtol`` (in [0, 1)) and ``dtype`` (float32 or float64) where the solver has them.
 
     Raises
     ------
@@ -137,6 +138,11 @@ def check_common_options(solver) -> None:
     solver.tol = check_number(solver.tol, "tol")
     if hasattr(solver, "kkt_tol"):
         solver.kkt_tol = check_number(solver.kkt_tol, "kkt_tol")
+    for name in ("gap_rtol", "gap_atol"):
+        if hasattr(solver, name):
+            setattr(solver, name, check_number(getattr(solver, name), name))
+    if getattr(solver, "gap_rtol", 0.0) >= 1.0:
+        raise OptionError(f"gap_rtol must be below 1 (a fraction of the objective), got {solver.gap_rtol!r}")
     if hasattr(solver, "dtype"):
         solver.dtype = check_dtype(solver.dtype)
 
@@ -495,6 +501,11 @@ class IterateState:
         """Solver-specific values for the history entry of this state (none by default)."""
         return {}
 
+    def dual_point(self) -> np.ndarray:
+        """``P x - r`` of this state, for a dual bound: where the solver keeps it (a fused
+        step's buffer may be lent as a read-only view), else :meth:`current_residual`."""
+        return self.current_residual()
+
     def final_evaluation(self) -> tuple[float, float]:
         """Objective and KKT residual of this state's iterate on its subproblem (a run's final
         evaluation, :meth:`Problem.evaluate`); a solver whose fused step keeps the residual
@@ -564,14 +575,64 @@ class RunMonitor:
     ``change < tol``, ``kkt_residual < kkt_tol`` (both 'tol'; the residual is evaluated every
     ``solver.kkt_every`` iterations where the solver has that option), the callback's request
     ('callback'), a solver that cannot go on ('stalled'), ``max_iter`` iterations in this run
-    ('max_iter').
+    ('max_iter'). With ``gap_rtol`` or ``gap_atol`` set, a proven bound on the distance to the
+    optimum is tested first ('certified', :meth:`certify`).
     """
+
+    #: the first certificate test, and the least and most factor between two tests
+    _FIRST_CHECK = 8
+    _GROWTH = (1.15, 1.6)
 
     def __init__(self, solver, callback: Callable[[dict], Any] | None = None):
         self.solver = solver
         self.callback = callback
         self.history: list[dict[str, Any]] = []
         self.t0 = time.perf_counter()
+        self.bound: DualBound | None = None
+        self._next_check = self._FIRST_CHECK
+        self._checks: list[tuple[int, float, float]] = []  # (iteration, gap, goal)
+
+    @property
+    def certifying(self) -> bool:
+        """Whether the run stops on a certificate (``gap_rtol`` or ``gap_atol`` set)."""
+        s = self.solver
+        return getattr(s, "gap_rtol", 0.0) > 0 or getattr(s, "gap_atol", 0.0) > 0
+
+    def goal(self, objective: float) -> float:
+        """The largest proven gap that certifies ``objective``: ``max(gap_rtol * objective,
+        gap_atol)``."""
+        return max(self.solver.gap_rtol * objective, self.solver.gap_atol)
+
+    def certify(self, state: IterateState, objective: float | None = None) -> tuple[float, float]:
+        """Update the dual bound from ``state``; returns the proven gap of ``objective`` (the
+        state's by default), ``objective - best lower bound``, and that objective."""
+        if self.bound is None:
+            self.bound = DualBound(state.subproblem.problem)
+        residual = state.dual_point()
+        if objective is None:
+            objective = state.objective
+            if objective is None:
+                objective = 0.5 * sqnorm(residual)
+        self.bound.update(residual)
+        # the objective of a float32 iterate is known to ~1e-7 relative: bound it from above
+        return self.bound.gap(objective * (1.0 + 1e-6)), objective
+
+    def _certificate_due(self, count: int) -> bool:
+        """Whether to test the certificate after iteration ``count``: geometrically spaced
+        tests, sooner when the last two predict the goal within reach (each test costs a few
+        passes over the rows of the dual points)."""
+        return self.certifying and count >= self._next_check
+
+    def _plan_next_check(self, count: int, gap: float, goal: float) -> None:
+        self._checks.append((count, gap, goal))
+        low, high = (max(count + 1, int(math.ceil(count * f))) for f in self._GROWTH)
+        step = high
+        if len(self._checks) >= 2 and gap > goal > 0:
+            (k0, g0, _), (k1, g1, _) = self._checks[-2:]
+            if 0 < g1 < g0:  # log-linear decay of the gap: where it meets the goal
+                rate = (math.log(g0) - math.log(g1)) / (k1 - k0)
+                step = int(math.ceil(k1 + (math.log(g1) - math.log(goal)) / rate))
+        self._next_check = min(max(step, low), high)
 
     @property
     def iterations(self) -> int:
@@ -595,12 +656,21 @@ class RunMonitor:
         check_kkt = s.kkt_tol > 0 and count % getattr(s, "kkt_every", 1) == 0
         if s.record_kkt or check_kkt:
             entry["kkt_residual"] = state.subproblem.problem.kkt_residual(state.x)
+        certified = False
+        if self._certificate_due(count) and state.halt != "non_finite":
+            gap, objective = self.certify(state)
+            goal = self.goal(objective)
+            entry["gap_bound"] = gap
+            certified = gap <= goal
+            self._plan_next_check(count, gap, goal)
         self.history.append(entry)
         stop_requested = False
         if self.callback is not None:
             stop_requested = bool(self.callback(CallbackInfo(entry, state)))
         if state.halt == "non_finite":
             return "non_finite"
+        if certified:
+            return CERTIFIED
         if state.change < s.tol:
             return "tol"
         if check_kkt and entry["kkt_residual"] < s.kkt_tol:
@@ -623,16 +693,33 @@ class RunMonitor:
         """
         x = state.full_x()
         objective, kkt = state.final_evaluation()
+        info = dict(info or {})
+        if self.certifying:
+            info["certificate"] = self._certificate(state, objective, stop_reason)
         wall = self.elapsed()
         name = self.solver.name
         logger.info("%s: %d iterations, stop=%s, objective=%.6g, kkt=%.3g, %.3f s", name,
                     self.iterations, stop_reason, objective, kkt, wall)
         return SolverResult(
-            x=x, iterations=self.iterations, converged=stop_reason == "tol",
+            x=x, iterations=self.iterations, converged=stop_reason in ("tol", CERTIFIED),
             stop_reason=stop_reason, history=self.history, kkt_residual=kkt,
             objective=objective, method=name, wall_time_s=wall, state=state,
-            info=dict(info or {}),
+            info=info,
         )
+
+    def _certificate(self, state: IterateState, objective: float, stop_reason: str) -> dict:
+        """What the run proved of its final iterate: the best lower bound on the optimum, the
+        gap ``objective - lower``, the goal and whether it was met. A run stopped otherwise than
+        by its certificate is tested once more here, on its final iterate."""
+        last = self.history[-1] if self.history else {}
+        if stop_reason == CERTIFIED and "gap_bound" in last:
+            gap = self.bound.gap(objective * (1.0 + 1e-6))
+        else:
+            gap = self.certify(state, objective)[0]
+        goal = self.goal(objective)
+        return {"lower_bound": self.bound.lower, "gap_bound": gap, "objective": objective,
+                "goal": goal, "certified": bool(gap <= goal), "gap_rtol": self.solver.gap_rtol,
+                "gap_atol": self.solver.gap_atol, "dual_evaluations": self.bound.evaluations}
 
 
 @dataclass
@@ -650,6 +737,13 @@ class IterativeSolver:
     kkt_tol : float, optional
         Also stop when the projected-gradient residual (:meth:`Problem.kkt_residual`) falls
         below ``kkt_tol`` (default 0: off; evaluating it costs a product with ``P^T``).
+    gap_rtol, gap_atol : float, optional
+        The certified stop (default 0 and 0: off): stop as soon as a proven bound on
+        ``objective - min objective`` (:class:`~solvers.certificate.DualBound`) is at most
+        ``max(gap_rtol * objective, gap_atol)``, with ``stop_reason='certified'``; the result's
+        ``info['certificate']`` then holds the bound of the final iterate (whatever stopped the
+        run). ``gap_rtol = solvers.certificate.db_tolerance(0.1)`` proves a PSNR within 0.1 dB
+        of the optimum's.
     record_objective, record_kkt : bool, optional
         Record the objective (default True) and the projected-gradient residual (default
         False) of every iterate in the history.
@@ -675,11 +769,14 @@ class IterativeSolver:
     kkt_tol: float = 0.0
     record_objective: bool = True
     record_kkt: bool = False
+    gap_rtol: float = 0.0
+    gap_atol: float = 0.0
 
     #: Options that only steer a run (how long, what to record), not the iteration itself: a
     #: state made under other values of these may be continued.
     _RUN_OPTIONS: ClassVar[frozenset] = frozenset(
-        {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt"})
+        {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt", "gap_rtol",
+         "gap_atol"})
 
     def __post_init__(self):
         check_common_options(self)

@@ -88,6 +88,14 @@ class PGState(IterateState):
     def extras(self) -> dict:
         return {"restarts": self.restarts}
 
+    def dual_point(self) -> np.ndarray:
+        """``P x - r``: a read-only view of the plan's buffer while it holds this iterate (no
+        product), else :meth:`IterateState.dual_point`."""
+        plan = self.plan
+        if plan is not None and plan.generation == self.generation and self.residual is None:
+            return plan.view_residual()
+        return super().dual_point()
+
     def previous_residual(self) -> np.ndarray:
         """``P x_prev - r`` (:attr:`residual_prev`, computed once when the plan kept it)."""
         if self.residual_prev is None:

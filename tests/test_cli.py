@@ -38,7 +38,8 @@ def test_geometry_table_and_file(tmp_path):
     path = tmp_path / "g.toml"
     DisplayGeometry.prototype().replace(microlens_gap_mm=3.25).to_file(path)
     text = run("geometry", "--geometry", path).stdout
-    assert "published perceived resolution" in text and "deviation" in text
+    # the published figures are the prototype's: no deviation row for another geometry
+    assert "perceived_resolution" in text and "deviation" not in text
 
 
 @pytest.mark.parametrize("suffix", ["json", "csv", "png"])
@@ -107,6 +108,8 @@ def test_demo_runs_with_no_arguments_and_writes_results(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["against_panel"]["corrected"]["psnr_db"] > metrics["against_panel"]["defective"]["psnr_db"] + 3
     assert "conventional magnifier" in proc.stdout and "corrected" in proc.stdout
+    # hot and dead are whole pixels, only the stuck ones sub-pixels
+    assert re.search(r"\d+ hot and \d+ dead pixels, \d+ stuck sub-pixels", " ".join(proc.stderr.split()))
     # the per-iteration time is the solve's own; the one-time set-up is reported beside it
     line = re.search(r"(\d+) iterations in ([\d.]+) s \(([\d.]+) ms each\), after ([\d.]+) s of one-time "
                      r"kernel setup", " ".join(proc.stdout.split()))

@@ -91,7 +91,7 @@ def demo(
                                  density_multiplier=density_multiplier, seed=seed)
     counts = defects.counts()
     console.print(f"prototype {geometry.display_width_px} x {geometry.display_height_px}, image '{image}', "
-                  f"{density_multiplier:g}x class IV: {counts['type1']} hot, {counts['type2']} dead, "
+                  f"{density_multiplier:g}x class IV: {counts['type1']} hot and {counts['type2']} dead pixels, "
                   f"{counts['type3']} stuck sub-pixels")
     result = _run_correction(view, defects, geometry, solver="sart", iterations=iterations, target="panel",
                              headroom=headroom)
@@ -106,7 +106,7 @@ def geometry(
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
     """Print the geometry's derived quantities beside the published prototype figures."""
-    from ..optics import PUBLISHED_PERCEIVED_RESOLUTION
+    from ..optics import PUBLISHED_PERCEIVED_RESOLUTION, DisplayGeometry
 
     geom = load_geometry(geometry_file)
     derived = geom.derived()
@@ -124,8 +124,9 @@ def geometry(
     for key, value in derived.items():
         text = " x ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else f"{value:.4g}"
         table.add_row(key, text)
-    table.add_row("published perceived resolution", f"{published[0]} x {published[1]}")
-    table.add_row("deviation from published", f"{deviation[0]:+.1f} % x {deviation[1]:+.1f} %")
+    if geom == DisplayGeometry.prototype():  # the published figures are the prototype's
+        table.add_row("published perceived resolution", f"{published[0]} x {published[1]}")
+        table.add_row("deviation from published", f"{deviation[0]:+.1f} % x {deviation[1]:+.1f} %")
     out.print(table)
 
 

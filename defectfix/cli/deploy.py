@@ -188,15 +188,15 @@ def register(app: typer.Typer) -> None:
         columns = ["frame", "resample_ms", "sart_ms", "total_ms"]
         if "psnr_corrected_db" in report.frames[0]:
             columns += ["psnr_uncorrected_db", "psnr_corrected_db"]
+        labels = {"sart_ms": f"{report.correction_step} ms"}  # the compiled mode times compiled.onnx there
         for name in columns:
-            table.add_column(name.replace("_", " "), justify="right")
+            table.add_column(labels.get(name, name.replace("_", " ")), justify="right")
         for row in report.frames:
             table.add_row(*(str(row[c]) if c == "frame" else f"{row[c]:.2f}" for c in columns))
         out.print(table)
         out.print(f"{summary['fps']:.1f} frames per second (mean {summary['total_ms']:.1f} ms: "
-                      f"resample {summary['resample_ms']:.1f} ms, "
-                      f"{'compiled' if report.mode == 'compiled' else 'SART'} {summary['sart_ms']:.1f} ms; "
-                      "first frame left out)")
+                  f"resample {summary['resample_ms']:.1f} ms, {report.correction_step} {summary['sart_ms']:.1f} ms; "
+                  "first frame left out)")
 
 
 def _tracked_runtime(bundle_dir, frames, gaze, *, antialias, warm_start, max_frames, measure, out_dir,

@@ -298,7 +298,8 @@ class RuntimeReport:
     ----------
     frames : list of dict
         'frame', 'resample_ms', 'sart_ms', 'total_ms', and with measuring 'psnr_uncorrected_db'
-        and 'psnr_corrected_db'.
+        and 'psnr_corrected_db'. 'sart_ms' is the correction step's time: ``sart.onnx``, or in
+        the compiled mode ``compiled.onnx`` (see :attr:`correction_step`).
     iterations : int
         SART iterations per frame (the model's; after the compiled step in the compiled mode).
     antialias, warm_start : str
@@ -311,6 +312,11 @@ class RuntimeReport:
     antialias: str
     warm_start: str
     mode: str = "sart"
+
+    @property
+    def correction_step(self) -> str:
+        """What the 'sart_ms' time measured, for people: 'SART' or 'compiled' (correction)."""
+        return "compiled" if self.mode == "compiled" else "SART"
 
     def summary(self) -> dict:
         """Mean times and frames per second (the first frame, which warms up, left out when
