@@ -257,7 +257,6 @@ def run_accuracy(out_dir, config: AccuracyConfig | None = None, *, progress=None
 
     from ..defects import DefectMap
     from ..images import test_image
-    from ..optics import DisplayGeometry
     from ..pipeline import magnifier_view
     from ..projection import ideal_retina
     from ..pupils import projection_for
@@ -265,11 +264,7 @@ def run_accuracy(out_dir, config: AccuracyConfig | None = None, *, progress=None
 
     config = config or AccuracyConfig()
     begin = time.perf_counter()
-    geometry = DisplayGeometry.prototype()
-    if config.panel is not None:
-        width, height = config.panel
-        geometry = geometry.replace(display_width_px=int(width), display_height_px=int(height),
-                                    name=f"prototype optics, {width} x {height} panel")
+    geometry = _geometry(config)
     names = list(config.solvers or [n for n in solvers.available() if n != "reference"])
     projection = projection_for(geometry)
     aspect = geometry.display_width_mm / geometry.display_height_mm
@@ -309,7 +304,7 @@ def run_accuracy(out_dir, config: AccuracyConfig | None = None, *, progress=None
                 if progress:
                     progress(f"{image} {density} seed {seed}: reference "
                              f"{ref_row['psnr_panel_db']:.2f} dB; " + ", ".join(
-                                 f"{r['solver']} {r['psnr_gap_capped_db']:+.3f} dB"
+                                 f"{r['solver']} {r['psnr_panel_db']:.2f} dB"
                                  for r in rows[-len(names):]))
     seconds = time.perf_counter() - begin
     out_dir = Path(out_dir)
@@ -432,6 +427,17 @@ def _write_trace(path: Path, traces) -> None:
                 })
 
 
+def _geometry(config: AccuracyConfig):
+    """The prototype, or its optics on the config's smaller panel (the markdown adds the size)."""
+    from ..optics import DisplayGeometry
+
+    geometry = DisplayGeometry.prototype()
+    if config.panel is None:
+        return geometry
+    width, height = config.panel
+    return geometry.replace(display_width_px=int(width), display_height_px=int(height), name="prototype optics")
+
+
 def _median(values):
     values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
     return float(np.median(values)) if values else None
@@ -439,6 +445,17 @@ def _median(values):
 
 def _cell(value, spec="{:.3g}", none="-"):
     return none if value is None else spec.format(value)
+
+
+def _gap_cell(rows, ceiling: float) -> str:
+    """The table's gap to the reference: median / max of the capped gaps, and where the cap hid
+    a gap (both PSNRs above it), the uncapped median beside it, so +0.000 does not read as equal."""
+    gaps = [r["psnr_gap_capped_db"] for r in rows]
+    cell = f"{_cell(_median(gaps), '{:+.3f}')} / {_cell(max(gaps), '{:+.3f}')}"
+    raw = [r["psnr_gap_db"] for r in rows]
+    if any(abs(a - b) > 5e-4 for a, b in zip(raw, gaps) if not math.isnan(a)):
+        cell += f" (uncapped {_cell(_median(raw), '{:+.1f}')}: above {ceiling:g} dB no 8-bit panel differs)"
+    return cell
 
 
 def _markdown(rows, config, names, geometry, projection, warmup, seconds) -> str:
@@ -471,8 +488,9 @@ def _markdown(rows, config, names, geometry, projection, warmup, seconds) -> str
         "(negative: below the reference; SART minimises a weighted objective). Iteration 0 is "
         "the defective start.",
         "",
-        "| density | solver | PSNR vs panel (dB) | gap to ref (dB), median / max | SSIM vs panel "
-        "| PSNR vs ideal (dB) | SSIM vs ideal | within 0.1 dB | iterations to 0.1 dB "
+        f"| density | solver | PSNR vs panel (dB) | gap to ref (dB, PSNRs capped at {ceiling:g}), median / max "
+        f"| SSIM vs panel | PSNR vs ideal (dB) | SSIM vs ideal | within 0.1 dB (capped at {ceiling:g}) "
+        "| iterations to 0.1 dB "
         "| seconds to 0.1 dB | objective gap left | KKT residual | iterations, seconds |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -503,10 +521,9 @@ def _markdown(rows, config, names, geometry, projection, warmup, seconds) -> str
             if not mine:
                 continue
             within = [r for r in mine if r["iterations_to_0p1db"] is not None]
-            gaps = [r["psnr_gap_capped_db"] for r in mine]
             lines.append(
                 f"| {density} | {name} | {_cell(_median([r['psnr_panel_db'] for r in mine]), '{:.3f}')} "
-                f"| {_cell(_median(gaps), '{:+.3f}')} / {_cell(max(gaps), '{:+.3f}')} "
+                f"| {_gap_cell(mine, ceiling)} "
                 f"| {_cell(_median([r['ssim_panel'] for r in mine]), '{:.5f}')} "
                 f"| {_cell(_median([r['psnr_ideal_db'] for r in mine]), '{:.3f}')} "
                 f"| {_cell(_median([r['ssim_ideal'] for r in mine]), '{:.5f}')} "

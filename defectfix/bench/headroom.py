@@ -81,8 +81,9 @@ def _bound_shares(corrected, m0, free) -> dict:
 def _recommendation(rows) -> list[str]:
     """Per density: the headroom with the largest mean gain over the images, and whether it pays.
 
-    A headroom pays when it adds at least ``_WORTH_DB`` to the gain of H = 0; the smallest H
-    within 0.05 dB of the best gain is named (brightness is the price).
+    A headroom pays when it adds at least ``_WORTH_DB`` to the gain of H = 0; then the smallest H
+    within 0.05 dB of the best gain is named (brightness is the price), else the H of the best
+    gain, with that gain.
     """
     lines = []
     for density in dict.fromkeys(r["density"] for r in rows):
@@ -101,10 +102,11 @@ def _recommendation(rows) -> list[str]:
         largest = max(mean_gain)
         if best - base >= _WORTH_DB:
             verdict = f"H = {choice:g} % adds {mean_gain[choice] - base:+.2f} dB for {choice:g} % of peak brightness"
-        else:
-            verdict = (f"no headroom adds {_WORTH_DB} dB (best: H = {choice:g} %, {best - base:+.2f} dB): keep H = 0, "
-                       "full brightness")
-        if choice < largest and mean_gain[largest] < best:
+        else:  # name the headroom that gained most, with its own gain
+            choice = max(mean_gain, key=mean_gain.get)
+            verdict = (f"no headroom adds {_WORTH_DB:g} dB or more (the most: {best - base:+.2f} dB, at H = {choice:g} %): "
+                       "keep H = 0, full brightness")
+        if choice < largest and mean_gain[largest] < mean_gain[choice]:
             verdict += (f"; beyond H = {choice:g} % the gain falls ({mean_gain[largest] - base:+.2f} dB at "
                         f"{largest:g} %), likely because hot sub-pixels stand out more on dimmed content (the share "
                         "left at 0 rises with H)")
