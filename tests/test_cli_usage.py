@@ -3,8 +3,8 @@
 Usage errors (a value of the wrong type or out of range, an unknown choice, option or command, a
 missing option or argument) are raised by click's parser, which typer bundles a copy of since
 0.2x; older typer raises ``click``'s own classes. The entry point must turn either into one line,
-so the same cases also run against the newest typer and rich that pyproject allows, installed
-into a temporary folder in front of the tested set.
+so the same cases also run against the newest and the oldest typer and rich that pyproject
+allows, installed into a temporary folder in front of the tested set.
 """
 
 import os
@@ -43,8 +43,8 @@ USAGE_ERRORS = [
     (["nosuch"], "nosuch"),
 ]
 
-# a few kinds of parser error, for the run against the newest typer
-NEWEST_CASES = [USAGE_ERRORS[i] for i in (0, 3, 6, 10, 15, 17, 19)] + [(["correct", "--bogus"], "--bogus")]
+# a few kinds of parser error, for the runs against the newest and oldest typer
+RANGE_CASES = [USAGE_ERRORS[i] for i in (0, 3, 6, 10, 15, 17, 19)] + [(["correct", "--bogus"], "--bogus")]
 
 
 def _leaf_commands():
@@ -116,17 +116,24 @@ def test_a_group_without_a_command_shows_its_help_and_exits_0(args):
     assert "Usage:" in proc.stdout and proc.stderr == ""
 
 
-def _allowed(name):
-    """The requirement string pyproject gives ``name`` (e.g. 'typer>=0.12')."""
+def _requirement(name, which):
+    """``name``'s requirement for the newest ('typer>=0.15.4', as pyproject gives it) or the oldest
+    ('typer==0.15.4', its lower bound) version pyproject allows."""
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    return next(d for d in dependencies if re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0] == name)
+    spec = next(d for d in dependencies if re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0] == name)
+    if which == "newest":
+        return spec
+    lower = re.search(r">=\s*([\w.]+)", spec)
+    assert lower, f"pyproject gives {name} no lower bound: {spec}"
+    return f"{name}=={lower[1]}"
 
 
-@pytest.fixture(scope="module")
-def newest_cli_packages(tmp_path_factory):
-    """A folder with the newest typer and rich pyproject allows (and their dependencies)."""
-    target = tmp_path_factory.mktemp("newest")
-    requirements = [_allowed("typer"), _allowed("rich")]
+@pytest.fixture(scope="module", params=["newest", "oldest"])
+def cli_packages(request, tmp_path_factory):
+    """A folder with the newest (or oldest) typer and rich pyproject allows, and what pip adds for
+    them (click for older typer)."""
+    target = tmp_path_factory.mktemp(request.param)
+    requirements = [_requirement("typer", request.param), _requirement("rich", request.param)]
     proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
                            "--no-input", "--target", str(target), *requirements],
                           capture_output=True, text=True, timeout=180)
@@ -136,19 +143,24 @@ def newest_cli_packages(tmp_path_factory):
     return target
 
 
-def test_usage_errors_with_the_newest_typer_pyproject_allows(newest_cli_packages, tmp_path):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(newest_cli_packages), str(ROOT)]), "COLUMNS": "200"}
-    installed = next(newest_cli_packages.glob("typer-*.dist-info")).name.removesuffix(".dist-info").split("-")[1]
-    check = ("import sys, typer, defectfix.cli.app; print(typer.__version__, typer.__file__); "
-             "print('click' in sys.modules)")
-    version, where, click_loaded = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True,
-                                                  env=env, check=True, timeout=120).stdout.split()
-    assert version == installed and where.startswith(str(newest_cli_packages)), (version, where)
-    assert click_loaded == "False", "the CLI imports click, which newer typer does not install"
-    for args, message in NEWEST_CASES:
+def test_usage_errors_with_the_newest_and_oldest_typer_pyproject_allows(cli_packages, tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(cli_packages), str(ROOT)]), "COLUMNS": "200"}
+    installed = next(cli_packages.glob("typer-*.dist-info")).name.removesuffix(".dist-info").split("-")[1]
+    check = "import typer, defectfix.cli.app; print(typer.__version__, typer.__file__)"
+    version, where = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True,
+                                    env=env, check=True, timeout=120).stdout.split()
+    assert version == installed and where.startswith(str(cli_packages)), (version, where)
+    for args, message in RANGE_CASES:
         proc = subprocess.run([sys.executable, "-m", "defectfix", *args], capture_output=True, text=True,
                               cwd=tmp_path, env=env, timeout=120)
         _assert_one_line(proc, message)
     proc = subprocess.run([sys.executable, "-m", "defectfix", "defects"], capture_output=True, text=True,
                           env=env, timeout=120)
     assert proc.returncode == 0 and "Usage:" in proc.stdout and proc.stderr == "", proc.stderr
+
+
+def test_the_cli_does_not_import_click():
+    # newer typer bundles its own copy of click and does not install click
+    check = "import sys, defectfix.cli.app; print('click' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True,
+                          timeout=120).stdout.strip() == "False"
