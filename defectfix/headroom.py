@@ -7,11 +7,11 @@ leaves every pixel a margin H to rise into, at the cost of a panel a fraction H 
 factory knob. The defects keep their stuck values (a hot pixel still shows 1, so on dimmed
 content it stands out a little more).
 
-``H = 0`` changes nothing: :func:`correct_with_headroom` then calls
-:func:`defectfix.pipeline.correct_panel` with exactly the caller's arguments, so results are
-bit-identical to today's. Metrics of a dimmed correction are against the dimmed defect-free
-panel (what the factory chose to show); the PSNR *gain* over the uncorrected panel does not
-depend on that choice of reference brightness.
+H is a field of the correction's spec (:attr:`defectfix.spec.CorrectionSpec.headroom`);
+:func:`defectfix.pipeline.correct_panel` dims the view and the resampled panel with
+:func:`apply_headroom` before the solve, and ``H = 0`` changes nothing. Metrics of a dimmed
+correction are against the dimmed defect-free panel (what the factory chose to show); the PSNR
+*gain* over the uncorrected panel does not depend on that choice of reference brightness.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import DefectfixError
 
-__all__ = ["validate_headroom", "apply_headroom", "correct_with_headroom", "MAX_HEADROOM"]
+__all__ = ["validate_headroom", "apply_headroom", "MAX_HEADROOM"]
 
 # More than half the brightness given up is not a display any more; a typo (5 for 5 %) is caught.
 MAX_HEADROOM = 0.5
@@ -69,53 +69,3 @@ def apply_headroom(image, headroom: float) -> np.ndarray:
     if value == 0.0:
         return image
     return image * np.float32(1.0 - value)
-
-
-def correct_with_headroom(view, defects, geometry=None, *, headroom: float = 0.0, panel=None, antialias: bool = True,
-                          **options):
-    """:func:`defectfix.pipeline.correct_panel` on content dimmed into ``[0, 1 - H]``.
-
-    Parameters
-    ----------
-    view : array_like, shape (H_v, W_v, 3)
-    defects : DefectMap
-    geometry : DisplayGeometry, optional
-    headroom : float
-        H in ``[0, MAX_HEADROOM]``; 0 reproduces ``correct_panel`` bit for bit.
-    panel : ndarray, shape (H, W, 3), optional
-        The resampled (undimmed) view, as ``correct_panel``'s ``panel=``; resampled here otherwise.
-    antialias : bool
-    **options
-        Every other keyword of ``correct_panel`` (projection, solver, iterations, target, ...).
-
-    Returns
-    -------
-    CorrectionResult
-        Its ``panel`` is the dimmed m0, and ``metrics['headroom']`` records
-        ``{'fraction': H, 'peak': 1 - H}``.
-
-    Notes
-    -----
-    The view is dimmed too, so ``target='ideal'`` aims at the dimmed ideal retina. Resampling
-    (eq. S.1, S.2) is linear, so dimming the resampled panel equals resampling the dimmed view up
-    to float rounding; the panel is dimmed after resampling so the solver sees exactly
-    ``(1 - H) m0``.
-    """
-    from .pipeline import correct_panel
-
-    value = validate_headroom(headroom)
-    if value == 0.0:
-        result = correct_panel(view, defects, geometry, panel=panel, antialias=antialias, **options)
-    else:
-        from .optics import DisplayGeometry
-        from .resample import resample_view
-        from .texture import as_image
-
-        geometry = geometry or DisplayGeometry.prototype()
-        view = as_image(view, name="view")
-        if panel is None:
-            panel = resample_view(view, geometry, antialias=antialias)
-        result = correct_panel(apply_headroom(view, value), defects, geometry, panel=apply_headroom(panel, value),
-                               antialias=antialias, **options)
-    result.metrics["headroom"] = {"fraction": value, "peak": 1.0 - value}
-    return result

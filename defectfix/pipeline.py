@@ -17,11 +17,13 @@ from solvers.kernels import fast_operator
 
 from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
+from .headroom import apply_headroom
 from .metrics import ImageQuality, ReferenceImage, RetinalComparison, RetinalMetrics, compare
 from .optics import DisplayGeometry
 from .projection import EyeboxProjection, Projection, ideal_retina
 from .pupils import projection_for
 from .resample import resample_view
+from .spec import CorrectionSpec
 from .texture import as_image
 
 __all__ = [
@@ -36,16 +38,14 @@ __all__ = [
     "magnifier_state",
     "prime_magnifier",
     "solver_operator",
-    "check_solver",
-    "check_target",
-    "TARGETS",
+    "lit_rows",
+    "lit_operator",
 ]
 
-TARGETS = ("panel", "ideal")
-
-# Solver operators per projection object, dropped when the projection is collected. Keyed by
-# id() because a Projection (a frozen dataclass holding a sparse matrix) is not hashable.
+# Solver operators (all rows, and the lit rows) per projection object, dropped when the
+# projection is collected (:func:`_per_projection`).
 _OPERATORS: dict = {}
+_LIT_OPERATORS: dict = {}
 _OPERATORS_LOCK = threading.Lock()
 
 # The conventional magnifier's clean view and its SSIM statistics per (view content, panel
@@ -62,12 +62,31 @@ _VIEW_REFERENCES_LOCK = threading.Lock()
 _VIEW_REFERENCES_PER_PROJECTION = 4
 
 
+def _per_projection(cache: dict, projection, build):
+    """``build()`` made once per projection object and kept in ``cache`` while it lives (keyed
+    by id(): a Projection, a frozen dataclass holding a sparse matrix, is not hashable)."""
+    key = id(projection)
+    with _OPERATORS_LOCK:
+        entry = cache.get(key)
+        if entry is not None and entry[0]() is projection:
+            return entry[1]
+    value = build()  # outside the lock: may take a while
+    with _OPERATORS_LOCK:
+        entry = cache.get(key)
+        if entry is not None and entry[0]() is projection:
+            return entry[1]  # another thread made it first: keep one per projection
+        cache[key] = (weakref.ref(projection), value)
+        weakref.finalize(projection, cache.pop, key, None)
+    return value
+
+
 def solver_operator(projection):
     """The fast solvers operator of a projection's P, made once per projection object.
 
     Its transpose, column compaction and SART weights are then computed once and reused by
-    every solve on that projection (a batch, the service's workers). The optics layer knows
-    nothing of solvers; this is where P meets them.
+    every solve on that projection (tracking, compiled corrections). The optics layer knows
+    nothing of solvers; this is where P meets them. :func:`correct_panel` solves on
+    :func:`lit_operator` instead, the rows its metrics measure.
 
     Parameters
     ----------
@@ -80,34 +99,69 @@ def solver_operator(projection):
         the fastest product backend installed (the native OpenMP kernel, else torch, else scipy;
         ``SOLVERS_BACKEND`` picks one).
     """
-    key = id(projection)
-    with _OPERATORS_LOCK:
-        entry = _OPERATORS.get(key)
-        if entry is not None and entry[0]() is projection:
-            return entry[1]
-    operator = fast_operator(projection.matrix)  # outside the lock: may take a while
-    with _OPERATORS_LOCK:
-        entry = _OPERATORS.get(key)
-        if entry is not None and entry[0]() is projection:
-            return entry[1]  # another thread made it first: keep one operator per projection
-        _OPERATORS[key] = (weakref.ref(projection), operator)
-        weakref.finalize(projection, _OPERATORS.pop, key, None)
-    return operator
+    return _per_projection(_OPERATORS, projection, lambda: fast_operator(projection.matrix))
 
 
-def check_solver(name: str) -> str:
-    """``name`` if it is a registered solver, else a DefectfixError naming the available ones."""
-    available = solvers.available()
-    if name not in available:
-        raise DefectfixError(f"unknown solver {name!r}; available: {', '.join(available)}")
-    return name
+@dataclass(frozen=True, eq=False)
+class LitOperator:
+    """P on the rows every metric measures: the lit region of each pupil (:func:`lit_region`).
+
+    Attributes
+    ----------
+    operator : solvers operator
+        :func:`solvers.fast_operator` of ``projection.matrix[rows]``.
+    rows : ndarray of int64
+        Rows of ``projection.matrix`` kept, in order (read-only).
+    weighted_entries : float
+        ``sum_k w_k |lit_k| C`` over the pupils (weights ``w_k`` of a stacked eye box, 1 for one
+        pupil; C = 3): the objective ``0.5 ||P_lit m - r||^2`` is ``weighted_entries / 2`` times
+        the weighted mean squared error of the lit retinal images.
+    pupils : int
+        Pupils of the projection.
+    """
+
+    operator: object
+    rows: np.ndarray
+    weighted_entries: float
+    pupils: int = 1
 
 
-def check_target(name: str) -> str:
-    """``name`` if it is one of :data:`TARGETS`, else a DefectfixError."""
-    if name not in TARGETS:
-        raise DefectfixError(f"target must be one of {TARGETS}, got {name!r}")
-    return name
+def lit_rows(projection) -> np.ndarray:
+    """Rows of ``projection.matrix`` inside each pupil's lit region, int64, in order."""
+    blocks = _pupil_blocks(projection)
+    rows = []
+    for k, block in enumerate(blocks):
+        grid = np.zeros(block.retina_shape, dtype=bool)
+        grid[lit_region(block)] = True
+        rows.append(np.flatnonzero(grid) + k * grid.size)
+    return np.concatenate(rows).astype(np.int64)
+
+
+def lit_operator(projection) -> LitOperator:
+    """The :class:`LitOperator` of a projection, made once per projection object.
+
+    Solving on these rows makes the solve's objective exactly what the reported PSNR measures
+    (the lit region against the target), so the certificate of the solve is a certificate of
+    that PSNR. A copy of the lit rows of P (and its transpose): for one pupil half of P's rows.
+    """
+
+    def build():
+        rows = lit_rows(projection)
+        rows.flags.writeable = False
+        matrix = sp.csr_array(projection.matrix[rows])
+        blocks = _pupil_blocks(projection)
+        weights = np.asarray(getattr(projection, "weights", np.ones(len(blocks))), dtype=np.float64)
+        sizes = [int(np.prod([s.stop - s.start for s in _as_stops(lit_region(b), b.retina_shape)]))
+                 for b in blocks]
+        entries = float(np.dot(weights, sizes)) * 3
+        return LitOperator(fast_operator(matrix), rows, entries, len(blocks))
+
+    return _per_projection(_LIT_OPERATORS, projection, build)
+
+
+def _as_stops(region, shape) -> tuple[slice, slice]:
+    """``region`` (slices, possibly open) with explicit starts and stops for ``shape``."""
+    return tuple(slice(*s.indices(n)[:2]) for s, n in zip(region, shape))
 
 
 @dataclass
@@ -284,32 +338,79 @@ def centre_pupil(projection):
     return blocks[int(np.argmin([np.hypot(*b.sampling.pupil_offset_mm) for b in blocks]))]
 
 
-def _solve(projection, goal, mask, values, x0, free, *, solver, iterations, tol, callback, options):
-    """Solve eq. S.4; with ``free`` (H, W) only those pixels are variables (the rest keep x0)."""
+def _solve(lit: LitOperator, goal, mask, values, x0, free, spec: CorrectionSpec, callback):
+    """Solve eq. S.4 on the lit rows; with ``free`` (H, W) only those pixels are variables (the
+    rest keep x0). Returns the solver's result, the corrected panel and the problem solved."""
     H, W = mask.shape[:2]
     x0 = x0.reshape(H * W, 3)
     if free is None:
-        operator, columns = solver_operator(projection), None
+        operator, columns = lit.operator, None
         # no copies of the target (shared by every panel of a view) or of the mask: this call
         # changes neither while the problem lives (57 MiB of target on a 25-pupil eye box)
         problem = solvers.Problem(operator, goal, mask.reshape(H * W, 3), values.reshape(H * W, 3),
                                   copy=False)
     else:
         columns = np.flatnonzero(free)
-        matrix = projection.matrix
+        matrix = lit.operator.matrix
         fixed_part = x0.copy()
         fixed_part[columns] = 0.0
         operator = fast_operator(sp.csr_array(matrix[:, columns]))
         problem = solvers.Problem(operator, goal - matrix @ fixed_part, mask.reshape(H * W, 3)[columns],
                                   values.reshape(H * W, 3)[columns])
-    result = solvers.solve(problem, method=solver, x0=x0 if columns is None else x0[columns],
-                           max_iter=iterations, tol=tol, callback=callback, **options)
+    options = {**spec.stop.solver_options(lit.weighted_entries), **spec.solver_options}
+    result = solvers.solve(problem, method=spec.solver, x0=x0 if columns is None else x0[columns],
+                           callback=callback, **options)
     x = np.asarray(result.x, dtype=np.float32)
     if columns is not None:
         full = x0.copy()
         full[columns] = x
         x = full
-    return result, x.reshape(H, W, 3)
+    return result, x.reshape(H, W, 3), problem
+
+
+#: What a solve's stop reason says in a report.
+_STOPPED_BY = {"certified": "certificate", "max_iter": "iteration cap", "tol": "relative change",
+               "callback": "callback", "stalled": "stalled", "non_finite": "non-finite update"}
+
+
+def certificate_metrics(result, problem, lit: LitOperator, spec: CorrectionSpec) -> dict:
+    """The certificate of a correction's solve, as ``metrics.json`` reports it.
+
+    ``within_db``: the proven distance of the objective's PSNR (the lit region against the
+    target, weighted over the pupils) from the best any panel reaches, ``10 log10(f / lower)``;
+    ``rms_levels``: the proven RMS distance of the lit retinal image(s) from the optimum's, in
+    8-bit levels, ``255 sqrt(2 (f - lower) / n)``. A solve that did not test its certificate (a
+    fixed count, a solver outside the shared loop) is bounded here once, from its final
+    residual. None where nothing could be proven (a zero lower bound).
+    """
+    from solvers.certificate import DualBound
+
+    info = result.info.get("certificate") if isinstance(result.info, dict) else None
+    if info is None:
+        bound = DualBound(problem)
+        x = np.asarray(result.x, dtype=np.float32)
+        objective = problem.objective(x)
+        bound.update(problem.residual(x), thorough=True)
+        info = {"lower_bound": bound.lower, "gap_bound": bound.gap(objective * (1.0 + 1e-6)),
+                "objective": objective, "certified": False}
+    objective, lower, gap = (float(info[k]) for k in ("objective", "lower_bound", "gap_bound"))
+    entries = lit.weighted_entries
+    within_db = 10.0 * np.log10(objective / lower) if lower > 0 and objective > 0 else None
+    if objective <= 0.0:
+        within_db = 0.0
+    psnr = 10.0 * np.log10(entries / (2.0 * objective)) if objective > 0 else None
+    return {
+        "rule": spec.stop.describe(),
+        "certified": bool(info["certified"]),
+        "stopped_by": _STOPPED_BY.get(result.stop_reason, result.stop_reason),
+        "within_db": None if within_db is None else float(within_db),
+        "rms_levels": float(255.0 * np.sqrt(2.0 * gap / entries)),
+        "objective_psnr_db": None if psnr is None else float(psnr),
+        "best_psnr_db_at_most": None if psnr is None or within_db is None else float(psnr + within_db),
+        "objective": objective,
+        "lower_bound": lower,
+        "region": "the lit region" + (" of every pupil, pupil-weighted" if lit.pupils > 1 else ""),
+    }
 
 
 @dataclass(frozen=True, eq=False)
@@ -386,7 +487,7 @@ def pupil_metrics(view, geometry, projection: Projection, panels: dict, *, refer
 @dataclass(frozen=True, eq=False)
 class _ViewReference:
     """What every correction of one view through one P shares: per pupil a
-    :class:`_PupilReference`, the target P m0 (read-only) and the magnifier's clean view's
+    :class:`_PupilReference`, the target P m0 on the lit rows (read-only) and the magnifier's clean view's
     :class:`~defectfix.metrics.ReferenceImage`. ``view``, ``panel`` and ``geometry_key`` are
     what it was made from (private read-only copies): it serves only equal inputs."""
 
@@ -404,7 +505,7 @@ class _ViewReference:
                 and np.array_equal(self.panel, panel))
 
 
-def _view_reference(view: np.ndarray, geometry, projection, panel: np.ndarray) -> _ViewReference:
+def _view_reference(view: np.ndarray, geometry, projection, panel: np.ndarray, lit: LitOperator) -> _ViewReference:
     """The :class:`_ViewReference` of (view, m0, geometry) for ``projection``: made on first use,
     then kept while the projection lives (a few views each, most recently used kept)."""
     key, geometry_key = id(projection), geometry.key()
@@ -420,7 +521,7 @@ def _view_reference(view: np.ndarray, geometry, projection, panel: np.ndarray) -
         array.flags.writeable = False
     H, W = panel.shape[:2]
     pupils = tuple(_pupil_reference(view_copy, geometry, block, panel_copy) for block in _pupil_blocks(projection))
-    target = projection.matrix @ panel_copy.reshape(H * W, 3)
+    target = lit.operator.matrix @ panel_copy.reshape(H * W, 3)  # P m0 on the lit rows
     target.flags.writeable = False
     reference = _ViewReference(geometry_key, view_copy, panel_copy, pupils, target,
                                _magnifier_reference(view_copy, H, W)[1])
@@ -459,18 +560,11 @@ def correct_panel(
     view,
     defects: DefectMap,
     geometry: DisplayGeometry | None = None,
+    spec: CorrectionSpec | None = None,
     *,
     projection: Projection | EyeboxProjection | None = None,
-    solver: str = "sart",
-    iterations: int = 30,
-    tol: float = 1e-5,
-    target: str = "panel",
-    antialias: bool = True,
-    solver_options: dict | None = None,
-    callback=None,
-    projection_options: dict | None = None,
-    localize_radius_ei: float | None = None,
     panel: np.ndarray | None = None,
+    callback=None,
 ) -> CorrectionResult:
     """Correct one panel's defects (eq. S.4) for one pupil or a whole eye box.
 
@@ -482,39 +576,35 @@ def correct_panel(
         Must match the geometry's panel size.
     geometry : DisplayGeometry, optional
         Default the prototype.
+    spec : CorrectionSpec, optional
+        What to do (solver, stopping rule, target, pupils, headroom, localized radius); default
+        ``CorrectionSpec()``: POGM until its PSNR is proven within 0.1 dB of the optimum's (or
+        its retina within 0.1/255 RMS of the optimum's), for the eye-box centre.
     projection : Projection or EyeboxProjection, optional
-        A prebuilt P (reuse it across panels that share a geometry); built (or loaded from the
-        cache) for the centre pupil by :func:`defectfix.pupils.projection_for` with
-        ``projection_options`` otherwise (``pupil_offset_mm`` among them moves the pupil). An
+        A prebuilt P for ``spec.pupils`` (reuse it across panels that share a geometry); built
+        (or loaded from the cache) by :func:`defectfix.pupils.projection_for` otherwise. An
         :class:`EyeboxProjection` (P stacked over pupil positions) makes the correction eye-box
         robust: one panel for every pupil.
-    solver : str
-        A name from ``solvers.available()``.
-    iterations, tol : int, float
-        Solver stopping rule (maximum iterations, relative change).
-    target : {'panel', 'ideal'}
-        'panel' = P m0, what a defect-free panel shows the eye; 'ideal' = the view sampled on
-        the virtual screen along each retinal direction (eq. S.4's r; sharp whatever the
-        accommodation, see :func:`defectfix.projection.ideal_retina`).
-    antialias : bool
-        Prefilter the view (eq. S.2) before resampling.
-    solver_options : dict, optional
-        Extra hyperparameters for the solver (e.g. ``relaxation``).
+    panel : ndarray, shape (H, W, 3), optional
+        ``resample_view(view, geometry, antialias=spec.antialias)`` computed once by the caller,
+        for many panels shown the same view (a batch); resampled here when not given. Undimmed:
+        the spec's headroom is applied here.
     callback : callable, optional
         Passed to the solver (called after every iteration).
-    localize_radius_ei : float, optional
-        Localized correction: only pixels within this many elemental-image pitches of a defect
-        may change (the others keep m0 and leave the problem, so the solve is smaller).
-    panel : ndarray, shape (H, W, 3), optional
-        ``resample_view(view, geometry, antialias=antialias)`` computed once by the caller, for
-        many panels shown the same view (a batch); resampled here when not given.
 
     Returns
     -------
     CorrectionResult
+        ``metrics['certificate']`` (:func:`certificate_metrics`) says how far the result is
+        proven to be from the optimum and what stopped the solve; ``metrics['spec']`` is the spec.
 
     Notes
     -----
+    The solve's objective is the lit region of each pupil's retina against the target, the
+    region every metric uses, so its certificate is about the reported PSNR. With a headroom H
+    the view and the panel are dimmed into ``[0, 1 - H]`` before the solve and every metric is
+    against the dimmed references (:mod:`defectfix.headroom`).
+
     What does not depend on the defects is computed for the first panel of a view and kept
     while the projection object lives (a few views per P): the ideal and the defect-free
     retinal image of every pupil, the target P m0, the lit region, the reference statistics of
@@ -524,27 +614,28 @@ def correct_panel(
     freely. The metrics are the same as without it, bit for bit.
     """
     geometry = geometry or DisplayGeometry.prototype()
-    check_target(target)
-    check_solver(solver)
+    spec = spec if spec is not None else CorrectionSpec()
+    if not isinstance(spec, CorrectionSpec):
+        raise DefectfixError(f"spec must be a CorrectionSpec, got {type(spec).__name__}")
     _check_fits(defects, geometry)
     timings = {}
     start = time.perf_counter()
     view = as_image(view, name="view")
     if panel is None:
-        panel = resample_view(view, geometry, antialias=antialias)
+        panel = resample_view(view, geometry, antialias=spec.antialias)
     else:
         panel = np.asarray(panel, dtype=np.float32)
         expected = (geometry.display_height_px, geometry.display_width_px, 3)
         if panel.shape != expected:
             raise DefectfixError(f"panel must have shape {expected}, got {panel.shape}")
+    if spec.headroom:
+        # dimmed after resampling, so the solver sees exactly (1 - H) m0 (resampling is linear)
+        view, panel = apply_headroom(view, spec.headroom), apply_headroom(panel, spec.headroom)
     timings["resample"] = time.perf_counter() - start
 
     start = time.perf_counter()
     if projection is None:
-        options = dict(projection_options or {})
-        # the one builder of P for pupils; a pupil given the old way, as an offset, is one pupil
-        offset = options.pop("pupil_offset_mm", None)
-        projection = projection_for(geometry, "center" if offset is None else [offset], **options)
+        projection = projection_for(geometry, spec.pupils, **spec.projection_options)
     timings["projection"] = time.perf_counter() - start
     blocks = _pupil_blocks(projection)
 
@@ -552,26 +643,24 @@ def correct_panel(
     mask = defects.fixed_mask
     values = defects.fixed_values
     defective = defective_panel(defects, panel)
+    start = time.perf_counter()
+    lit = lit_operator(projection)  # built once per P (rows, transpose, compaction, weights)
+    timings["operator_setup"] = time.perf_counter() - start
     # what does not depend on the defects: made for this view's first panel, then reused
-    reference = _view_reference(view, geometry, projection, panel)
-    if target == "panel":
+    reference = _view_reference(view, geometry, projection, panel, lit)
+    if spec.target == "panel":
         goal = reference.panel_target
     else:
         ideals = [pupil.ideal for pupil in reference.pupils]
-        goal = projection.stack(ideals) if len(blocks) > 1 else ideals[0].reshape(-1, 3)
+        goal = (projection.stack(ideals) if len(blocks) > 1 else ideals[0].reshape(-1, 3))[lit.rows]
 
-    start = time.perf_counter()
     free = None
-    if localize_radius_ei is not None:
-        free = localized_pixels(defects, geometry, localize_radius_ei)
-    else:
-        solver_operator(projection)  # built once per P (transpose, compaction, weights): not per solve
-    timings["operator_setup"] = time.perf_counter() - start
+    if spec.localize_radius_ei is not None:
+        free = localized_pixels(defects, geometry, spec.localize_radius_ei)
     start = time.perf_counter()
-    result, corrected = _solve(projection, goal, mask, values, defective, free, solver=solver,
-                               iterations=iterations, tol=tol, callback=callback,
-                               options=solver_options or {})
+    result, corrected, problem = _solve(lit, goal, mask, values, defective, free, spec, callback)
     timings["solve"] = time.perf_counter() - start
+    certificate = certificate_metrics(result, problem, lit, spec)
 
     panels = {"defect_free": panel, "defective": defective, "corrected": corrected}
     per_pupil = tuple(pupil_metrics(view, geometry, block, panels, reference=pupil)
@@ -583,12 +672,14 @@ def correct_panel(
     magnifier = _magnifier_metrics(reference.magnifier, defects)
     centre_dict = seen.to_dict()
     metrics = {
-        "target": target,
+        "target": spec.target,
         **{k: centre_dict[k] for k in ("region", "against_panel", "against_ideal")},
         "magnifier": magnifier.to_dict(),
+        "certificate": certificate,
         "solver": {
-            "method": solver,
+            "method": spec.solver,
             "iterations": int(result.iterations),
+            "iteration_cap": spec.stop.max_iterations,
             "stop_reason": result.stop_reason,
             "seconds": timings["solve"],
             "operator_setup_seconds": timings["operator_setup"],
@@ -598,6 +689,7 @@ def correct_panel(
         },
         "projection": {
             "rows": int(projection.matrix.shape[0]),
+            "solved_rows": int(lit.rows.size),
             "columns": int(projection.matrix.shape[1]),
             "nnz": int(projection.matrix.nnz),
             "retina_shape": list(projection.retina_shape),
@@ -606,6 +698,8 @@ def correct_panel(
             "from_cache": projection.from_cache,
         },
         "defects": {**defects.counts(), "iso_class": defects.classify().iso_class},
+        "spec": spec.to_dict(),
+        "headroom": {"fraction": spec.headroom, "peak": 1.0 - spec.headroom},
     }
     if len(blocks) > 1:
         metrics["pupils"] = [m.to_dict() for m in per_pupil]

@@ -23,6 +23,8 @@ from defectfix.batch import (
 )
 from defectfix.defects import DefectMap
 from defectfix.errors import DefectfixError
+from spec_helpers import fixed_sart
+from defectfix.spec import CorrectionSpec
 
 ITERATIONS = 5
 GOOD_MAPS = 6
@@ -60,7 +62,7 @@ def views(lot):
 
 @pytest.fixture(scope="module")
 def settings(lot):
-    return BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS)
+    return BatchSettings(geometry=lot["geometry"], spec=fixed_sart(ITERATIONS))
 
 
 @pytest.fixture(scope="module")
@@ -197,7 +199,7 @@ def test_rerun_skips_everything_and_changed_settings_redo(reference, lot, views,
     strict = run_batch(lot["maps"], views, out, settings, backend="serial", rule=YieldRule(80.0))
     assert strict.counts["resumed"] == GOOD_MAPS and strict.yield_after == 0.0
     sources = [MapSource("panel0", lot["maps"] / "panel0.json")]
-    other = BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS + 1)
+    other = BatchSettings(geometry=lot["geometry"], spec=fixed_sart(ITERATIONS + 1))
     redo = run_batch(sources, views, tmp_path, other, backend="serial")
     assert redo.counts["ran"] == 1
     run_batch(sources, views, tmp_path, settings, backend="serial")
@@ -239,7 +241,8 @@ def _cli(*args):
 def test_killed_batch_resumes_to_the_same_result(reference, lot, views, settings, tmp_path):
     out = tmp_path / "out"
     command = _cli("batch", lot["maps"], "--image", lot["view_file"], "--geometry", lot["geometry_file"],
-                   "--iterations", ITERATIONS, "--workers", 1, "--out", out)
+                   "--solver", "sart", "--within-db", 0, "--within-rms", 0, "--iterations", ITERATIONS,
+                   "--workers", 1, "--out", out)
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                start_new_session=True)
     try:
@@ -278,13 +281,13 @@ def test_eye_box_robust_batch_solves_over_the_pupil_grid(lot, views, tmp_path):
     import json
 
     sources = [MapSource("panel0", lot["maps"] / "panel0.json")]
-    robust = BatchSettings(geometry=lot["geometry"], iterations=ITERATIONS, pupils="grid:2x2")
+    robust = BatchSettings(geometry=lot["geometry"], spec=fixed_sart(ITERATIONS, pupils="grid:2x2"))
     summary = run_batch(sources, views, tmp_path, robust, backend="serial")
     assert summary.counts["ran"] == 1
     metrics = json.loads((tmp_path / "panels/panel0/view/metrics.json").read_text())
     assert metrics["projection"]["pupils"] == 4 and len(metrics["pupils"]) == 4
     with pytest.raises(DefectfixError, match="grid"):
-        run_batch(sources, views, tmp_path / "bad", BatchSettings(geometry=lot["geometry"], pupils="grid:2x3"),
+        run_batch(sources, views, tmp_path / "bad", BatchSettings(geometry=lot["geometry"], spec=CorrectionSpec(pupils="grid:2x3")),
                   backend="serial")
 
 
@@ -292,13 +295,13 @@ def test_batch_settings_take_pupils_in_every_form_and_key_them_by_meaning(lot):
     from defectfix.errors import ProjectionError
     from defectfix.pupils import parse_pupils
 
-    grid = [BatchSettings(geometry=lot["geometry"], pupils=p) for p in ("grid:2x2", 4, parse_pupils("grid:2x2"))]
-    assert len({s.key_text() for s in grid}) == 1 and str(grid[0].pupils) == "grid:2x2"
-    points = [BatchSettings(geometry=lot["geometry"], pupils=p) for p in ("0.5,0;-0.5,0", [(0.5, 0), (-0.5, 0)])]
+    grid = [BatchSettings(geometry=lot["geometry"], spec=CorrectionSpec(pupils=p)) for p in ("grid:2x2", 4, parse_pupils("grid:2x2"))]
+    assert len({s.key_text() for s in grid}) == 1 and str(grid[0].spec.pupils) == "grid:2x2"
+    points = [BatchSettings(geometry=lot["geometry"], spec=CorrectionSpec(pupils=p)) for p in ("0.5,0;-0.5,0", [(0.5, 0), (-0.5, 0)])]
     assert points[0].key_text() == points[1].key_text() != grid[0].key_text()
     assert BatchSettings(geometry=lot["geometry"]).key_text() != grid[0].key_text()
     with pytest.raises(ProjectionError):
-        BatchSettings(geometry=lot["geometry"], pupils=5)
+        BatchSettings(geometry=lot["geometry"], spec=CorrectionSpec(pupils=5))
 
 
 # -- per-job figures --------------------------------------------------------------------------

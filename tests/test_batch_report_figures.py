@@ -12,6 +12,7 @@ from defectfix.batch import BatchSettings, load_views, run_batch
 from defectfix.batch.report import worst_records
 from defectfix.batch.run import _WorstRetinas
 from defectfix.defects import DefectMap
+from spec_helpers import fixed_sart
 
 PANELS = 5
 
@@ -26,7 +27,7 @@ def lot(tmp_path_factory, small_geometry):
                            density_multiplier=30 * (i + 1), seed=10 + i).write(maps / f"p{i}.json")
     views = load_views(test_images="coffee", geometry=small_geometry)
     return {"root": root, "maps": maps, "views": views,
-            "settings": BatchSettings(geometry=small_geometry, iterations=3)}
+            "settings": BatchSettings(geometry=small_geometry, spec=fixed_sart(3))}
 
 
 def _figures(out) -> dict:

@@ -11,13 +11,14 @@ from defectfix.batch.backends import JobContext
 from defectfix.batch.jobs import remove_partial
 from defectfix.defects import DefectMap
 from defectfix.resample import resample_view
+from spec_helpers import fixed_sart
 
 
 @pytest.fixture(scope="module")
 def setup(small_geometry):
     views = {name: np.asarray(view, dtype=np.float32)
              for name, view in load_views(test_images="astronaut,rocket", geometry=small_geometry).items()}
-    return BatchSettings(geometry=small_geometry, iterations=2), views
+    return BatchSettings(geometry=small_geometry, spec=fixed_sart(2)), views
 
 
 def test_shared_panels_are_loaded_not_resampled_and_equal_resampling(setup, tmp_path, monkeypatch):

@@ -115,7 +115,13 @@ def test_demo_runs_with_no_arguments_and_writes_results(tmp_path):
                      r"kernel setup", " ".join(proc.stdout.split()))
     assert line, proc.stdout
     count, seconds, each_ms = int(line[1]), float(line[2]), float(line[3])
-    assert count == metrics["solver"]["iterations"] == 30
+    assert count == metrics["solver"]["iterations"] < metrics["solver"]["iteration_cap"]
+    # the default stops on its certificate, and says so
+    certificate = metrics["certificate"]
+    assert certificate["certified"] and certificate["stopped_by"] == "certificate"
+    assert certificate["within_db"] <= 0.1 or certificate["rms_levels"] <= 0.1
+    assert re.search(rf"certified: within {certificate['within_db']:.3f} dB of the optimum's PSNR",
+                     " ".join(proc.stdout.split()))
     # both printed rounded: seconds to 0.005 s, milliseconds to 0.05 ms
     assert each_ms == pytest.approx(1000 * seconds / count, abs=1000 * 0.005 / count + 0.05)
     assert seconds <= metrics["solver"]["seconds"] + 0.01

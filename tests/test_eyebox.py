@@ -8,12 +8,14 @@ import solvers
 from defectfix.defects import Defect, DefectMap
 from defectfix.errors import DefectfixError, ProjectionError
 from defectfix.eyebox import eyebox_psnr
-from defectfix.pipeline import correct_panel, localized_pixels
+from defectfix.pipeline import correct_panel, lit_region, localized_pixels
 from defectfix.projection import build_eyebox_projection, build_projection
 from defectfix.pupils import parse_pupils as parse_spec
 from defectfix.resample import resample_view
 
 from conftest import smooth_view
+from spec_helpers import fixed_sart
+from defectfix.spec import CorrectionSpec
 
 
 @pytest.fixture(scope="module")
@@ -26,11 +28,17 @@ def test_stacked_correction_equals_hand_built_concatenated_problem(small_geometr
     weights = np.array([0.5, 1.0, 2.0])
     stacked = build_eyebox_projection(small_geometry, pupils=offsets, weights=weights, retina_shape=(30, 50))
     view = smooth_view()
-    result = correct_panel(view, defects, small_geometry, projection=stacked, iterations=12, tol=0)
+    result = correct_panel(view, defects, small_geometry, projection=stacked, spec=fixed_sart(12))
 
-    # By hand: per-pupil P scaled by sqrt(w), concatenated; target P_k m0 scaled alike.
+    # By hand: per-pupil P on its lit region (what the metrics measure) scaled by sqrt(w),
+    # concatenated; target P_k m0 scaled alike.
     m0 = resample_view(view, small_geometry).reshape(-1, 3)
-    blocks = [build_projection(small_geometry, pupil_offset_mm=o, retina_shape=(30, 50)).matrix for o in offsets]
+    blocks = []
+    for o in offsets:
+        block = build_projection(small_geometry, pupil_offset_mm=o, retina_shape=(30, 50))
+        rows, cols = lit_region(block)
+        grid = np.arange(30 * 50).reshape(30, 50)[rows, cols].ravel()
+        blocks.append(block.matrix[grid])
     matrix = sp.csr_array(sp.vstack([np.sqrt(w) * b for w, b in zip(weights, blocks)]), dtype=np.float32)
     target = matrix @ m0
     mask = defects.fixed_mask.reshape(-1, 3)
@@ -48,8 +56,7 @@ def test_stacked_correction_equals_hand_built_concatenated_problem(small_geometr
 def test_localized_correction_never_changes_pixels_outside_its_radius(small_geometry, radius):
     few = DefectMap(160, 90, (Defect.dead(40, 45), Defect.hot(120, 20), Defect.stuck(90, 70, 2, 1)))
     projection = build_projection(small_geometry, retina_shape=(30, 50))
-    result = correct_panel(smooth_view(), few, small_geometry, projection=projection, iterations=20,
-                           localize_radius_ei=radius)
+    result = correct_panel(smooth_view(), few, small_geometry, projection=projection, spec=fixed_sart(20, localize_radius_ei=radius))
     free = localized_pixels(few, small_geometry, radius)
     assert 0 < free.mean() < 1
     assert np.array_equal(result.corrected_panel[~free], result.defective_panel[~free])
@@ -67,12 +74,11 @@ def test_localized_correction_never_changes_pixels_outside_its_radius(small_geom
 
 def test_localized_with_infinite_reach_equals_full_correction(small_geometry, defects):
     projection = build_projection(small_geometry, retina_shape=(30, 50))
-    full = correct_panel(smooth_view(), defects, small_geometry, projection=projection, iterations=10, tol=0)
-    local = correct_panel(smooth_view(), defects, small_geometry, projection=projection, iterations=10, tol=0,
-                          localize_radius_ei=1e3)
+    full = correct_panel(smooth_view(), defects, small_geometry, projection=projection, spec=fixed_sart(10))
+    local = correct_panel(smooth_view(), defects, small_geometry, projection=projection, spec=fixed_sart(10, localize_radius_ei=1e3))
     assert np.allclose(full.corrected_panel, local.corrected_panel, atol=1e-5)
     with pytest.raises(DefectfixError, match="localize radius"):
-        correct_panel(smooth_view(), defects, small_geometry, projection=projection, localize_radius_ei=-1)
+        correct_panel(smooth_view(), defects, small_geometry, projection=projection, spec=CorrectionSpec(localize_radius_ei=-1))
 
 
 def test_eyebox_psnr_of_the_reference_is_infinite_and_of_defects_finite(small_geometry, defects):

@@ -9,9 +9,10 @@ import pytest
 import solvers
 from defectfix.defects import Defect, DefectMap
 from defectfix.errors import DefectfixError
-from defectfix.headroom import MAX_HEADROOM, apply_headroom, correct_with_headroom, validate_headroom
+from defectfix.headroom import MAX_HEADROOM, apply_headroom, validate_headroom
 from defectfix.metrics import psnr
-from defectfix.pipeline import correct_panel, lit_region
+from defectfix.pipeline import correct_panel, lit_region, lit_rows
+from spec_helpers import fixed_sart
 from defectfix.projection import build_projection
 from defectfix.resample import resample_view
 
@@ -42,15 +43,15 @@ def _equal_nested(a, b):
 @pytest.mark.parametrize("target", ["panel", "ideal"])
 def test_zero_headroom_is_bit_identical(small_geometry, defects, projection, target):
     view = smooth_view()
-    kwargs = dict(projection=projection, iterations=8, tol=0, target=target)
-    today = correct_panel(view, defects, small_geometry, **kwargs)
-    zero = correct_with_headroom(view, defects, small_geometry, headroom=0.0, **kwargs)
+    today = correct_panel(view, defects, small_geometry, fixed_sart(8, target=target), projection=projection)
+    zero = correct_panel(view, defects, small_geometry, fixed_sart(8, target=target, headroom=0.0),
+                         projection=projection)
     for name in ("corrected_panel", "panel", "defective_panel"):
         got, want = getattr(zero, name), getattr(today, name)
         assert got.dtype == want.dtype and np.array_equal(got, want)
     for name in today.retina:
         assert np.array_equal(zero.retina[name], today.retina[name])
-    assert zero.metrics.pop("headroom") == {"fraction": 0.0, "peak": 1.0}
+    assert zero.metrics["headroom"] == {"fraction": 0.0, "peak": 1.0}
     metrics_today, metrics_zero = dict(today.metrics), dict(zero.metrics)
     for m in (metrics_today, metrics_zero):
         m["solver"] = {k: v for k, v in m["solver"].items() if "seconds" not in k}  # wall clock
@@ -59,15 +60,17 @@ def test_zero_headroom_is_bit_identical(small_geometry, defects, projection, tar
 
 def test_headroom_solves_the_dimmed_problem(small_geometry, defects, projection):
     view, headroom, iterations = smooth_view(), 0.1, 6
-    result = correct_with_headroom(view, defects, small_geometry, headroom=headroom, projection=projection,
-                                   iterations=iterations, tol=0)
+    result = correct_panel(view, defects, small_geometry, fixed_sart(iterations, headroom=headroom),
+                           projection=projection)
     m0 = resample_view(view, small_geometry) * np.float32(0.9)
     np.testing.assert_array_equal(result.panel, m0)
     assert result.panel.max() <= 0.9 + 1e-6
-    # the same eq. S.4 built by hand: target P (0.9 m0), defects fixed, start at the defective panel
+    # the same eq. S.4 built by hand on the lit rows: target P (0.9 m0), defects fixed, start at the
+    # defective panel
     n = m0.shape[0] * m0.shape[1]
     x0 = np.where(defects.fixed_mask, defects.fixed_values, m0).reshape(n, 3)
-    problem = solvers.Problem(projection.matrix, projection.matrix @ m0.reshape(n, 3),
+    lit = projection.matrix[lit_rows(projection)]
+    problem = solvers.Problem(lit, lit @ m0.reshape(n, 3),
                               defects.fixed_mask.reshape(n, 3), defects.fixed_values.reshape(n, 3))
     by_hand = solvers.solve(problem, method="sart", x0=x0, max_iter=iterations, tol=0).x
     np.testing.assert_allclose(result.corrected_panel.reshape(n, 3), by_hand, atol=2e-5)
@@ -81,8 +84,7 @@ def test_headroom_lets_bright_content_compensate_dark_defects(small_geometry, pr
     box = lit_region(projection)
 
     def gain(h):
-        r = correct_with_headroom(white, dead, small_geometry, headroom=h, projection=projection, iterations=30,
-                                  tol=0, panel=white)
+        r = correct_panel(white, dead, small_geometry, fixed_sart(30, headroom=h), projection=projection, panel=white)
         ref = projection.retina_image(r.panel)[box]
         return (psnr(ref, projection.retina_image(r.corrected_panel)[box])
                 - psnr(ref, projection.retina_image(r.defective_panel)[box]))

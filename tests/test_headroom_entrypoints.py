@@ -17,6 +17,7 @@ from defectfix.images import save_png16
 from defectfix.optics import DisplayGeometry
 
 from conftest import run_cli, smooth_view
+from spec_helpers import fixed_sart
 
 
 run = run_cli
@@ -28,6 +29,10 @@ def _one_error_line(proc, *fragments):
     assert len(lines) == 1 and lines[0].startswith("defectfix: error:"), proc.stderr
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
+
+
+#: the pre-certificate default: exactly N SART iterations (the oracles below run the same)
+FIXED_SART = ("--solver", "sart", "--within-db", 0, "--within-rms", 0, "--iterations")
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +47,7 @@ def panel_files(tmp_path_factory):
 
 def _correct(folder, out, *extra):
     run("correct", "--image", folder / "view.png", "--defects", folder / "map.json", "--geometry",
-        folder / "small.toml", "--iterations", 4, "--no-figures", "--out", folder / out, *extra)
+        folder / "small.toml", *FIXED_SART, 4, "--no-figures", "--out", folder / out, *extra)
     return np.load(folder / out / "corrected.npy"), json.loads((folder / out / "metrics.json").read_text())
 
 
@@ -66,8 +71,7 @@ def test_cli_correct_headroom_dims_the_content(panel_files):
     view = load_image(panel_files / "view.png")
     defects = DefectMap.read(panel_files / "map.json", width=160, height=90)
     panel = resample_view(view, geometry)
-    expected = correct_panel(view * np.float32(0.9), defects, geometry, panel=panel * np.float32(0.9),
-                             solver="sart", iterations=4, target="panel").corrected_panel
+    expected = correct_panel(view * np.float32(0.9), defects, geometry, panel=panel * np.float32(0.9), spec=fixed_sart(4, target="panel")).corrected_panel
     np.testing.assert_allclose(dimmed, expected, atol=1e-6)
 
 
@@ -121,8 +125,8 @@ def test_service_job_headroom_zero_is_the_job_without_it_and_h_dims(tmp_path):
     view = _view("coffee", geometry) * np.float32(0.9)
     stacked = build_eyebox_projection(geometry, pupils=np.array([[0.0, 0.0], [0.5, 0.0]]),
                                       cache_dir=tmp_path / "cache")
-    expected = correct_panel(view, defects, geometry, projection=stacked, iterations=3,
-                             panel=resample_view(_view("coffee", geometry), geometry) * np.float32(0.9))
+    expected = correct_panel(view, defects, geometry, projection=stacked,
+                             panel=resample_view(_view("coffee", geometry), geometry) * np.float32(0.9), spec=fixed_sart(3))
     np.testing.assert_allclose(_artifact(tmp_path, 3), expected.corrected_panel, atol=1e-6)
     second = build_projection(geometry, pupil_offset_mm=(0.5, 0.0), cache_dir=tmp_path / "cache")
     m = pupil_metrics(view, geometry, second, {"defect_free": expected.panel, "defective": expected.defective_panel,
@@ -152,7 +156,7 @@ def test_service_settings_refuse_a_bad_headroom(value, tmp_path):
 
 
 def _batch(folder, out, *extra):
-    run("batch", folder / "lot", "--geometry", folder / "small.toml", "--test-images", "coffee", "--iterations", 3,
+    run("batch", folder / "lot", "--geometry", folder / "small.toml", "--test-images", "coffee", *FIXED_SART, 3,
         "--serial", "--out", folder / out, *extra)
     panel = np.load(next((folder / out / "panels" / "p1").rglob("corrected.npy")))
     return panel, (folder / out / "summary.csv").read_text()
@@ -169,11 +173,10 @@ def test_batch_headroom_zero_is_the_batch_without_it_and_h_is_recorded(panel_fil
     np.testing.assert_array_equal(zero, plain)
     assert zero_csv == plain_csv
     assert csv.DictReader(io.StringIO(plain_csv)).__next__()["headroom"] == "0.000"
-    # H = 0 keeps the resume keys: the key text of the settings as they were before the option
+    # H = 0 is the spec without headroom: the same resume keys
     from defectfix.batch import BatchSettings
 
-    settings = BatchSettings(iterations=3)
-    assert settings.key_text() == repr((settings.geometry.key(), "sart", 3, 1e-5, "panel", [], "center", False))
+    assert BatchSettings(spec=fixed_sart(3, headroom=0.0)).key_text() == BatchSettings(spec=fixed_sart(3)).key_text()
 
     def keys(out):
         return [j["key"] for j in json.loads((panel_files / out / "manifest.json").read_text())["jobs"]]
@@ -183,7 +186,7 @@ def test_batch_headroom_zero_is_the_batch_without_it_and_h_is_recorded(panel_fil
     row = csv.DictReader(io.StringIO(dimmed_csv)).__next__()
     assert row["headroom"] == "0.100" and row["status"] == "ok"
     manifest = json.loads((panel_files / "batch_dim" / "manifest.json").read_text())
-    assert manifest["settings"]["headroom"] == 0.1
+    assert manifest["settings"]["spec"]["headroom"] == 0.1
     assert keys("batch_dim") != keys("batch_plain")  # another H is another job
     # oracle: correct_panel on content dimmed by hand
     from defectfix.pipeline import correct_panel
@@ -196,8 +199,8 @@ def test_batch_headroom_zero_is_the_batch_without_it_and_h_is_recorded(panel_fil
     from defectfix.batch.jobs import load_views
 
     view = load_views(test_images="coffee", geometry=geometry)["coffee"]
-    expected = correct_panel(view * np.float32(0.9), defects, geometry, iterations=3,
-                             panel=resample_view(view, geometry) * np.float32(0.9)).corrected_panel
+    expected = correct_panel(view * np.float32(0.9), defects, geometry,
+                             panel=resample_view(view, geometry) * np.float32(0.9), spec=fixed_sart(3)).corrected_panel
     np.testing.assert_allclose(dimmed, expected, atol=1e-6)
 
 

@@ -11,6 +11,8 @@ from defectfix.pipeline import correct_panel, lit_region, magnifier_view
 from defectfix.projection import build_projection
 
 from conftest import smooth_view
+from spec_helpers import fixed_sart
+from defectfix.spec import CorrectionSpec
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +24,7 @@ def small_case(small_geometry):
 
 def test_correction_improves_the_retinal_image_and_keeps_defects_fixed(small_case):
     geometry, projection, defects = small_case
-    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=60)
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, spec=fixed_sart(60))
     against = result.metrics["against_panel"]
     assert against["corrected"]["psnr_db"] > against["defective"]["psnr_db"] + 3.0
     mask = defects.fixed_mask
@@ -41,17 +43,16 @@ def test_correction_improves_the_retinal_image_and_keeps_defects_fixed(small_cas
 
 def test_ideal_target_is_accepted_and_reported(small_case):
     geometry, projection, defects = small_case
-    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=5,
-                           target="ideal")
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, spec=fixed_sart(5, target="ideal"))
     assert result.metrics["target"] == "ideal"
     with pytest.raises(DefectfixError, match="target must be one of"):
-        correct_panel(smooth_view(), defects, geometry, projection=projection, target="retina")
+        correct_panel(smooth_view(), defects, geometry, projection=projection, spec=CorrectionSpec(target="retina"))
 
 
 def test_defect_free_panel_needs_no_correction(small_case):
     geometry, projection, _ = small_case
     clean = DefectMap(160, 90, ())
-    result = correct_panel(smooth_view(), clean, geometry, projection=projection, iterations=3)
+    result = correct_panel(smooth_view(), clean, geometry, projection=projection, spec=fixed_sart(3))
     assert np.allclose(result.corrected_panel, result.panel, atol=1e-6)
 
 
@@ -86,9 +87,9 @@ def test_precomputed_panel_gives_the_same_correction(small_case):
 
     geometry, projection, defects = small_case
     view = smooth_view()
-    plain = correct_panel(view, defects, geometry, projection=projection, iterations=5)
-    given = correct_panel(view, defects, geometry, projection=projection, iterations=5,
-                          panel=resample_view(view, geometry))
+    plain = correct_panel(view, defects, geometry, projection=projection, spec=fixed_sart(5))
+    given = correct_panel(view, defects, geometry, projection=projection,
+                          panel=resample_view(view, geometry), spec=fixed_sart(5))
     assert np.array_equal(plain.corrected_panel, given.corrected_panel)
     with pytest.raises(DefectfixError, match="panel must have shape"):
         correct_panel(view, defects, geometry, projection=projection, panel=np.zeros((4, 4, 3)))
@@ -101,7 +102,7 @@ def test_metrics_records_match_the_json_layout_and_an_independent_psnr(small_cas
     from defectfix.report import json_safe
 
     geometry, projection, defects = small_case
-    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=8, tol=0)
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, spec=fixed_sart(8))
     seen = result.retinal_metrics
     assert isinstance(seen, RetinalMetrics) and result.retinal_metrics_per_pupil == (seen,)
     # attributes, keys and the metrics.json dict all say the same
@@ -129,7 +130,7 @@ def test_metrics_records_match_the_json_layout_and_an_independent_psnr(small_cas
 
 
 def test_solver_and_target_checks():
-    from defectfix.pipeline import TARGETS, check_solver, check_target
+    from defectfix.spec import TARGETS, check_solver, check_target
 
     assert TARGETS == ("panel", "ideal")
     assert check_target("ideal") == "ideal" and check_solver("sart") == "sart"
@@ -159,7 +160,7 @@ def test_magnifier_metrics_are_scikit_images_on_the_magnifier_views(small_case):
 
     geometry, projection, defects = small_case
     view = smooth_view()
-    result = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+    result = correct_panel(view, defects, geometry, projection=projection, spec=fixed_sart(2))
     clean, defective = (a.astype(np.float64) for a in magnifier_view(view, defects))
     assert result.metrics["magnifier"]["psnr_db"] == pytest.approx(
         peak_signal_noise_ratio(clean, defective, data_range=1.0), abs=1e-9)
@@ -198,7 +199,7 @@ def test_write_correction_draws_the_figure_only_when_asked(small_case, tmp_path,
     from defectfix.report import write_correction
 
     geometry, projection, defects = small_case
-    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=2)
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, spec=fixed_sart(2))
     paths = write_correction(result, tmp_path, figure=figure)
     names = {p.name for p in tmp_path.iterdir()}
     assert names == {"corrected.png", "corrected.npy", "metrics.json"} | ({"retina.png"} if figure else set())
@@ -206,12 +207,12 @@ def test_write_correction_draws_the_figure_only_when_asked(small_case, tmp_path,
     assert np.array_equal(np.load(tmp_path / "corrected.npy"), result.corrected_panel)
 
 
-def _fresh_correction(view, defects, geometry, projection, **options):
+def _fresh_correction(view, defects, geometry, projection, spec, panel=None):
     """correct_panel with the per-view cache emptied first: what the cache must reproduce."""
     from defectfix import pipeline
 
     pipeline._VIEW_REFERENCES.clear()
-    return correct_panel(view, defects, geometry, projection=projection, **options)
+    return correct_panel(view, defects, geometry, spec, projection=projection, panel=panel)
 
 
 def _same_result(a, b):
@@ -237,27 +238,27 @@ def test_per_view_cache_serves_only_the_same_view_panel_and_projection(small_cas
     geometry, projection, defects = small_case
     other_defects = DefectMap.simulate(160, 90, density_multiplier=50, seed=8)
     view = smooth_view()
-    options = dict(iterations=4, target=target)
-    first = _fresh_correction(view, defects, geometry, projection, **options)
+    spec = fixed_sart(4, target=target)
+    first = _fresh_correction(view, defects, geometry, projection, spec)
     # same content in new arrays, other defects: served from the cache, the same as fresh
-    cached = correct_panel(view.copy(), other_defects, geometry, projection=projection, **options)
+    cached = correct_panel(view.copy(), other_defects, geometry, projection=projection, spec=spec)
     assert len(pipeline._VIEW_REFERENCES[id(projection)][1]) == 1
-    _same_result(cached, _fresh_correction(view.copy(), other_defects, geometry, projection, **options))
-    _same_result(correct_panel(view, defects, geometry, projection=projection, **options), first)
+    _same_result(cached, _fresh_correction(view.copy(), other_defects, geometry, projection, spec))
+    _same_result(correct_panel(view, defects, geometry, projection=projection, spec=spec), first)
     # the caller's view changed in place: not the cached content any more
     view[10:20, 30:60] = 1.0 - view[10:20, 30:60]
-    changed = correct_panel(view, defects, geometry, projection=projection, **options)
-    _same_result(changed, _fresh_correction(view, defects, geometry, projection, **options))
+    changed = correct_panel(view, defects, geometry, projection=projection, spec=spec)
+    _same_result(changed, _fresh_correction(view, defects, geometry, projection, spec))
     assert changed.metrics["magnifier"] != first.metrics["magnifier"]
     # another m0 for the same view (the panel= of a caller): the reference follows m0
     panel = first.panel * np.float32(0.5)
-    dimmed = correct_panel(smooth_view(), defects, geometry, projection=projection, panel=panel, **options)
-    _same_result(dimmed, _fresh_correction(smooth_view(), defects, geometry, projection, panel=panel, **options))
+    dimmed = correct_panel(smooth_view(), defects, geometry, projection=projection, panel=panel, spec=spec)
+    _same_result(dimmed, _fresh_correction(smooth_view(), defects, geometry, projection, spec, panel=panel))
     assert not np.array_equal(dimmed.retina["defect_free"], first.retina["defect_free"])
     # another P object (equal or not) has its own entries
     other = build_projection(geometry, retina_shape=(50, 90))
-    _same_result(correct_panel(smooth_view(), defects, geometry, projection=other, **options),
-                 _fresh_correction(smooth_view(), defects, geometry, other, **options))
+    _same_result(correct_panel(smooth_view(), defects, geometry, projection=other, spec=spec),
+                 _fresh_correction(smooth_view(), defects, geometry, other, spec))
 
 
 def test_cached_retinal_images_are_read_only_and_outlive_no_projection(small_case):
@@ -267,7 +268,7 @@ def test_cached_retinal_images_are_read_only_and_outlive_no_projection(small_cas
 
     geometry, _, defects = small_case
     projection = build_projection(geometry, retina_shape=(40, 70))
-    result = correct_panel(smooth_view(), defects, geometry, projection=projection, iterations=2)
+    result = correct_panel(smooth_view(), defects, geometry, projection=projection, spec=fixed_sart(2))
     for key in ("ideal", "defect_free"):  # shared by the view's corrections: nobody may change them
         with pytest.raises(ValueError, match="read-only"):
             result.retina[key][0, 0, 0] = 0.5
@@ -286,7 +287,7 @@ def test_a_primed_magnifier_baseline_gives_the_same_metrics_bit_for_bit(small_ca
     geometry, projection, defects = small_case
     view = smooth_view()[::-1].copy()  # content no other test has cached
     state = {k: np.array(v) for k, v in pipeline.magnifier_state(view, 90, 160).items()}
-    made = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+    made = correct_panel(view, defects, geometry, projection=projection, spec=fixed_sart(2))
     pipeline._MAGNIFIER_REFERENCES.clear()  # as in a fresh worker
     pipeline._VIEW_REFERENCES.clear()
     pipeline.prime_magnifier(view, 90, 160, state)
@@ -295,7 +296,7 @@ def test_a_primed_magnifier_baseline_gives_the_same_metrics_bit_for_bit(small_ca
     original = skimage.transform.resize
     try:
         skimage.transform.resize = lambda *a, **k: pytest.fail("resized although primed")
-        primed = correct_panel(view, defects, geometry, projection=projection, iterations=2)
+        primed = correct_panel(view, defects, geometry, projection=projection, spec=fixed_sart(2))
     finally:
         skimage.transform.resize = original
     assert primed.metrics["magnifier"] == made.metrics["magnifier"]

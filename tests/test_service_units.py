@@ -13,6 +13,7 @@ from defectfix.errors import DefectfixError, DefectMapError, GeometryError
 from defectfix.service.geometries import GeometryRegistry
 from defectfix.service.intake import detect_format, read_defect_map
 from defectfix.service.policy import PassFailPolicy
+from spec_helpers import fixed_sart
 
 SMALL = GeometryRegistry().get("small")
 CLASSES = (*ISO_CLASSES, WORSE_THAN_IV)
@@ -293,7 +294,7 @@ def test_run_correction_corrects_one_panel_seen_from_every_pupil(tmp_path):
     out = run_correction(7, spec)
     assert [c["pupil_offset_mm"] for c in out["cases"]] == pupils
     stacked = build_eyebox_projection(geometry, pupils=np.array(pupils), cache_dir=tmp_path / "cache")
-    expected = correct_panel(_view("coffee", geometry), defects, geometry, projection=stacked, iterations=4)
+    expected = correct_panel(_view("coffee", geometry), defects, geometry, projection=stacked, spec=fixed_sart(4))
     saved = np.load(next((tmp_path / "artifacts").rglob("corrected.npy")))
     assert np.array_equal(saved, expected.corrected_panel)
     # the same panel seen from the second pupil: its PSNR is the stacked result's second pupil

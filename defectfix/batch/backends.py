@@ -88,7 +88,8 @@ class JobContext:
             else:
                 from ..resample import resample_view
 
-                self._panels[view] = resample_view(self.views[view], self.settings.geometry)
+                self._panels[view] = resample_view(self.views[view], self.settings.geometry,
+                                                   antialias=self.settings.spec.antialias)
         return self._panels[view]
 
     def _shared(self, view: str) -> Path | None:
@@ -98,7 +99,7 @@ class JobContext:
         """The view as the correction sees it (dimmed by the headroom, if any)."""
         from ..headroom import apply_headroom
 
-        return apply_headroom(self.views[view], self.settings.headroom)
+        return apply_headroom(self.views[view], self.settings.spec.headroom)
 
     def share_panels(self) -> None:
         """Make every view's m0 here (kept in this context) and, with :attr:`panels_dir`, write
@@ -181,7 +182,7 @@ def draw_figure(job: Job, context: JobContext) -> bool:
     folder = Path(context.out_dir) / job.relative_dir
     if (folder / "retina.png").exists() or not (folder / "corrected.npy").exists():
         return False
-    geometry, headroom = context.settings.geometry, context.settings.headroom
+    geometry, headroom = context.settings.geometry, context.settings.spec.headroom
     defects = DefectMap.from_bytes(job.map_bytes, job.map_format, width=geometry.display_width_px,
                                    height=geometry.display_height_px)
     panel = apply_headroom(context.panel(job.view), headroom)  # the job corrected the dimmed content
@@ -208,8 +209,7 @@ def run_job(job: Job, context: JobContext) -> dict:
     import solvers
 
     from ..defects import DefectMap
-    from ..headroom import correct_with_headroom
-    from ..pipeline import solver_operator
+    from ..pipeline import correct_panel, lit_operator
     from ..report import json_safe, write_correction
 
     settings, geometry = context.settings, context.settings.geometry
@@ -221,16 +221,15 @@ def run_job(job: Job, context: JobContext) -> dict:
                                        height=geometry.display_height_px)
         timings["read_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        solver_operator(context.projection)  # set up once per process, reused by every later job
+        lit_operator(context.projection)  # set up once per process, reused by every later job
         timings["projection_s"] = time.perf_counter() - start
         start = time.perf_counter()
         panel = context.panel(job.view)  # resampled by a process's first job of each view
         timings["resample_s"] = time.perf_counter() - start
         start = time.perf_counter()
-        # the undimmed m0: correct_with_headroom dims it (H = 0: correct_panel as it is)
-        result = correct_with_headroom(context.views[job.view], defects, geometry, headroom=settings.headroom,
-                                       projection=context.projection, panel=panel, solver=settings.solver,
-                                       iterations=settings.iterations, tol=settings.tol, target=settings.target)
+        # the undimmed m0: correct_panel dims it by the spec's headroom
+        result = correct_panel(context.views[job.view], defects, geometry, settings.spec,
+                               projection=context.projection, panel=panel)
         timings["correct_s"] = time.perf_counter() - start
         timings["solve_s"] = result.timings_s.get("solve", 0.0)
         timings["iterations_s"] = result.timings_s.get("iterations", timings["solve_s"])

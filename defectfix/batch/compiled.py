@@ -35,7 +35,7 @@ def _key(source_bytes: bytes, settings, views: dict, options: dict) -> str:
 
     digest = hashlib.sha256(source_bytes)
     digest.update(settings.geometry.key().encode())
-    digest.update(repr((str(settings.pupils), sorted(settings.projection_options.items()),
+    digest.update(repr((str(settings.spec.pupils), sorted(settings.spec.projection_options.items()),
                         sorted(options.items()))).encode())
     for name in sorted(views):
         view = np.ascontiguousarray(views[name], dtype=np.float32)

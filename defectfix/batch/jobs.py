@@ -20,7 +20,8 @@ import numpy as np
 
 from ..errors import DefectfixError
 from ..optics import DisplayGeometry
-from ..pupils import PupilSpec, parse_pupils, projection_for
+from ..pupils import projection_for
+from ..spec import CorrectionSpec
 
 __all__ = [
     "MAP_SUFFIXES",
@@ -52,55 +53,40 @@ _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 @dataclass(frozen=True)
 class BatchSettings:
-    """What every job of a batch shares: geometry, pupils and solver settings (see ``correct_panel``).
+    """What every job of a batch shares: the geometry, the correction's spec and the figures.
 
     Attributes
     ----------
-    pupils : PupilSpec
-        Given in any form :func:`defectfix.pupils.parse_pupils` accepts ('center', 'grid:NxN'
-        for the eye-box-robust correction, offsets 'x,y;x,y' in mm, a square number, (K, 2)
-        centres) and kept as the parsed spec.
+    geometry : DisplayGeometry
+    spec : CorrectionSpec
+        Solver, stopping rule (certified by default), target, pupils ('grid:NxN' for the
+        eye-box-robust correction), headroom, ...: what :func:`~defectfix.pipeline.correct_panel`
+        does with every panel.
     figures : bool
         Draw every job's retina.png (a matplotlib figure, the costliest file of a job). Off by
         default: the batch then draws it only for the worst panels its report shows.
-    headroom : float
-        Brightness headroom H (:func:`defectfix.headroom.correct_with_headroom`): content dimmed
-        into ``[0, 1 - H]`` before correction; 0 (default) is the correction without it.
 
     Raises
     ------
-    ProjectionError
-        For a malformed pupil spec.
     DefectfixError
-        For a headroom outside ``[0, MAX_HEADROOM]``.
+        For a spec that is not a CorrectionSpec.
     """
 
     geometry: DisplayGeometry = field(default_factory=DisplayGeometry.prototype)
-    solver: str = "sart"
-    iterations: int = 30
-    tol: float = 1e-5
-    target: str = "panel"
-    projection_options: dict = field(default_factory=dict)
-    pupils: PupilSpec = field(default_factory=PupilSpec.center)
+    spec: CorrectionSpec = field(default_factory=CorrectionSpec)
     figures: bool = False
-    headroom: float = 0.0
 
     def __post_init__(self):
-        from ..headroom import validate_headroom
-
-        object.__setattr__(self, "pupils", parse_pupils(self.pupils))
-        object.__setattr__(self, "headroom", validate_headroom(self.headroom))
+        if not isinstance(self.spec, CorrectionSpec):
+            raise DefectfixError(f"spec must be a CorrectionSpec, got {type(self.spec).__name__}")
 
     def key_text(self) -> str:
         """Stable text of every setting that changes a job's outputs."""
-        # headroom only when set: batches run before it existed keep their keys
-        return repr((self.geometry.key(), self.solver, int(self.iterations), float(self.tol),
-                     self.target, sorted(self.projection_options.items()), str(self.pupils),
-                     bool(self.figures), *((("headroom", self.headroom),) if self.headroom else ())))
+        return repr((self.geometry.key(), self.spec.key_text(), bool(self.figures)))
 
     def build_projection(self, cache_dir):
-        """P for :attr:`pupils`: one pupil's, or stacked over several (:func:`projection_for`)."""
-        return projection_for(self.geometry, self.pupils, cache_dir=cache_dir, **self.projection_options)
+        """P for the spec's pupils: one pupil's, or stacked over several (:func:`projection_for`)."""
+        return projection_for(self.geometry, self.spec.pupils, cache_dir=cache_dir, **self.spec.projection_options)
 
 
 @dataclass(frozen=True)
@@ -370,10 +356,8 @@ def manifest(settings: BatchSettings, rule, *, backend: str, workers, counts: di
     """The batch's ``manifest.json``: settings, rule, backend, counts, timings and every job's key."""
     return {
         "format": FORMAT,
-        "settings": {"geometry": settings.geometry.to_dict(), "pupils": str(settings.pupils), "solver": settings.solver,
-                     "iterations": settings.iterations, "tol": settings.tol, "target": settings.target,
-                     "projection_options": settings.projection_options, "figures": settings.figures,
-                     "headroom": settings.headroom},
+        "settings": {"geometry": settings.geometry.to_dict(), "spec": settings.spec.to_dict(),
+                     "figures": settings.figures},
         "rule": {"min_psnr_db": rule.min_psnr_db, "description": rule.describe()},
         "backend": backend, "workers": workers or 0, "counts": counts, "timings": timings,
         "jobs": [{"panel": j.panel, "view": j.view, "map": j.map_path, "key": j.key,

@@ -96,7 +96,7 @@ def run_batch(
     Raises
     ------
     DefectfixError
-        For no maps, an unknown backend, solver or target, or an unreachable scheduler. A bad
+        For no maps, an unknown backend or an unreachable scheduler. A bad
         map is not an exception: it is an error record in the summary.
 
     Notes
@@ -104,7 +104,6 @@ def run_batch(
     The 'local' and 'dask_local' backends start worker processes with ``forkserver`` / ``spawn``,
     so a script that calls this must guard its entry point with ``if __name__ == "__main__":``.
     """
-    from ..pipeline import check_solver, check_target
     from ..projection import default_cache_dir
 
     wall = time.perf_counter()
@@ -114,8 +113,6 @@ def run_batch(
         raise DefectfixError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "dask" and not (scheduler or dask_local):
         raise DefectfixError("the Dask backend needs a scheduler address (tcp://HOST:PORT) or a LocalCluster size")
-    check_solver(settings.solver)
-    check_target(settings.target)
     if not views:
         raise DefectfixError("a batch needs at least one view image")
     out_dir = Path(out_dir).resolve()

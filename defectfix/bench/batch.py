@@ -91,7 +91,7 @@ def _median_row(rows: list[dict]) -> dict:
     return out
 
 
-def profile_panel(geometry, projection, view, maps, *, iterations: int = 30, out_dir: Path) -> dict:
+def profile_panel(geometry, projection, view, maps, *, spec=None, out_dir: Path) -> dict:
     """One panel's stages in this process, in ms, median over ``maps`` (after one warm-up).
 
     Stages: 'resample' (:func:`~defectfix.resample.resample_view`, its per-geometry lookup
@@ -110,7 +110,7 @@ def profile_panel(geometry, projection, view, maps, *, iterations: int = 30, out
         panel = resample_view(view, geometry)
         resample = time.perf_counter() - start
         start = time.perf_counter()
-        result = correct_panel(view, defects, geometry, projection=projection, panel=panel, iterations=iterations)
+        result = correct_panel(view, defects, geometry, spec, projection=projection, panel=panel)
         correct = time.perf_counter() - start
         start = time.perf_counter()
         write_correction(result, out_dir / f"p{i}", figure=False)
@@ -149,7 +149,7 @@ def _read_baseline(path) -> list[dict]:
     return rows
 
 
-def run_batch_benchmark(out_dir: Path, *, panels=8, iterations: int = 30, geometry=None,
+def run_batch_benchmark(out_dir: Path, *, panels=8, spec=None, geometry=None,
                         density_multiplier: float = 10.0, workers=(1, 2), dask_workers: int = 2,
                         rounds: int = 2, baseline=None, notes=(), progress=None) -> list[dict]:
     """Run the lot on every backend, ``rounds`` times interleaved, profile one panel, and write
@@ -162,6 +162,8 @@ def run_batch_benchmark(out_dir: Path, *, panels=8, iterations: int = 30, geomet
         one size after the other.
     baseline : path, optional
         An earlier ``batch.csv`` whose rows are shown as 'before' beside this run's.
+    spec : CorrectionSpec, optional
+        What each panel's correction does (default: ``CorrectionSpec()``, every default).
     notes : sequence of str
         Lines for ``batch.md`` (what 'before' and 'after' are, say).
     """
@@ -172,7 +174,10 @@ def run_batch_benchmark(out_dir: Path, *, panels=8, iterations: int = 30, geomet
     from ..pupils import projection_for
 
     geometry = geometry or DisplayGeometry.prototype()
-    settings = BatchSettings(geometry=geometry, iterations=iterations)
+    from ..spec import CorrectionSpec
+
+    spec = spec if spec is not None else CorrectionSpec()
+    settings = BatchSettings(geometry=geometry, spec=spec)
     views = load_views(test_images="astronaut", geometry=geometry)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -217,7 +222,7 @@ def run_batch_benchmark(out_dir: Path, *, panels=8, iterations: int = 30, geomet
             progress("one panel in this process, stage by stage")
         projection = projection_for(geometry, cache_dir=cache)
         profile = profile_panel(geometry, projection, next(iter(views.values())), defect_maps[:5],
-                                iterations=iterations, out_dir=tmp / "profile")
+                                spec=spec, out_dir=tmp / "profile")
     rows = [{**_median_row(r), "rounds": rounds} for r in per_backend.values()]
     for row in rows:  # against the first backend (a pool of 1) on the same lot
         base = next(r for r in rows if r["panels"] == row["panels"])["panels_per_min"]
@@ -225,7 +230,7 @@ def run_batch_benchmark(out_dir: Path, *, panels=8, iterations: int = 30, geomet
     loads = [r["load_1min"] for runs_ in per_backend.values() for r in runs_]
     rows.append({"variant": "after", "backend": PROFILE_ROW, "workers": 1, "panels": 5, "rounds": 1,
                  "load_1min": os.getloadavg()[0], **{f"{k}_ms": v for k, v in profile.items()}})
-    _write(out_dir, before + rows, geometry=geometry, iterations=iterations,
+    _write(out_dir, before + rows, geometry=geometry, spec=spec,
            density_multiplier=density_multiplier, loads=loads, notes=notes)
     return rows
 
@@ -234,7 +239,7 @@ def _fmt(value, digits=0) -> str:
     return f"{value:.{digits}f}" if isinstance(value, float) else ("-" if value in (None, "") else str(value))
 
 
-def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loads, notes=()) -> None:
+def _write(out_dir: Path, rows, *, geometry, spec, density_multiplier, loads, notes=()) -> None:
     with open(out_dir / "batch.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=_COLUMNS, lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
@@ -248,7 +253,7 @@ def _write(out_dir: Path, rows, *, geometry, iterations, density_multiplier, loa
         "# Batch throughput",
         "",
         f"Lots of {' and '.join(map(str, sizes))} panels of {geometry.display_width_px} x {geometry.display_height_px} ({geometry.name}), "
-        f"{density_multiplier:g}x ISO class IV defects, view 'astronaut', SART {iterations} iterations; "
+        f"{density_multiplier:g}x ISO class IV defects, view 'astronaut', {spec.solver}: {spec.stop.describe()}; "
         f"{os.cpu_count()} cores ({platform.processor() or platform.machine()}), shared with other work "
         f"(1-minute load average {min(loads):.1f} to {max(loads):.1f} at the runs' starts, median "
         f"{statistics.median(loads):.1f}). Each backend's median of {rounds} interleaved rounds; compare the "

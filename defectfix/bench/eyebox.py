@@ -25,6 +25,7 @@ def run_eyebox(out_dir: Path, *, densities=("III", 10.0, 100.0), solve_pupils=9,
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..pipeline import correct_panel
+    from ..spec import CorrectionSpec, StoppingRule
     from ..pupils import projection_for
 
     geometry = DisplayGeometry.prototype()
@@ -41,16 +42,16 @@ def run_eyebox(out_dir: Path, *, densities=("III", 10.0, 100.0), solve_pupils=9,
         kwargs = {"iso_class": density} if isinstance(density, str) else {"density_multiplier": density}
         defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px, seed=0, **kwargs)
         methods = {
-            "single pupil (seed)": {"projection": single_P},
-            f"eye-box robust ({solve_pupils} pupils)": {"projection": stacked_P},
-            f"localized (r = {localize_radius_ei:g} EI)": {"projection": single_P,
-                                                           "localize_radius_ei": localize_radius_ei},
+            "single pupil (seed)": (single_P, {}),
+            f"eye-box robust ({solve_pupils} pupils)": (stacked_P, {}),
+            f"localized (r = {localize_radius_ei:g} EI)": (single_P, {"localize_radius_ei": localize_radius_ei}),
         }
         panels, seconds, free = {}, {}, {}
         reference = None
-        for name, kw in methods.items():
+        for name, (projection, fields) in methods.items():
             start = time.perf_counter()
-            result = correct_panel(view, defects, geometry, iterations=iterations, **kw)
+            spec = CorrectionSpec(solver="sart", stop=StoppingRule.fixed(iterations), **fields)
+            result = correct_panel(view, defects, geometry, spec, projection=projection)
             seconds[name] = time.perf_counter() - start
             free[name] = result.metrics["solver"]["free_pixels"]
             panels[name] = result.corrected_panel

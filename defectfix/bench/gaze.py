@@ -82,6 +82,7 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     from ..metrics import psnr
     from ..optics import DisplayGeometry
     from ..pipeline import correct_panel, lit_region
+    from ..spec import CorrectionSpec, StoppingRule
     from ..projection import eyebox_pupil_grid
     from ..pupils import projection_for
     from ..tracking import (FALLBACK, FixationSolver, PanelBank, ProgressiveCorrection, _same_fixation,
@@ -98,13 +99,13 @@ def run_gaze(out_dir: Path, *, density: float = 10.0, duration_s: float = 10.0, 
     label = f"{density:g}x class IV"
 
     start = time.perf_counter()
-    centre = correct_panel(view, defects, geometry, projection=projection_for(geometry, "center", **options),
-                           iterations=iterations)
+    sart = CorrectionSpec(solver="sart", stop=StoppingRule.fixed(iterations))
+    centre = correct_panel(view, defects, geometry, sart, projection=projection_for(geometry, "center", **options))
     centre_seconds = time.perf_counter() - start
     m0, defective = centre.panel, centre.defective_panel
     start = time.perf_counter()
-    robust = correct_panel(view, defects, geometry, projection=projection_for(geometry, robust_pupils, **options),
-                           iterations=iterations, panel=m0).corrected_panel
+    robust = correct_panel(view, defects, geometry, sart, projection=projection_for(geometry, robust_pupils, **options),
+                           panel=m0).corrected_panel
     robust_seconds = time.perf_counter() - start
 
     model = GazeModel()

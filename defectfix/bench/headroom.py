@@ -1,7 +1,7 @@
 """``defectfix bench headroom``: PSNR gain of the correction against the brightness headroom H.
 
 Corrects the prototype panel with its content mapped into ``[0, 1 - H]``
-(:func:`defectfix.headroom.correct_with_headroom`) for H = 0, 2, 5 and 10 %, at 10x and 100x the
+(``CorrectionSpec(headroom=H)``) for H = 0, 2, 5 and 10 %, at 10x and 100x the
 ISO 13406-2 class IV densities, and reports the retinal PSNR of the uncorrected and corrected
 panels against the (dimmed) defect-free panel, the gain, and the share of free sub-pixels the
 solver drove to full brightness (where the box ``m <= 1`` binds). Writes ``headroom.csv``,
@@ -26,7 +26,8 @@ def run_headroom(out_dir: Path, *, densities=(10.0, 100.0), headrooms=(0.0, 0.02
                  retina_oversample: float = 2.0, images=("astronaut", "coffee")) -> dict:
     """Run the sweep and write CSV, Markdown and a plot under ``out_dir``; returns the rows."""
     from ..defects import DefectMap
-    from ..headroom import correct_with_headroom
+    from ..pipeline import correct_panel
+    from ..spec import CorrectionSpec, StoppingRule
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..pupils import projection_for
@@ -46,8 +47,8 @@ def run_headroom(out_dir: Path, *, densities=(10.0, 100.0), headrooms=(0.0, 0.02
             free = ~defects.fixed_mask
             for headroom in headrooms:
                 start = time.perf_counter()
-                result = correct_with_headroom(view, defects, geometry, headroom=headroom, projection=projection,
-                                               iterations=iterations, panel=panel)
+                spec = CorrectionSpec(solver="sart", stop=StoppingRule.fixed(iterations), headroom=headroom)
+                result = correct_panel(view, defects, geometry, spec, projection=projection, panel=panel)
                 seconds = time.perf_counter() - start
                 against = result.metrics["against_panel"]
                 rows.append({
@@ -123,7 +124,7 @@ def _markdown(rows, iterations, retina_shape, oversample) -> str:
         "",
         f"Prototype, centred pupil, SART {iterations} iterations, retina {retina_shape[0]} x {retina_shape[1]} "
         f"({oversample:g}x the perceived resolution). Content mapped into [0, 1 - H] before correction "
-        "(`defectfix.headroom.correct_with_headroom`); PSNR (dB) of the retinal image against the dimmed "
+        "(`CorrectionSpec(headroom=H)`); PSNR (dB) of the retinal image against the dimmed "
         "defect-free panel's, over the lit field; 'changed' is the share of free sub-pixels the correction moves "
         "(by more than 1e-3), 'at full' / 'at zero' the shares of those it leaves at 1 / at 0 (where the box "
         f"binds). `defectfix bench headroom{quick}`.",

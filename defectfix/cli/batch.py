@@ -8,6 +8,7 @@ from typing import List, Optional
 import typer
 
 from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_geometry, out, progress
+from .correct import ITERATIONS_HELP, SOLVER_HELP, WITHIN_DB_HELP, WITHIN_RMS_HELP
 
 __all__ = ["register", "default_test_images"]
 
@@ -28,10 +29,13 @@ def batch(
         None, "--test-images", help="Bundled test images, comma separated, or 'all' (each panel x each image). "
                                     "Default, when --image is not given either: all bundled test images."),
     geometry_file: Optional[Path] = typer.Option(None, "--geometry", help=GEOMETRY_HELP),
-    solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
-    iterations: int = typer.Option(30, min=1),
-    target: str = typer.Option("panel", help="What the corrected retina should match: 'panel' or 'ideal'."),
-    pupils: str = typer.Option("center", help=PUPILS_HELP),
+    solver: Optional[str] = typer.Option(None, help=SOLVER_HELP),
+    iterations: Optional[int] = typer.Option(None, min=1, help=ITERATIONS_HELP),
+    within_db: Optional[float] = typer.Option(None, "--within-db", help=WITHIN_DB_HELP),
+    within_rms: Optional[float] = typer.Option(None, "--within-rms", help=WITHIN_RMS_HELP),
+    target: Optional[str] = typer.Option(None, help="What the corrected retina should match: 'panel' "
+                                         "(default) or 'ideal'."),
+    pupils: Optional[str] = typer.Option(None, help=PUPILS_HELP),
     workers: Optional[int] = typer.Option(None, min=1, help="Local process pool size (default: the cores)."),
     serial: bool = typer.Option(False, "--serial", help="Run in this process (no pool)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, tcp://HOST:PORT."),
@@ -43,7 +47,7 @@ def batch(
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip jobs already done (content hash)."),
     figures: bool = typer.Option(False, "--figures/--no-figures",
                                  help="Draw every job's retina.png (default: only the report's worst panels)."),
-    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
+    headroom: Optional[float] = typer.Option(None, "--headroom", help=HEADROOM_HELP),
     compiled: bool = typer.Option(False, "--compiled", help="Also write each panel's compiled correction "
                                   "(panels/<panel>/compiled.dfc + .json: size, PSNR +0/+2 on the views) and "
                                   "compiled.csv: docs/compiled.md."),
@@ -54,9 +58,7 @@ def batch(
 
     from ..batch import BatchSettings, YieldRule, load_views, run_batch
     from ..errors import DefectfixError
-    from ..headroom import validate_headroom
-    from ..pipeline import check_solver, check_target
-    from ..pupils import parse_pupils
+    from ..spec import CorrectionSpec
 
     chosen = [name for name, on in (("--serial", serial), ("--scheduler", scheduler),
                                     ("--dask-local", dask_local)) if on]
@@ -64,10 +66,9 @@ def batch(
         raise DefectfixError(f"choose one backend; got {' and '.join(chosen)}")
     if workers and chosen:
         raise DefectfixError(f"--workers sizes the local pool; it cannot go with {chosen[0]}")
-    check_solver(solver)
-    check_target(target)
-    parse_pupils(pupils)  # a malformed spec fails here, before any map is read
-    headroom = validate_headroom(headroom)
+    # a bad setting fails here, before any map is read
+    spec = CorrectionSpec.from_options(solver=solver, iterations=iterations, within_db=within_db,
+                                       within_rms=within_rms, target=target, pupils=pupils, headroom=headroom)
     backend = "serial" if serial else "dask" if (scheduler or dask_local) else "local"
     geometry = load_geometry(geometry_file)
     if image is None and test_images is None:
@@ -75,8 +76,7 @@ def batch(
         test_images = ",".join(names)
         console.print(f"no --image or --test-images: correcting for the bundled test images {', '.join(names)}")
     views = load_views(image=image, test_images=test_images, geometry=geometry)
-    settings = BatchSettings(geometry=geometry, solver=solver, iterations=iterations, target=target,
-                             pupils=pupils, figures=figures, headroom=headroom)
+    settings = BatchSettings(geometry=geometry, spec=spec, figures=figures)
 
     with progress() as display:
         task = display.add_task(f"batch ({backend})", total=None)

@@ -80,7 +80,11 @@ def _lot_sizes(text: str) -> list[int]:
 def batch(
     panels: str = typer.Option("16", help="Panels in the lot, or a comma-separated list of lot sizes run "
                                           "one after the other (e.g. 16,48)."),
-    iterations: int = typer.Option(30, min=1, help="SART iterations."),
+    solver: Optional[str] = typer.Option(None, help="Solver of every panel (default: the correction's default)."),
+    iterations: Optional[int] = typer.Option(None, min=1, help="Iteration cap (default: the correction's); "
+                                             "with --fixed, the iterations run."),
+    fixed: bool = typer.Option(False, "--fixed", help="Run --iterations iterations, nothing proven (the "
+                                                     "pre-certificate default was --solver sart --iterations 30 --fixed)."),
     rounds: int = typer.Option(2, min=1, help="Interleaved rounds; each backend's fastest is kept."),
     small: bool = typer.Option(False, "--small", help="A 160 x 90 panel instead of the prototype (seconds)."),
     out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
@@ -93,13 +97,16 @@ def batch(
     cost per panel split into P reuse, correction and I/O."""
     from ..bench.batch import run_batch_benchmark
     from ..optics import DisplayGeometry
+    from ..spec import CorrectionSpec
 
+    spec = (CorrectionSpec.from_options(solver=solver, iterations=iterations, within_db=0, within_rms=0) if fixed
+            else CorrectionSpec.from_options(solver=solver, iterations=iterations))
     sizes = _lot_sizes(panels)
     geometry = DisplayGeometry.prototype()
     if small:
         geometry = geometry.replace(display_width_px=160, display_height_px=90, name="small")
     out_dir = _results_dir(out)
-    run_batch_benchmark(out_dir, panels=sizes, iterations=iterations, geometry=geometry, rounds=rounds,
+    run_batch_benchmark(out_dir, panels=sizes, spec=spec, geometry=geometry, rounds=rounds,
                         baseline=baseline, notes=tuple(note or ()),
                         progress=lambda name: typer.echo(f"running {name} ...", err=True))
     typer.echo((Path(out_dir) / "batch.md").read_text())

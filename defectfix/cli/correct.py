@@ -9,36 +9,52 @@ from typing import Optional
 import typer
 from rich.table import Table
 
+from ..spec import default
 from .common import GEOMETRY_HELP, HEADROOM_HELP, PUPILS_HELP, console, load_defects, load_geometry, out, progress
 
-__all__ = ["register"]
+__all__ = ["register", "certificate_line", "SOLVER_HELP", "ITERATIONS_HELP", "WITHIN_DB_HELP", "WITHIN_RMS_HELP"]
+
+# the defaults these quote are defectfix.spec's (CorrectionSpec, StoppingRule), defined there only
+SOLVER_HELP = f"Solver name (solvers.available(); default {default('solver')}, the fastest to a certified stop)."
+ITERATIONS_HELP = f"Iteration cap (default {default('max_iterations')}): the solve stops earlier once its goal is proven."
+WITHIN_DB_HELP = (f"Stop once the PSNR is proven within this many dB of the optimum's (default "
+                  f"{default('within_db')}; 0: off).")
+WITHIN_RMS_HELP = (f"Stop once the retina is proven within this RMS, in 8-bit levels, of the optimum's "
+                   f"(default {default('within_rms')}; 0: off). With both goals off, --iterations is the count run.")
 
 
-def _run_correction(view, defects, geometry, *, solver, iterations, target, pupils="center",
-                    localize_radius_ei=None, headroom=0.0):
-    """Build P for ``pupils`` with a progress bar, then solve with one (content dimmed into
-    ``[0, 1 - headroom]`` first, :func:`defectfix.headroom.correct_with_headroom`)."""
-    from ..headroom import correct_with_headroom
-    from ..pupils import parse_pupils, projection_for
+def _run_correction(view, defects, geometry, spec):
+    """Build P for ``spec.pupils`` with a progress bar, then correct with it."""
+    from ..pipeline import correct_panel
+    from ..pupils import projection_for
 
-    spec = parse_pupils(pupils)
     with progress() as display:
-        task = display.add_task(f"projection P (ray trace, {len(spec)} pupil(s))", total=None)
+        task = display.add_task(f"projection P (ray trace, {len(spec.pupils)} pupil(s))", total=None)
 
         def on_rows(done, total):
             display.update(task, completed=done, total=total)
 
-        projection = projection_for(geometry, spec, progress=on_rows)
+        projection = projection_for(geometry, spec.pupils, progress=on_rows, **spec.projection_options)
         display.update(task, visible=False)
-        solve_task = display.add_task(f"{solver} iterations", total=iterations)
+        solve_task = display.add_task(f"{spec.solver}: {spec.stop.describe()}", total=spec.stop.max_iterations)
 
         def on_iteration(info):
             display.advance(solve_task)
             return False
 
-        return correct_with_headroom(view, defects, geometry, headroom=headroom, projection=projection,
-                                     solver=solver, iterations=iterations, target=target,
-                                     callback=on_iteration, localize_radius_ei=localize_radius_ei)
+        return correct_panel(view, defects, geometry, spec, projection=projection, callback=on_iteration)
+
+
+def certificate_line(metrics: dict) -> str:
+    """One line: how far the correction is proven from the optimum, and what stopped it."""
+    c, solve = metrics["certificate"], metrics["solver"]
+    if c["within_db"] is None:
+        bound = "nothing proven (no lower bound on the optimum)"
+    else:
+        bound = f"within {c['within_db']:.3f} dB of the optimum's PSNR, retina within {c['rms_levels']:.3f}/255 RMS"
+    proof = "certified" if c["certified"] else "not certified: the goal was not reached"
+    return (f"{proof}: {bound} (proven, over {c['region']}); {solve['iterations']} {solve['method']} iterations, "
+            f"stopped by the {c['stopped_by']} (cap {solve['iteration_cap']}), {solve['seconds']:.2f} s")
 
 
 def _print_metrics(result, title: str):
@@ -57,6 +73,17 @@ def _print_metrics(result, title: str):
         worst_after = min(m.against_panel.corrected.psnr_db for m in per_pupil)
         out.print(f"{len(per_pupil)} pupils: worst-pupil PSNR vs defect-free {worst_before:.2f} dB "
                   f"uncorrected, {worst_after:.2f} dB corrected (table: centre pupil)")
+    spec = result.metrics["spec"]
+    if spec["headroom"] or spec["localize_radius_ei"] is not None:
+        parts = []
+        if spec["headroom"]:
+            parts.append(f"headroom {100 * spec['headroom']:g} % (content dimmed to a peak of "
+                         f"{1 - spec['headroom']:g}; PSNRs against the dimmed references)")
+        if spec["localize_radius_ei"] is not None:
+            parts.append(f"localized: only the {result.metrics['solver']['free_pixels']} pixels within "
+                         f"{spec['localize_radius_ei']:g} elemental images of a defect changed")
+        out.print("; ".join(parts))
+    out.print(certificate_line(result.metrics))
     projection, solve, t = result.projection, result.solver_result, result.timings_s
     matrix = projection.matrix
     built = "cached" if projection.from_cache else f"built in {projection.build_seconds:.2f} s"
@@ -74,17 +101,21 @@ def demo(
     density_multiplier: float = typer.Option(10.0, help="Defect density as a multiple of ISO class IV."),
     image: str = typer.Option("astronaut", help="Bundled test image."),
     seed: int = typer.Option(0, help="Seed of the simulated defect map."),
-    iterations: int = typer.Option(30, min=1, help="SART iterations."),
-    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
+    solver: Optional[str] = typer.Option(None, help=SOLVER_HELP),
+    iterations: Optional[int] = typer.Option(None, min=1, help=ITERATIONS_HELP),
+    within_db: Optional[float] = typer.Option(None, "--within-db", help=WITHIN_DB_HELP),
+    within_rms: Optional[float] = typer.Option(None, "--within-rms", help=WITHIN_RMS_HELP),
+    headroom: Optional[float] = typer.Option(None, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct the prototype panel showing a bundled image under a simulated defect map."""
     from ..defects import DefectMap
-    from ..headroom import validate_headroom
     from ..images import test_image
     from ..optics import DisplayGeometry
     from ..report import write_correction
+    from ..spec import CorrectionSpec
 
-    headroom = validate_headroom(headroom)
+    spec = CorrectionSpec.from_options(solver=solver, iterations=iterations, within_db=within_db,
+                                       within_rms=within_rms, headroom=headroom)
     geometry = DisplayGeometry.prototype()
     view = test_image(image, aspect=geometry.display_width_mm / geometry.display_height_mm)
     defects = DefectMap.simulate(geometry.display_width_px, geometry.display_height_px,
@@ -93,8 +124,7 @@ def demo(
     console.print(f"prototype {geometry.display_width_px} x {geometry.display_height_px}, image '{image}', "
                   f"{density_multiplier:g}x class IV: {counts['type1']} hot and {counts['type2']} dead pixels, "
                   f"{counts['type3']} stuck sub-pixels")
-    result = _run_correction(view, defects, geometry, solver="sart", iterations=iterations, target="panel",
-                             headroom=headroom)
+    result = _run_correction(view, defects, geometry, spec)
     title = f"defectfix demo: {density_multiplier:g}x ISO class IV defects, image '{image}'"
     paths = write_correction(result, out_dir, title=title)
     _print_metrics(result, title)
@@ -134,33 +164,32 @@ def correct(
     image: Path = typer.Option(..., "--image", help="View image (PNG, JPEG, ...)."),
     defects_file: Path = typer.Option(..., "--defects", help="Defect map (.json, .csv or .png)."),
     geometry_file: Optional[Path] = typer.Option(None, "--geometry", help=GEOMETRY_HELP),
-    solver: str = typer.Option("sart", help="Solver name (see solvers.available())."),
-    iterations: int = typer.Option(30, min=1),
-    target: str = typer.Option("panel", help="What the corrected retina should match: 'panel' (what a "
-                               "defect-free panel shows the eye) or 'ideal' (the view itself)."),
-    pupils: str = typer.Option("center", help=PUPILS_HELP),
+    solver: Optional[str] = typer.Option(None, help=SOLVER_HELP),
+    iterations: Optional[int] = typer.Option(None, min=1, help=ITERATIONS_HELP),
+    within_db: Optional[float] = typer.Option(None, "--within-db", help=WITHIN_DB_HELP),
+    within_rms: Optional[float] = typer.Option(None, "--within-rms", help=WITHIN_RMS_HELP),
+    target: Optional[str] = typer.Option(None, help="What the corrected retina should match: 'panel' "
+                                         "(default: what a defect-free panel shows the eye) or 'ideal' "
+                                         "(the view itself)."),
+    pupils: Optional[str] = typer.Option(None, help=PUPILS_HELP),
     localize_radius: Optional[float] = typer.Option(None, help="Localized correction: only pixels within "
                                                     "this many elemental images of a defect change."),
     out_dir: Path = typer.Option(..., "--out", help="Output directory."),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Draw retina.png."),
-    headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP),
+    headroom: Optional[float] = typer.Option(None, "--headroom", help=HEADROOM_HELP),
 ):
     """Correct one panel: writes corrected.png (16-bit), corrected.npy and metrics.json."""
-    from ..headroom import validate_headroom
     from ..images import load_image
-    from ..pipeline import check_solver, check_target
-    from ..pupils import parse_pupils
     from ..report import write_correction
+    from ..spec import CorrectionSpec
 
-    check_solver(solver)
-    check_target(target)
-    headroom = validate_headroom(headroom)
-    spec = parse_pupils(pupils)
+    spec = CorrectionSpec.from_options(solver=solver, iterations=iterations, within_db=within_db,
+                                       within_rms=within_rms, target=target, pupils=pupils,
+                                       localize_radius_ei=localize_radius, headroom=headroom)
     geom = load_geometry(geometry_file)
     view = load_image(image)
     defects = load_defects(defects_file, geom)
-    result = _run_correction(view, defects, geom, solver=solver, iterations=iterations, target=target,
-                             pupils=spec, localize_radius_ei=localize_radius, headroom=headroom)
+    result = _run_correction(view, defects, geom, spec)
     write_correction(result, out_dir, title=f"{image.name} with {defects_file.name}", figure=figures)
     _print_metrics(result, f"correct: {image.name}, {defects_file.name}")
 

@@ -2,8 +2,9 @@
 
 :func:`run_correction` corrects the panel once per test image, solving for the pupil
 positions ``solve_pupils`` names (by default every configured pupil position at once: the
-eye-box-robust correction) on content dimmed by the configured brightness headroom
-(:func:`defectfix.headroom.correct_with_headroom`; none by default), evaluates that one panel at
+eye-box-robust correction) with the job's :class:`~defectfix.spec.CorrectionSpec`
+(:func:`correction_spec`: the certified stop by default, the configured brightness headroom),
+evaluates that one panel at
 every configured pupil position, writes the first image's corrected panel and retinal images as
 the job's artifacts and returns the metrics. With the ``compiled`` setting the artifacts also
 hold the panel's compiled correction for the P it was solved for (``compiled.dfc``, what a
@@ -22,15 +23,16 @@ from collections import OrderedDict
 import numpy as np
 
 from ..defects import DefectMap
-from ..headroom import apply_headroom, correct_with_headroom
+from ..headroom import apply_headroom
 from ..images import save_png16, test_image
 from ..optics import DisplayGeometry
-from ..pipeline import pupil_metrics
+from ..pipeline import correct_panel, pupil_metrics
 from ..pupils import parse_pupils, projection_for
 from ..report import json_safe
+from ..spec import CorrectionSpec, StoppingRule
 from .artifacts import ArtifactStore
 
-__all__ = ["run_correction"]
+__all__ = ["run_correction", "correction_spec"]
 
 _PROJECTIONS: OrderedDict = OrderedDict()
 _PROJECTIONS_KEPT = 16
@@ -96,6 +98,22 @@ def _write_compiled(folder, geometry, defects, projection, views: dict) -> None:
                             views=views)
 
 
+def correction_spec(options: dict, pupils) -> CorrectionSpec:
+    """The :class:`CorrectionSpec` of a job's correction settings (a
+    :class:`~defectfix.service.core.config.CorrectionSettings` as a dict) solved for ``pupils``.
+
+    A job stored before the certified stop existed (no ``within_db``) ran exactly
+    ``iterations`` iterations, and is run so again.
+    """
+    if "within_db" in options:
+        stop = StoppingRule(within_db=options["within_db"], within_rms=options.get("within_rms"),
+                            max_iterations=options["iterations"])
+    else:
+        stop = StoppingRule.fixed(options["iterations"])
+    return CorrectionSpec(solver=options["solver"], stop=stop, target=options["target"], pupils=pupils,
+                          headroom=options.get("headroom", 0.0))  # jobs stored before headroom: none
+
+
 def run_correction(job_id: int, spec: dict) -> dict:
     """Run one job.
 
@@ -113,7 +131,8 @@ def run_correction(job_id: int, spec: dict) -> dict:
     dict
         ``cases``: one per (pupil, image) with ``pupil_offset_mm``, ``image``, ``psnr_db`` and
         ``ssim`` of the corrected retinal image and ``uncorrected_psnr_db`` of the defective one,
-        each keyed ``{'panel', 'ideal'}`` (None = identical, infinite PSNR), and ``solver``;
+        each keyed ``{'panel', 'ideal'}`` (None = identical, infinite PSNR), ``solver`` and
+        ``certificate`` (of the image's solve: ``metrics.json``'s, :func:`~defectfix.pipeline.certificate_metrics`);
         ``artifact_case``: the index of the case the artifacts show; ``seconds``.
 
     Raises
@@ -129,14 +148,13 @@ def run_correction(job_id: int, spec: dict) -> dict:
     solve_for = options.get("solve_pupils", "configured")
     solve_offsets = offsets if solve_for == "configured" else parse_pupils(solve_for)
     projection = _projection(geometry, solve_offsets, spec["cache_dir"])
-    headroom = options.get("headroom", 0.0)  # jobs stored before the setting existed: none
+    correction = correction_spec(options, solve_offsets)
+    headroom = correction.headroom
     cases, first, seen_views = [], None, {}
     for image in options["test_images"]:
         # one corrected panel per image (a panel cannot follow the eye), seen from every pupil
         view = _view(image, geometry)
-        result = correct_with_headroom(view, defects, geometry, headroom=headroom, projection=projection,
-                                       solver=options["solver"], iterations=options["iterations"],
-                                       target=options["target"])
+        result = correct_panel(view, defects, geometry, correction, projection=projection)
         seen = apply_headroom(view, headroom)  # the ideal retina of the dimmed content
         seen_views[image] = seen
         panels = {"defect_free": result.panel, "defective": result.defective_panel,
@@ -153,7 +171,8 @@ def run_correction(job_id: int, spec: dict) -> dict:
                 "uncorrected_psnr_db": {"panel": m["against_panel"]["defective"]["psnr_db"],
                                         "ideal": m["against_ideal"]["defective"]["psnr_db"]},
                 "solver": {k: result.metrics["solver"][k] for k in ("method", "iterations", "seconds",
-                                                                   "kkt_residual")},
+                                                                   "kkt_residual", "stop_reason")},
+                "certificate": result.metrics["certificate"],
             }))
         if first is None:
             first = result

@@ -14,6 +14,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from ...spec import default
 from ..policy import PassFailPolicy
 
 __all__ = ["CorrectionSettings", "Settings", "KEY_ROLES"]
@@ -33,7 +34,11 @@ class CorrectionSettings(BaseModel):
     test_images : list of str
         Bundled test images (:data:`defectfix.images.TEST_IMAGES`) shown on the panel.
     iterations : int
-        Solver iterations per case.
+        The iteration cap of a case's solve (:class:`defectfix.spec.StoppingRule`).
+    within_db, within_rms : float or None
+        The certified stop: a case's solve stops once its PSNR is proven within ``within_db`` dB
+        of the optimum's or its retina within ``within_rms`` 8-bit levels RMS of the optimum's
+        (0 or None: that test off; both off: ``iterations`` iterations, nothing proven).
     solver : str
         A name from ``solvers.available()``.
     target : {'panel', 'ideal'}
@@ -59,11 +64,14 @@ class CorrectionSettings(BaseModel):
         default_factory=lambda: [(0.0, 0.0), (-1.0, 0.0), (1.0, 0.0)], min_length=1
     )
     test_images: list[str] = Field(default_factory=lambda: ["astronaut", "coffee"], min_length=1)
-    iterations: int = Field(30, ge=1, le=10_000)
-    solver: str = "sart"
-    target: Literal["panel", "ideal"] = "panel"
+    # the correction's own defaults are defectfix.spec's, defined there only
+    iterations: int = Field(default("max_iterations"), ge=1, le=10_000)
+    within_db: float | None = Field(default("within_db"), ge=0)
+    within_rms: float | None = Field(default("within_rms"), ge=0)
+    solver: str = default("solver")
+    target: Literal["panel", "ideal"] = default("target")
     solve_pupils: str = "configured"
-    headroom: float = 0.0
+    headroom: float = default("headroom")
     compiled: bool = False
 
     @field_validator("headroom")
