@@ -476,7 +476,7 @@ def test_artifact_writes_the_operator_and_its_summary(tmp_path, small_geometry, 
     loaded = CompiledCorrection.load(tmp_path / "panel.dfc", panel_shape=(90, 160))
     # the table drops the entries that quantize to 0 (default 8 bits)
     assert loaded.nnz == on_disk["file_nnz"] <= compiled.nnz
-    assert on_disk["quantization"] == loaded.info["quantization"] == {"bits": 8, "block": 32}
+    assert on_disk["quantization"] == loaded.info["quantization"] == {"bits": 8, "block": 0}
 
 
 # ---------------------------------------------------------------------------- kernel

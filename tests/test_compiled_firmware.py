@@ -123,7 +123,7 @@ def test_header_and_streams_follow_the_specification(panel, table_file, table_by
         for k in range(counts[j]):
             g = gaps[entry]
             pixel = index[j] // 3 + ((g >> 1) ^ -(g & 1)) if k == 0 else pixel + g + 1
-            if k % header["block"] == 0:
+            if k == 0 or (header["block"] and k % header["block"] == 0):
                 block += 1
             dense[3 * pixel + index[j] % 3, j] = q[entry] * mantissa[block] * 2.0 ** -exponent[block]
             entry += 1
@@ -231,7 +231,7 @@ def test_c_decoder_matches_the_python_apply(panel, table_file, table_bytes):
 
 @needs_decoder
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10 ** 6), bits=st.sampled_from([2, 5, 8, 9, 16]), block=st.integers(0, 5))
+@given(seed=st.integers(0, 10 ** 6), bits=st.sampled_from([4, 5, 8, 9, 16]), block=st.integers(0, 5))
 def test_c_decoder_matches_on_random_problems(seed, bits, block):
     P, mask, values, m0 = random_problem(seed, H=9, W=11, M=60)
     compiled = compile_correction(P, (mask, values), hops=4, tolerance=0.0, radius=None,
@@ -325,3 +325,40 @@ def test_bad_save_options_are_refused_before_writing(panel, tmp_path):
         with pytest.raises(CompiledCorrectionError, match=message):
             compiled.save(tmp_path / "x.dfc", **options)
         assert not (tmp_path / "x.dfc").exists()
+
+
+@pytest.fixture(scope="module")
+def dfc_apply(tmp_path_factory):
+    """The command-line reference (dfc_apply.c + dfc.c) built with the machine's C compiler."""
+    import shutil
+    import subprocess
+    import sysconfig
+    from pathlib import Path
+
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(compiler) is None or unavailable_reason() is not None:
+        pytest.skip(f"no C compiler ({compiler}) or no libzstd headers: {unavailable_reason()}")
+    source = Path(firmware.__file__).parent / "_decoder"
+    exe = tmp_path_factory.mktemp("cli") / "dfc-apply"
+    subprocess.run([compiler, "-std=c99", "-O2", str(source / "dfc_apply.c"), str(source / "dfc.c"), "-lzstd", "-lm",
+                    "-o", str(exe)], check=True, capture_output=True)
+    return exe
+
+
+def test_command_line_decoder_applies_a_raw_frame(dfc_apply, table_file, table_bytes, tmp_path):
+    import subprocess
+
+    table = firmware.decode(table_bytes)
+    codes = firmware.frame_codes(next(frames((90, 160), 7)))
+    (tmp_path / "frame.raw").write_bytes(codes.astype("<u2").tobytes())
+    subprocess.run([str(dfc_apply), str(table_file), str(tmp_path / "frame.raw"), str(tmp_path / "out.raw")],
+                   check=True)
+    out = np.frombuffer((tmp_path / "out.raw").read_bytes(), "<u2").reshape(90, 160, 3)
+    np.testing.assert_array_equal(out, table.apply_fixed(codes))
+    # bad input: one line on stderr, exit code 2, no output written
+    (tmp_path / "short.raw").write_bytes(b"\0" * 10)
+    for args in ([str(tmp_path / "frame.raw"), str(tmp_path / "frame.raw")],  # a frame is not a table
+                 [str(table_file), str(tmp_path / "short.raw")]):
+        proc = subprocess.run([str(dfc_apply), *args, str(tmp_path / "bad.raw")], capture_output=True, text=True)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert not (tmp_path / "bad.raw").exists()

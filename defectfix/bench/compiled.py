@@ -9,9 +9,14 @@ defect-free panel over each pupil's lit field (mean and worst over the pupils), 
 and the SART iterations alike; all methods timed the same way), compile time, and the operator's size against
 the bytes of P. A second table trades the drop tolerance against size, bound and PSNR.
 
+A third table weighs the firmware table (``.dfc``, docs/firmware-format.md): per density of the
+single pupil, bits per value and block size against file size (zstd, and zlib on the same
+streams), PSNR against the float32 operator, and the time to decode and apply it (Python, and the
+C reference decoder where it is built) beside the float32 operator's apply.
+
 Writes ``compiled.csv``, ``compiled_tradeoff.csv``, ``compiled_onnx.csv`` (onnxruntime frame times
-of the compiled and the 5-iteration SART models, when onnxruntime is installed), ``compiled.md``
-and ``compiled.png``.
+of the compiled and the 5-iteration SART models, when onnxruntime is installed),
+``compiled_firmware.csv``, ``compiled.md``, ``compiled.png`` and ``compiled_firmware.png``.
 """
 
 from __future__ import annotations
@@ -32,9 +37,14 @@ log = logging.getLogger(__name__)
 
 _FULL = dict(images=("astronaut", "coffee", "chelsea"), seeds=(0, 1), densities=("IV", 10.0, 100.0),
              pupils=("center", "grid:3x3"), eyebox_densities=("IV", 10.0), reference=True,
-             tolerances=(0.0, 1e-5, 1e-4, 1e-3, 1e-2), radii=(2, 4, 8, 12))
+             tolerances=(0.0, 1e-5, 1e-4, 1e-3, 1e-2), radii=(2, 4, 8, 12),
+             bits=(4, 6, 8, 10, 12, 16), blocks=(0, 8, 16, 32, 64, 256))
 _QUICK = dict(images=("astronaut", "coffee"), seeds=(0,), densities=(10.0,), pupils=("center",),
-              eyebox_densities=(), reference=False, tolerances=(0.0, 1e-4, 1e-3, 1e-2), radii=(4, 8))
+              eyebox_densities=(), reference=False, tolerances=(0.0, 1e-4, 1e-3, 1e-2), radii=(4, 8),
+              bits=(4, 6, 8, 12), blocks=(0, 32, 128))
+#: The issue-26 targets of the firmware table: one 8-bit plane of the 1280 x 720 RGB panel (MB), the
+#: class IV size (MB) and the PSNR it may lose against the float32 operator (dB).
+TABLE_TARGET_MB, TABLE_TARGET_CLASS_IV_MB, TABLE_TARGET_DB = 2.76, 0.5, 0.05
 
 SART_BUDGETS = (5, 30)
 #: Not in the PSNR table: timed for the target 'compiled + 2 no slower than 4 SART iterations'.
@@ -140,6 +150,7 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
 
     rows, compiles = [], []
     onnx_case = None  # the first single-pupil panel: also timed in onnxruntime
+    table_cases = []
     for spec in config["pupils"]:
         projection = projection_for(geometry, spec)
         operator = solver_operator(projection)
@@ -162,6 +173,8 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
                 log.info("%s %s seed %d: compiled in %.1f s", spec, _label(density), seed, compile_s)
                 if single and onnx_case is None:
                     onnx_case = (projection, defects, compiled, _label(density), seed)
+                if single and seed == config["seeds"][0]:  # the table's trade-off, once per density
+                    table_cases.append((projection, compiled, _label(density), seed))
                 for name, m0 in frames.items():
                     score = scorers[name]
                     base = {"pupils": spec, "density": _label(density), "seed": seed, "image": name}
@@ -194,17 +207,22 @@ def run_compiled_bench(out_dir, *, quick: bool = False, images=None, seeds=None,
 
     onnx_rows = _onnx_timing(onnx_case, frames, repeats=7 if quick else 15) if onnx_case else []
     _write_csv(out_dir / "compiled_onnx.csv", onnx_rows)
+    table_rows = [row for case in table_cases for row in _firmware_tradeoff(case, frames, config, repeats)]
+    _write_csv(out_dir / "compiled_firmware.csv", table_rows)
+    _plot_firmware(out_dir / "compiled_firmware.png", table_rows)
     tradeoff = _tradeoff(geometry, config, frames, hops)
     summary = _summary(rows)
     seconds = time.perf_counter() - t_start
     _write_csv(out_dir / "compiled.csv", rows)
     _write_csv(out_dir / "compiled_tradeoff.csv", tradeoff)
     markdown = _markdown(rows, compiles, tradeoff, summary, config, hops, quick, seconds, onnx_rows)
+    markdown += _firmware_markdown(table_rows, quick)
     (out_dir / "compiled.md").write_text(markdown)
     _plot(out_dir / "compiled.png", rows, tradeoff)
     if echo is not None:
         echo(markdown)
-    return {"rows": rows, "compiles": compiles, "tradeoff": tradeoff, "summary": summary, "seconds": seconds}
+    return {"rows": rows, "compiles": compiles, "tradeoff": tradeoff, "firmware": table_rows, "summary": summary,
+            "seconds": seconds}
 
 
 def _tradeoff(geometry, config, frames, hops) -> list:
@@ -490,3 +508,129 @@ def _plot(path, rows, tradeoff):
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
+
+
+def _firmware_tradeoff(case, frames, config, repeats) -> list:
+    """The firmware table's size, PSNR and decode / apply times per bits and block size."""
+    import zlib
+    from dataclasses import replace
+
+    from ..compiled import CompiledCorrection, firmware
+    from ..compiled.reference import ReferenceDecoder, unavailable_reason
+
+    projection, compiled, density, seed = case
+    scorers = {name: _Scorer(projection, m0) for name, m0 in frames.items()}
+    exact = {name: (scorers[name](compiled.apply(m0))[0],
+                    scorers[name](compiled.apply(m0, iterations=2))[0]) for name, m0 in frames.items()}
+    m0 = next(iter(frames.values()))
+    _, float_s = _timed(lambda: compiled.apply(m0), max(repeats, 5))  # today's per-frame float apply
+    metadata = compiled._metadata()
+    grid = [(b, k) for b in config["bits"] for k in config["blocks"]]
+    if (firmware.DEFAULT_BITS, firmware.DEFAULT_BLOCK) not in grid:
+        grid.append((firmware.DEFAULT_BITS, firmware.DEFAULT_BLOCK))
+    out = []
+    for bits, block in grid:
+        data, encode_s = _timed(lambda: firmware.encode(compiled, bits=bits, block=block, metadata=metadata))
+        table, decode_s = _timed(lambda: firmware.decode(data), 3)
+        meta, arrays = table.correction_parts()
+        quantized = replace(CompiledCorrection._from_parts(meta, arrays), source=compiled.source)
+        zlib_bytes = sum(len(zlib.compress(raw, 9)) for raw in firmware.raw_streams(data).values()) \
+            + firmware.HEADER_BYTES + 4
+        row = {"density": density, "seed": seed, "bits": bits, "block": block, "file_bytes": len(data),
+               "zlib_bytes": zlib_bytes, "float32_bytes": compiled.nbytes, "entries": int(table.q.size),
+               "float32_entries": compiled.nnz, "encode_s": encode_s, "python_decode_s": decode_s,
+               "float_apply_ms": 1e3 * float_s, "default": (bits, block) == (firmware.DEFAULT_BITS,
+                                                                            firmware.DEFAULT_BLOCK)}
+        quantized.apply(m0)  # first use builds the kernel: not per frame
+        _, row["table_apply_ms"] = _timed(lambda: quantized.apply(m0), max(repeats, 5))
+        row["table_apply_ms"] *= 1e3
+        for k in (0, 2):
+            losses = [exact[name][k > 0] - scorers[name](quantized.apply(frame, iterations=k))[0]
+                      for name, frame in frames.items()]
+            row[f"psnr_loss_db_{k}"] = float(np.median(losses))
+            row[f"psnr_loss_db_{k}_worst"] = float(np.max(losses))
+        if unavailable_reason() is None:
+            decoder, c_decode_s = _timed(lambda: ReferenceDecoder(data), 3)
+            codes = firmware.frame_codes(m0)
+            _, fixed_s = _timed(lambda: decoder.apply_fixed(codes), max(repeats, 5))
+            _, float_c_s = _timed(lambda: decoder.apply_float(m0), max(repeats, 5))
+            row.update(c_decode_ms=1e3 * c_decode_s, c_apply_fixed_ms=1e3 * fixed_s, c_apply_float_ms=1e3 * float_c_s)
+        out.append(row)
+        log.info("table %s %d bits, block %d: %.3f MB", density, bits, block, len(data) / 1e6)
+    return out
+
+
+def _firmware_markdown(rows, quick) -> str:
+    if not rows:
+        return ""
+    from ..compiled import firmware
+
+    command = "defectfix bench compiled" + (" --quick" if quick else "")
+    lines = ["", "## Firmware table: bits per value and block size (single pupil, first seed)", "",
+             f"`{command}`. Each row encodes the float32 operator above (`firmware.encode`) with `bits` per "
+             "value and one scale per `block` entries of a column (0: per column); entries that quantize to 0 "
+             "are dropped. File: zstd (the format's coder) and zlib level 9 on the same streams. PSNR loss: "
+             "median (worst) over the images of the float32 operator's retinal PSNR minus the table's, for "
+             "compiled + 0 and + 2. Times per frame (median): the float32 operator's `apply` (native kernel), "
+             "the table's `apply` (dequantized, same kernel), and the C reference decoder's fixed-point and "
+             "float apply (one thread); decode once per table (Python `firmware.decode`, C `dfc_decode`).", "",
+             "| density | bits | block | file (MB) | zlib (MB) | entries | loss + 0 (dB) | loss + 2 (dB) | "
+             "decode Py / C (ms) | apply float32 / table / C fixed / C float (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c_decode = f"{r['c_decode_ms']:.1f}" if "c_decode_ms" in r else "-"
+        c_apply = (f"{r['c_apply_fixed_ms']:.1f} / {r['c_apply_float_ms']:.1f}" if "c_apply_fixed_ms" in r else "- / -")
+        mark = " **default**" if r["default"] else ""
+        lines.append(f"| {r['density']} | {r['bits']}{mark} | {r['block']} | {r['file_bytes'] / 1e6:.3f} | "
+                     f"{r['zlib_bytes'] / 1e6:.3f} | {r['entries']:,} | {r['psnr_loss_db_0']:+.4f} "
+                     f"({r['psnr_loss_db_0_worst']:+.4f}) | {r['psnr_loss_db_2']:+.4f} ({r['psnr_loss_db_2_worst']:+.4f}) | "
+                     f"{1e3 * r['python_decode_s']:.0f} / {c_decode} | {r['float_apply_ms']:.1f} / "
+                     f"{r['table_apply_ms']:.1f} / {c_apply} |")
+    lines += ["", "### Targets (default table)", ""]
+    for r in (r for r in rows if r["default"]):
+        limit = TABLE_TARGET_CLASS_IV_MB if r["density"] == "class IV" else TABLE_TARGET_MB
+        loss = max(r["psnr_loss_db_0_worst"], r["psnr_loss_db_2_worst"])
+        size_ok = r["file_bytes"] / 1e6 <= limit
+        lines.append(f"- {r['density']}: {r['file_bytes'] / 1e6:.3f} MB (target <= {limit:g}: "
+                     f"{'met' if size_ok else 'not met'}; {r['float32_bytes'] / r['file_bytes']:.0f}x smaller than "
+                     f"the float32 operator), PSNR at most {loss:.4f} dB below it on any image, + 0 or + 2 (target "
+                     f"<= {TABLE_TARGET_DB:g}: {'met' if loss <= TABLE_TARGET_DB else 'not met'}).")
+        if "c_apply_fixed_ms" in r:
+            per_frame = r["c_apply_fixed_ms"]
+            lines.append(f"  Per frame the C fixed-point apply takes {per_frame:.1f} ms against {r['float_apply_ms']:.1f} ms "
+                         f"for today's float32 apply (target no slower: {'met' if per_frame <= r['float_apply_ms'] else 'not met'}); "
+                         f"decoding the table once takes {r['c_decode_ms']:.1f} ms, so even decode + apply on every frame "
+                         f"is {r['c_decode_ms'] + per_frame:.1f} ms.")
+    lines += ["", f"Default: {firmware.DEFAULT_BITS} bits, block {firmware.DEFAULT_BLOCK} "
+              "(`defectfix.compiled.firmware.DEFAULT_BITS` / `DEFAULT_BLOCK`).", ""]
+    return "\n".join(lines)
+
+
+def _plot_firmware(path, rows):
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    densities = list(dict.fromkeys(r["density"] for r in rows))
+    fig, axes = plt.subplots(1, len(densities), figsize=(6 * len(densities), 4.5), squeeze=False)
+    for ax, density in zip(axes[0], densities):
+        chosen = [r for r in rows if r["density"] == density]
+        for block in dict.fromkeys(r["block"] for r in chosen):
+            line = sorted((r for r in chosen if r["block"] == block), key=lambda r: r["bits"])
+            ax.plot([r["file_bytes"] / 1e6 for r in line], [max(r["psnr_loss_db_0"], 1e-5) for r in line],
+                    marker="o", label=f"block {block or 'column'}")
+            for r in line:
+                ax.annotate(f"{r['bits']}b", (r["file_bytes"] / 1e6, max(r["psnr_loss_db_0"], 1e-5)), fontsize=7)
+        ax.axhline(TABLE_TARGET_DB, color="grey", linestyle="--", linewidth=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("table file (MB)")
+        ax.set_ylabel("PSNR loss vs float32 operator, compiled + 0 (dB, median)")
+        ax.set_title(f"firmware table, {density}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

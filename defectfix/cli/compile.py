@@ -39,7 +39,7 @@ def compile_command(
     bits: Optional[int] = typer.Option(None, "--bits", help="Bits per quantized value of the .dfc table "
                                        "(2-16, default 8)."),
     block: Optional[int] = typer.Option(None, "--block", help="Entries per scale block of a column "
-                                        "(default 32; 0: one scale per column)."),
+                                        "(default 0: one scale per column)."),
     file_format: str = typer.Option("dfc", "--format", help="'dfc': the firmware table (docs/firmware-format.md); "
                                     "'npz': the float32 archive."),
     model_out: Path = typer.Option(..., "--out", help="Operator file (e.g. panel.dfc); the summary goes to FILE.json."),

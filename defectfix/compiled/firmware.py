@@ -27,15 +27,15 @@ import numpy as np
 from ..errors import CompiledCorrectionError
 
 __all__ = ["MAGIC", "VERSION", "DEFAULT_BITS", "DEFAULT_BLOCK", "STREAMS", "FirmwareTable", "encode",
-           "decode", "is_firmware", "check_save_options", "frame_codes", "pupil_digest", "geometry_digest"]
+           "decode", "raw_streams", "is_firmware", "check_save_options", "frame_codes", "pupil_digest", "geometry_digest"]
 
 #: First eight bytes of every table (a PNG-style signature: detects text-mode transfers).
 MAGIC = b"\x89DFC\r\n\x1a\n"
 #: Layout version this module writes and the only one it reads.
 VERSION = 1
-#: Default bits per quantized value and entries per scale block (docs/firmware-format.md#choice).
+#: Default bits per quantized value and entries per scale block (docs/firmware-format.md, choice of the defaults).
 DEFAULT_BITS = 8
-DEFAULT_BLOCK = 32
+DEFAULT_BLOCK = 0
 #: Stream order in the file.
 STREAMS = ("defect_gaps", "stuck_codes", "counts", "positions", "values", "mantissas", "exponents",
            "column_bounds", "metadata")
@@ -423,6 +423,32 @@ def is_firmware(head: bytes) -> bool:
     return head[:len(MAGIC)] == MAGIC
 
 
+def _raw_streams(data: bytes, total: int) -> dict:
+    """The nine streams decompressed, each checked against its raw size in the stream table."""
+    sizes = _TABLE.unpack_from(data, _HEADER.size)
+    streams, offset = {}, HEADER_BYTES
+    zstd = _zstd()
+    for k, name in enumerate(STREAMS):
+        stored, expected = sizes[2 * k], sizes[2 * k + 1]
+        chunk = data[offset:offset + stored]
+        offset += stored
+        try:
+            streams[name] = zstd.ZstdDecompressor().decompress(chunk, max_output_size=expected)
+        except zstd.ZstdError as exc:
+            raise CompiledCorrectionError(f"the {name} stream is damaged: {exc}") from None
+        if len(streams[name]) != expected:
+            raise CompiledCorrectionError(f"the {name} stream holds {len(streams[name])} bytes, not {expected}")
+    if offset != total - 4:
+        raise CompiledCorrectionError("the stream sizes disagree with the file size")
+    return streams
+
+
+def raw_streams(data: bytes) -> dict:
+    """The decompressed streams of a table by name (e.g. to weigh another entropy coder)."""
+    decode(data)  # every check first
+    return _raw_streams(data, len(data))
+
+
 def decode(data: bytes) -> FirmwareTable:
     """Parse and check ``.dfc`` bytes.
 
@@ -447,21 +473,7 @@ def decode(data: bytes) -> FirmwareTable:
     if header_bytes != HEADER_BYTES or coder != _CODER_ZSTD or not 2 <= bits <= 16 or min(W, H) < 1:
         raise CompiledCorrectionError(f"unsupported header (header size {header_bytes}, coder {coder}, "
                                       f"{bits} bits, panel {W} x {H})")
-    sizes = _TABLE.unpack_from(data, _HEADER.size)
-    streams, offset = {}, HEADER_BYTES
-    zstd = _zstd()
-    for k, name in enumerate(STREAMS):
-        stored, expected = sizes[2 * k], sizes[2 * k + 1]
-        chunk = data[offset:offset + stored]
-        offset += stored
-        try:
-            streams[name] = zstd.ZstdDecompressor().decompress(chunk, max_output_size=expected)
-        except zstd.ZstdError as exc:
-            raise CompiledCorrectionError(f"the {name} stream is damaged: {exc}") from None
-        if len(streams[name]) != expected:
-            raise CompiledCorrectionError(f"the {name} stream holds {len(streams[name])} bytes, not {expected}")
-    if offset != total - 4:
-        raise CompiledCorrectionError("the stream sizes disagree with the file size")
+    streams = _raw_streams(data, total)
     width = 1 if bits <= 8 else 2
     for name, size in (("stuck_codes", 2 * L), ("values", width * nnz), ("mantissas", 2 * n_blocks),
                        ("exponents", n_blocks), ("column_bounds", 4 * L)):

@@ -78,14 +78,14 @@ static void *alloc(size_t count, size_t size) { return calloc(count ? count : 1,
 void dfc_free(dfc_table *t) {
     free(t->defect_index);
     free(t->stuck);
-    free(t->column_start);
-    free(t->entry_slot);
+    free(t->error);
+    free(t->errorf);
+    free(t->row_start);
+    free(t->entry_column);
     free(t->entry_coef);
     free(t->entry_shift);
     free(t->entry_value);
     free(t->rows);
-    free(t->acc);
-    free(t->accf);
     memset(t, 0, sizeof *t);
 }
 
@@ -107,9 +107,15 @@ static int decode_streams(const uint8_t *data, size_t size, uint8_t *raw[N_STREA
     return 0;
 }
 
-/* The entries of every column: rows, quantized values and block scales, checked. */
+/* The entries column by column (column-major temporaries): sub-pixel, column, q M, E - 16, checked. */
+typedef struct {
+    uint32_t *row, *column;
+    int32_t *coef;
+    uint8_t *shift;
+} entries;
+
 static int decode_entries(dfc_table *t, uint8_t *raw[N_STREAMS], size_t raw_size[N_STREAMS],
-                          uint32_t n_blocks, uint32_t *entry_row, char *error) {
+                          uint32_t n_blocks, entries *cm, char *error) {
     const uint64_t panel = (uint64_t)t->width * t->height;
     cursor counts = {raw[S_COUNTS], raw[S_COUNTS] + raw_size[S_COUNTS]};
     cursor positions = {raw[S_POSITIONS], raw[S_POSITIONS] + raw_size[S_POSITIONS]};
@@ -120,7 +126,6 @@ static int decode_entries(dfc_table *t, uint8_t *raw[N_STREAMS], size_t raw_size
         uint64_t count, gap;
         if (read_varint(&counts, &count) || count > t->nnz - entry)
             return fail(error, "the counts stream disagrees with the header's %u entries", t->nnz);
-        t->column_start[j] = (uint32_t)entry;
         int64_t pixel = 0;
         for (uint64_t k = 0; k < count; k++, entry++) {
             if (read_varint(&positions, &gap)) return fail(error, "the positions stream ends early");
@@ -129,7 +134,8 @@ static int decode_entries(dfc_table *t, uint8_t *raw[N_STREAMS], size_t raw_size
             else
                 pixel += (int64_t)gap + 1;
             if (pixel < 0 || (uint64_t)pixel >= panel) return fail(error, "an entry lies outside the %u x %u panel", t->width, t->height);
-            entry_row[entry] = (uint32_t)(3 * pixel + t->defect_index[j] % 3);
+            cm->row[entry] = (uint32_t)(3 * pixel + t->defect_index[j] % 3);
+            cm->column[entry] = j;
             if (k == 0 || (t->block && k % t->block == 0)) block++;
             if (block > n_blocks) return fail(error, "the columns make more blocks than the header's %u", n_blocks);
             uint32_t mantissa = le16(raw[S_MANTISSAS] + 2 * (block - 1));
@@ -139,38 +145,37 @@ static int decode_entries(dfc_table *t, uint8_t *raw[N_STREAMS], size_t raw_size
             if (q > qmax || q < -qmax) return fail(error, "a value leaves the %u-bit range", t->bits);
             if (mantissa < 1 || exponent < MIN_EXPONENT || exponent > MAX_EXPONENT)
                 return fail(error, "a block scale is out of range");
-            t->entry_coef[entry] = q * (int32_t)mantissa;
-            t->entry_shift[entry] = (uint8_t)(exponent - ACCUMULATOR_BITS);
-            t->entry_value[entry] = (float)ldexp((double)t->entry_coef[entry], -(int)exponent);
+            cm->coef[entry] = q * (int32_t)mantissa;
+            cm->shift[entry] = (uint8_t)(exponent - ACCUMULATOR_BITS);
         }
     }
-    t->column_start[t->n_defects] = (uint32_t)entry;
     if (entry != t->nnz || counts.p != counts.end || positions.p != positions.end)
         return fail(error, "the counts or positions stream disagrees with the header");
     if (block != n_blocks) return fail(error, "the columns make %llu blocks, the header says %u", (unsigned long long)block, n_blocks);
     return 0;
 }
 
-/* Rows: the distinct entry rows in increasing order, and every entry's slot among them. */
-static int index_rows(dfc_table *t, const uint32_t *entry_row, char *error) {
+/* Rows: the distinct entry rows in increasing order, and the entries regrouped by row (a stable
+ * counting sort, so each row keeps its entries in column order): a frame then reads the
+ * per-defect errors and writes every changed sub-pixel once. */
+static int index_rows(dfc_table *t, const entries *cm, char *error) {
     const size_t size = (size_t)t->width * t->height * 3;
-    uint32_t *marker = alloc(size, sizeof *marker); /* 0 free, 1 changed, 2 defect; then slot + 1 */
+    uint32_t *marker = alloc(size, sizeof *marker); /* 0 free, 1 changed, 2 defect; then slot + 3 */
     if (!marker) return fail(error, "out of memory");
     for (uint32_t j = 0; j < t->n_defects; j++) marker[t->defect_index[j]] = 2;
     for (uint32_t k = 0; k < t->nnz; k++) {
-        if (marker[entry_row[k]] == 2) {
+        if (marker[cm->row[k]] == 2) {
             free(marker);
             return fail(error, "an entry changes a defective sub-pixel");
         }
-        marker[entry_row[k]] = 1;
+        marker[cm->row[k]] = 1;
     }
     uint32_t n = 0;
     for (size_t r = 0; r < size; r++) n += marker[r] == 1;
     t->n_rows = n;
     t->rows = alloc(n, sizeof *t->rows);
-    t->acc = alloc(n, sizeof *t->acc);
-    t->accf = alloc(n, sizeof *t->accf);
-    if (!t->rows || !t->acc || !t->accf) {
+    t->row_start = alloc((size_t)n + 1, sizeof *t->row_start);
+    if (!t->rows || !t->row_start) {
         free(marker);
         return fail(error, "out of memory");
     }
@@ -178,9 +183,19 @@ static int index_rows(dfc_table *t, const uint32_t *entry_row, char *error) {
     for (size_t r = 0; r < size; r++)
         if (marker[r] == 1) {
             t->rows[n] = (uint32_t)r;
-            marker[r] = 3 + n++; /* slot + 3: above the flags */
+            marker[r] = 3 + n++;
         }
-    for (uint32_t k = 0; k < t->nnz; k++) t->entry_slot[k] = marker[entry_row[k]] - 3;
+    for (uint32_t k = 0; k < t->nnz; k++) t->row_start[marker[cm->row[k]] - 3 + 1]++;
+    for (uint32_t r = 0; r < n; r++) t->row_start[r + 1] += t->row_start[r];
+    for (uint32_t k = 0; k < t->nnz; k++) { /* row_start[r] walks row r's free places, then is restored */
+        uint32_t at = t->row_start[marker[cm->row[k]] - 3]++;
+        t->entry_column[at] = cm->column[k];
+        t->entry_coef[at] = cm->coef[k];
+        t->entry_shift[at] = cm->shift[k];
+        t->entry_value[at] = (float)ldexp((double)cm->coef[k], -(int)(cm->shift[k] + ACCUMULATOR_BITS));
+    }
+    for (uint32_t r = n; r > 0; r--) t->row_start[r] = t->row_start[r - 1];
+    t->row_start[0] = 0;
     free(marker);
     return 0;
 }
@@ -219,13 +234,14 @@ static int decode_body(const uint8_t *data, size_t size, dfc_table *t, uint8_t *
                         (unsigned long long)want[k]);
     t->defect_index = alloc(L, sizeof *t->defect_index);
     t->stuck = alloc(L, sizeof *t->stuck);
-    t->column_start = alloc(L + 1, sizeof *t->column_start);
-    t->entry_slot = alloc(t->nnz, sizeof *t->entry_slot);
+    t->error = alloc(L, sizeof *t->error);
+    t->errorf = alloc(L, sizeof *t->errorf);
+    t->entry_column = alloc(t->nnz, sizeof *t->entry_column);
     t->entry_coef = alloc(t->nnz, sizeof *t->entry_coef);
     t->entry_shift = alloc(t->nnz, 1);
     t->entry_value = alloc(t->nnz, sizeof *t->entry_value);
-    if (!t->defect_index || !t->stuck || !t->column_start || !t->entry_slot || !t->entry_coef || !t->entry_shift
-        || !t->entry_value)
+    if (!t->defect_index || !t->stuck || !t->error || !t->errorf || !t->entry_column || !t->entry_coef
+        || !t->entry_shift || !t->entry_value)
         return fail(error, "out of memory");
     cursor gaps = {raw[S_DEFECT_GAPS], raw[S_DEFECT_GAPS] + raw_size[S_DEFECT_GAPS]};
     int64_t index = -1;
@@ -240,11 +256,15 @@ static int decode_body(const uint8_t *data, size_t size, dfc_table *t, uint8_t *
         t->stuck[j] = (uint16_t)le16(raw[S_STUCK] + 2 * j);
     }
     if (gaps.p != gaps.end) return fail(error, "the defect_gaps stream holds more than %u defects", t->n_defects);
-    uint32_t *entry_row = alloc(t->nnz, sizeof *entry_row);
-    if (!entry_row) return fail(error, "out of memory");
-    int status = decode_entries(t, raw, raw_size, n_blocks, entry_row, error);
-    if (!status) status = index_rows(t, entry_row, error);
-    free(entry_row);
+    entries cm = {alloc(t->nnz, sizeof *cm.row), alloc(t->nnz, sizeof *cm.column), alloc(t->nnz, sizeof *cm.coef),
+                  alloc(t->nnz, 1)};
+    int status = cm.row && cm.column && cm.coef && cm.shift ? 0 : fail(error, "out of memory");
+    if (!status) status = decode_entries(t, raw, raw_size, n_blocks, &cm, error);
+    if (!status) status = index_rows(t, &cm, error);
+    free(cm.row);
+    free(cm.column);
+    free(cm.coef);
+    free(cm.shift);
     return status;
 }
 
@@ -287,16 +307,14 @@ int dfc_load_file(const char *path, dfc_table *t, char *error) {
 
 void dfc_apply_fixed(dfc_table *t, const uint16_t *in, uint16_t *out) {
     memcpy(out, in, (size_t)t->width * t->height * 3 * sizeof *out);
-    memset(t->acc, 0, (size_t)t->n_rows * sizeof *t->acc);
-    for (uint32_t j = 0; j < t->n_defects; j++) {
-        const int64_t e = (int64_t)t->stuck[j] - in[t->defect_index[j]];
-        for (uint32_t k = t->column_start[j]; k < t->column_start[j + 1]; k++) {
-            const unsigned s = t->entry_shift[k];
-            t->acc[t->entry_slot[k]] += floor_shift((int64_t)t->entry_coef[k] * e + ((int64_t)1 << (s - 1)), s);
-        }
-    }
+    for (uint32_t j = 0; j < t->n_defects; j++) t->error[j] = (int64_t)t->stuck[j] - in[t->defect_index[j]];
     for (uint32_t r = 0; r < t->n_rows; r++) {
-        int64_t v = in[t->rows[r]] + floor_shift(t->acc[r] + ((int64_t)1 << (ACCUMULATOR_BITS - 1)), ACCUMULATOR_BITS);
+        int64_t acc = 0;
+        for (uint32_t k = t->row_start[r]; k < t->row_start[r + 1]; k++) {
+            const unsigned s = t->entry_shift[k];
+            acc += floor_shift((int64_t)t->entry_coef[k] * t->error[t->entry_column[k]] + ((int64_t)1 << (s - 1)), s);
+        }
+        int64_t v = in[t->rows[r]] + floor_shift(acc + ((int64_t)1 << (ACCUMULATOR_BITS - 1)), ACCUMULATOR_BITS);
         out[t->rows[r]] = (uint16_t)(v < 0 ? 0 : v > CODE_MAX ? CODE_MAX : v);
     }
     for (uint32_t j = 0; j < t->n_defects; j++) out[t->defect_index[j]] = t->stuck[j];
@@ -304,14 +322,13 @@ void dfc_apply_fixed(dfc_table *t, const uint16_t *in, uint16_t *out) {
 
 void dfc_apply_float(dfc_table *t, const float *in, float *out) {
     memcpy(out, in, (size_t)t->width * t->height * 3 * sizeof *out);
-    memset(t->accf, 0, (size_t)t->n_rows * sizeof *t->accf);
-    for (uint32_t j = 0; j < t->n_defects; j++) {
-        const float e = (float)(t->stuck[j] / (double)CODE_MAX) - in[t->defect_index[j]];
-        for (uint32_t k = t->column_start[j]; k < t->column_start[j + 1]; k++)
-            t->accf[t->entry_slot[k]] += t->entry_value[k] * e;
-    }
+    for (uint32_t j = 0; j < t->n_defects; j++)
+        t->errorf[j] = (float)(t->stuck[j] / (double)CODE_MAX) - in[t->defect_index[j]];
     for (uint32_t r = 0; r < t->n_rows; r++) {
-        float v = in[t->rows[r]] + t->accf[r];
+        float acc = 0.0f;
+        for (uint32_t k = t->row_start[r]; k < t->row_start[r + 1]; k++)
+            acc += t->entry_value[k] * t->errorf[t->entry_column[k]];
+        float v = in[t->rows[r]] + acc;
         out[t->rows[r]] = v < 0.0f ? 0.0f : v > 1.0f ? 1.0f : v;
     }
     for (uint32_t j = 0; j < t->n_defects; j++) out[t->defect_index[j]] = (float)(t->stuck[j] / (double)CODE_MAX);

@@ -19,7 +19,7 @@ extern "C" {
 #define DFC_VERSION 1
 #define DFC_ERROR_BYTES 160
 
-/* A decoded table: the entries grouped by column (defect), each with its row slot. */
+/* A decoded table: the entries grouped by the sub-pixel they change (row), each with its column. */
 typedef struct {
     uint32_t width, height;         /* panel size in pixels; 3 sub-pixels per pixel */
     uint32_t n_defects;             /* L */
@@ -29,14 +29,14 @@ typedef struct {
     uint8_t geometry_digest[16], pupil_digest[16], operator_digest[16];
     uint32_t *defect_index;         /* [L] flat sub-pixel index (y W + x) 3 + c, increasing */
     uint16_t *stuck;                /* [L] stuck values as 16-bit codes */
-    uint32_t *column_start;         /* [L + 1] entries of column j: column_start[j] .. column_start[j+1]-1 */
-    uint32_t *entry_slot;           /* [nnz] index into rows */
+    uint32_t *rows;                 /* [n_rows] flat sub-pixel index of each changed sub-pixel, increasing */
+    uint32_t *row_start;            /* [n_rows + 1] entries of row r: row_start[r] .. row_start[r+1]-1 */
+    uint32_t *entry_column;         /* [nnz] the entry's column (defect), increasing within a row */
     int32_t *entry_coef;            /* [nnz] q * M */
     uint8_t *entry_shift;           /* [nnz] E - 16 (>= 1) */
     float *entry_value;             /* [nnz] q * M * 2^-E rounded once to float */
-    uint32_t *rows;                 /* [n_rows] flat sub-pixel index, increasing */
-    int64_t *acc;                   /* [n_rows] scratch of dfc_apply_fixed */
-    float *accf;                    /* [n_rows] scratch of dfc_apply_float */
+    int64_t *error;                 /* [L] scratch of dfc_apply_fixed: e_j */
+    float *errorf;                  /* [L] scratch of dfc_apply_float */
 } dfc_table;
 
 /* Decode `size` bytes into `table` (zeroed first). Returns 0, or -1 with a one-line reason in

@@ -92,29 +92,26 @@ static dfc_table *frames(PyObject *args, Py_buffer *in, Py_buffer *out, Py_ssize
     return t;
 }
 
-static PyObject *apply_fixed(PyObject *self, PyObject *args) {
+typedef void (*apply_step)(dfc_table *, const void *, void *);
+
+static void fixed_step(dfc_table *t, const void *in, void *out) { dfc_apply_fixed(t, in, out); }
+static void float_step(dfc_table *t, const void *in, void *out) { dfc_apply_float(t, in, out); }
+
+/* One apply on the frames of (table, in, out), without the GIL. */
+static PyObject *run_apply(PyObject *args, Py_ssize_t item, apply_step step) {
     Py_buffer in, out;
-    dfc_table *t = frames(args, &in, &out, sizeof(uint16_t));
+    dfc_table *t = frames(args, &in, &out, item);
     if (!t) return NULL;
     Py_BEGIN_ALLOW_THREADS
-    dfc_apply_fixed(t, in.buf, out.buf);
+    step(t, in.buf, out.buf);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&in);
     PyBuffer_Release(&out);
     Py_RETURN_NONE;
 }
 
-static PyObject *apply_float(PyObject *self, PyObject *args) {
-    Py_buffer in, out;
-    dfc_table *t = frames(args, &in, &out, sizeof(float));
-    if (!t) return NULL;
-    Py_BEGIN_ALLOW_THREADS
-    dfc_apply_float(t, in.buf, out.buf);
-    Py_END_ALLOW_THREADS
-    PyBuffer_Release(&in);
-    PyBuffer_Release(&out);
-    Py_RETURN_NONE;
-}
+static PyObject *apply_fixed(PyObject *self, PyObject *args) { return run_apply(args, sizeof(uint16_t), fixed_step); }
+static PyObject *apply_float(PyObject *self, PyObject *args) { return run_apply(args, sizeof(float), float_step); }
 
 static PyMethodDef methods[] = {
     {"decode", decode, METH_VARARGS, "decode(bytes) -> table: decode a .dfc table (ValueError: why not)."},
