@@ -580,7 +580,7 @@ class RunMonitor:
     """
 
     #: the first certificate test, and the least and most factor between two tests
-    _FIRST_CHECK = 8
+    _FIRST_CHECK = 12
     _GROWTH = (1.15, 1.6)
 
     def __init__(self, solver, callback: Callable[[dict], Any] | None = None):

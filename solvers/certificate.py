@@ -49,37 +49,43 @@ def db_tolerance(decibels: float) -> float:
     return 1.0 - 10.0 ** (-float(decibels) / 10.0)
 
 
-def _restricted(bound, columns):
-    """A bound (scalar, or an array with one row per column of P) on ``columns``."""
-    bound = np.asarray(bound, dtype=np.float64)
-    return bound if bound.ndim == 0 or bound.shape[0] == 1 else bound[columns]
+def _transpose_rows(matrix, rows: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``P^T y`` in float64 for ``y`` (len(rows), C) on the rows ``rows`` of the CSR ``matrix``:
+    its entries gathered and summed per column (np.bincount), no sparse matrix built."""
+    indptr = matrix.indptr
+    starts, lengths = indptr[rows].astype(np.int64), np.diff(indptr)[rows].astype(np.int64)
+    total = int(lengths.sum())
+    offsets = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(total)
+    columns = matrix.indices[offsets]
+    values = matrix.data[offsets].astype(np.float64)
+    owner = np.repeat(np.arange(rows.size), lengths)
+    n = matrix.shape[1]
+    return np.stack([np.bincount(columns, weights=values * y[owner, c], minlength=n)
+                     for c in range(y.shape[1])], axis=1)
 
 
 def _bound_terms(problem, y: np.ndarray, rows: np.ndarray) -> tuple[float, float]:
     """``(||y||^2, B(y))`` of the module docstring in float64, for ``y`` nonzero only on
-    ``rows``: ``g = P^T y`` is formed on the columns those rows touch, the others add nothing."""
+    ``rows`` (a row of P outside them adds nothing to ``g = P^T y``)."""
     y = y[rows]
     matrix = sparse_matrix(problem.operator)
-    if matrix is None:  # an operator without a stored matrix: one full product
+    if matrix is not None and sp.issparse(matrix) and matrix.format == "csr":
+        g = _transpose_rows(matrix, rows, y)
+    else:  # an operator without a stored CSR matrix: one full product
         full = np.zeros(problem.target.shape)
         full[rows] = y
         g = np.asarray(problem.operator.rmatvec(full), dtype=np.float64)
-        columns = np.arange(g.shape[0])
-    else:
-        block = sp.csr_array(matrix)[rows]
-        columns, local = np.unique(block.indices, return_inverse=True)
-        block = sp.csr_array((block.data, local.astype(np.int32), block.indptr),
-                             shape=(rows.size, columns.size))
-        g = np.asarray(block.T @ y, dtype=np.float64)
-    lower, upper = (_restricted(b, columns) for b in problem.bounds)
-    if lower.ndim == 0 and upper.ndim == 0 and lower == 0.0 and upper == 1.0:
+    lower, upper = problem.bounds
+    if np.ndim(lower) == 0 and np.ndim(upper) == 0 and lower == 0.0 and upper == 1.0:
         corner = np.minimum(g, 0.0)  # the panel's box, without the general case's passes
     else:
         with np.errstate(invalid="ignore"):
-            corner = np.where(g == 0.0, 0.0, np.minimum(g * lower, g * upper))  # 0 * inf adds 0
-    fixed = problem.fixed_mask[columns]
-    corner[fixed] = 0.0
-    fixed_sum = float(np.dot(g[fixed], np.asarray(problem.fixed_values[columns][fixed], dtype=np.float64)))
+            lo, hi = g * np.asarray(lower, dtype=np.float64), g * np.asarray(upper, dtype=np.float64)
+            corner = np.where(g == 0.0, 0.0, np.minimum(lo, hi))  # 0 * inf adds nothing
+    fixed = problem.fixed_index
+    fixed_g = np.take(g, fixed)
+    np.put(corner, fixed, 0.0)
+    fixed_sum = float(np.dot(fixed_g, np.take(problem.fixed_values, fixed).astype(np.float64)))
     target = np.asarray(problem.target[rows], dtype=np.float64)
     b = -float(np.sum(y * target)) + float(np.sum(corner)) + fixed_sum
     return float(np.sum(y * y)), b

@@ -149,7 +149,17 @@ def _record(job: Job, metrics: dict) -> dict:
         "iterations": solver["iterations"],
         "kkt_residual": solver["kkt_residual"],
         "headroom": metrics.get("headroom", {}).get("fraction", 0.0),
+        **certificate_record(metrics),
     }
+
+
+def certificate_record(metrics: dict) -> dict:
+    """What a summary row keeps of a correction's certificate (``metrics['certificate']``):
+    the proven distance from the optimum in dB and in 8-bit RMS levels, whether the goal was
+    proven, and what stopped the solve (empty for metrics written before the certificate)."""
+    c = metrics.get("certificate") or {}
+    return {"within_db": c.get("within_db"), "rms_levels": c.get("rms_levels"),
+            "certified": c.get("certified"), "stopped_by": c.get("stopped_by", "")}
 
 
 def _commit(tmp: Path, final: Path) -> None:

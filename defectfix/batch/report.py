@@ -97,8 +97,8 @@ class BatchSummary:
 
 _CSV_COLUMNS = ("panel", "view", "map", "status", "iso_class", "type1", "type2", "type3",
                 "psnr_defective_db", "psnr_corrected_db", "psnr_gain_db", "ssim_defective",
-                "ssim_corrected", "psnr_corrected_vs_ideal_db", "iterations", "kkt_residual", "headroom",
-                "pass_before", "pass_after", "error")
+                "ssim_corrected", "psnr_corrected_vs_ideal_db", "iterations", "kkt_residual", "within_db",
+                "rms_levels", "certified", "stopped_by", "headroom", "pass_before", "pass_after", "error")
 
 
 def _psnr_value(value) -> float:
@@ -234,6 +234,26 @@ def histogram_png(records, rule: YieldRule, path) -> None:
     fig.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
 
 
+def certificate_summary(records) -> str:
+    """One sentence on the certificates of the jobs that ran: how many were proven, the worst
+    proven distance from the optimum, the iterations, and what stopped the solves."""
+    ok = [r for r in records if r["status"] == "ok" and r.get("within_db", "") != ""]
+    if not ok:
+        return "No certificate recorded."
+    certified = sum(bool(r.get("certified")) for r in ok)
+    bounds = [r["within_db"] for r in ok if r["within_db"] is not None]
+    worst = f"{max(bounds):.3f} dB" if len(bounds) == len(ok) else "unbounded for some"
+    rms = max(r["rms_levels"] for r in ok if r["rms_levels"] is not None)
+    iterations = sorted(int(r["iterations"]) for r in ok)
+    stops: dict = {}
+    for r in ok:
+        stops[r["stopped_by"]] = stops.get(r["stopped_by"], 0) + 1
+    stopped = ", ".join(f"{n} by the {k}" for k, n in sorted(stops.items()))
+    return (f"Certificate: {certified} of {len(ok)} corrections proven at their goal; every one within "
+            f"{worst} of its optimum's PSNR (worst bound), retina within {rms:.3f}/255 RMS; iterations "
+            f"median {iterations[len(iterations) // 2]}, max {iterations[-1]}; stopped {stopped}.")
+
+
 def _markdown(summary: BatchSummary, worst) -> str:
     c = summary.counts
     before, after = (_psnr_stats(summary.records, k) for k in ("psnr_defective_db", "psnr_corrected_db"))
@@ -250,13 +270,14 @@ def _markdown(summary: BatchSummary, worst) -> str:
     ]
     for stat in ("min", "median", "mean"):
         lines.append(f"| PSNR {stat} (dB) | {_fmt(before[stat], 2) or '-'} | {_fmt(after[stat], 2) or '-'} |")
+    lines += ["", certificate_summary(summary.records)]
     lines += ["", f"## Worst {len(worst)} panels (lowest corrected PSNR, each at its worst view)", "",
-              "| panel | view | ISO class | uncorrected dB | corrected dB | retinal images |",
-              "|---|---|---|---:|---:|---|"]
+              "| panel | view | ISO class | uncorrected dB | corrected dB | proven within (dB) | retinal images |",
+              "|---|---|---|---:|---:|---:|---|"]
     for r in worst:
         before, after = (_fmt(_psnr_value(r[k]), 2) for k in ("psnr_defective_db", "psnr_corrected_db"))
         lines.append(f"| {r['panel']} | {r['view']} | {r['iso_class']} | {before} | {after} "
-                     f"| panels/{r['panel']}/{r['view']}/retina.png |")
+                     f"| {_fmt(r.get('within_db'), 3) or '-'} | panels/{r['panel']}/{r['view']}/retina.png |")
     errors = [r for r in summary.records if r["status"] != "ok"]
     if errors:
         lines += ["", f"## Failed ({len(errors)})", "", "| panel | view | map | error |", "|---|---|---|---|"]
@@ -281,9 +302,11 @@ def _html(summary: BatchSummary, worst) -> str:
     for r in summary.records:
         if r["status"] == "ok":
             cells = [r["panel"], r["view"], r["iso_class"], _fmt(_psnr_value(r["psnr_defective_db"]), 2),
-                     _fmt(_psnr_value(r["psnr_corrected_db"]), 2), _fmt(r["pass_before"]), _fmt(r["pass_after"]), ""]
+                     _fmt(_psnr_value(r["psnr_corrected_db"]), 2), _fmt(r.get("within_db"), 3) or "-",
+                     r.get("iterations", ""), r.get("stopped_by", ""), _fmt(r["pass_before"]),
+                     _fmt(r["pass_after"]), ""]
         else:
-            cells = [r["panel"], r["view"], "", "", "", "", "", r["error"]]
+            cells = [r["panel"], r["view"], "", "", "", "", "", "", "", "", r["error"]]
         rows.append("<tr>" + "".join(f"<td>{e(str(x))}</td>" for x in cells) + "</tr>")
     figures = "".join(_html_figure(r) for r in worst)
     return f"""<!DOCTYPE html>
@@ -296,10 +319,12 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}figure img{{max-w
 <table><tr><th></th><th>uncorrected</th><th>corrected</th></tr>
 <tr><th>yield ({c['measured_panels']} panels measured)</th><td>{_percent(summary.yield_before)}</td>
 <td>{_percent(summary.yield_after)}</td></tr></table>
+<p>{e(certificate_summary(summary.records))}</p>
 <h2>PSNR distribution</h2><img src="psnr_histogram.png" alt="PSNR histogram">
 <h2>Worst {len(worst)} panels: retinal images (each at its worst view)</h2>{figures}
 <h2>All jobs</h2>
 <table><tr><th>panel</th><th>view</th><th>ISO class</th><th>uncorrected dB</th><th>corrected dB</th>
+<th>proven within (dB of the optimum)</th><th>iterations</th><th>stopped by</th>
 <th>pass before</th><th>pass after</th><th>error</th></tr>
 {chr(10).join(rows)}
 </table></body></html>

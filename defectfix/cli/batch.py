@@ -57,6 +57,7 @@ def batch(
     from rich.table import Table
 
     from ..batch import BatchSettings, YieldRule, load_views, run_batch
+    from ..batch.report import certificate_summary
     from ..errors import DefectfixError
     from ..spec import CorrectionSpec
 
@@ -103,6 +104,7 @@ def batch(
     table.add_row(f"yield corrected (>= {pass_psnr:g} dB; {measured})", percent(summary.yield_after))
     table.add_row("wall time", f"{summary.timings['wall_s']:.1f} s")
     out.print(table)
+    out.print(f"{spec.solver}: {spec.stop.describe()}. {certificate_summary(summary.records)}")
     out.print(f"wrote {summary.paths['summary_csv']}, {summary.paths['summary_md']}, {summary.paths['report_html']}"
               + (f", {summary.paths['compiled_csv']}" if compiled else ""))
     if c["errors"]:  # a lot with failed jobs is no success: scripts see it in the exit code

@@ -220,8 +220,24 @@ def speed(
     typer.echo(f"wrote {out_dir}/{stem}.md, {stem}_kernel.csv, {stem}_scaling.csv, {stem}.png")
 
 
-BENCHMARKS = {"accuracy": accuracy, "batch": batch, "compiled": compiled, "defocus": defocus, "eyebox": eyebox,
-              "gaze": gaze, "headroom": headroom, "runtime": runtime, "speed": speed}
+def certified(
+    quick: bool = typer.Option(False, "--quick", help="One image, 10x class IV, the centre pupil (a minute)."),
+    out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+):
+    """The certified default against a long reference and SART 30: seconds, iterations, proven and
+    true distance from the optimum, how tight the bound is."""
+    from ..bench.certified import run_certified
+
+    out_dir = _results_dir(out)
+    kwargs = ({"images": ("astronaut",), "densities": (10.0,), "pupils": ("center",), "extra": (),
+               "reference_iterations": {1: 300}} if quick else {})
+    run_certified(out_dir, progress=lambda name: typer.echo(f"running {name} ...", err=True), **kwargs)
+    typer.echo((Path(out_dir) / "certified.md").read_text())
+
+
+BENCHMARKS = {"accuracy": accuracy, "batch": batch, "certified": certified, "compiled": compiled,
+              "defocus": defocus, "eyebox": eyebox, "gaze": gaze, "headroom": headroom, "runtime": runtime,
+              "speed": speed}
 """Command of each benchmark, by name."""
 
 

@@ -32,7 +32,7 @@ from ..report import json_safe
 from ..spec import CorrectionSpec, StoppingRule
 from .artifacts import ArtifactStore
 
-__all__ = ["run_correction", "correction_spec"]
+__all__ = ["run_correction", "correction_spec", "certificate_summary"]
 
 _PROJECTIONS: OrderedDict = OrderedDict()
 _PROJECTIONS_KEPT = 16
@@ -180,4 +180,21 @@ def run_correction(job_id: int, spec: dict) -> dict:
         _write_artifacts(folder, first)
         if options.get("compiled", False):  # jobs stored before the setting existed: none
             _write_compiled(folder, geometry, defects, projection, seen_views)
-    return {"cases": cases, "artifact_case": 0, "seconds": time.perf_counter() - start}
+    return {"cases": cases, "artifact_case": 0, "certificate": certificate_summary(cases),
+            "seconds": time.perf_counter() - start}
+
+
+def certificate_summary(cases) -> dict | None:
+    """The job's certificate over its cases (one solve per image, repeated per pupil):
+    whether every solve proved its goal, the worst proven distance from the optimum (dB; None
+    where a solve proved no bound) and RMS (8-bit levels), the most iterations; None for cases
+    of a job run before certificates."""
+    certificates = [c.get("certificate") for c in cases]
+    if not certificates or any(c is None for c in certificates):
+        return None
+    bounds = [c["within_db"] for c in certificates]
+    return {"certified": all(c["certified"] for c in certificates),
+            "worst_within_db": None if any(b is None for b in bounds) else max(bounds),
+            "worst_rms_levels": max(c["rms_levels"] for c in certificates),
+            "stopped_by": sorted({c["stopped_by"] for c in certificates}),
+            "max_iterations": max(int(case["solver"]["iterations"]) for case in cases)}

@@ -57,6 +57,13 @@ class LotReport:
                 "heatmap": {**self.heatmap, "counts": {k: v.tolist() for k, v in self.heatmap["counts"].items()}}}
 
 
+def _proven_within(job) -> float | None:
+    """The decided job's worst proven distance from the optimum's PSNR (dB), or None (no job,
+    a job from before certificates, or one without a bound)."""
+    certificate = (job.result or {}).get("certificate") if job is not None else None
+    return None if certificate is None else certificate.get("worst_within_db")
+
+
 def _worst(cases, key: str, reference: str) -> float | None:
     """Lowest PSNR over the cases; inf when every case is exact (stored as None)."""
     values = [math.inf if c[key][reference] is None else float(c[key][reference]) for c in cases]
@@ -157,6 +164,7 @@ def lot_report(lot: str, panels, jobs: dict, *, bins_x: int | None = None, bins_
             "iso_pass": bool(panel.iso_pass), "job_id": latest.id if latest else None,
             "job_status": latest.status if latest else None,
             "worst_psnr_before_db": worst_before, "worst_psnr_after_db": worst_after,
+            "proven_within_db": _proven_within(decided),
             "correction_passed": decided.passed if decided is not None else None,
             "passes_after_correction": passes,
         })
@@ -195,7 +203,8 @@ def csv_export(report: LotReport) -> str:
     out = io.StringIO()
     columns = ["panel_id", "serial", "revision", "geometry", "width", "height", "iso_class",
                *(f"{name}_defects" for name in DEFECT_TYPES), "iso_pass", "job_id", "job_status",
-               "worst_psnr_before_db", "worst_psnr_after_db", "correction_passed", "passes_after_correction"]
+               "worst_psnr_before_db", "worst_psnr_after_db", "proven_within_db", "correction_passed",
+               "passes_after_correction"]
     writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     for row in report.rows:

@@ -166,11 +166,16 @@ class CaseMetrics(BaseModel):
     ssim: dict[str, float | None]
     uncorrected_psnr_db: dict[str, float | None]
     solver: dict[str, str | int | float | None]
+    certificate: dict | None = Field(None, description="How far the case's solve is proven from the "
+                                     "optimum (within_db, rms_levels, certified, stopped_by, ...; "
+                                     "null for jobs run before certificates).")
 
 
 class CorrectionResultPublic(BaseModel):
     cases: list[CaseMetrics]
     artifact_case: int = Field(description="Index of the case the artifacts show.")
+    certificate: dict | None = Field(None, description="Over the cases: certified (every solve proved its "
+                                     "goal), worst_within_db, worst_rms_levels, stopped_by, max_iterations.")
     seconds: float
 
 
