@@ -362,3 +362,20 @@ def test_command_line_decoder_applies_a_raw_frame(dfc_apply, table_file, table_b
         proc = subprocess.run([str(dfc_apply), *args, str(tmp_path / "bad.raw")], capture_output=True, text=True)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
         assert not (tmp_path / "bad.raw").exists()
+
+
+def test_bench_tradeoff_rows_describe_the_tables(panel):
+    from defectfix.bench.compiled import _firmware_markdown, _firmware_tradeoff
+
+    compiled, projection, _ = panel
+    views = {"noise": next(frames((90, 160), 8))}
+    rows = _firmware_tradeoff((projection, compiled, "small", 1), views, {"bits": (4, 16), "blocks": (0,)}, 1)
+    by = {(r["bits"], r["block"]): r for r in rows}
+    assert set(by) == {(4, 0), (16, 0), (firmware.DEFAULT_BITS, firmware.DEFAULT_BLOCK)}
+    for (bits, block), row in by.items():
+        data = firmware.encode(compiled, bits=bits, block=block, metadata=compiled._metadata())
+        assert row["file_bytes"] == len(data) and row["entries"] == firmware.decode(data).q.size
+    # fewer bits: a smaller file that loses more; 16 bits loses nothing measurable
+    assert by[(4, 0)]["file_bytes"] < by[(16, 0)]["file_bytes"]
+    assert by[(4, 0)]["psnr_loss_db_0"] > by[(16, 0)]["psnr_loss_db_0"] and abs(by[(16, 0)]["psnr_loss_db_0"]) < 1e-3
+    assert "### Targets (default table)" in _firmware_markdown(rows, quick=True)

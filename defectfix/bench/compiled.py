@@ -523,7 +523,8 @@ def _firmware_tradeoff(case, frames, config, repeats) -> list:
     exact = {name: (scorers[name](compiled.apply(m0))[0],
                     scorers[name](compiled.apply(m0, iterations=2))[0]) for name, m0 in frames.items()}
     m0 = next(iter(frames.values()))
-    _, float_s = _timed(lambda: compiled.apply(m0), max(repeats, 5))  # today's per-frame float apply
+    codes = firmware.frame_codes(m0)
+    compiled.apply(m0)  # first use builds the kernel: not per frame
     metadata = compiled._metadata()
     grid = [(b, k) for b in config["bits"] for k in config["blocks"]]
     if (firmware.DEFAULT_BITS, firmware.DEFAULT_BLOCK) not in grid:
@@ -539,25 +540,34 @@ def _firmware_tradeoff(case, frames, config, repeats) -> list:
         row = {"density": density, "seed": seed, "bits": bits, "block": block, "file_bytes": len(data),
                "zlib_bytes": zlib_bytes, "float32_bytes": compiled.nbytes, "entries": int(table.q.size),
                "float32_entries": compiled.nnz, "encode_s": encode_s, "python_decode_s": decode_s,
-               "float_apply_ms": 1e3 * float_s, "default": (bits, block) == (firmware.DEFAULT_BITS,
-                                                                            firmware.DEFAULT_BLOCK)}
+               "default": (bits, block) == (firmware.DEFAULT_BITS, firmware.DEFAULT_BLOCK)}
         quantized.apply(m0)  # first use builds the kernel: not per frame
-        _, row["table_apply_ms"] = _timed(lambda: quantized.apply(m0), max(repeats, 5))
-        row["table_apply_ms"] *= 1e3
+        applies = {"float_apply_ms": lambda: compiled.apply(m0), "table_apply_ms": lambda: quantized.apply(m0)}
+        if unavailable_reason() is None:
+            decoder, c_decode_s = _timed(lambda: ReferenceDecoder(data), 3)
+            row["c_decode_ms"] = 1e3 * c_decode_s
+            applies.update(c_apply_fixed_ms=lambda: decoder.apply_fixed(codes),
+                           c_apply_float_ms=lambda: decoder.apply_float(m0))
+        row.update(_interleaved(applies, rounds=max(repeats, 9)))
         for k in (0, 2):
             losses = [exact[name][k > 0] - scorers[name](quantized.apply(frame, iterations=k))[0]
                       for name, frame in frames.items()]
             row[f"psnr_loss_db_{k}"] = float(np.median(losses))
             row[f"psnr_loss_db_{k}_worst"] = float(np.max(losses))
-        if unavailable_reason() is None:
-            decoder, c_decode_s = _timed(lambda: ReferenceDecoder(data), 3)
-            codes = firmware.frame_codes(m0)
-            _, fixed_s = _timed(lambda: decoder.apply_fixed(codes), max(repeats, 5))
-            _, float_c_s = _timed(lambda: decoder.apply_float(m0), max(repeats, 5))
-            row.update(c_decode_ms=1e3 * c_decode_s, c_apply_fixed_ms=1e3 * fixed_s, c_apply_float_ms=1e3 * float_c_s)
         out.append(row)
         log.info("table %s %d bits, block %d: %.3f MB", density, bits, block, len(data) / 1e6)
     return out
+
+
+def _interleaved(fns: dict, *, rounds: int) -> dict:
+    """Median milliseconds of each call, timed in interleaved rounds (every one sees the same load)."""
+    times = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
 def _firmware_markdown(rows, quick) -> str:
@@ -571,9 +581,10 @@ def _firmware_markdown(rows, quick) -> str:
              "value and one scale per `block` entries of a column (0: per column); entries that quantize to 0 "
              "are dropped. File: zstd (the format's coder) and zlib level 9 on the same streams. PSNR loss: "
              "median (worst) over the images of the float32 operator's retinal PSNR minus the table's, for "
-             "compiled + 0 and + 2. Times per frame (median): the float32 operator's `apply` (native kernel), "
-             "the table's `apply` (dequantized, same kernel), and the C reference decoder's fixed-point and "
-             "float apply (one thread); decode once per table (Python `firmware.decode`, C `dfc_decode`).", "",
+             "compiled + 0 and + 2. Times per frame (median of interleaved rounds, so all four see the same "
+             "load): the float32 operator's `apply` (native kernel), the table's `apply` (dequantized, same "
+             "kernel), and the C reference decoder's fixed-point and float apply (one thread); decode once per "
+             "table (Python `firmware.decode`, C `dfc_decode`).", "",
              "| density | bits | block | file (MB) | zlib (MB) | entries | loss + 0 (dB) | loss + 2 (dB) | "
              "decode Py / C (ms) | apply float32 / table / C fixed / C float (ms) |",
              "|---|---|---|---|---|---|---|---|---|---|"]

@@ -480,10 +480,16 @@ def decode(data: bytes) -> FirmwareTable:
         if len(streams[name]) != size:
             raise CompiledCorrectionError(f"the {name} stream holds {len(streams[name])} bytes, not {size}")
     size = H * W * 3
-    index = np.cumsum(_read_varints(streams["defect_gaps"], L, "defect_gaps").astype(np.int64) + 1) - 1
+    defect_gaps = _read_varints(streams["defect_gaps"], L, "defect_gaps")
+    if L and defect_gaps.max() >= size:  # checked before the sum, which could overflow
+        raise CompiledCorrectionError(f"a defect lies outside the {W} x {H} panel")
+    index = np.cumsum(defect_gaps.astype(np.int64) + 1) - 1
     if L and index[-1] >= size:
         raise CompiledCorrectionError(f"a defect lies outside the {W} x {H} panel")
-    counts = _read_varints(streams["counts"], L, "counts").astype(np.int64)
+    counts = _read_varints(streams["counts"], L, "counts")
+    if L and counts.max() > nnz:
+        raise CompiledCorrectionError(f"the counts stream disagrees with the header's {nnz} entries")
+    counts = counts.astype(np.int64)
     if counts.sum() != nnz:
         raise CompiledCorrectionError(f"the columns hold {counts.sum()} entries, the header says {nnz}")
     cols = np.repeat(np.arange(L), counts)

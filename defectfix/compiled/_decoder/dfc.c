@@ -50,10 +50,11 @@ static uint32_t crc32_of(const uint8_t *data, size_t size) {
     return c ^ 0xFFFFFFFFu;
 }
 
-/* floor(t / 2^s) for s in [0, 63], whatever the compiler does with >> of a negative value. */
-static int64_t floor_shift(int64_t t, unsigned s) {
-    return t >= 0 ? t >> s : -(int64_t)(((uint64_t)(-(t + 1))) >> s) - 1;
-}
+/* floor(t / 2^s) for s in [0, 63]: an arithmetic right shift. C99 leaves >> of a negative value
+ * to the compiler; every one this builds with (GCC, Clang, MSVC) shifts arithmetically, and the
+ * array below fails to compile where -1 >> 1 is not -1. */
+typedef char dfc_arithmetic_shift_check[((-1) >> 1) == -1 ? 1 : -1];
+static inline int64_t floor_shift(int64_t t, unsigned s) { return t >> s; }
 
 typedef struct {
     const uint8_t *p, *end;
