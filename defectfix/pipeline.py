@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 import time
 import weakref
@@ -13,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 import solvers
+from solvers.base import IterativeSolver, log_once
 from solvers.kernels import fast_operator
 
 from .defects import DefectMap
@@ -25,6 +27,8 @@ from .pupils import projection_for
 from .resample import resample_view
 from .spec import CorrectionSpec
 from .texture import as_image
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "CorrectionResult",
@@ -357,7 +361,7 @@ def _solve(lit: LitOperator, goal, mask, values, x0, free, spec: CorrectionSpec,
         operator = fast_operator(sp.csr_array(matrix[:, columns]))
         problem = solvers.Problem(operator, goal - matrix @ fixed_part, mask.reshape(H * W, 3)[columns],
                                   values.reshape(H * W, 3)[columns])
-    options = {**spec.stop.solver_options(lit.weighted_entries), **spec.solver_options}
+    options = _stop_options(spec, lit)
     result = solvers.solve(problem, method=spec.solver, x0=x0 if columns is None else x0[columns],
                            callback=callback, **options)
     x = np.asarray(result.x, dtype=np.float32)
@@ -368,8 +372,23 @@ def _solve(lit: LitOperator, goal, mask, values, x0, free, spec: CorrectionSpec,
     return result, x.reshape(H, W, 3), problem
 
 
+def _stop_options(spec: CorrectionSpec, lit: LitOperator) -> dict:
+    """The solver options of the spec's stopping rule, and its hyperparameters. A solver outside
+    the shared loop (a plug-in not built on ``solvers.base.IterativeSolver``) gets the cap alone:
+    it cannot test a certificate, and is bounded once after it stops."""
+    stop = spec.stop.solver_options(lit.weighted_entries)
+    factory = solvers.get(spec.solver)
+    if not (isinstance(factory, type) and issubclass(factory, IterativeSolver)):
+        log_once(logger, ("uncertified", spec.solver),
+                 "solver %r does not run the shared solver loop: it runs to its cap of %d iterations, "
+                 "and its result is bounded once afterwards", spec.solver, spec.stop.max_iterations)
+        stop = {"max_iter": stop["max_iter"]}
+    return {**stop, **spec.solver_options}
+
+
 #: What a solve's stop reason says in a report.
-_STOPPED_BY = {"certified": "certificate", "max_iter": "iteration cap", "tol": "relative change",
+_STOPPED_BY = {"certified": "certificate", "bound_stalled": "stalled bound", "max_iter": "iteration cap",
+               "tol": "relative change",
                "callback": "callback", "stalled": "stalled", "non_finite": "non-finite update"}
 
 

@@ -85,6 +85,11 @@ class StoppingRule:
         reasonable time (SART, whose fixed point is a row-weighted optimum, can take hundreds of
         iterations for 0.1 dB); the report then says the cap stopped it and gives the bound.
         With both tests off it is the number of iterations run.
+    stall : float or None
+        Also stop, unproven, once the proven gap of a test is above this fraction of the gap two
+        tests before (default 0.7): the bound no longer closes on the goal. On eye boxes the dual
+        bound stalls above 0.1 dB while the iterate is closer than that (``defectfix bench
+        certified``); the report says what was proven. None or 0: run to the cap instead.
 
     Notes
     -----
@@ -97,11 +102,16 @@ class StoppingRule:
     within_db: float | None = 0.1
     within_rms: float | None = 0.1
     max_iterations: int = 500
+    stall: float | None = 0.7
 
     def __post_init__(self):
         set_ = object.__setattr__
         set_(self, "within_db", _non_negative(self.within_db, "the certified PSNR distance (dB)") or None)
         set_(self, "within_rms", _non_negative(self.within_rms, "the certified RMS distance (8-bit levels)") or None)
+        stall = _non_negative(self.stall, "the stall ratio") or None
+        if stall is not None and stall >= 1:
+            raise DefectfixError(f"the stall ratio must be below 1, got {self.stall!r}")
+        set_(self, "stall", stall)
         cap = self.max_iterations
         if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
             raise DefectfixError(f"the iteration cap must be an integer >= 1, got {cap!r}")
@@ -109,7 +119,7 @@ class StoppingRule:
     @classmethod
     def fixed(cls, iterations: int) -> "StoppingRule":
         """Exactly ``iterations`` iterations, nothing proven (a fixed-count comparison)."""
-        return cls(within_db=None, within_rms=None, max_iterations=iterations)
+        return cls(within_db=None, within_rms=None, max_iterations=iterations, stall=None)
 
     @property
     def certified(self) -> bool:
@@ -132,6 +142,8 @@ class StoppingRule:
             options["gap_rtol"] = db_tolerance(self.within_db)
         if self.within_rms is not None:
             options["gap_atol"] = 0.5 * (self.within_rms * LEVEL) ** 2 * float(weighted_entries)
+        if self.certified and self.stall is not None:
+            options["gap_stall"] = self.stall
         return options
 
     def describe(self) -> str:
@@ -143,7 +155,8 @@ class StoppingRule:
             goals.append(f"retina within {self.within_rms:g}/255 RMS of the optimum's")
         if not goals:
             return f"{self.max_iterations} iterations (nothing proven)"
-        return f"proven {' or '.join(goals)}, at most {self.max_iterations} iterations"
+        stall = "" if self.stall is None else ", or once the proof stalls"
+        return f"proven {' or '.join(goals)}, at most {self.max_iterations} iterations{stall}"
 
 
 @dataclass(frozen=True)

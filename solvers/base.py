@@ -29,7 +29,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from .certificate import CERTIFIED, DualBound
+from .certificate import BOUND_STALLED, CERTIFIED, DualBound
 from .compaction import Subproblem, sqnorm
 from .compaction import coupled_columns  # noqa: F401  (old import path)
 from .constraints import project
@@ -138,11 +138,12 @@ def check_common_options(solver) -> None:
     solver.tol = check_number(solver.tol, "tol")
     if hasattr(solver, "kkt_tol"):
         solver.kkt_tol = check_number(solver.kkt_tol, "kkt_tol")
-    for name in ("gap_rtol", "gap_atol"):
+    for name in ("gap_rtol", "gap_atol", "gap_stall"):
         if hasattr(solver, name):
             setattr(solver, name, check_number(getattr(solver, name), name))
-    if getattr(solver, "gap_rtol", 0.0) >= 1.0:
-        raise OptionError(f"gap_rtol must be below 1 (a fraction of the objective), got {solver.gap_rtol!r}")
+    for name in ("gap_rtol", "gap_stall"):
+        if getattr(solver, name, 0.0) >= 1.0:
+            raise OptionError(f"{name} must be below 1 (a fraction), got {getattr(solver, name)!r}")
     if hasattr(solver, "dtype"):
         solver.dtype = check_dtype(solver.dtype)
 
@@ -623,6 +624,14 @@ class RunMonitor:
         passes over the rows of the dual points)."""
         return self.certifying and count >= self._next_check
 
+    def _bound_stalled(self) -> bool:
+        """Whether the proven gap of the last test is above ``gap_stall`` times that of the test
+        two before (a proof that no longer closes; its iterate may still improve, unproven)."""
+        ratio = getattr(self.solver, "gap_stall", 0.0)
+        if not ratio or len(self._checks) < 3:
+            return False
+        return self._checks[-1][1] > ratio * self._checks[-3][1]
+
     def _plan_next_check(self, count: int, gap: float, goal: float) -> None:
         self._checks.append((count, gap, goal))
         low, high = (max(count + 1, int(math.ceil(count * f))) for f in self._GROWTH)
@@ -656,13 +665,14 @@ class RunMonitor:
         check_kkt = s.kkt_tol > 0 and count % getattr(s, "kkt_every", 1) == 0
         if s.record_kkt or check_kkt:
             entry["kkt_residual"] = state.subproblem.problem.kkt_residual(state.x)
-        certified = False
+        certified = stalled = False
         if self._certificate_due(count) and state.halt != "non_finite":
             gap, objective = self.certify(state)
             goal = self.goal(objective)
             entry["gap_bound"] = gap
             certified = gap <= goal
             self._plan_next_check(count, gap, goal)
+            stalled = not certified and self._bound_stalled()
         self.history.append(entry)
         stop_requested = False
         if self.callback is not None:
@@ -671,6 +681,8 @@ class RunMonitor:
             return "non_finite"
         if certified:
             return CERTIFIED
+        if stalled:
+            return BOUND_STALLED
         if state.change < s.tol:
             return "tol"
         if check_kkt and entry["kkt_residual"] < s.kkt_tol:
@@ -744,6 +756,10 @@ class IterativeSolver:
         ``info['certificate']`` then holds the bound of the final iterate (whatever stopped the
         run). ``gap_rtol = solvers.certificate.db_tolerance(0.1)`` proves a PSNR within 0.1 dB
         of the optimum's.
+    gap_stall : float, optional
+        With the certified stop on, also stop ('bound_stalled') when a test's proven gap is
+        above ``gap_stall`` times that of the test two before (default 0: never): the bound no
+        longer closes on the goal, though the iterate may still improve unproven.
     record_objective, record_kkt : bool, optional
         Record the objective (default True) and the projected-gradient residual (default
         False) of every iterate in the history.
@@ -771,12 +787,13 @@ class IterativeSolver:
     record_kkt: bool = False
     gap_rtol: float = 0.0
     gap_atol: float = 0.0
+    gap_stall: float = 0.0
 
     #: Options that only steer a run (how long, what to record), not the iteration itself: a
     #: state made under other values of these may be continued.
     _RUN_OPTIONS: ClassVar[frozenset] = frozenset(
         {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt", "gap_rtol",
-         "gap_atol"})
+         "gap_atol", "gap_stall"})
 
     def __post_init__(self):
         check_common_options(self)

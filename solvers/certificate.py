@@ -27,10 +27,12 @@ import scipy.sparse as sp
 
 from .operators import sparse_matrix
 
-__all__ = ["DualBound", "dual_value", "db_tolerance", "CERTIFIED"]
+__all__ = ["DualBound", "dual_value", "db_tolerance", "CERTIFIED", "BOUND_STALLED"]
 
 #: The stop reason of a run that proved its stopping rule.
 CERTIFIED = "certified"
+#: The stop reason of a run whose proven gap stopped closing (``gap_stall``).
+BOUND_STALLED = "bound_stalled"
 
 #: Thresholds of the dual points, as fractions of the residual's largest magnitude: a
 #: geometric grid, then the residual itself. An update tries the best so far and its neighbours

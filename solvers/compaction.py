@@ -432,8 +432,11 @@ class Subproblem:
         if cached is None or cached[0] is not reduced:
             cached = (reduced, _restricted_problem(problem, columns, reduced))
             _RESTRICTED_CACHE[problem] = cached
-        return cls(cached[1], columns, x_full, _sqnorm_of_rows(x_full, dropped, checked=True),
-                   problem)
+        # the dropped rows' norm as the whole minus the kept rows: two passes over contiguous
+        # memory instead of a gather of the (many) dropped rows; the difference is exact to
+        # about 1e-16 of ||x_full||^2
+        rest = max(sqnorm(x_full) - _sqnorm_of_rows(x_full, columns, checked=True), 0.0)
+        return cls(cached[1], columns, x_full, rest, problem)
 
     def belongs_to(self, problem) -> bool:
         """Whether this subproblem was made from ``problem`` (the same object)."""

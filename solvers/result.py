@@ -10,7 +10,7 @@ import numpy as np
 __all__ = ["SolverResult", "STOP_REASONS"]
 
 #: Values of :attr:`SolverResult.stop_reason`.
-STOP_REASONS = ("max_iter", "tol", "certified", "callback", "stalled", "non_finite")
+STOP_REASONS = ("max_iter", "tol", "certified", "bound_stalled", "callback", "stalled", "non_finite")
 
 
 @dataclass
@@ -25,9 +25,9 @@ class SolverResult:
         Number of iterations performed in this run.
     converged : bool
         True when the solver's tolerance test was met (``stop_reason`` 'tol' or 'certified').
-    stop_reason : {'max_iter', 'tol', 'certified', 'callback', 'stalled', 'non_finite'}
+    stop_reason : {'max_iter', 'tol', 'certified', 'bound_stalled', 'callback', 'stalled', 'non_finite'}
         Why the run ended: 'certified' when a proven bound on the distance to the optimum met
-        ``gap_rtol`` / ``gap_atol``, 'stalled' when the solver could make no further progress on its own
+        ``gap_rtol`` / ``gap_atol``, 'bound_stalled' when that bound stopped closing (``gap_stall``), 'stalled' when the solver could make no further progress on its own
         (e.g. a failed line search), 'non_finite' when an update produced NaN or inf (``x`` is
         then the last finite iterate).
     history : list of dict

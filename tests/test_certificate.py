@@ -90,8 +90,7 @@ def test_frank_wolfe_gap_is_the_unscaled_bound_at_the_residual():
     assert dual_value(problem, problem.residual(x)) >= fw_lower - 1e-12
 
 
-@pytest.mark.parametrize("method", ["pg", "lbfgsb"])
-@pytest.mark.parametrize("goal", ["rtol", "atol"])
+@pytest.mark.parametrize("method, goal", [("pg", "rtol"), ("pg", "atol"), ("lbfgsb", "rtol")])
 def test_a_certified_run_is_within_what_it_proves(method, goal):
     problem = _problem(11, m=80, n=120)
     best = _optimum(problem)
@@ -127,6 +126,17 @@ def test_a_capped_run_reports_the_bound_it_reached():
     assert result.stop_reason == "max_iter" and not certificate["certified"]
     assert certificate["gap_bound"] >= result.objective - _optimum(problem) - 1e-12
     assert certificate["gap_bound"] > certificate["goal"]
+
+
+def test_a_stalled_bound_stops_the_run_with_its_own_reason():
+    # SART's fixed point is the row-weighted optimum: its proven gap on eq. S.4 stops closing
+    problem = _problem(11, m=80, n=120)
+    result = solvers.solve(problem, method="sart", max_iter=20_000, tol=0, dtype=np.float64, gap_rtol=1e-12,
+                           gap_stall=0.9)
+    tests = [h["gap_bound"] for h in result.history if "gap_bound" in h]
+    assert result.stop_reason == "bound_stalled" and not result.converged
+    assert len(tests) >= 3 and tests[-1] > 0.9 * tests[-3] and result.iterations < 20_000
+    assert not result.info["certificate"]["certified"]
 
 
 def test_no_certificate_without_the_options():

@@ -80,7 +80,8 @@ def test_smooth_image_whose_optimum_is_far_above_60_db(small_geometry, small_pro
     assert 10 * math.log10(entries / (2 * best)) > 60
     # far above 60 dB neither goal is proven in 150 iterations here: the report says so, honestly
     assert certificate["certified"] == (certificate["stopped_by"] == "certificate")
-    assert certificate["best_psnr_db_at_most"] >= 10 * math.log10(entries / (2 * best)) - 1e-6
+    if certificate["best_psnr_db_at_most"] is not None:  # None: no positive lower bound proven
+        assert certificate["best_psnr_db_at_most"] >= 10 * math.log10(entries / (2 * best)) - 1e-6
 
 
 def test_a_capped_correction_reports_the_bound_it_reached(small_geometry, small_projection):
@@ -132,5 +133,6 @@ def test_cli_iterations_alone_is_a_cap_and_is_reported(tmp_path, small_geometry)
     assert metrics["certificate"]["stopped_by"] == "iteration cap"
     text = " ".join(proc.stdout.split())
     assert "not certified" in text and "stopped by the iteration cap (cap 3)" in text
-    assert f"within {metrics['certificate']['within_db']:.3f} dB" in text
-    assert metrics["spec"]["stop"] == {"within_db": 0.1, "within_rms": 0.1, "max_iterations": 3}
+    bound = metrics["certificate"]["within_db"]
+    assert (f"within {bound:.3f} dB" if bound is not None else "nothing proven") in text
+    assert metrics["spec"]["stop"] == {"within_db": 0.1, "within_rms": 0.1, "max_iterations": 3, "stall": 0.7}

@@ -124,7 +124,7 @@ def test_subproblem_rest_sqnorm_restrict_and_expand_are_their_numpy_expressions(
     sub = Subproblem.of(problem, start)
     columns, _, dropped = _coupled(problem.operator)
     assert_array_equal(sub.columns, columns)
-    assert sub.rest_sqnorm == _chunked_sqnorm(start, dropped)
+    assert sub.rest_sqnorm == pytest.approx(_chunked_sqnorm(start, dropped), rel=1e-12, abs=1e-12)
 
     restricted = sub.restrict(start)
     assert restricted.tobytes() == start[columns].tobytes()
