@@ -406,10 +406,18 @@ def certificate_metrics(result, problem, lit: LitOperator, spec: CorrectionSpec)
 
     info = result.info.get("certificate") if isinstance(result.info, dict) else None
     if info is None:
+        # on the solve's own subproblem (the reached columns) where the result has it: the
+        # same bound, without the panel's dropped columns
+        state = getattr(result, "state", None)
+        sub = getattr(state, "subproblem", None)
+        if sub is not None and sub.belongs_to(problem):
+            problem, x = sub.problem, np.asarray(state.x)
+        else:
+            x = np.asarray(result.x, dtype=np.float32)
         bound = DualBound(problem)
-        x = np.asarray(result.x, dtype=np.float32)
-        objective = problem.objective(x)
-        bound.update(problem.residual(x), thorough=True)
+        residual = problem.residual(x)
+        objective = 0.5 * float(np.sum(residual * residual))
+        bound.update(residual, thorough=True)
         info = {"lower_bound": bound.lower, "gap_bound": bound.gap(objective * (1.0 + 1e-6)),
                 "objective": objective, "certified": False}
     objective, lower, gap = (float(info[k]) for k in ("objective", "lower_bound", "gap_bound"))
