@@ -54,8 +54,10 @@ def native_dpi(result) -> float:
     return width / (_PANEL_WIDTH * _FIGURE_SIZE_IN[0])
 
 
-def save_retina_figure(result, path, *, title: str | None = None, dpi: float | str = 110) -> None:
-    """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel.
+def save_retina_figure(result, path, *, title: str | None = None, dpi: float | str = 110,
+                       target: str | None = None) -> None:
+    """Side-by-side PNG of the four retinal images with their PSNR against the defect-free panel
+    (and, for a correction that aimed at the ideal retina, against the ideal one first).
 
     Parameters
     ----------
@@ -66,6 +68,10 @@ def save_retina_figure(result, path, *, title: str | None = None, dpi: float | s
     dpi : float or 'native'
         Resolution of the 16 x 3.2 inch figure; 'native' (:func:`native_dpi`) draws the images
         pixel for pixel (what a batch draws).
+    target : {'panel', 'ideal'}, optional
+        What the correction aimed at (default: a correction's own ``metrics['target']``, else
+        'panel'). With 'ideal' the labels lead with the PSNR against the ideal retina, the one
+        the solve improved.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -75,18 +81,23 @@ def save_retina_figure(result, path, *, title: str | None = None, dpi: float | s
     # text rather than axes titles: a constrained layout, and an axes title's placement, measure
     # every hidden axis's ticks, which cost more than the drawing.
     seen = getattr(result, "retinal_metrics", None) or result
+    target = target or getattr(result, "metrics", {}).get("target", "panel")
     dpi = native_dpi(seen) if dpi == "native" else float(dpi)
     fig = Figure(figsize=_FIGURE_SIZE_IN)
     FigureCanvasAgg(fig)
-    top = 0.78 if title else 0.84  # room for the two-line labels (and the suptitle)
+    top = (0.78 if title else 0.84) - (0.07 if target == "ideal" else 0.0)  # room for the labels
     against = seen.against_panel
     scores = {"defective": against.defective, "corrected": against.corrected}
+    ideal = seen.against_ideal
+    ideal_scores = {"defect_free": ideal.defect_free, "defective": ideal.defective, "corrected": ideal.corrected}
     for i, key in enumerate(_RETINA_TITLES):
         left = 0.0025 + 0.25 * i
         ax = fig.add_axes((left, 0.01, _PANEL_WIDTH, top - 0.01))
         ax.imshow(np.clip(seen.retina[key], 0, 1))
         ax.set_axis_off()
         label = _RETINA_TITLES[key]
+        if target == "ideal" and key in ideal_scores:
+            label += f"\n{ideal_scores[key].psnr_db:.2f} dB vs ideal (the target)"
         if key in scores:
             label += f"\n{scores[key].psnr_db:.2f} dB vs defect-free"
         fig.text(left + _PANEL_WIDTH / 2, top + 0.02, label, ha="center", va="bottom", fontsize=10)

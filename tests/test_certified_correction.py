@@ -136,3 +136,24 @@ def test_cli_iterations_alone_is_a_cap_and_is_reported(tmp_path, small_geometry)
     bound = metrics["certificate"]["within_db"]
     assert (f"within {bound:.3f} dB" if bound is not None else "nothing proven") in text
     assert metrics["spec"]["stop"] == {"within_db": 0.1, "within_rms": 0.1, "max_iterations": 3, "stall": 0.7}
+
+
+def test_retina_figure_of_an_ideal_target_leads_with_the_ideal_psnr(small_geometry, small_projection, tmp_path,
+                                                                    monkeypatch):
+    from matplotlib.figure import Figure
+
+    from defectfix.report import save_retina_figure
+
+    defects = DefectMap.simulate(160, 90, density_multiplier=30, seed=2)
+    labels = []
+    original = Figure.text
+    monkeypatch.setattr(Figure, "text", lambda self, x, y, s, *a, **k: labels.append(s) or original(self, x, y, s, *a, **k))
+    for target in ("ideal", "panel"):
+        labels.clear()
+        result = _correct(smooth_view(), defects, small_geometry, small_projection,
+                          CorrectionSpec(target=target, stop=StoppingRule(max_iterations=20)))
+        save_retina_figure(result, tmp_path / f"{target}.png")
+        corrected = next(label for label in labels if label.startswith("corrected"))
+        ideal_db = result.metrics["against_ideal"]["corrected"]["psnr_db"]
+        assert (f"{ideal_db:.2f} dB vs ideal (the target)" in corrected) == (target == "ideal")
+        assert f"{result.metrics['against_panel']['corrected']['psnr_db']:.2f} dB vs defect-free" in corrected

@@ -200,17 +200,17 @@ def draw_figure(job: Job, context: JobContext) -> bool:
               "corrected": np.load(folder / "corrected.npy")}
     seen = pupil_metrics(apply_headroom(context.views[job.view], headroom), geometry,
                          centre_pupil(context.projection), panels)
-    save_figure(folder, seen, job)
+    save_figure(folder, seen, job, target=context.settings.spec.target)
     return True
 
 
-def save_figure(folder: Path, seen, job: Job) -> None:
+def save_figure(folder: Path, seen, job: Job, *, target: str = "panel") -> None:
     """Write ``folder/retina.png`` of ``job`` from its centre pupil's metrics ``seen`` (through a
     temporary file): the figure the job draws with ``figures``, and the report's."""
     from ..report import save_retina_figure
 
     tmp = folder / f".retina{TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}.png"
-    save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view), dpi=FIGURE_DPI)
+    save_retina_figure(seen, tmp, title=figure_title(job.panel, job.view), dpi=FIGURE_DPI, target=target)
     os.replace(tmp, folder / "retina.png")
 
 

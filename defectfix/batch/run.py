@@ -141,7 +141,7 @@ def run_batch(
     retinas = _WorstRetinas(worst if send else 0, pending)
 
     def draw(job, seen) -> None:
-        save_figure(out_dir / job.relative_dir, seen, job)
+        save_figure(out_dir / job.relative_dir, seen, job, target=settings.spec.target)
 
     def on_done(job, record):
         if "timings" in record:
