@@ -517,6 +517,7 @@ def _firmware_tradeoff(case, frames, config, repeats) -> list:
 
     from ..compiled import CompiledCorrection, firmware
     from ..compiled.reference import ReferenceDecoder, unavailable_reason
+    from .speed import _interleaved
 
     projection, compiled, density, seed = case
     scorers = {name: _Scorer(projection, m0) for name, m0 in frames.items()}
@@ -548,7 +549,8 @@ def _firmware_tradeoff(case, frames, config, repeats) -> list:
             row["c_decode_ms"] = 1e3 * c_decode_s
             applies.update(c_apply_fixed_ms=lambda: decoder.apply_fixed(codes),
                            c_apply_float_ms=lambda: decoder.apply_float(m0))
-        row.update(_interleaved(applies, rounds=max(repeats, 9)))
+        # interleaved rounds: all four see the same load
+        row.update({name: 1e3 * seconds for name, seconds in _interleaved(applies, max(repeats, 9)).items()})
         for k in (0, 2):
             losses = [exact[name][k > 0] - scorers[name](quantized.apply(frame, iterations=k))[0]
                       for name, frame in frames.items()]
@@ -557,17 +559,6 @@ def _firmware_tradeoff(case, frames, config, repeats) -> list:
         out.append(row)
         log.info("table %s %d bits, block %d: %.3f MB", density, bits, block, len(data) / 1e6)
     return out
-
-
-def _interleaved(fns: dict, *, rounds: int) -> dict:
-    """Median milliseconds of each call, timed in interleaved rounds (every one sees the same load)."""
-    times = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
 def _firmware_markdown(rows, quick) -> str:
