@@ -106,7 +106,7 @@ def register(app: typer.Typer) -> None:
         pupil_samples: int = _PUPIL_SAMPLES,
         relaxation: float = _RELAXATION,
         weights: Weights = _WEIGHTS,
-        headroom: float = typer.Option(0.0, "--headroom", help=HEADROOM_HELP + " The runtime applies it."),
+        headroom: Optional[float] = typer.Option(None, "--headroom", help=HEADROOM_HELP + " The runtime applies it."),
         compiled: bool = typer.Option(False, "--compiled", help="Also carry the compiled correction: compiled.dfc "
                                       "(C_K) and compiled.onnx (C_K, then --compiled-iterations clipped SART "
                                       "iterations), run by defectfix runtime --mode compiled."),
@@ -117,14 +117,13 @@ def register(app: typer.Typer) -> None:
     ):
         """Write a runtime bundle: sart.onnx, project.onnx, shaders, uniforms.json and a README."""
         from ..deploy import write_bundle
-        from ..headroom import validate_headroom
+        from ..spec import CorrectionSpec
 
-        headroom = validate_headroom(headroom)
+        spec = CorrectionSpec.from_options(pupils=_pupil(pupils, pupil_offset), headroom=headroom)
         geometry, defects = _geometry_and_defects(geometry_file, defects_file)
-        paths = write_bundle(geometry, defects, bundle_out, iterations=iterations,
-                             pupils=_pupil(pupils, pupil_offset),
+        paths = write_bundle(geometry, defects, bundle_out, spec, iterations=iterations,
                              pupil_diameter_mm=pupil_diameter, pupil_samples=pupil_samples,
-                             relaxation=relaxation, weights=weights.value, headroom=headroom,
+                             relaxation=relaxation, weights=weights.value,
                              compiled=compiled, compiled_iterations=compiled_iterations,
                              compiled_options={"hops": hops})
         out.print(f"wrote bundle {bundle_out}: {', '.join(sorted(paths))}")

@@ -21,7 +21,7 @@ eye position, so a stacked eye-box P has no bundle form yet; correct for the eye
 
 Headroom
 --------
-``write_bundle(..., headroom=H)`` records a brightness headroom
+``write_bundle(..., CorrectionSpec(headroom=H))`` records a brightness headroom
 (:mod:`defectfix.headroom`) in ``uniforms.json`` (``"headroom": {"fraction": H, "peak": 1 - H}``):
 the runtime multiplies every resampled frame m0 by ``1 - H`` before SART, so the correction has
 room above the content to compensate dark defects. A bundle without the entry has H = 0.
@@ -281,19 +281,20 @@ place of step 4 and skip step 5 (`defectfix runtime . --frames ... --mode compil
 """
 
 
-def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="center",
+def write_bundle(geometry, defects, out_dir, spec=None, *, iterations: int = 5,
                  pupil_diameter_mm: float | None = None, pupil_samples: int = 64,
                  relaxation: float = 1.0, weights: str = "full", opset: int = DEFAULT_OPSET,
-                 projection=None, headroom: float = 0.0, compiled: bool = False,
+                 projection=None, compiled: bool = False,
                  compiled_iterations: int = 2, compiled_options: dict | None = None,
                  external_data_threshold_bytes: int = EXTERNAL_DATA_THRESHOLD_BYTES) -> dict:
     """Write a runtime bundle: models, shaders, uniforms.json, README, geometry and defect map.
 
     The SART model takes a panel as its target (``target='panel'``): the runtime passes the
-    resampled frame m0 and the graph forms ``P m0`` itself. The pupil and model options are
-    those of :func:`export_sart` (one pupil position). ``headroom`` H
-    (:func:`defectfix.headroom.validate_headroom`) is recorded for the runtime, which dims m0
-    by ``1 - H`` (see the module notes); the models do not depend on it.
+    resampled frame m0 and the graph forms ``P m0`` itself; ``iterations`` is its SART count per
+    frame. ``spec`` (a :class:`~defectfix.spec.CorrectionSpec`, default ``CorrectionSpec()``)
+    gives the pupil (one position: a runtime follows one eye) and the brightness headroom H,
+    recorded for the runtime, which dims m0 by ``1 - H`` (see the module notes); the models do
+    not depend on it. The other model options are those of :func:`export_sart`.
 
     With ``compiled=True`` the bundle also carries the panel's compiled correction
     (:func:`defectfix.compiled.onnx_graph.write_compiled_models`): ``compiled.dfc``, the operator
@@ -310,12 +311,16 @@ def write_bundle(geometry, defects, out_dir, *, iterations: int = 5, pupils="cen
     Raises
     ------
     DefectfixError
-        A headroom outside ``[0, MAX_HEADROOM]`` (before anything is written).
+        A spec that is not a CorrectionSpec (before anything is written).
     """
     from .. import __version__
-    from ..headroom import validate_headroom
+    from ..errors import DefectfixError
+    from ..spec import CorrectionSpec
 
-    headroom = validate_headroom(headroom)
+    spec = spec if spec is not None else CorrectionSpec()
+    if not isinstance(spec, CorrectionSpec):
+        raise DefectfixError(f"spec must be a CorrectionSpec, got {type(spec).__name__}")
+    pupils, headroom = spec.pupils, spec.headroom
     out = Path(out_dir)
     (out / "shaders").mkdir(parents=True, exist_ok=True)
     result = export_sart(geometry, defects, out / "sart.onnx", iterations=iterations,
