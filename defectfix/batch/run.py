@@ -85,7 +85,7 @@ def run_batch(
     progress : callable(done, total, record), optional
         Called once with ``record=None`` after planning, then after every job.
     compiled : dict, optional
-        Also write every panel's compiled correction (``panels/<panel>/compiled.npz`` + ``.json``,
+        Also write every panel's compiled correction (``panels/<panel>/compiled.dfc`` + ``.json``,
         ``compiled.csv``: :func:`defectfix.batch.compiled.compile_lot`) with these options of
         :func:`defectfix.compiled.compile_correction` (``{}``: the defaults); None: not.
 
