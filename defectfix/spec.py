@@ -111,7 +111,8 @@ class StoppingRule:
         stall = _non_negative(self.stall, "the stall ratio") or None
         if stall is not None and stall >= 1:
             raise DefectfixError(f"the stall ratio must be below 1, got {self.stall!r}")
-        set_(self, "stall", stall)
+        # without a goal nothing can stall: the same rule, and the same batch keys, as fixed()
+        set_(self, "stall", stall if self.within_db is not None or self.within_rms is not None else None)
         cap = self.max_iterations
         if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
             raise DefectfixError(f"the iteration cap must be an integer >= 1, got {cap!r}")

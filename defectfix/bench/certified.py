@@ -73,9 +73,51 @@ def _row(image, density, pupils, result, seconds, reference, entries) -> dict:
     }
 
 
+#: The pre-certificate default, timed in a checkout from before the spec (its own API): SART
+#: for 30 iterations on every row of P, per image, the fastest of three calls after a warm-up.
+_BASELINE_SCRIPT = """
+import json, sys, time
+import defectfix
+from defectfix.images import test_image
+from defectfix.pipeline import correct_panel
+from defectfix.pupils import projection_for
+from defectfix.resample import resample_view
+geometry = defectfix.DisplayGeometry.prototype()
+out = []
+for image, density, pupils, seed in json.loads(sys.argv[1]):
+    projection = projection_for(geometry, pupils)
+    kwargs = {"iso_class": density} if isinstance(density, str) else {"density_multiplier": density}
+    defects = defectfix.DefectMap.simulate(1280, 720, seed=seed, **kwargs)
+    view = test_image(image, aspect=16 / 9)
+    panel = resample_view(view, geometry)
+    correct_panel(view, defects, geometry, projection=projection, panel=panel, iterations=30)
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        result = correct_panel(view, defects, geometry, projection=projection, panel=panel, iterations=30)
+        times.append(time.perf_counter() - start)
+    out.append({"seconds": min(times), "psnr_db": result.metrics["against_panel"]["corrected"]["psnr_db"]})
+print(json.dumps(out))
+"""
+
+
+def _baseline(tree, cases, seed: int) -> list[dict]:
+    """:data:`_BASELINE_SCRIPT` on ``cases`` with ``tree`` (a checkout of an earlier commit whose
+    native kernels are built) first on the path, in a subprocess."""
+    import json
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
+    payload = json.dumps([[i, d, p, seed] for i, d, p in cases])
+    proc = subprocess.run([sys.executable, "-c", _BASELINE_SCRIPT, payload], capture_output=True, text=True,
+                          env=env, check=True, timeout=3600)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def run_certified(out_dir: Path, *, images=None, densities=("IV", 10.0, 100.0), pupils=("center", "grid:3x3"),
                   extra=(("astronaut", 10.0, "grid:5x5"),), reference_iterations=None, seed: int = 5,
-                  progress=None) -> list[dict]:
+                  baseline_tree=None, progress=None) -> list[dict]:
     """Run the benchmark and write ``certified.csv``, ``.md`` and ``.png`` under ``out_dir``.
 
     Parameters
@@ -90,6 +132,10 @@ def run_certified(out_dir: Path, *, images=None, densities=("IV", 10.0, 100.0), 
         Further single cases (default one 25-pupil eye box).
     reference_iterations : dict, optional
         Iterations of the reference per pupil count (default 1500 for one pupil, 400 for more).
+    baseline_tree : path, optional
+        A checkout from before the correction spec (its native kernels built): every case is
+        also timed there with that tree's default (SART 30 on every row of P), as the row
+        'main before the spec'.
     """
     from ..defects import DefectMap
     from ..images import TEST_IMAGES, test_image
@@ -134,6 +180,14 @@ def run_certified(out_dir: Path, *, images=None, densities=("IV", 10.0, 100.0), 
             result, seconds = timed[name]
             row = _row(image, density, pupil_spec, result, seconds, (f_ref, lower_ref, ref_its), entries)
             rows.append({**row, "solver": "default (pg, certified)" if name == "default" else "sart, 30 (fixed)"})
+    if baseline_tree is not None:
+        if progress:
+            progress(f"the same cases on {baseline_tree}")
+        for (image, density, pupil_spec), before in zip(cases, _baseline(baseline_tree, cases, seed)):
+            rows.append({"image": image, "density": _label(density), "pupils": pupil_spec,
+                         "solver": "main before the spec (sart 30, all rows)", "iterations": 30,
+                         "stopped_by": "iteration cap", "certified": False, "seconds": before["seconds"],
+                         "psnr_db": before["psnr_db"], "lies": False, "load_1min": os.getloadavg()[0]})
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(rows, out_dir / "certified.csv")
@@ -168,6 +222,7 @@ def _median(values):
 def _markdown(rows) -> str:
     default = [r for r in rows if r["solver"].startswith("default")]
     sart = [r for r in rows if r["solver"].startswith("sart")]
+    before = [r for r in rows if r["solver"].startswith("main before")]
     lies = sum(r["lies"] for r in default + sart)
     one = [r for r in default if r["pupils"] == "center" and r["density"] == "10x IV"]
     one_sart = [r for r in sart if r["pupils"] == "center" and r["density"] == "10x IV"]
@@ -195,15 +250,29 @@ def _markdown(rows) -> str:
                       f"{_median([r['seconds'] for r in one_sart]):.3f} s (truly "
                       f"{_median([r['true_within_db'] for r in one_sart]):.3f} dB from the optimum); "
                       f"ratio {_median([r['seconds'] for r in one]) / _median([r['seconds'] for r in one_sart]):.2f}."]
+    one_before = [r for r in before if r["pupils"] == "center" and r["density"] == "10x IV"]
+    if one and one_before:
+        lines += ["", f"Against main before the spec (SART 30 on every row of P, the same cases, this run): default "
+                      f"{_median([r['seconds'] for r in one]):.3f} s, before "
+                      f"{_median([r['seconds'] for r in one_before]):.3f} s (ratio "
+                      f"{_median([r['seconds'] for r in one]) / _median([r['seconds'] for r in one_before]):.2f}); "
+                      f"PSNR before {_median([r['psnr_db'] for r in one_before]):.2f} dB, default "
+                      f"{_median([r['psnr_db'] for r in one]):.2f} dB (medians)."]
+    for spec_pupils in sorted({r["pupils"] for r in default} - {"center"}):
+        group = [r for r in default if r["pupils"] == spec_pupils]
+        lines += ["", f"{spec_pupils}: default median {_median([r['seconds'] for r in group]):.2f} s, max "
+                      f"{max(r['seconds'] for r in group):.2f} s; {sum(r['certified'] for r in group)} of {len(group)} "
+                      f"proven at the goal, the rest stopped by {', '.join(sorted({r['stopped_by'] for r in group if not r['certified']})) or '-'}."]
     lines += ["", "| image | density | pupils | solver | iterations | stopped by | s | PSNR dB | proven within dB "
                   "| proven RMS /255 | true dB | true RMS /255 | bound / true | ref. within dB |",
               "|---|---|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
+        g = r.get
         lines.append(f"| {r['image']} | {r['density']} | {r['pupils']} | {r['solver']} | {r['iterations']} | "
                      f"{r['stopped_by']} | {_fmt(r['seconds'], 3)} | {_fmt(r['psnr_db'], 2)} | "
-                     f"{_fmt(r['within_db'], 4)} | {_fmt(r['rms_levels'], 3)} | {_fmt(r['true_within_db'], 4)} | "
-                     f"{_fmt(r['true_rms_levels'], 3)} | {_fmt(r['bound_over_true'], 1)} | "
-                     f"{_fmt(r['reference_within_db'], 4)} |")
+                     f"{_fmt(g('within_db'), 4)} | {_fmt(g('rms_levels'), 3)} | {_fmt(g('true_within_db'), 4)} | "
+                     f"{_fmt(g('true_rms_levels'), 3)} | {_fmt(g('bound_over_true'), 1)} | "
+                     f"{_fmt(g('reference_within_db'), 4)} |")
     return "\n".join(lines) + "\n"
 
 

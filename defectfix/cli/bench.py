@@ -223,6 +223,9 @@ def speed(
 def certified(
     quick: bool = typer.Option(False, "--quick", help="One image, 10x class IV, the centre pupil (a minute)."),
     out: Path = typer.Option(None, "--out", help="Output directory (default benchmarks/results)."),
+    baseline_tree: Optional[Path] = typer.Option(None, "--baseline-tree", exists=True, file_okay=False,
+                                                 help="A checkout from before the spec (native kernels "
+                                                      "built): its default is timed on every case too."),
 ):
     """The certified default against a long reference and SART 30: seconds, iterations, proven and
     true distance from the optimum, how tight the bound is."""
@@ -231,7 +234,8 @@ def certified(
     out_dir = _results_dir(out)
     kwargs = ({"images": ("astronaut",), "densities": (10.0,), "pupils": ("center",), "extra": (),
                "reference_iterations": {1: 300}} if quick else {})
-    run_certified(out_dir, progress=lambda name: typer.echo(f"running {name} ...", err=True), **kwargs)
+    run_certified(out_dir, baseline_tree=baseline_tree,
+                  progress=lambda name: typer.echo(f"running {name} ...", err=True), **kwargs)
     typer.echo((Path(out_dir) / "certified.md").read_text())
 
 
