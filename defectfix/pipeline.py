@@ -20,7 +20,7 @@ from solvers.kernels import fast_operator
 from .defects import DefectMap
 from .errors import DefectMapError, DefectfixError
 from .headroom import apply_headroom
-from .metrics import ImageQuality, ReferenceImage, RetinalComparison, RetinalMetrics, compare
+from .metrics import ImageQuality, ReferenceImage, RetinalComparison, RetinalMetrics
 from .optics import DisplayGeometry
 from .projection import EyeboxProjection, Projection, ideal_retina
 from .pupils import projection_for

@@ -138,7 +138,7 @@ class StoppingRule:
         """
         from solvers.certificate import db_tolerance
 
-        options = {"max_iter": self.max_iterations, "tol": 0.0}
+        options = {"max_iter": self.max_iterations, "tol": 0.0, "record_change": False}
         if self.within_db is not None:
             options["gap_rtol"] = db_tolerance(self.within_db)
         if self.within_rms is not None:

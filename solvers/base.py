@@ -65,6 +65,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+_TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: operator with coefficients of that dtype}
 _TYPED_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -763,6 +764,10 @@ class IterativeSolver:
     record_objective, record_kkt : bool, optional
         Record the objective (default True) and the projected-gradient residual (default
         False) of every iterate in the history.
+    record_change : bool, optional
+        Compute the relative change of every iterate (default True). With ``tol=0`` and False,
+        the fused steps record NaN instead and the run never computes the norm of the start's
+        dropped columns (a pass over the panel, a few iterations' time on one pupil).
 
     Notes
     -----
@@ -785,6 +790,7 @@ class IterativeSolver:
     kkt_tol: float = 0.0
     record_objective: bool = True
     record_kkt: bool = False
+    record_change: bool = True
     gap_rtol: float = 0.0
     gap_atol: float = 0.0
     gap_stall: float = 0.0
@@ -792,8 +798,8 @@ class IterativeSolver:
     #: Options that only steer a run (how long, what to record), not the iteration itself: a
     #: state made under other values of these may be continued.
     _RUN_OPTIONS: ClassVar[frozenset] = frozenset(
-        {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt", "gap_rtol",
-         "gap_atol", "gap_stall"})
+        {"max_iter", "tol", "kkt_tol", "kkt_every", "record_objective", "record_kkt", "record_change",
+         "gap_rtol", "gap_atol", "gap_stall"})
 
     def __post_init__(self):
         check_common_options(self)
@@ -803,6 +809,14 @@ class IterativeSolver:
 
     def update(self, x, state, problem: Problem):  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def _relative_change(self, subproblem: Subproblem, diff_sq: float, old_sq: float) -> float:
+        """``||x_k - x_{k-1}|| / ||x_{k-1}||`` of the full iterates from the kept columns' sums
+        (the dropped ones count in the denominator); NaN where nothing needs it (``tol == 0`` and
+        not ``record_change``)."""
+        if self.tol == 0 and not self.record_change:
+            return math.nan
+        return math.sqrt(diff_sq) / max(math.sqrt(old_sq + subproblem.rest_sqnorm), _TINY32)
 
     def _resume_key(self) -> tuple:
         """The hyperparameters that shape an iteration (all fields but the run options)."""

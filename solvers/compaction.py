@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -402,7 +402,8 @@ class Subproblem:
         The projected start in the solver's dtype; its dropped rows are the values the result
         keeps there.
     rest_sqnorm : float
-        ``||template[dropped]||_F^2``, so that relative changes are those of the full iterate.
+        ``||template[dropped]||_F^2``, so that relative changes are those of the full iterate;
+        computed when first asked for (a run that records no change never pays for it).
     source : Problem
         The full problem it was made from.
     """
@@ -410,8 +411,20 @@ class Subproblem:
     problem: Any
     columns: np.ndarray | None
     template: np.ndarray
-    rest_sqnorm: float
     source: Any
+    _rest: list = field(default_factory=list, repr=False)
+
+    @property
+    def rest_sqnorm(self) -> float:
+        if not self._rest:
+            if self.columns is None:
+                self._rest.append(0.0)
+            else:
+                # the whole minus the kept rows: two passes over contiguous memory instead of a
+                # gather of the (many) dropped rows; exact to about 1e-16 of ||template||^2
+                kept = _sqnorm_of_rows(self.template, self.columns, checked=True)
+                self._rest.append(max(sqnorm(self.template) - kept, 0.0))
+        return self._rest[0]
 
     @classmethod
     def of(cls, problem, x_full: np.ndarray, *, compact: bool = True) -> "Subproblem":
@@ -420,10 +433,10 @@ class Subproblem:
         ``compact=False`` keeps every column (the subproblem is ``problem`` itself).
         """
         if not compact:
-            return cls(problem, None, x_full, 0.0, problem)
+            return cls(problem, None, x_full, problem)
         columns, reduced, dropped = _coupled(problem.operator)
         if columns is None:
-            return cls(problem, None, x_full, 0.0, problem)
+            return cls(problem, None, x_full, problem)
         n_columns = columns.size + dropped.size
         if np.shape(x_full)[:1] != (n_columns,):  # then the dropped columns are its rows
             raise OperatorError(f"expected a start with {n_columns} rows, got shape "
@@ -432,11 +445,7 @@ class Subproblem:
         if cached is None or cached[0] is not reduced:
             cached = (reduced, _restricted_problem(problem, columns, reduced))
             _RESTRICTED_CACHE[problem] = cached
-        # the dropped rows' norm as the whole minus the kept rows: two passes over contiguous
-        # memory instead of a gather of the (many) dropped rows; the difference is exact to
-        # about 1e-16 of ||x_full||^2
-        rest = max(sqnorm(x_full) - _sqnorm_of_rows(x_full, columns, checked=True), 0.0)
-        return cls(cached[1], columns, x_full, rest, problem)
+        return cls(cached[1], columns, x_full, problem)
 
     def belongs_to(self, problem) -> bool:
         """Whether this subproblem was made from ``problem`` (the same object)."""

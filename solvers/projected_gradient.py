@@ -41,7 +41,6 @@ __all__ = ["ProjectedGradient", "PGState"]
 
 logger = logging.getLogger(__name__)
 
-_TINY32 = float(np.finfo(np.float32).tiny)
 
 
 @dataclass(kw_only=True)
@@ -358,8 +357,7 @@ class ProjectedGradient(IterativeSolver):
         """The new iterate (a view of the plan's buffer, settled only when the run hands the
         state out) and state after the plan's step from ``x``."""
         plan = state.plan
-        diff_sq, old_sq = plan.sums  # the change against the whole start's norm
-        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm), _TINY32)
+        change = self._relative_change(state.subproblem, *plan.sums)
         t_next, restarts = self._restarted(t_next, rising, state.restarts)
         x_new = plan.view_x()
         return x_new, replace(

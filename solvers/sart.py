@@ -39,7 +39,6 @@ from .problem import Problem
 __all__ = ["SART", "SARTKernel", "SARTState", "sart_weights", "reciprocal_weights", "fused_plan_operator"]
 
 logger = logging.getLogger(__name__)
-_TINY32 = float(np.finfo(np.float32).tiny)
 
 # operator -> {dtype: (w, v)}; entries vanish with their operator.
 _WEIGHT_CACHE: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
@@ -360,10 +359,7 @@ class SART(IterativeSolver):
             # one result): load x; the row pass recomputes exactly what the step left there
             plan.start(np.asarray(x, dtype=self.dtype))
         objective, _ = plan.step()
-        diff_sq, old_sq = plan.sums
-        # the change of the full iterate: dropped columns count in the denominator
-        change = math.sqrt(diff_sq) / max(math.sqrt(old_sq + state.subproblem.rest_sqnorm),
-                                          _TINY32)
+        change = self._relative_change(state.subproblem, *plan.sums)
         x_new = plan.view_x()  # settled (copied) only when the run hands the state out
         new_state = replace(
             state, iteration=state.iteration + 1, x=x_new, residual=None,

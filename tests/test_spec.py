@@ -33,7 +33,7 @@ def test_stop_options_follow_from_the_goals():
 def test_no_goal_is_a_fixed_count_whatever_the_stall():
     assert StoppingRule(within_db=0, within_rms=0, max_iterations=7) == StoppingRule.fixed(7)
     assert not StoppingRule.fixed(7).certified
-    assert StoppingRule.fixed(7).solver_options(10.0) == {"max_iter": 7, "tol": 0.0}
+    assert StoppingRule.fixed(7).solver_options(10.0) == {"max_iter": 7, "tol": 0.0, "record_change": False}
 
 
 def test_round_trip_and_records_from_before_the_spec():
