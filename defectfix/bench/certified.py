@@ -83,9 +83,11 @@ from defectfix.pipeline import correct_panel
 from defectfix.pupils import projection_for
 from defectfix.resample import resample_view
 geometry = defectfix.DisplayGeometry.prototype()
-out = []
+out, projections = [], {}
 for image, density, pupils, seed in json.loads(sys.argv[1]):
-    projection = projection_for(geometry, pupils)
+    if pupils not in projections:
+        projections[pupils] = projection_for(geometry, pupils)
+    projection = projections[pupils]
     kwargs = {"iso_class": density} if isinstance(density, str) else {"density_multiplier": density}
     defects = defectfix.DefectMap.simulate(1280, 720, seed=seed, **kwargs)
     view = test_image(image, aspect=16 / 9)
@@ -110,8 +112,12 @@ def _baseline(tree, cases, seed: int) -> list[dict]:
 
     env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
     payload = json.dumps([[i, d, p, seed] for i, d, p in cases])
+    # run from the tree, so that neither the working directory nor an editable install of this
+    # checkout comes first on the path
     proc = subprocess.run([sys.executable, "-c", _BASELINE_SCRIPT, payload], capture_output=True, text=True,
-                          env=env, check=True, timeout=3600)
+                          env=env, cwd=str(Path(tree).resolve()), timeout=3600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the baseline in {tree} failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -180,6 +186,9 @@ def run_certified(out_dir: Path, *, images=None, densities=("IV", 10.0, 100.0), 
             result, seconds = timed[name]
             row = _row(image, density, pupil_spec, result, seconds, (f_ref, lower_ref, ref_its), entries)
             rows.append({**row, "solver": "default (pg, certified)" if name == "default" else "sart, 30 (fixed)"})
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write(rows, out_dir)  # before the baseline: a failing one loses nothing measured here
     if baseline_tree is not None:
         if progress:
             progress(f"the same cases on {baseline_tree}")
@@ -188,12 +197,14 @@ def run_certified(out_dir: Path, *, images=None, densities=("IV", 10.0, 100.0), 
                          "solver": "main before the spec (sart 30, all rows)", "iterations": 30,
                          "stopped_by": "iteration cap", "certified": False, "seconds": before["seconds"],
                          "psnr_db": before["psnr_db"], "lies": False, "load_1min": os.getloadavg()[0]})
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+        _write(rows, out_dir)
+    return rows
+
+
+def _write(rows, out_dir: Path) -> None:
     _write_csv(rows, out_dir / "certified.csv")
     (out_dir / "certified.md").write_text(_markdown(rows))
     _plot(rows, out_dir / "certified.png")
-    return rows
 
 
 def _fmt(value, digits=3) -> str:
@@ -285,10 +296,14 @@ def _plot(rows, path) -> None:
     left, right = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     default = [r for r in rows if r["solver"].startswith("default")]
     sart = [r for r in rows if r["solver"].startswith("sart")]
+    before = [r for r in rows if r["solver"].startswith("main before")]
     labels = [f"{r['image'][:5]} {r['density']} {r['pupils'].replace('grid:', '')}" for r in default]
     x = np.arange(len(default))
-    left.bar(x - 0.2, [r["seconds"] for r in default], 0.4, label="default (certified)")
-    left.bar(x + 0.2, [r["seconds"] for r in sart], 0.4, label="SART 30 (fixed)")
+    width = 0.27 if before else 0.4
+    left.bar(x - width, [r["seconds"] for r in default], width, label="default (certified)")
+    left.bar(x, [r["seconds"] for r in sart], width, label="SART 30 (fixed, lit rows)")
+    if before:
+        left.bar(x + width, [r["seconds"] for r in before], width, label="main before the spec (SART 30)")
     left.set_xticks(x, labels, rotation=70, fontsize=6)
     left.set_yscale("log")
     left.set_ylabel("seconds per correct_panel")
@@ -297,7 +312,7 @@ def _plot(rows, path) -> None:
         true = [max(r["true_rms_levels"], 1e-4) for r in group]
         proven = [max(r["rms_levels"], 1e-4) for r in group]
         right.scatter(true, proven, marker=marker, label=group[0]["solver"] if group else "")
-    lim = [1e-4, max([1.0] + [r["rms_levels"] for r in rows])]
+    lim = [1e-4, max([1.0] + [r["rms_levels"] for r in default + sart])]
     right.plot(lim, lim, "k--", lw=0.8, label="proven = true")
     right.axhline(0.1, color="grey", lw=0.8, ls=":")
     right.set_xscale("log")
