@@ -138,14 +138,15 @@ class DualBound:
         self.lower = 0.0
         self.evaluations = 0
         self._best = _FIRST
+        self._updates = 0
 
     def update(self, residual, *, thorough: bool = False) -> float:
         """Try the soft-thresholded ``residual`` (``P x - r`` of any point) as dual points and
         keep the best bound; returns :attr:`lower`.
 
-        Two thresholds per update: the best of the last update and the next smaller one (the
-        best falls as the iterate converges, and each costs a pass over the rows it keeps);
-        ``thorough``: every threshold (a one-off bound of a finished solve).
+        The best threshold of the last update, and every other update also the next smaller
+        one (the best falls as the iterate converges, and each costs a gather over the rows it
+        keeps); ``thorough``: every threshold (a one-off bound of a finished solve).
         """
         e = np.asarray(residual, dtype=np.float64).reshape(self.problem.target.shape)
         scale = float(np.max(np.abs(e), initial=0.0))
@@ -153,7 +154,12 @@ class DualBound:
             return self.lower
         magnitude = np.abs(e)
         tried = {}
-        grid = range(len(_THRESHOLDS)) if thorough else range(self._best, min(self._best + 2, len(_THRESHOLDS)))
+        if thorough:
+            grid = range(len(_THRESHOLDS))
+        else:
+            tries = 2 if self._updates % 2 == 0 else 1
+            grid = range(self._best, min(self._best + tries, len(_THRESHOLDS)))
+        self._updates += 1
         for j in grid:
             fraction = _THRESHOLDS[j]
             y = np.copysign(np.maximum(magnitude - fraction * scale, 0.0), e) if fraction else e

@@ -90,12 +90,12 @@ def test_frank_wolfe_gap_is_the_unscaled_bound_at_the_residual():
     assert dual_value(problem, problem.residual(x)) >= fw_lower - 1e-12
 
 
-@pytest.mark.parametrize("method, goal", [("pg", "rtol"), ("pg", "atol"), ("lbfgsb", "rtol")])
-def test_a_certified_run_is_within_what_it_proves(method, goal):
+@pytest.mark.parametrize("goal, dtype", [("rtol", np.float64), ("atol", np.float64), ("rtol", np.float32)])
+def test_a_certified_run_is_within_what_it_proves(goal, dtype):
     problem = _problem(11, m=80, n=120)
     best = _optimum(problem)
     options = {"gap_rtol": db_tolerance(0.1)} if goal == "rtol" else {"gap_atol": 1e-3 * best}
-    result = solvers.solve(problem, method=method, max_iter=20_000, tol=0, dtype=np.float64, **options)
+    result = solvers.solve(problem, method="pg", max_iter=20_000, tol=0, dtype=dtype, **options)
     certificate = result.info["certificate"]
     assert result.stop_reason == "certified" and result.converged and certificate["certified"]
     true_gap = result.objective - best
