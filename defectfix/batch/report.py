@@ -16,7 +16,7 @@ from ..errors import DefectfixError
 from ..report import json_safe
 from .jobs import atomic_write
 
-__all__ = ["YieldRule", "BatchSummary", "summarise", "worst_records", "histogram_png", "write_reports"]
+__all__ = ["YieldRule", "BatchSummary", "summarise", "worst_records", "histogram_png", "write_reports", "certificate_summary", "format_value"]
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,8 @@ def _psnr_value(value) -> float:
     return math.inf if value is None else float(value)
 
 
-def _fmt(value, digits=3) -> str:
+def format_value(value, digits=3) -> str:
+    """A table cell: "" for None or "", yes / no, inf, a float to ``digits`` places, else str."""
     if value is None or value == "":
         return ""
     if isinstance(value, bool):
@@ -176,7 +177,7 @@ def _csv_text(records) -> str:
             row["psnr_gain_db"] = None if before is None or after is None else after - before
             for key in ("psnr_defective_db", "psnr_corrected_db", "psnr_corrected_vs_ideal_db"):
                 row[key] = _psnr_value(record[key])
-        writer.writerow([_fmt(row.get(c), 6 if c.startswith(("ssim", "kkt")) else 3) for c in _CSV_COLUMNS])
+        writer.writerow([format_value(row.get(c), 6 if c.startswith(("ssim", "kkt")) else 3) for c in _CSV_COLUMNS])
     return buffer.getvalue()
 
 
@@ -269,15 +270,15 @@ def _markdown(summary: BatchSummary, worst) -> str:
         f"{_percent(summary.yield_after)} |",
     ]
     for stat in ("min", "median", "mean"):
-        lines.append(f"| PSNR {stat} (dB) | {_fmt(before[stat], 2) or '-'} | {_fmt(after[stat], 2) or '-'} |")
+        lines.append(f"| PSNR {stat} (dB) | {format_value(before[stat], 2) or '-'} | {format_value(after[stat], 2) or '-'} |")
     lines += ["", certificate_summary(summary.records)]
     lines += ["", f"## Worst {len(worst)} panels (lowest corrected PSNR, each at its worst view)", "",
               "| panel | view | ISO class | uncorrected dB | corrected dB | proven within (dB) | retinal images |",
               "|---|---|---|---:|---:|---:|---|"]
     for r in worst:
-        before, after = (_fmt(_psnr_value(r[k]), 2) for k in ("psnr_defective_db", "psnr_corrected_db"))
+        before, after = (format_value(_psnr_value(r[k]), 2) for k in ("psnr_defective_db", "psnr_corrected_db"))
         lines.append(f"| {r['panel']} | {r['view']} | {r['iso_class']} | {before} | {after} "
-                     f"| {_fmt(r.get('within_db'), 3) or '-'} | panels/{r['panel']}/{r['view']}/retina.png |")
+                     f"| {format_value(r.get('within_db'), 3) or '-'} | panels/{r['panel']}/{r['view']}/retina.png |")
     errors = [r for r in summary.records if r["status"] != "ok"]
     if errors:
         lines += ["", f"## Failed ({len(errors)})", "", "| panel | view | map | error |", "|---|---|---|---|"]
@@ -289,8 +290,8 @@ def _markdown(summary: BatchSummary, worst) -> str:
 
 def _html_figure(record) -> str:
     panel, view = html.escape(record["panel"]), html.escape(record["view"])
-    before = _fmt(_psnr_value(record["psnr_defective_db"]), 2)
-    after = _fmt(_psnr_value(record["psnr_corrected_db"]), 2)
+    before = format_value(_psnr_value(record["psnr_defective_db"]), 2)
+    after = format_value(_psnr_value(record["psnr_corrected_db"]), 2)
     return (f'<figure><img src="panels/{panel}/{view}/retina.png" alt="retinal images of {panel}">'
             f"<figcaption>{panel} / {view}: {before} dB uncorrected, {after} dB corrected</figcaption></figure>")
 
@@ -301,10 +302,10 @@ def _html(summary: BatchSummary, worst) -> str:
     rows = []
     for r in summary.records:
         if r["status"] == "ok":
-            cells = [r["panel"], r["view"], r["iso_class"], _fmt(_psnr_value(r["psnr_defective_db"]), 2),
-                     _fmt(_psnr_value(r["psnr_corrected_db"]), 2), _fmt(r.get("within_db"), 3) or "-",
-                     r.get("iterations", ""), r.get("stopped_by", ""), _fmt(r["pass_before"]),
-                     _fmt(r["pass_after"]), ""]
+            cells = [r["panel"], r["view"], r["iso_class"], format_value(_psnr_value(r["psnr_defective_db"]), 2),
+                     format_value(_psnr_value(r["psnr_corrected_db"]), 2), format_value(r.get("within_db"), 3) or "-",
+                     r.get("iterations", ""), r.get("stopped_by", ""), format_value(r["pass_before"]),
+                     format_value(r["pass_after"]), ""]
         else:
             cells = [r["panel"], r["view"], "", "", "", "", "", "", "", "", r["error"]]
         rows.append("<tr>" + "".join(f"<td>{e(str(x))}</td>" for x in cells) + "</tr>")

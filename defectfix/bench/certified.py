@@ -208,13 +208,9 @@ def _write(rows, out_dir: Path) -> None:
 
 
 def _fmt(value, digits=3) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return "inf" if math.isinf(value) else f"{value:.{digits}f}"
-    return str(value)
+    from ..batch.report import format_value
+
+    return format_value(value, digits) or "-"
 
 
 def _write_csv(rows, path) -> None:
