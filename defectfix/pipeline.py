@@ -44,6 +44,8 @@ __all__ = [
     "solver_operator",
     "lit_rows",
     "lit_operator",
+    "certificate_metrics",
+    "summarise_certificates",
 ]
 
 # Solver operators (all rows, and the lit rows) per projection object, dropped when the
@@ -132,13 +134,17 @@ class LitOperator:
 
 def lit_rows(projection) -> np.ndarray:
     """Rows of ``projection.matrix`` inside each pupil's lit region, int64, in order."""
-    blocks = _pupil_blocks(projection)
+    return np.concatenate(_lit_rows_per_pupil(projection))
+
+
+def _lit_rows_per_pupil(projection) -> list:
+    """Per pupil, the rows of ``projection.matrix`` inside its lit region (int64)."""
     rows = []
-    for k, block in enumerate(blocks):
+    for k, block in enumerate(_pupil_blocks(projection)):
         grid = np.zeros(block.retina_shape, dtype=bool)
         grid[lit_region(block)] = True
-        rows.append(np.flatnonzero(grid) + k * grid.size)
-    return np.concatenate(rows).astype(np.int64)
+        rows.append(np.flatnonzero(grid).astype(np.int64) + k * grid.size)
+    return rows
 
 
 def lit_operator(projection) -> LitOperator:
@@ -150,22 +156,14 @@ def lit_operator(projection) -> LitOperator:
     """
 
     def build():
-        rows = lit_rows(projection)
+        per_pupil = _lit_rows_per_pupil(projection)
+        rows = np.concatenate(per_pupil)
         rows.flags.writeable = False
-        matrix = sp.csr_array(projection.matrix[rows])
-        blocks = _pupil_blocks(projection)
-        weights = np.asarray(getattr(projection, "weights", np.ones(len(blocks))), dtype=np.float64)
-        sizes = [int(np.prod([s.stop - s.start for s in _as_stops(lit_region(b), b.retina_shape)]))
-                 for b in blocks]
-        entries = float(np.dot(weights, sizes)) * 3
-        return LitOperator(fast_operator(matrix), rows, entries, len(blocks))
+        weights = np.asarray(getattr(projection, "weights", np.ones(len(per_pupil))), dtype=np.float64)
+        entries = 3.0 * float(np.dot(weights, [r.size for r in per_pupil]))
+        return LitOperator(fast_operator(sp.csr_array(projection.matrix[rows])), rows, entries, len(per_pupil))
 
     return _per_projection(_LIT_OPERATORS, projection, build)
-
-
-def _as_stops(region, shape) -> tuple[slice, slice]:
-    """``region`` (slices, possibly open) with explicit starts and stops for ``shape``."""
-    return tuple(slice(*s.indices(n)[:2]) for s, n in zip(region, shape))
 
 
 @dataclass
@@ -388,8 +386,8 @@ def _stop_options(spec: CorrectionSpec, lit: LitOperator) -> dict:
 
 #: What a solve's stop reason says in a report.
 _STOPPED_BY = {"certified": "certificate", "bound_stalled": "stalled bound", "max_iter": "iteration cap",
-               "tol": "relative change",
-               "callback": "callback", "stalled": "stalled", "non_finite": "non-finite update"}
+               "tol": "relative change", "callback": "callback", "stalled": "stalled",
+               "non_finite": "non-finite update"}
 
 
 def certificate_metrics(result, problem, lit: LitOperator, spec: CorrectionSpec) -> dict:
@@ -438,6 +436,28 @@ def certificate_metrics(result, problem, lit: LitOperator, spec: CorrectionSpec)
         "lower_bound": lower,
         "region": "the lit region" + (" of every pupil, pupil-weighted" if lit.pupils > 1 else ""),
     }
+
+
+def summarise_certificates(certificates, iterations) -> dict | None:
+    """Several corrections' certificates (:func:`certificate_metrics` dicts, or records with
+    their ``within_db``, ``rms_levels``, ``certified`` and ``stopped_by``) and iteration counts,
+    summed up: ``certified`` (every one), ``certified_count``, ``corrections``,
+    ``worst_within_db`` (None where one proved no bound), ``worst_rms_levels``, ``stopped_by``
+    (count per reason), ``median_iterations``, ``max_iterations``. None for none, or where one
+    is missing (a record from before certificates)."""
+    certificates, iterations = list(certificates), sorted(int(i) for i in iterations)
+    if not certificates or any(c is None for c in certificates):
+        return None
+    bounds = [c["within_db"] for c in certificates]
+    stops: dict = {}
+    for c in certificates:
+        stops[c["stopped_by"]] = stops.get(c["stopped_by"], 0) + 1
+    return {"corrections": len(certificates), "certified": all(bool(c["certified"]) for c in certificates),
+            "certified_count": sum(bool(c["certified"]) for c in certificates),
+            "worst_within_db": None if any(b is None for b in bounds) else max(bounds),
+            "worst_rms_levels": max(c["rms_levels"] for c in certificates),
+            "stopped_by": dict(sorted(stops.items())),
+            "median_iterations": iterations[len(iterations) // 2], "max_iterations": iterations[-1]}
 
 
 @dataclass(frozen=True, eq=False)

@@ -620,9 +620,8 @@ class RunMonitor:
         return self.bound.gap(objective * (1.0 + 1e-6)), objective
 
     def _certificate_due(self, count: int) -> bool:
-        """Whether to test the certificate after iteration ``count``: geometrically spaced
-        tests, sooner when the last two predict the goal within reach (each test costs a few
-        passes over the rows of the dual points)."""
+        """Whether to test the certificate after iteration ``count`` (the iteration
+        :meth:`_plan_next_check` chose)."""
         return self.certifying and count >= self._next_check
 
     def _bound_stalled(self) -> bool:
@@ -634,6 +633,9 @@ class RunMonitor:
         return self._checks[-1][1] > ratio * self._checks[-3][1]
 
     def _plan_next_check(self, count: int, gap: float, goal: float) -> None:
+        """Record a test and choose the next: geometrically spaced tests, sooner when the last
+        two predict the goal within reach (each test costs gathers over the rows of the dual
+        points)."""
         self._checks.append((count, gap, goal))
         low, high = (max(count + 1, int(math.ceil(count * f))) for f in self._GROWTH)
         step = high
@@ -816,7 +818,7 @@ class IterativeSolver:
         not ``record_change``)."""
         if self.tol == 0 and not self.record_change:
             return math.nan
-        return math.sqrt(diff_sq) / max(math.sqrt(old_sq + subproblem.rest_sqnorm), _TINY32)
+        return subproblem.change_of_sums(diff_sq, old_sq, _TINY32)
 
     def _resume_key(self) -> tuple:
         """The hyperparameters that shape an iteration (all fields but the run options)."""

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -412,19 +413,15 @@ class Subproblem:
     columns: np.ndarray | None
     template: np.ndarray
     source: Any
-    _rest: list = field(default_factory=list, repr=False)
 
-    @property
+    @cached_property
     def rest_sqnorm(self) -> float:
-        if not self._rest:
-            if self.columns is None:
-                self._rest.append(0.0)
-            else:
-                # the whole minus the kept rows: two passes over contiguous memory instead of a
-                # gather of the (many) dropped rows; exact to about 1e-16 of ||template||^2
-                kept = _sqnorm_of_rows(self.template, self.columns, checked=True)
-                self._rest.append(max(sqnorm(self.template) - kept, 0.0))
-        return self._rest[0]
+        if self.columns is None:
+            return 0.0
+        # the whole minus the kept rows: two passes over contiguous memory instead of a gather
+        # of the (many) dropped rows; exact to about 1e-16 of ||template||^2
+        kept = _sqnorm_of_rows(self.template, self.columns, checked=True)
+        return max(sqnorm(self.template) - kept, 0.0)
 
     @classmethod
     def of(cls, problem, x_full: np.ndarray, *, compact: bool = True) -> "Subproblem":
@@ -471,9 +468,12 @@ class Subproblem:
         ``tiny`` is the smallest normal number of ``x_old``'s dtype.
         """
         tiny = float(np.finfo(x_old.dtype).tiny) if x_old.dtype in _FLOATS else 1e-308
-        num = math.sqrt(sqnorm(x_new - x_old))
-        den = math.sqrt(sqnorm(x_old) + self.rest_sqnorm)
-        return num / max(den, tiny)
+        return self.change_of_sums(sqnorm(x_new - x_old), sqnorm(x_old), tiny)
+
+    def change_of_sums(self, diff_sq: float, old_sq: float, tiny: float) -> float:
+        """:meth:`relative_change` from the kept columns' ``||x_new - x_old||^2`` and
+        ``||x_old||^2`` (the dropped ones count in the denominator)."""
+        return math.sqrt(diff_sq) / max(math.sqrt(old_sq + self.rest_sqnorm), tiny)
 
 
 def compact_problem(problem, *, backend: str | None = None):

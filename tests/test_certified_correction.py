@@ -157,3 +157,26 @@ def test_retina_figure_of_an_ideal_target_leads_with_the_ideal_psnr(small_geomet
         ideal_db = result.metrics["against_ideal"]["corrected"]["psnr_db"]
         assert (f"{ideal_db:.2f} dB vs ideal (the target)" in corrected) == (target == "ideal")
         assert f"{result.metrics['against_panel']['corrected']['psnr_db']:.2f} dB vs defect-free" in corrected
+
+
+def test_certificate_summaries_of_batch_and_service_agree():
+    from defectfix.batch.report import certificate_summary as batch_sentence
+    from defectfix.pipeline import summarise_certificates
+    from defectfix.service.correction import certificate_summary as job_summary
+
+    certificates = [{"within_db": 0.05, "rms_levels": 0.2, "certified": True, "stopped_by": "certificate"},
+                    {"within_db": None, "rms_levels": 0.4, "certified": False, "stopped_by": "stalled bound"},
+                    {"within_db": 0.09, "rms_levels": 0.1, "certified": True, "stopped_by": "certificate"}]
+    summary = summarise_certificates(certificates, [40, 216, 12])
+    assert summary == {"corrections": 3, "certified": False, "certified_count": 2, "worst_within_db": None,
+                       "worst_rms_levels": 0.4, "stopped_by": {"certificate": 2, "stalled bound": 1},
+                       "median_iterations": 40, "max_iterations": 216}
+    assert summarise_certificates([certificates[0], None], [1, 2]) is None
+    cases = [{"certificate": c, "solver": {"iterations": i}} for c, i in zip(certificates, [40, 216, 12])]
+    assert job_summary(cases) == {"certified": False, "worst_within_db": None, "worst_rms_levels": 0.4,
+                                  "max_iterations": 216, "stopped_by": ["certificate", "stalled bound"]}
+    records = [{"status": "ok", "iterations": i, **c} for c, i in zip(certificates, [40, 216, 12])]
+    assert batch_sentence(records) == (
+        "Certificate: 2 of 3 corrections proven at their goal; worst proven distance from the optimum's PSNR "
+        "none (some proved no bound), retina within 0.400/255 RMS; iterations median 40, max 216; stopped "
+        "2 by the certificate, 1 by the stalled bound.")

@@ -238,21 +238,17 @@ def histogram_png(records, rule: YieldRule, path) -> None:
 def certificate_summary(records) -> str:
     """One sentence on the certificates of the jobs that ran: how many were proven, the worst
     proven distance from the optimum, the iterations, and what stopped the solves."""
+    from ..pipeline import summarise_certificates
+
     ok = [r for r in records if r["status"] == "ok" and r.get("within_db", "") != ""]
-    if not ok:
+    s = summarise_certificates(ok, (r["iterations"] for r in ok))
+    if s is None:
         return "No certificate recorded."
-    certified = sum(bool(r.get("certified")) for r in ok)
-    bounds = [r["within_db"] for r in ok if r["within_db"] is not None]
-    worst = f"{max(bounds):.3f} dB" if len(bounds) == len(ok) else "unbounded for some"
-    rms = max(r["rms_levels"] for r in ok if r["rms_levels"] is not None)
-    iterations = sorted(int(r["iterations"]) for r in ok)
-    stops: dict = {}
-    for r in ok:
-        stops[r["stopped_by"]] = stops.get(r["stopped_by"], 0) + 1
-    stopped = ", ".join(f"{n} by the {k}" for k, n in sorted(stops.items()))
-    return (f"Certificate: {certified} of {len(ok)} corrections proven at their goal; every one within "
-            f"{worst} of its optimum's PSNR (worst bound), retina within {rms:.3f}/255 RMS; iterations "
-            f"median {iterations[len(iterations) // 2]}, max {iterations[-1]}; stopped {stopped}.")
+    worst = "none (some proved no bound)" if s["worst_within_db"] is None else f"{s['worst_within_db']:.3f} dB"
+    stopped = ", ".join(f"{n} by the {k}" for k, n in s["stopped_by"].items())
+    return (f"Certificate: {s['certified_count']} of {s['corrections']} corrections proven at their goal; worst "
+            f"proven distance from the optimum's PSNR {worst}, retina within {s['worst_rms_levels']:.3f}/255 RMS; "
+            f"iterations median {s['median_iterations']}, max {s['max_iterations']}; stopped {stopped}.")
 
 
 def _markdown(summary: BatchSummary, worst) -> str:

@@ -26,7 +26,7 @@ from ..defects import DefectMap
 from ..headroom import apply_headroom
 from ..images import save_png16, test_image
 from ..optics import DisplayGeometry
-from ..pipeline import correct_panel, pupil_metrics
+from ..pipeline import correct_panel, pupil_metrics, summarise_certificates
 from ..pupils import parse_pupils, projection_for
 from ..report import json_safe
 from ..spec import CorrectionSpec, StoppingRule
@@ -189,12 +189,9 @@ def certificate_summary(cases) -> dict | None:
     whether every solve proved its goal, the worst proven distance from the optimum (dB; None
     where a solve proved no bound) and RMS (8-bit levels), the most iterations; None for cases
     of a job run before certificates."""
-    certificates = [c.get("certificate") for c in cases]
-    if not certificates or any(c is None for c in certificates):
+    summary = summarise_certificates((c.get("certificate") for c in cases),
+                                     (c["solver"]["iterations"] for c in cases))
+    if summary is None:
         return None
-    bounds = [c["within_db"] for c in certificates]
-    return {"certified": all(c["certified"] for c in certificates),
-            "worst_within_db": None if any(b is None for b in bounds) else max(bounds),
-            "worst_rms_levels": max(c["rms_levels"] for c in certificates),
-            "stopped_by": sorted({c["stopped_by"] for c in certificates}),
-            "max_iterations": max(int(case["solver"]["iterations"]) for case in cases)}
+    return {**{k: summary[k] for k in ("certified", "worst_within_db", "worst_rms_levels", "max_iterations")},
+            "stopped_by": sorted(summary["stopped_by"])}
